@@ -1,0 +1,1 @@
+"""Subcommands of the ``sphtau`` CLI (one module each; see sphtau.cli)."""
