@@ -15,7 +15,7 @@ def bowen_kappa(temperature, kappa_max=BOWEN_KAPPA_MAX, t_cond=BOWEN_T_COND, del
     """
     t = np.asarray(temperature, dtype=np.float64)
     x = (t - t_cond) / delta
-    with np.errstate(over="ignore"):
+    with np.errstate(over="ignore", under="ignore"):
         e = np.exp(-np.abs(x))
     logistic = np.where(x > 0, e / (1.0 + e), 1.0 / (1.0 + e))
     out = kappa_max * logistic + kappa_gas

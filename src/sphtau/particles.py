@@ -24,7 +24,9 @@ def _first_bad(mask: np.ndarray) -> int:
 def as_float_array(name: str, value, shape: tuple | None = None) -> np.ndarray:
     """Convert to a C-contiguous float64 array, checking the shape; raise InputError naming ``name``."""
     try:
-        arr = np.ascontiguousarray(value, dtype=np.float64)
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim:
+            arr = np.ascontiguousarray(arr)
     except (TypeError, ValueError) as exc:
         raise InputError(f"{name}: cannot be converted to a float array ({exc})") from None
     if shape is not None:

@@ -1,0 +1,148 @@
+"""Source geometry: where the light starts, the HEALPix frame, and the companion's geometric shadow.
+
+All lengths in code units. The companion is an opaque sphere; a point is in its shadow when the
+line from the source to the point enters the sphere before reaching the point (thesis §3.5.3).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .errors import InputError
+from .particles import Sink, as_float_array, check_finite
+
+
+@dataclass(frozen=True)
+class SourceGeometry:
+    """The light source and the optional companion, in code length units.
+
+    position : (3,) source position; r_start : radius where rays start (the stellar surface);
+    companion_position : (3,) or None; companion_radius : radius of the opaque companion sphere.
+    """
+
+    position: np.ndarray
+    r_start: float
+    companion_position: np.ndarray | None = None
+    companion_radius: float = 0.0
+
+    @property
+    def has_companion(self) -> bool:
+        return self.companion_position is not None
+
+    @property
+    def companion_rel(self) -> np.ndarray:
+        """Companion position relative to the source (zeros when there is none)."""
+        if self.companion_position is None:
+            return np.zeros(3)
+        return self.companion_position - self.position
+
+    def frame(self) -> np.ndarray:
+        """Rotation taking world vectors to the HEALPix frame (companion on the +x axis); identity without one."""
+        if not self.has_companion:
+            return np.eye(3)
+        return companion_frame(self.companion_rel)
+
+
+def make_geometry(source, r_start=None, companion=None, companion_radius=None) -> SourceGeometry:
+    """Validate and combine the source (Sink or (3,) position) and optional companion (Sink or (3,) position)."""
+    if isinstance(source, Sink):
+        pos = source.position
+        r0 = source.radius if r_start is None else r_start
+    else:
+        if source is None:
+            raise InputError("source: a source position (or Sink) is required")
+        pos = as_float_array("source", source, (3,))
+        check_finite("source", pos[None, :])
+        if r_start is None:
+            raise InputError("r_start: required when the source is given as a position (use the stellar radius, code units)")
+        r0 = r_start
+    r0 = float(r0)
+    if not np.isfinite(r0) or r0 < 0:
+        raise InputError(f"r_start: must be finite and >= 0 (code length units), got {r0!r}")
+    if companion is None:
+        return SourceGeometry(pos, r0)
+    if isinstance(companion, Sink):
+        cpos = companion.position
+        crad = companion.radius if companion_radius is None else companion_radius
+    else:
+        cpos = as_float_array("companion", companion, (3,))
+        check_finite("companion", cpos[None, :])
+        crad = companion_radius
+    if crad is None or not np.isfinite(crad) or crad <= 0:
+        raise InputError(f"companion radius: must be > 0 (code length units) to cast a shadow, got {crad!r}")
+    sep = float(np.linalg.norm(cpos - pos))
+    if sep <= crad:
+        raise InputError(f"companion: the source lies inside the companion sphere (separation {sep:g} <= radius {crad:g})")
+    if sep <= r0 + crad:
+        raise InputError(f"companion: the companion sphere overlaps the source's starting sphere "
+                         f"(separation {sep:g} <= r_start {r0:g} + radius {float(crad):g})")
+    return SourceGeometry(pos, r0, cpos, float(crad))
+
+
+def companion_frame(companion_rel: np.ndarray) -> np.ndarray:
+    """Orthonormal rotation R with ``R @ c_hat = (1, 0, 0)``; for a companion in the xy plane this is the thesis's
+    rotation about z by the companion's azimuth (appendix A), and it works for any position out of the plane."""
+    e1 = np.asarray(companion_rel, dtype=np.float64)
+    e1 = e1 / np.linalg.norm(e1)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(e1[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e3 = ref - np.dot(ref, e1) * e1
+    e3 /= np.linalg.norm(e3)
+    e2 = np.cross(e3, e1)
+    return np.ascontiguousarray(np.vstack([e1, e2, e3]))
+
+
+@njit(cache=True)
+def shadow_entry(ux, uy, uz, cx, cy, cz, radius):
+    """Distance along the unit direction u from the source at which the line enters the sphere (centre c
+    relative to the source, radius); +inf if the line misses it or the sphere lies behind the source."""
+    b = ux * cx + uy * cy + uz * cz
+    if b <= 0.0:
+        return np.inf
+    disc = b * b - (cx * cx + cy * cy + cz * cz) + radius * radius
+    if disc < 0.0:
+        return np.inf
+    return b - np.sqrt(disc)
+
+
+@njit(parallel=True, cache=True)
+def _ray_ends(directions, cx, cy, cz, radius):
+    n = directions.shape[0]
+    out = np.empty(n)
+    for i in prange(n):
+        out[i] = shadow_entry(directions[i, 0], directions[i, 1], directions[i, 2], cx, cy, cz, radius)
+    return out
+
+
+def ray_ends(directions: np.ndarray, geometry: SourceGeometry) -> np.ndarray:
+    """Where each ray (unit directions, world frame) stops: the companion surface, or +inf."""
+    if not geometry.has_companion:
+        return np.full(directions.shape[0], np.inf)
+    c = geometry.companion_rel
+    return _ray_ends(np.ascontiguousarray(directions, dtype=np.float64), c[0], c[1], c[2], geometry.companion_radius)
+
+
+@njit(parallel=True, cache=True)
+def _in_shadow(positions, sx, sy, sz, cx, cy, cz, radius):
+    n = positions.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    for i in prange(n):
+        x = positions[i, 0] - sx
+        y = positions[i, 1] - sy
+        z = positions[i, 2] - sz
+        r = np.sqrt(x * x + y * y + z * z)
+        if r > 0.0:
+            s = shadow_entry(x / r, y / r, z / r, cx, cy, cz, radius)
+            out[i] = r > s
+    return out
+
+
+def in_shadow(positions: np.ndarray, geometry: SourceGeometry) -> np.ndarray:
+    """Boolean mask: points (N, 3, world frame) behind the companion's surface as seen from the source
+    (points inside the companion sphere count as shadowed)."""
+    if not geometry.has_companion:
+        return np.zeros(positions.shape[0], dtype=bool)
+    s, c = geometry.position, geometry.companion_rel
+    return _in_shadow(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], c[0], c[1], c[2],
+                      geometry.companion_radius)
