@@ -1,0 +1,472 @@
+"""Nested HEALPix in numba: pixel centres, point location, neighbours, refinement (Gorski et al. 2005).
+
+Only the NESTED scheme is provided.  ``order`` is the resolution level (``nside = 2**order``,
+``npix = 12 * 4**order``), valid in ``[0, MAX_ORDER]``.  Vectors are Cartesian directions (any length,
+dimensionless); angles are in radians.  The algorithms follow HEALPix C++ (``T_Healpix_Base``:
+``nest2xyf``/``xyf2nest`` by bit interleaving, ``pix2loc``/``loc2pix`` via z = cos(theta) and phi,
+with the ``sth = sqrt(x^2 + y^2)`` form near the poles) operation for operation, so that results agree
+with ``healpy(..., nest=True)`` exactly for ``vec2pix``/``neighbours`` and to rounding for ``pix2vec``.
+
+Scalar kernels (``@njit``, callable from other numba code):
+    ``pix2vec_nest(nside, ipix) -> (x, y, z)``, ``vec2pix_nest(nside, x, y, z) -> ipix``,
+    ``neighbours_nest(nside, ipix, out)`` (``out``: int64[8], SW, W, NW, N, NE, E, SE, S; -1 = none),
+    ``parent_nest(ipix, levels)``, ``first_child_nest(ipix, levels)``.
+Python level (vectorised, validated): ``npix``, ``nside_of``, ``pix2vec``, ``vec2pix``, ``neighbours``,
+``max_pixel_radius``, ``parent``, ``children``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .errors import InputError
+
+MAX_ORDER = 29  # nside = 2**29: 12 * 4**29 = 3.5e18 pixels, the largest that fits int64
+N_BASE_PIXELS = 12  # base faces of the HEALPix sphere
+N_NEIGHBOURS = 8  # healpy get_all_neighbours: SW, W, NW, N, NE, E, SE, S
+N_CHILDREN = 4  # nested refinement: one order finer splits a pixel into 4
+NO_PIXEL = -1  # neighbour slot that does not exist (the 7-neighbour corner pixels)
+
+HALF_PI = 0.5 * math.pi
+INV_HALF_PI = 2.0 / math.pi
+TWO_THIRDS = 2.0 / 3.0  # |z| boundary between the equatorial belt and the polar caps
+POLAR_STH_Z = 0.99  # beyond |z| > this, use sin(theta) from x, y (HEALPix precision trick)
+
+# Per base face: ring index (in units of nside) of its southernmost corner, and its phi offset (units of pi/4).
+JRLL = np.array([2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4], dtype=np.int64)
+JPLL = np.array([1, 3, 5, 7, 0, 2, 4, 6, 1, 3, 5, 7], dtype=np.int64)
+
+# Neighbour offsets in face coordinates (x, y), in healpy order SW, W, NW, N, NE, E, SE, S.
+NB_XOFFSET = np.array([-1, -1, 0, 1, 1, 1, 0, -1], dtype=np.int64)
+NB_YOFFSET = np.array([0, 1, 1, 1, 0, -1, -1, -1], dtype=np.int64)
+# Face of the neighbour, indexed [direction code 0..8][face]; direction code = 4 + dx + 3*dy with
+# dx, dy in {-1, 0, 1} telling which adjacent face the offset lands in (4 = same face); -1 = none.
+NB_FACEARRAY = np.array([
+    [8, 9, 10, 11, -1, -1, -1, -1, 10, 11, 8, 9],  # S
+    [5, 6, 7, 4, 8, 9, 10, 11, 9, 10, 11, 8],  # SE
+    [-1, -1, -1, -1, 5, 6, 7, 4, -1, -1, -1, -1],  # E
+    [4, 5, 6, 7, 11, 8, 9, 10, 11, 8, 9, 10],  # SW
+    [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11],  # centre
+    [1, 2, 3, 0, 0, 1, 2, 3, 5, 6, 7, 4],  # NE
+    [-1, -1, -1, -1, 7, 4, 5, 6, -1, -1, -1, -1],  # W
+    [3, 0, 1, 2, 3, 0, 1, 2, 4, 5, 6, 7],  # NW
+    [2, 3, 0, 1, -1, -1, -1, -1, 0, 1, 2, 3],  # N
+], dtype=np.int64)
+# Coordinate transform on entering the neighbour face, indexed [direction code][face // 4]:
+# bit 1 = flip x, bit 2 = flip y, bit 4 = swap x and y.
+NB_SWAPARRAY = np.array([
+    [0, 0, 3], [0, 0, 6], [0, 0, 0], [0, 0, 5], [0, 0, 0],
+    [5, 0, 0], [0, 0, 0], [6, 0, 0], [3, 0, 0],
+], dtype=np.int64)
+SWAP_FLIP_X, SWAP_FLIP_Y, SWAP_XY = 1, 2, 4
+
+# Bit-interleaving masks (Morton code: x in the even bits, y in the odd bits of the in-face index).
+_M32 = 0x00000000FFFFFFFF
+_M16 = 0x0000FFFF0000FFFF
+_M8 = 0x00FF00FF00FF00FF
+_M4 = 0x0F0F0F0F0F0F0F0F
+_M2 = 0x3333333333333333
+_M1 = 0x5555555555555555
+
+
+# ----------------------------------------------------------------------------------------------------------
+# scalar numba kernels
+# ----------------------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _spread_bits(v):
+    """Move bit k of a (<= 32-bit) integer to bit 2k."""
+    v = np.int64(v) & _M32
+    v = (v | (v << 16)) & _M16
+    v = (v | (v << 8)) & _M8
+    v = (v | (v << 4)) & _M4
+    v = (v | (v << 2)) & _M2
+    v = (v | (v << 1)) & _M1
+    return v
+
+
+@njit(cache=True)
+def _compress_bits(v):
+    """Inverse of _spread_bits: gather the even bits of v."""
+    v = np.int64(v) & _M1
+    v = (v | (v >> 1)) & _M2
+    v = (v | (v >> 2)) & _M4
+    v = (v | (v >> 4)) & _M8
+    v = (v | (v >> 8)) & _M16
+    v = (v | (v >> 16)) & _M32
+    return v
+
+
+@njit(cache=True)
+def _order_of(nside):
+    """log2(nside) for a power of two."""
+    order = np.int64(0)
+    while (np.int64(1) << order) < nside:
+        order += 1
+    return order
+
+
+@njit(cache=True)
+def nest2xyf(nside, ipix):
+    """Nested pixel -> (ix, iy, face): in-face coordinates in [0, nside) and base face in [0, 12)."""
+    order = _order_of(nside)
+    face = np.int64(ipix) >> (2 * order)
+    p = np.int64(ipix) & (np.int64(nside) * nside - 1)
+    return _compress_bits(p), _compress_bits(p >> 1), face
+
+
+@njit(cache=True)
+def xyf2nest(nside, ix, iy, face):
+    """(ix, iy, face) -> nested pixel index."""
+    return np.int64(face) * nside * nside + _spread_bits(ix) + (_spread_bits(iy) << 1)
+
+
+@njit(cache=True)
+def pix2vec_nest(nside, ipix):
+    """Unit vector (x, y, z) of the centre of nested pixel ``ipix`` at resolution ``nside``."""
+    nside = np.int64(nside)
+    ix, iy, face = nest2xyf(nside, ipix)
+    npix_f = float(N_BASE_PIXELS * nside * nside)
+    fact2 = 4.0 / npix_f
+    fact1 = float(nside << 1) * fact2
+    jr = (JRLL[face] * nside) - ix - iy - 1
+    have_sth = False
+    sth = 0.0
+    if jr < nside:  # north polar cap
+        nr = jr
+        tmp = float(nr * nr) * fact2
+        z = 1.0 - tmp
+        if z > POLAR_STH_Z:
+            sth = math.sqrt(tmp * (2.0 - tmp))
+            have_sth = True
+    elif jr > 3 * nside:  # south polar cap
+        nr = nside * 4 - jr
+        tmp = float(nr * nr) * fact2
+        z = tmp - 1.0
+        if z < -POLAR_STH_Z:
+            sth = math.sqrt(tmp * (2.0 - tmp))
+            have_sth = True
+    else:  # equatorial belt
+        nr = nside
+        z = float(2 * nside - jr) * fact1
+    t = JPLL[face] * nr + ix - iy
+    if t < 0:
+        t += 8 * nr
+    elif t >= 8 * nr:
+        t -= 8 * nr
+    if nr == nside:
+        phi = 0.75 * HALF_PI * float(t) * fact1
+    else:
+        phi = (0.5 * HALF_PI * float(t)) / float(nr)
+    if not have_sth:
+        sth = math.sqrt((1.0 - z) * (1.0 + z))
+    return sth * math.cos(phi), sth * math.sin(phi), z
+
+
+@njit(cache=True)
+def _loc2pix_nest(nside, z, phi, sth, have_sth):
+    """(z = cos theta, phi [rad], sin theta if have_sth) -> nested pixel (HEALPix loc2pix)."""
+    za = abs(z)
+    tt = phi * INV_HALF_PI  # fmodulo(phi / (pi/2), 4) in [0, 4)
+    if tt < 0.0:
+        tt = np.fmod(tt, 4.0) + 4.0
+        if tt == 4.0:
+            tt = 0.0
+    elif tt >= 4.0:
+        tt = np.fmod(tt, 4.0)
+    nsm1 = nside - 1
+    if za <= TWO_THIRDS:  # equatorial belt
+        temp1 = nside * (0.5 + tt)
+        temp2 = nside * (z * 0.75)
+        jp = np.int64(temp1 - temp2)  # ascending edge line index
+        jm = np.int64(temp1 + temp2)  # descending edge line index
+        ifp = jp // nside  # in {0, 4}
+        ifm = jm // nside
+        if ifp == ifm:
+            face = ifp | 4
+        elif ifp < ifm:
+            face = ifp
+        else:
+            face = ifm + 8
+        ix = jm & nsm1
+        iy = nside - (jp & nsm1) - 1
+        return xyf2nest(nside, ix, iy, face)
+    # polar caps
+    ntt = min(3, np.int64(tt))
+    tp = tt - ntt
+    if za < POLAR_STH_Z or not have_sth:
+        tmp = nside * math.sqrt(3.0 * (1.0 - za))
+    else:
+        tmp = nside * sth / math.sqrt((1.0 + za) / 3.0)
+    jp = min(np.int64(tp * tmp), nsm1)  # increasing edge line index
+    jm = min(np.int64((1.0 - tp) * tmp), nsm1)  # decreasing edge line index
+    if z >= 0.0:
+        return xyf2nest(nside, nside - jm - 1, nside - jp - 1, ntt)
+    return xyf2nest(nside, jp, jm, ntt + 8)
+
+
+_TINY_NORM2 = 1e-290  # below this |v|^2 the squares lose precision: rescale the vector first
+_HUGE_NORM2 = 1e290  # above this |v|^2 may overflow: rescale the vector first
+
+
+@njit(cache=True)
+def vec2pix_nest(nside, x, y, z):
+    """Nested pixel (int64) containing direction (x, y, z) (any non-zero length); -1 for a zero or
+    non-finite vector."""
+    nside = np.int64(nside)
+    r2 = x * x + y * y + z * z
+    if not (r2 >= _TINY_NORM2 and r2 <= _HUGE_NORM2):
+        m = max(abs(x), abs(y), abs(z))
+        if not (m > 0.0 and m < np.inf):
+            return np.int64(NO_PIXEL)
+        x = x / m
+        y = y / m
+        z = z / m
+        r2 = x * x + y * y + z * z
+    xl = 1.0 / math.sqrt(r2)
+    if x == 0.0 and y == 0.0:
+        phi = 0.0
+    else:
+        phi = math.atan2(y, x)
+    nz = z * xl
+    if abs(nz) > POLAR_STH_Z:
+        return _loc2pix_nest(nside, nz, phi, math.sqrt(x * x + y * y) * xl, True)
+    return _loc2pix_nest(nside, nz, phi, 0.0, False)
+
+
+@njit(cache=True)
+def neighbours_nest(nside, ipix, out):
+    """Fill ``out[0:8]`` with the neighbours of nested ``ipix`` (SW, W, NW, N, NE, E, SE, S), -1 = none."""
+    nside = np.int64(nside)
+    ix, iy, face = nest2xyf(nside, ipix)
+    nsm1 = nside - 1
+    if ix > 0 and ix < nsm1 and iy > 0 and iy < nsm1:  # interior of a face: pure bit arithmetic
+        fpix = face * nside * nside
+        px0 = _spread_bits(ix)
+        py0 = _spread_bits(iy) << 1
+        pxp = _spread_bits(ix + 1)
+        pyp = _spread_bits(iy + 1) << 1
+        pxm = _spread_bits(ix - 1)
+        pym = _spread_bits(iy - 1) << 1
+        out[0] = fpix + pxm + py0
+        out[1] = fpix + pxm + pyp
+        out[2] = fpix + px0 + pyp
+        out[3] = fpix + pxp + pyp
+        out[4] = fpix + pxp + py0
+        out[5] = fpix + pxp + pym
+        out[6] = fpix + px0 + pym
+        out[7] = fpix + pxm + pym
+        return
+    for i in range(N_NEIGHBOURS):
+        x = ix + NB_XOFFSET[i]
+        y = iy + NB_YOFFSET[i]
+        nbnum = 4
+        if x < 0:
+            x += nside
+            nbnum -= 1
+        elif x >= nside:
+            x -= nside
+            nbnum += 1
+        if y < 0:
+            y += nside
+            nbnum -= 3
+        elif y >= nside:
+            y -= nside
+            nbnum += 3
+        f = NB_FACEARRAY[nbnum, face]
+        if f >= 0:
+            bits = NB_SWAPARRAY[nbnum, face >> 2]
+            if bits & SWAP_FLIP_X:
+                x = nside - x - 1
+            if bits & SWAP_FLIP_Y:
+                y = nside - y - 1
+            if bits & SWAP_XY:
+                x, y = y, x
+            out[i] = xyf2nest(nside, x, y, f)
+        else:
+            out[i] = NO_PIXEL
+
+
+@njit(cache=True)
+def parent_nest(ipix, levels):
+    """Nested index of the pixel ``levels`` orders coarser that contains ``ipix``."""
+    return np.int64(ipix) >> (2 * np.int64(levels))
+
+
+@njit(cache=True)
+def first_child_nest(ipix, levels):
+    """First of the ``4**levels`` consecutive nested descendants of ``ipix``, ``levels`` orders finer."""
+    return np.int64(ipix) << (2 * np.int64(levels))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# parallel kernels
+# ----------------------------------------------------------------------------------------------------------
+@njit(parallel=True, cache=True)
+def _pix2vec_kernel(nside, ipix, out):
+    for i in prange(ipix.shape[0]):
+        x, y, z = pix2vec_nest(nside, ipix[i])
+        out[i, 0] = x
+        out[i, 1] = y
+        out[i, 2] = z
+
+
+@njit(parallel=True, cache=True)
+def _pix2vec_all_kernel(nside, out):
+    for i in prange(out.shape[0]):
+        x, y, z = pix2vec_nest(nside, np.int64(i))
+        out[i, 0] = x
+        out[i, 1] = y
+        out[i, 2] = z
+
+
+@njit(parallel=True, cache=True)
+def _vec2pix_kernel(nside, vec, out):
+    for i in prange(vec.shape[0]):
+        out[i] = vec2pix_nest(nside, vec[i, 0], vec[i, 1], vec[i, 2])
+
+
+@njit(parallel=True, cache=True)
+def _neighbours_kernel(nside, ipix, out):
+    for i in prange(ipix.shape[0]):
+        neighbours_nest(nside, ipix[i], out[i])
+
+
+@njit(parallel=True, cache=True)
+def _neighbours_all_kernel(nside, out):
+    for i in prange(out.shape[0]):
+        neighbours_nest(nside, np.int64(i), out[i])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Python API
+# ----------------------------------------------------------------------------------------------------------
+def _check_order(order, name="order") -> int:
+    if isinstance(order, (bool, np.bool_)) or not isinstance(order, (int, np.integer)) \
+            or not 0 <= order <= MAX_ORDER:
+        raise InputError(f"{name}: HEALPix order must be an integer in [0, {MAX_ORDER}], got {order!r}")
+    return int(order)
+
+
+def npix(order: int) -> int:
+    """Number of pixels at ``order``: 12 * 4**order."""
+    return N_BASE_PIXELS * 4 ** _check_order(order)
+
+
+def nside_of(order: int) -> int:
+    """HEALPix nside = 2**order."""
+    return 2 ** _check_order(order)
+
+
+def _check_ipix(ipix, n_pix: int | None, name="ipix") -> np.ndarray:
+    arr = np.asarray(ipix)
+    if arr.dtype.kind not in "iu" and arr.size > 0:
+        raise InputError(f"{name}: pixel indices must be integers, got dtype {arr.dtype}")
+    arr = np.ascontiguousarray(arr.reshape(-1), dtype=np.int64)
+    bad = arr < 0 if n_pix is None else (arr < 0) | (arr >= n_pix)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        rng = "[0, inf)" if n_pix is None else f"[0, {n_pix})"
+        raise InputError(f"{name}: pixel index {arr[i]} at index {i} outside {rng}")
+    return arr
+
+
+def pix2vec(order: int, ipix=None) -> np.ndarray:
+    """Unit vectors (n, 3) of nested pixel centres at ``order``; all pixels in index order if ``ipix`` is None."""
+    order = _check_order(order)
+    nside = np.int64(2 ** order)
+    if ipix is None:
+        out = np.empty((npix(order), 3), dtype=np.float64)
+        _pix2vec_all_kernel(nside, out)
+        return out
+    arr = _check_ipix(ipix, npix(order))
+    out = np.empty((arr.shape[0], 3), dtype=np.float64)
+    _pix2vec_kernel(nside, arr, out)
+    return out
+
+
+def vec2pix(order: int, vectors) -> np.ndarray:
+    """Nested pixel indices (n,) int64 at ``order`` containing directions ``vectors`` (n, 3), any non-zero length."""
+    order = _check_order(order)
+    vec = np.ascontiguousarray(vectors, dtype=np.float64)
+    if vec.ndim != 2 or vec.shape[1] != 3:
+        raise InputError(f"vectors: expected shape (n, 3), got {vec.shape}")
+    bad = ~np.isfinite(vec).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"vectors: non-finite vector at index {i}: {vec[i]}")
+    bad = ~(vec != 0.0).any(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"vectors: zero-length vector at index {i}")
+    out = np.empty(vec.shape[0], dtype=np.int64)
+    _vec2pix_kernel(np.int64(2 ** order), vec, out)
+    return out
+
+
+def neighbours(order: int, ipix=None) -> np.ndarray:
+    """Neighbours (n, 8) int64 of nested pixels in healpy order SW, W, NW, N, NE, E, SE, S; -1 where none.
+
+    All pixels in index order if ``ipix`` is None."""
+    order = _check_order(order)
+    nside = np.int64(2 ** order)
+    if ipix is None:
+        out = np.empty((npix(order), N_NEIGHBOURS), dtype=np.int64)
+        _neighbours_all_kernel(nside, out)
+        return out
+    arr = _check_ipix(ipix, npix(order))
+    out = np.empty((arr.shape[0], N_NEIGHBOURS), dtype=np.int64)
+    _neighbours_kernel(nside, arr, out)
+    return out
+
+
+def max_pixel_radius(order: int) -> float:
+    """Upper bound [rad] on the angle from a pixel centre to any point of its pixel, at ``order``.
+
+    HEALPix's closed form (the largest centre-corner distance, attained by the pixel just below the polar-cap
+    boundary, between its equatorial-belt corner at z=2/3 and its cap-side centre), with a relative safety
+    margin ``MAX_PIXRAD_MARGIN`` for rounding."""
+    nside = nside_of(order)
+    za, pa = TWO_THIRDS, math.pi / (4 * nside)
+    t1 = (1.0 - 1.0 / nside) ** 2
+    zb, pb = 1.0 - t1 / 3.0, 0.0
+    sa, sb = math.sqrt((1.0 - za) * (1.0 + za)), math.sqrt((1.0 - zb) * (1.0 + zb))
+    va = np.array([sa * math.cos(pa), sa * math.sin(pa), za])
+    vb = np.array([sb * math.cos(pb), sb * math.sin(pb), zb])
+    ang = math.atan2(float(np.linalg.norm(np.cross(va, vb))), float(va @ vb))
+    return ang * (1.0 + MAX_PIXRAD_MARGIN)
+
+
+MAX_PIXRAD_MARGIN = 1e-9  # relative margin on max_pixel_radius covering rounding in the closed form
+
+
+def _check_levels(levels) -> int:
+    if isinstance(levels, (bool, np.bool_)) or not isinstance(levels, (int, np.integer)) \
+            or not 0 <= levels <= MAX_ORDER:
+        raise InputError(f"levels: must be an integer in [0, {MAX_ORDER}], got {levels!r}")
+    return int(levels)
+
+
+def parent(ipix, levels: int = 1):
+    """Nested index of the ancestor ``levels`` orders coarser: ``ipix >> (2 * levels)`` (scalar or array)."""
+    levels = _check_levels(levels)
+    scalar = np.ndim(ipix) == 0
+    arr = _check_ipix(ipix, None)
+    res = arr >> np.int64(2 * levels)
+    return int(res[0]) if scalar else res.reshape(np.shape(ipix))
+
+
+def children(ipix, levels: int = 1) -> np.ndarray:
+    """Nested descendants ``levels`` orders finer, in index order: shape (..., 4**levels) int64.
+
+    For ``levels=1`` these are ``4 * ipix + (0, 1, 2, 3)``."""
+    levels = _check_levels(levels)
+    arr = _check_ipix(ipix, None)
+    n_child = N_CHILDREN ** levels
+    limit = (np.iinfo(np.int64).max - n_child) >> (2 * levels)
+    if arr.size and arr.max() > limit:
+        i = int(np.argmax(arr > limit))
+        raise InputError(f"ipix: pixel index {arr[i]} at index {i} too large for {levels} finer levels")
+    res = (arr[:, None] << np.int64(2 * levels)) + np.arange(n_child, dtype=np.int64)[None, :]
+    return res.reshape(np.shape(ipix) + (n_child,))
