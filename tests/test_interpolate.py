@@ -1,0 +1,119 @@
+"""Interpolation from rays to particles: weights, exactness on rays, edge cases, shadowed rays."""
+import numpy as np
+import pytest
+
+from sphtau import InputError
+from sphtau.healpix import pix2vec
+from sphtau.integrate.base import END_FREE, END_SHADOW, RayTau
+from sphtau.interpolate import interpolate_to_points
+from sphtau.rays import uniform_rays
+
+ORDER = 3
+
+
+def linear_raytau(rayset, slopes, r_start=1.0, r_end=10.0, n=50, kinds=None, ends=None):
+    """Rays with tau = slope_i * (s - r_start), sampled at n points."""
+    s = np.linspace(r_start, r_end, n)
+    d = [s] * rayset.nray
+    t = [slopes[i] * (s - r_start) for i in range(rayset.nray)]
+    kinds = np.full(rayset.nray, END_FREE) if kinds is None else kinds
+    ends = np.full(rayset.nray, r_end) if ends is None else ends
+    return RayTau.from_lists(d, t, ends, kinds, r_start)
+
+
+def test_particle_on_ray_gets_that_ray_exactly():
+    rs = uniform_rays(ORDER)
+    rng = np.random.default_rng(0)
+    slopes = rng.uniform(0.5, 2.0, rs.nray)
+    rt = linear_raytau(rs, slopes)
+    idx = rng.choice(rs.nray, 200, replace=False)
+    r = rng.uniform(1.5, 9.5, idx.size)
+    pts = rs.directions[idx] * r[:, None]
+    for rays in (1, 4, 9):
+        tau = interpolate_to_points(pts, np.zeros(3), rs, rt, rays=rays, weight_power=2)
+        assert np.allclose(tau, slopes[idx] * (r - 1.0), rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("rays", [1, 4, 9])
+@pytest.mark.parametrize("k", [1, 2, 3, 4])
+def test_weights_sum_to_one(rays, k):
+    """Every ray carrying the same tau profile -> any weighted mean returns it (weights normalised)."""
+    rs = uniform_rays(ORDER)
+    rt = linear_raytau(rs, np.full(rs.nray, 1.7))
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(2000, 3))
+    r = rng.uniform(1.2, 9.8, 2000)
+    pts = v / np.linalg.norm(v, axis=1)[:, None] * r[:, None]
+    tau = interpolate_to_points(pts, np.zeros(3), rs, rt, rays=rays, weight_power=k)
+    assert np.allclose(tau, 1.7 * (r - 1.0), rtol=1e-12)
+
+
+def test_interpolated_value_lies_between_candidate_rays_and_tracks_a_smooth_field():
+    """tau slope varying smoothly with direction: 4-ray interpolation beats the nearest ray."""
+    rs = uniform_rays(4)
+    slope = lambda u: 1.0 + 0.5 * u[:, 0] + 0.3 * u[:, 2] ** 2
+    rt = linear_raytau(rs, slope(rs.directions))
+    rng = np.random.default_rng(2)
+    v = rng.normal(size=(5000, 3))
+    u = v / np.linalg.norm(v, axis=1)[:, None]
+    pts = u * 5.0
+    exact = slope(u) * 4.0
+    err1 = np.abs(interpolate_to_points(pts, np.zeros(3), rs, rt, rays=1) - exact).mean()
+    err4 = np.abs(interpolate_to_points(pts, np.zeros(3), rs, rt, rays=4) - exact).mean()
+    assert err4 < 0.6 * err1
+    assert err4 < 0.01
+
+
+def test_edge_values_inside_rstart_beyond_end_dead_shadow_and_offset_source():
+    rs = uniform_rays(ORDER)
+    rt = linear_raytau(rs, np.ones(rs.nray), r_start=1.0, r_end=10.0)
+    src = np.array([3.0, -2.0, 1.0])
+    u = rs.directions[5]
+    pts = src + np.array([0.5 * u, 0.0 * u, 20.0 * u, 5.0 * u, 5.0 * u])
+    alive = np.array([True, True, True, False, True])
+    shadow = np.array([False, False, False, False, True])
+    tau = interpolate_to_points(pts, src, rs, rt, alive=alive, shadow=shadow, shadow_value=99.0)
+    assert tau[0] == 0.0 and tau[1] == 0.0       # inside r_start (and at the source itself)
+    assert tau[2] == pytest.approx(9.0)           # beyond the end of a free ray: last value
+    assert np.isnan(tau[3])                       # dead
+    assert tau[4] == 99.0                         # geometric shadow
+
+
+def test_shadowed_rays_are_left_out_beyond_their_end():
+    rs = uniform_rays(ORDER)
+    kinds = np.full(rs.nray, END_FREE, dtype=np.int8)
+    ends = np.full(rs.nray, 10.0)
+    target = 100
+    kinds[target] = END_SHADOW
+    ends[target] = 4.0
+    s = np.linspace(1.0, 10.0, 50)
+    d = [s if i != target else s[s <= 4.0] for i in range(rs.nray)]
+    t = [(x - 1.0) for x in d]
+    rt = RayTau.from_lists(d, t, ends, kinds, 1.0)
+    # a lit particle near the shadowed ray but beyond its end: must not take the ray's truncated value
+    u = rs.directions[target] + 0.3 * (rs.directions[target + 1] - rs.directions[target])
+    u /= np.linalg.norm(u)
+    tau = interpolate_to_points(np.array([8.0 * u]), np.zeros(3), rs, rt, rays=4)
+    assert tau[0] == pytest.approx(7.0, rel=1e-12)
+
+
+def test_rotated_frame_lookup_uses_the_frame():
+    """Rays in a rotated frame: a particle on a rotated ray direction still gets that ray."""
+    from sphtau.geometry import companion_frame
+
+    f = companion_frame(np.array([1.0, 2.0, -0.5]))
+    rs = uniform_rays(ORDER, f)
+    assert np.allclose(rs.directions, pix2vec(ORDER) @ f)
+    slopes = np.arange(rs.nray) / rs.nray + 0.5
+    rt = linear_raytau(rs, slopes)
+    pts = rs.directions[:50] * 3.0
+    assert np.allclose(interpolate_to_points(pts, np.zeros(3), rs, rt), slopes[:50] * 2.0, rtol=1e-12)
+
+
+def test_bad_interpolation_parameters():
+    rs = uniform_rays(1)
+    rt = linear_raytau(rs, np.ones(rs.nray))
+    with pytest.raises(InputError, match="rays"):
+        interpolate_to_points(np.ones((1, 3)), np.zeros(3), rs, rt, rays=3)
+    with pytest.raises(InputError, match="weight_power"):
+        interpolate_to_points(np.ones((1, 3)), np.zeros(3), rs, rt, weight_power=5)
