@@ -38,3 +38,121 @@ def kernel_df(q):
 def kernel_w(r, h):
     """Normalised kernel W(r, h) = C_NORM f(r/h) / h^3 [1/length^3]."""
     return C_NORM * kernel_f(r / h) / (h * h * h)
+
+
+# ---------------------------------------------------------------------------------------------
+# Column kernels: line integrals of the normalised kernel (issue 4).
+#
+# A particle of mass m, opacity kappa and smoothing length h, at impact parameter b from a line,
+# contributes m kappa / h^2 * G(b/h, z/h) to the column integrated along the line from -inf to
+# the point at (signed) distance z past its projection, with
+#
+#     G(q, z) = C_NORM * int_{-inf}^{z} f(sqrt(q^2 + z'^2)) dz'      (partial column kernel)
+#     G(q)    = G(q, +inf)                                          (full column kernel)
+#
+# Normalisation: W = C_NORM f(r/h) / h^3 with support RADKERN h = 2h, so that
+# G(0) = C_NORM * 2 * int_0^2 f = 3/(2 pi) and int G(q) 2 pi q dq = 1.
+# Closed form: with r = sqrt(q^2 + z^2) the kernel is a polynomial in r, and
+#     int r   dz = (z r + q^2 asinh(z/q)) / 2
+#     int r^2 dz = q^2 z + z^3 / 3
+#     int r^3 dz = z r^3 / 4 + 3 q^2 z r / 8 + 3 q^4 asinh(z/q) / 8
+# integrated piecewise over |z| < za = sqrt(1 - q^2) (r < 1) and za <= |z| < zb = sqrt(4 - q^2).
+# ---------------------------------------------------------------------------------------------
+COLUMN_KERNEL_0 = 1.5 / np.pi   # G(0, +inf) = 3/(2 pi): the full column through the centre
+
+
+@njit(cache=True)
+def _asinh_ratio(z, q):
+    """asinh(z/q) for z >= 0, q >= 0, as log((z + r)/q); 0 where q = 0 (it is multiplied by q^2)."""
+    if q <= 0.0:
+        return 0.0
+    return np.log((z + np.sqrt(q * q + z * z)) / q)
+
+
+@njit(cache=True)
+def _inner_antiderivative(q, z):
+    """int_0^z f_inner(sqrt(q^2 + z'^2)) dz' for 0 <= z, with f_inner(r) = 1 - 3/2 r^2 + 3/4 r^3."""
+    q2 = q * q
+    r = np.sqrt(q2 + z * z)
+    i2 = q2 * z + z * z * z / 3.0
+    i3 = 0.25 * z * r * r * r + 0.375 * q2 * z * r + 0.375 * q2 * q2 * _asinh_ratio(z, q)
+    return z - 1.5 * i2 + 0.75 * i3
+
+
+@njit(cache=True)
+def _outer_antiderivative(q, z):
+    """int_0^z f_outer(sqrt(q^2 + z'^2)) dz' for 0 <= z, with f_outer(r) = (2 - r)^3 / 4."""
+    q2 = q * q
+    r = np.sqrt(q2 + z * z)
+    ash = _asinh_ratio(z, q)
+    i1 = 0.5 * (z * r + q2 * ash)
+    i2 = q2 * z + z * z * z / 3.0
+    i3 = 0.25 * z * r * r * r + 0.375 * q2 * z * r + 0.375 * q2 * q2 * ash
+    return 2.0 * z - 3.0 * i1 + 1.5 * i2 - 0.25 * i3
+
+
+@njit(cache=True)
+def column_setup(q):
+    """Constants of the half-line integral F(q, z) = int_0^z f(sqrt(q^2 + z'^2)) dz' at fixed q.
+
+    Returns (za, zb, inner_at_za, outer_at_za, half): the half-chords of the r < 1 and r < 2
+    regions, the inner/outer antiderivatives at za, and the half-line total F(q, inf)
+    (unnormalised: multiply by C_NORM). All zero for q >= RADKERN.
+    """
+    if not q < RADKERN:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    q2 = q * q
+    zb = np.sqrt(RADKERN2 - q2)
+    if q < 1.0:
+        za = np.sqrt(1.0 - q2)
+        pin = _inner_antiderivative(q, za)
+        pout = _outer_antiderivative(q, za)
+    else:
+        za = 0.0
+        pin = 0.0
+        pout = 0.0
+    half = pin + _outer_antiderivative(q, zb) - pout
+    if half < 0.0:  # rounding near q -> 2, where the exact value is ~(2 - q)^3.5
+        half = 0.0
+    return za, zb, pin, pout, half
+
+
+@njit(cache=True)
+def column_eval(q, z, za, zb, pin, pout, half):
+    """G(q, z) from the constants of ``column_setup(q)`` (cheap when many z share one q)."""
+    az = abs(z)
+    if az >= zb:
+        f = half
+    elif az <= za:
+        f = _inner_antiderivative(q, az)
+    else:
+        f = pin + _outer_antiderivative(q, az) - pout
+        if f > half:
+            f = half
+    if z >= 0.0:
+        return C_NORM * (half + f)
+    g = C_NORM * (half - f)
+    return g if g > 0.0 else 0.0
+
+
+@njit(cache=True)
+def column_kernel(q):
+    """Full column kernel G(q) = C_NORM int f(sqrt(q^2 + z^2)) dz over the whole line [dimensionless].
+
+    The column density of one particle at impact parameter b is m / h^2 * G(b/h); G(0) = 3/(2 pi),
+    G(q >= 2) = 0.
+    """
+    za, zb, pin, pout, half = column_setup(q)
+    return 2.0 * C_NORM * half
+
+
+@njit(cache=True)
+def partial_column_kernel(q, z):
+    """Partial column kernel G(q, z) = C_NORM int_{-inf}^{z} f(sqrt(q^2 + z'^2)) dz' [dimensionless].
+
+    q = b/h (impact parameter), z = signed distance along the line past the projection point, in
+    units of h. G(q, -inf) = 0, G(q, 0) = G(q)/2, G(q, +inf) = column_kernel(q), and
+    G(q, -z) = G(q) - G(q, z).
+    """
+    za, zb, pin, pout, half = column_setup(q)
+    return column_eval(q, z, za, zb, pin, pout, half)

@@ -1,0 +1,92 @@
+"""The M4 kernel and its column kernels (issue 4): closed forms against direct quadrature."""
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from sphtau.kernel import (C_NORM, COLUMN_KERNEL_0, RADKERN, column_kernel, kernel_df, kernel_f,
+                           kernel_w, partial_column_kernel)
+
+TOL = 1e-6 * COLUMN_KERNEL_0   # the issue's bar: error below 1e-6 of the full column
+QUAD = dict(epsabs=1e-15, epsrel=1e-13, limit=200)
+
+
+def _line_integrand(zp, q):
+    return C_NORM * kernel_f(np.sqrt(q * q + zp * zp))
+
+
+def _quad_partial(q, z):
+    """C_NORM int_{-inf}^{z} f(sqrt(q^2+z'^2)) dz' by adaptive quadrature over the chord, split at r = 1."""
+    if q >= RADKERN:
+        return 0.0
+    zb = np.sqrt(RADKERN**2 - q * q)
+    hi = min(z, zb)
+    if hi <= -zb:
+        return 0.0
+    za = np.sqrt(1.0 - q * q) if q < 1.0 else 0.0
+    pts = [p for p in (-za, 0.0, za) if -zb < p < hi]
+    edges = [-zb] + pts + [hi]
+    return sum(quad(_line_integrand, a, b, args=(q,), **QUAD)[0] for a, b in zip(edges[:-1], edges[1:]))
+
+
+def test_kernel_shape_and_normalisation():
+    assert kernel_f(0.0) == 1.0 and kernel_f(2.0) == 0.0 and kernel_f(2.5) == 0.0
+    assert kernel_f(1.0) == pytest.approx(0.25)
+    norm = quad(lambda r: 4 * np.pi * r * r * kernel_w(r, 1.0), 0, 2, points=[1.0], epsabs=1e-14)[0]
+    assert norm == pytest.approx(1.0, abs=1e-12)
+    for q in (0.3, 0.99, 1.01, 1.7):
+        eps = 1e-6
+        num = (kernel_f(q + eps) - kernel_f(q - eps)) / (2 * eps)
+        assert kernel_df(q) == pytest.approx(num, abs=1e-8)
+
+
+def test_known_full_column_values():
+    # G(0) = 3/(2 pi) for the M4 kernel with support 2h and C_NORM = 1/pi (column = m/h^2 G(b/h))
+    assert column_kernel(0.0) == pytest.approx(3.0 / (2.0 * np.pi), rel=1e-14)
+    assert COLUMN_KERNEL_0 == pytest.approx(3.0 / (2.0 * np.pi), rel=1e-15)
+    # G(1) = 0.111036... (value quoted in the issue; SPLASH/sarracen tables agree with this normalisation)
+    assert column_kernel(1.0) == pytest.approx(0.1110360609679, rel=1e-11)
+    assert column_kernel(1.0) == pytest.approx(_quad_partial(1.0, 10.0), abs=1e-14)
+    for q in (2.0, 2.0 + 1e-12, 3.0, 1e10, np.inf):
+        assert column_kernel(q) == 0.0
+        assert partial_column_kernel(q, 0.3) == 0.0
+
+
+def test_full_column_integrates_to_one():
+    # the column kernel is the projected 3-D kernel: int G(q) 2 pi q dq = 1
+    total = quad(lambda q: 2 * np.pi * q * column_kernel(q), 0, 2, points=[1.0], epsabs=1e-14)[0]
+    assert total == pytest.approx(1.0, abs=1e-11)
+
+
+@pytest.mark.parametrize("q", [0.0, 1e-9, 0.05, 0.3, 0.7, 0.999999, 1.0, 1.000001, 1.3, 1.8, 1.99, 1.9999])
+def test_partial_column_against_quadrature(q):
+    zb = np.sqrt(max(0.0, RADKERN**2 - q * q))
+    zs = np.concatenate([np.linspace(-2.1, 2.1, 43), [-zb, zb, 0.0, 1e-7, -1e-7]])
+    for z in zs:
+        assert abs(partial_column_kernel(q, z) - _quad_partial(q, z)) < TOL * 1e-3, (q, z)
+    assert abs(column_kernel(q) - _quad_partial(q, 10.0)) < TOL * 1e-3
+
+
+def test_partial_column_limits_symmetry_monotonic():
+    qs = np.linspace(0.0, 2.2, 221)
+    zs = np.linspace(-2.5, 2.5, 501)
+    for q in qs:
+        full = column_kernel(q)
+        g = np.array([partial_column_kernel(q, z) for z in zs])
+        assert g[0] == 0.0 and g[-1] == full
+        assert partial_column_kernel(q, 0.0) == pytest.approx(0.5 * full, abs=1e-16)
+        assert np.all(np.diff(g) >= -1e-16), q          # monotonic up to rounding
+        assert np.all((g >= 0.0) & (g <= full))
+        gm = np.array([partial_column_kernel(q, -z) for z in zs])
+        np.testing.assert_allclose(gm, full - g, rtol=0, atol=1e-15)
+    # the full column decreases with q
+    full = np.array([column_kernel(q) for q in qs])
+    assert np.all(np.diff(full) <= 1e-16)
+
+
+def test_partial_column_derivative_is_the_kernel():
+    # dG/dz = C_NORM f(sqrt(q^2 + z^2))
+    eps = 1e-5
+    for q in (0.0, 0.4, 1.2):
+        for z in (-1.3, -0.2, 0.1, 0.8, 1.5):
+            num = (partial_column_kernel(q, z + eps) - partial_column_kernel(q, z - eps)) / (2 * eps)
+            assert num == pytest.approx(_line_integrand(z, q), abs=1e-9)
