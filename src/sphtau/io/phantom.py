@@ -1,0 +1,329 @@
+"""Reading PHANTOM dumps into sphtau containers, and writing a dump with an optical-depth column.
+
+Both directions go through sarracen (``sarracen.read_phantom`` / ``sarracen.write_phantom``), imported lazily
+because importing it costs about a second and a half.
+
+Conventions
+-----------
+* Every gas row of the dump is kept, in dump order, dead/accreted particles (h < 0) included: they stay in the
+  arrays with h < 0, ``sphtau.Particles`` marks them dead, and any per-particle output lines up with the dump
+  (``Snapshot.ids`` holds PHANTOM's ``iorig`` where present). ``Snapshot.n_dead`` counts them.
+* All non-sink particle types that sarracen puts in the gas frame are kept (for multi-type dumps sarracen adds a
+  per-particle ``mass`` column, which is used).
+* Arrays are in the dump's code units ``UnitSystem(udist, umass, utime)`` from the header; opacities in cm^2/g;
+  sink luminosities in erg/s.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..opacity import BOWEN_DELTA, BOWEN_KAPPA_MAX, BOWEN_T_COND, KAPPA_GAS, bowen_kappa
+from ..particles import Particles, Sink
+from ..units import K_BOLTZMANN, M_HYDROGEN, UnitSystem
+
+DEFAULT_MU = 2.381          # mean molecular weight used for T from u when none is given (PHANTOM's AGB wind gmw)
+DEAD_TAU_FILL = -99.0       # tau written to a dump for dead particles whose tau is NaN (what PHANTOM itself writes)
+KAPPA_COLUMN = "kappa"      # PHANTOM's radiation opacity column (stored in code units udist^2/umass)
+TDUST_COLUMN = "Tdust"      # dust temperature column [K]
+TEMPERATURE_COLUMN = "temperature"  # gas temperature column [K] (non-ideal / cooling EOS dumps)
+U_COLUMN = "u"              # specific internal energy column [code units]
+MASS_COLUMNS = ("mass", "m")  # per-particle mass columns, in order of preference
+BOWEN_DEFAULTS = {"kappa_max": BOWEN_KAPPA_MAX, "t_cond": BOWEN_T_COND, "delta": BOWEN_DELTA,
+                  "kappa_gas": KAPPA_GAS}
+
+
+@dataclass
+class Snapshot:
+    """One PHANTOM dump, ready for sphtau.
+
+    particles : Particles in code units (all gas rows in dump order; dead ones have h < 0), kappa in cm^2/g.
+    sinks : list of Sink (position/mass/radius in code units, luminosity in erg/s), in dump order.
+    time : dump time in code units; time_s : the same in s.
+    ids : (N,) int64 particle identities (PHANTOM's ``iorig`` if present, else 0..N-1).
+    n_dead : number of rows with h < 0.
+    columns : gas column names found in the dump (sink_columns likewise for sinks).
+    params : the header dictionary as sarracen returns it.
+    path : the file read.
+    kappa_source : where the opacity came from, e.g. ``"bowen(Tdust column; kappa_max=...)"``.
+    frame / sink_frame : the sarracen data frames (for plotting with sarracen's interpolation).
+    """
+
+    particles: Particles
+    sinks: list
+    time: float
+    time_s: float
+    ids: np.ndarray
+    n_dead: int
+    columns: list
+    params: dict = field(repr=False)
+    path: Path
+    kappa_source: str
+    sink_columns: list = field(default_factory=list)
+    frame: object = field(default=None, repr=False)
+    sink_frame: object = field(default=None, repr=False)
+
+    @property
+    def units(self) -> UnitSystem:
+        return self.particles.units
+
+    @property
+    def n(self) -> int:
+        """Number of gas rows (dead ones included)."""
+        return self.particles.n
+
+    @property
+    def source(self) -> Sink | None:
+        """The light source: sink 1, or None for a dump without sinks."""
+        return self.sinks[0] if self.sinks else None
+
+    @property
+    def companion(self) -> Sink | None:
+        """The companion (an opaque sphere): sink 2, or None."""
+        return self.sinks[1] if len(self.sinks) > 1 else None
+
+    def column(self, name: str) -> np.ndarray:
+        """The gas column ``name`` as a numpy array in dump order (code units); InputError if unknown."""
+        if name not in self.columns:
+            raise InputError(f"column {name!r} is not in {self.path.name}; columns found: {', '.join(self.columns)}")
+        return self.frame[name].to_numpy()
+
+
+def _sarracen():
+    try:
+        import sarracen
+    except ImportError as exc:  # pragma: no cover - sarracen is a declared dependency
+        raise InputError(f"reading PHANTOM dumps needs sarracen (and scikit-learn): {exc}") from None
+    return sarracen
+
+
+def _read_frames(path: Path):
+    """(gas frame, sink frame or None), with every row (dead included); errors as InputError."""
+    if not path.exists():
+        raise FileNotFoundError(f"PHANTOM dump not found: {path}")
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, not a PHANTOM dump")
+    sarracen = _sarracen()
+    try:
+        out = sarracen.read_phantom(str(path), separate_types="sinks", ignore_inactive=False)
+    except OSError:
+        raise
+    except Exception as exc:  # sarracen raises AssertionError, ValueError, IndexError, ... on bad files
+        raise InputError(f"{path}: not a readable PHANTOM dump (truncated or corrupt?): "
+                         f"{type(exc).__name__}: {exc}") from None
+    if isinstance(out, list):
+        gas = out[0]
+        sinks = out[1] if len(out) > 1 else None
+        if len(out) > 2:
+            raise InputError(f"{path}: sarracen returned {len(out)} frames; expected gas and sinks")
+    else:
+        gas, sinks = out, None
+    return gas, sinks
+
+
+def _header_float(params: dict, key: str, path: Path) -> float:
+    if key not in params:
+        raise InputError(f"{path}: header has no {key!r}; cannot set the code units")
+    v = float(params[key])
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"{path}: header {key} = {v!r} is not a positive unit")
+    return v
+
+
+def _masses(gas, params: dict, path: Path):
+    """Particle masses in code units: a per-particle column, else params['mass'], else massoftype."""
+    for col in MASS_COLUMNS:
+        if col in gas.columns:
+            return gas[col].to_numpy(dtype=np.float64), f"column {col!r}"
+    for key in ("mass", "massoftype"):
+        if key in params and float(params[key]) > 0:
+            return float(params[key]), f"header {key!r}"
+    raise InputError(f"{path}: no particle mass information (no 'mass'/'m' column and no positive 'massoftype' "
+                     f"in the header)")
+
+
+def _bowen_params(bowen: dict | None) -> dict:
+    p = dict(BOWEN_DEFAULTS)
+    if bowen:
+        unknown = sorted(set(bowen) - set(BOWEN_DEFAULTS))
+        if unknown:
+            raise InputError(f"bowen: unknown parameter(s) {unknown}; allowed: {sorted(BOWEN_DEFAULTS)}")
+        p.update({k: float(v) for k, v in bowen.items()})
+    return p
+
+
+def _bowen_label(what: str, p: dict) -> str:
+    return f"bowen({what}; " + ", ".join(f"{k}={p[k]:g}" for k in BOWEN_DEFAULTS) + ")"
+
+
+def gas_temperature(u, units: UnitSystem, gamma: float, mu: float):
+    """Ideal-gas temperature [K] from specific internal energy ``u`` [code units]:
+    ``T = (gamma - 1) mu m_H u / k_B`` with u converted to erg/g."""
+    return (gamma - 1.0) * mu * M_HYDROGEN * (np.asarray(u, dtype=np.float64) * units.energy_per_mass) / K_BOLTZMANN
+
+
+def _opacity(gas, n: int, units: UnitSystem, params: dict, path: Path, *, kappa, gamma, mu, bowen):
+    """(kappa [cm^2/g] scalar or (n,), description)."""
+    if kappa is not None:
+        arr = np.asarray(kappa, dtype=np.float64)
+        if arr.ndim == 0:
+            return float(arr), f"argument (constant {float(arr):g} cm^2/g)"
+        if arr.shape != (n,):
+            raise InputError(f"kappa: expected a scalar or shape ({n},) in dump order, got {arr.shape}")
+        return arr, "argument (array, cm^2/g)"
+    cols = gas.columns
+    if KAPPA_COLUMN in cols:
+        opacity_unit = units.udist**2 / units.umass  # cm^2/g per code opacity unit
+        return (gas[KAPPA_COLUMN].to_numpy(dtype=np.float64) * opacity_unit,
+                f"column {KAPPA_COLUMN!r} (code units x {opacity_unit:.6g} -> cm^2/g)")
+    bp = _bowen_params(bowen)
+    if TDUST_COLUMN in cols:
+        return bowen_kappa(gas[TDUST_COLUMN].to_numpy(dtype=np.float64), **bp), _bowen_label("Tdust column", bp)
+    if TEMPERATURE_COLUMN in cols:
+        return (bowen_kappa(gas[TEMPERATURE_COLUMN].to_numpy(dtype=np.float64), **bp),
+                _bowen_label("temperature column", bp))
+    if U_COLUMN in cols:
+        g = float(gamma) if gamma is not None else (float(params["gamma"]) if "gamma" in params else None)
+        if g is None:
+            raise InputError(f"{path}: column 'u' found but no 'gamma' in the header; pass gamma= (or kappa=)")
+        if not g > 1.0:
+            raise InputError(f"gamma: must be > 1 to derive a temperature from u, got {g!r} "
+                             f"(isothermal dump? pass kappa= instead)")
+        m = DEFAULT_MU if mu is None else float(mu)
+        if not (math.isfinite(m) and m > 0):
+            raise InputError(f"mu: must be a positive number, got {mu!r}")
+        t = gas_temperature(gas[U_COLUMN].to_numpy(), units, g, m)
+        return bowen_kappa(t, **bp), _bowen_label(f"T from u, gamma={g:g}, mu={m:g}", bp)
+    raise InputError(f"{path.name}: no opacity information: none of the columns {KAPPA_COLUMN!r}, {TDUST_COLUMN!r}, "
+                     f"{TEMPERATURE_COLUMN!r}, {U_COLUMN!r} is present (columns found: {', '.join(map(str, cols))}); "
+                     f"give a constant or per-particle opacity in cm^2/g with kappa=")
+
+
+def _sinks(sf, units: UnitSystem, companion_radius, path: Path) -> list:
+    if sf is None or len(sf) == 0:
+        if companion_radius is not None:
+            raise InputError(f"companion_radius: given, but {path.name} has no sinks")
+        return []
+    cols = sf.columns
+    for c in ("x", "y", "z", "m"):
+        if c not in cols:
+            raise InputError(f"{path.name}: sink column {c!r} missing (sink columns: {', '.join(cols)})")
+    pos = np.column_stack([sf[c].to_numpy(dtype=np.float64) for c in ("x", "y", "z")])
+    mass = sf["m"].to_numpy(dtype=np.float64)
+    ns = len(sf)
+    reff = sf["Reff"].to_numpy(dtype=np.float64) if "Reff" in cols else np.zeros(ns)
+    hacc = sf["h"].to_numpy(dtype=np.float64) if "h" in cols else np.zeros(ns)
+    radius = np.where(reff > 0, reff, hacc)
+    lum_unit = units.umass * units.udist**2 / units.utime**3  # erg/s per code luminosity unit
+    lum = sf["lum"].to_numpy(dtype=np.float64) * lum_unit if "lum" in cols else np.zeros(ns)
+    if companion_radius is not None:
+        if ns < 2:
+            raise InputError(f"companion_radius: given, but {path.name} has only {ns} sink")
+        radius[1] = float(companion_radius)
+    return [Sink(pos[i], float(mass[i]), float(radius[i]), float(lum[i]), name=f"sink{i + 1}") for i in range(ns)]
+
+
+def read_phantom(path, *, kappa=None, gamma=None, mu=None, bowen: dict | None = None,
+                 companion_radius=None) -> Snapshot:
+    """Read a PHANTOM dump into a Snapshot (code units of the dump; kappa in cm^2/g; luminosity in erg/s).
+
+    Opacity, first that applies: ``kappa`` (scalar or (N,) array in dump order, cm^2/g); a ``kappa`` column
+    (PHANTOM stores it in code units udist^2/umass, converted); Bowen(``Tdust`` column); Bowen(``temperature``
+    column); Bowen(T from ``u``: T = (gamma-1) mu m_H u / k_B, gamma = the argument else the header, mu = the
+    argument else DEFAULT_MU = 2.381); else InputError listing the columns found. ``bowen`` overrides the Bowen
+    parameters (keys kappa_max [cm^2/g], t_cond [K], delta [K], kappa_gas [cm^2/g]).
+
+    Sinks: radius = ``Reff`` where present and > 0, else the accretion radius ``h``; ``companion_radius``
+    (code length units) overrides sink 2's radius. Missing file: FileNotFoundError; anything else wrong with
+    the file: InputError naming it.
+    """
+    path = Path(path)
+    gas, sf = _read_frames(path)
+    params = dict(gas.params) if gas.params is not None else {}
+    n = len(gas)
+    if n == 0:
+        raise InputError(f"{path.name}: the dump holds no gas particles")
+    missing = [c for c in ("x", "y", "z", "h") if c not in gas.columns]
+    if missing:
+        raise InputError(f"{path.name}: gas column(s) {missing} missing (columns found: {', '.join(gas.columns)})")
+    ntot = params.get("nparttot")
+    if ntot is not None and int(ntot) != n:
+        raise InputError(f"{path.name}: header says {int(ntot)} particles but {n} were read (truncated or corrupt?)")
+    units = UnitSystem(_header_float(params, "udist", path), _header_float(params, "umass", path),
+                       _header_float(params, "utime", path))
+    masses, _ = _masses(gas, params, path)
+    pos = np.empty((n, 3), dtype=np.float64)
+    for j, c in enumerate(("x", "y", "z")):
+        pos[:, j] = gas[c].to_numpy()
+    h = gas["h"].to_numpy(dtype=np.float64)
+    k, kappa_source = _opacity(gas, n, units, params, path, kappa=kappa, gamma=gamma, mu=mu, bowen=bowen)
+    # Particles takes scalars too, but broadcasting here keeps the arrays explicit (and sidesteps
+    # np.ascontiguousarray turning a 0-d value into shape (1,))
+    particles = Particles(pos, h, np.broadcast_to(np.asarray(masses, dtype=np.float64), (n,)),
+                          np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)), units)
+    ids = gas["iorig"].to_numpy(dtype=np.int64) if "iorig" in gas.columns else np.arange(n, dtype=np.int64)
+    time = float(params.get("time", 0.0))
+    return Snapshot(
+        particles=particles,
+        sinks=_sinks(sf, units, companion_radius, path),
+        time=time,
+        time_s=time * units.utime,
+        ids=ids,
+        n_dead=int(np.count_nonzero(h < 0)),
+        columns=[str(c) for c in gas.columns],
+        params=params,
+        path=path,
+        kappa_source=kappa_source,
+        sink_columns=[] if sf is None else [str(c) for c in sf.columns],
+        frame=gas,
+        sink_frame=sf,
+    )
+
+
+def write_phantom_with_tau(src_path, out_path, tau, *, column: str = "tau", overwrite: bool = False,
+                           dead_fill: float = DEAD_TAU_FILL) -> Path:
+    """Write a copy of the dump ``src_path`` to ``out_path`` with a float64 gas column ``column`` = ``tau``.
+
+    ``tau`` is (N,) in dump order (all gas rows, dead ones included; dimensionless). An existing ``column``
+    (e.g. PHANTOM's own ``tau``) is replaced. NaN entries on dead particles (sphtau's DEAD_TAU) become
+    ``dead_fill`` (default -99, PHANTOM's value), because the format and sarracen take no NaN; NaN on a live
+    particle is an InputError. Refuses to replace an existing ``out_path`` unless ``overwrite``
+    (FileExistsError); the file is written to a temporary name and renamed, so a failure leaves no partial file.
+    Returns the output path.
+    """
+    src_path, out_path = Path(src_path), Path(out_path)
+    if out_path.exists() and not overwrite:
+        raise FileExistsError(f"{out_path} exists; refusing to overwrite it (pass overwrite=True / --force)")
+    if not column or not isinstance(column, str) or len(column) > 16:
+        raise InputError(f"column: must be a non-empty name of at most 16 characters (PHANTOM tag), got {column!r}")
+    gas, sf = _read_frames(src_path)
+    n = len(gas)
+    t = np.array(tau, dtype=np.float64, copy=True)
+    if t.shape != (n,):
+        raise InputError(f"tau: expected shape ({n},) in dump order (all gas rows of {src_path.name}), got {t.shape}")
+    nan = np.isnan(t)
+    if nan.any():
+        dead = gas["h"].to_numpy() < 0
+        live_nan = nan & ~dead
+        if live_nan.any():
+            raise InputError(f"tau: NaN at index {int(np.flatnonzero(live_nan)[0])} (a live particle)")
+        t[nan] = float(dead_fill)
+    if "mass" in gas.columns and ("itype" in gas.columns or "apr_level" in gas.columns):
+        gas = gas.drop(columns="mass")  # made by sarracen from massoftype; not a dump array
+    gas[column] = t
+    sarracen = _sarracen()
+    out_dir = out_path.parent if str(out_path.parent) else Path(".")
+    tmp = str(out_dir / f".{out_path.name}.{os.getpid()}.tmp")
+    try:
+        sarracen.write_phantom(tmp, gas, sf if sf is not None and len(sf) else None)
+        os.replace(tmp, out_path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return out_path
