@@ -1,0 +1,172 @@
+"""``optical_depth``: wires the pipeline stages (geometry -> rays -> tau along rays -> tau at particles).
+
+Nothing here computes; it validates, dispatches and keeps units straight. Units: particle arrays in the
+code units of ``particles.units``; kappa in cm^2/g; the returned tau is dimensionless.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import SourceGeometry, in_shadow, make_geometry, ray_ends
+from .integrate.base import RayTau
+from .interpolate import check_interpolation, interpolate_to_points
+from .particles import DEAD_TAU, Particles
+from .rays import RaySet, uniform_rays
+
+OUTWARD_METHODS = ("outward", "exact")      # rays from the source + interpolation
+INWARD_METHODS = ("inward", "exact-inward")  # one ray per particle (references)
+METHODS = OUTWARD_METHODS + INWARD_METHODS
+DEFAULT_METHOD = "outward"
+SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
+
+
+@dataclass(frozen=True)
+class RayTrace:
+    """What the outward stages produced: the geometry, the rays and tau along them."""
+
+    geometry: SourceGeometry
+    rays: RaySet
+    tau: RayTau
+    method: str
+
+
+def _check_particles(particles):
+    if not isinstance(particles, Particles):
+        raise InputError(f"particles: expected sphtau.Particles, got {type(particles).__name__}")
+
+
+def _build_tree(particles):
+    from .tree import build_tree
+
+    return build_tree(particles.positions, particles.h)
+
+
+def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry) -> None:
+    """Refuse a source whose starting sphere holds most of the cloud: a misplaced source or wrong r_start units."""
+    rel = particles.positions[particles.alive] - geometry.position
+    r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    inside = np.count_nonzero(r <= geometry.r_start)
+    if inside > 0.5 * r.size:
+        raise InputError(f"r_start: {inside} of {r.size} live particles lie within r_start = {geometry.r_start:g} of the "
+                         "source (code length units); check the source position and the units of r_start")
+
+
+def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, companion=None,
+               r_start=None, companion_radius=None, tau_max: float = np.inf, rayset: RaySet | None = None,
+               tree=None) -> RayTrace:
+    """Cast rays from the source and compute tau along each (stages 2-3).
+
+    method : "outward" (the thesis walk) or "exact" (exact kernel line integrals).
+    order : HEALPix order of the uniform ray set (12 * 4**order rays), unless ``rayset`` is given.
+    companion : Sink (or (3,) position with ``companion_radius``), an opaque sphere; rays stop at its surface.
+    r_start : where rays start, code length units (default: the source Sink's radius).
+    tau_max : stop a ray once tau reaches this value (default inf: full rays).
+    tree : a prebuilt sphtau.tree.KDTree of these particles (built when needed otherwise).
+    """
+    _check_particles(particles)
+    if method not in OUTWARD_METHODS:
+        raise InputError(f"method: ray tracing needs one of {OUTWARD_METHODS}, got {method!r}")
+    if not (tau_max > 0):
+        raise InputError(f"tau_max: must be > 0 (inf for full rays), got {tau_max!r}")
+    geometry = make_geometry(source, r_start, companion, companion_radius)
+    check_source_outside_cloud(particles, geometry)
+    rays = uniform_rays(order, geometry.frame()) if rayset is None else rayset
+    ends = ray_ends(rays.directions, geometry)
+    if method == "outward":
+        from .integrate.walk import trace_walk
+
+        tree = _build_tree(particles) if tree is None else tree
+        raytau = trace_walk(particles, tree, geometry.position, geometry.r_start, rays, ends, tau_max)
+    else:
+        from .integrate.exact import trace_exact
+
+        raytau = trace_exact(particles, geometry.position, geometry.r_start, rays, ends)
+    return RayTrace(geometry, rays, raytau, method)
+
+
+def tau_at_particles(particles: Particles, trace: RayTrace, *, rays: int = 4, weight_power: int = 2,
+                     shadow_value: float = SHADOW_TAU) -> np.ndarray:
+    """Interpolate tau from the rays of ``trace`` to every particle (stage 4); dead particles get DEAD_TAU."""
+    check_interpolation(rays, weight_power)
+    shadow = in_shadow(particles.positions, trace.geometry)
+    return interpolate_to_points(particles.positions, trace.geometry.position, trace.rays, trace.tau, rays=rays,
+                                 weight_power=weight_power, alive=particles.alive, shadow=shadow,
+                                 shadow_value=shadow_value, dead_value=DEAD_TAU)
+
+
+def sample_indices(particles: Particles, sample, seed: int = 0) -> np.ndarray:
+    """Indices of the particles to evaluate: ``sample`` an int (that many live particles drawn without
+    replacement with numpy.random.default_rng(seed)), an index array, or None (all live particles); sorted."""
+    live = np.flatnonzero(particles.alive)
+    if sample is None:
+        return live
+    if np.isscalar(sample):
+        k = int(sample)
+        if k <= 0:
+            raise InputError(f"sample: must be a positive number of particles, got {sample!r}")
+        if k >= live.size:
+            return live
+        return np.sort(np.random.default_rng(seed).choice(live, size=k, replace=False))
+    idx = np.asarray(sample)
+    if idx.dtype == bool:
+        idx = np.flatnonzero(idx)
+    idx = idx.astype(np.int64, copy=False)
+    if idx.size and (idx.min() < 0 or idx.max() >= particles.n):
+        raise InputError(f"sample: indices must lie in [0, {particles.n}), got range [{idx.min()}, {idx.max()}]")
+    dead = ~particles.alive[idx]
+    if dead.any():
+        raise InputError(f"sample: particle {int(idx[np.flatnonzero(dead)[0]])} is dead (h < 0) and has no tau")
+    return np.sort(idx)
+
+
+def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, rays: int = 4,
+                  weight_power: int = 2, companion=None, r_start=None, companion_radius=None,
+                  shadow_value: float = SHADOW_TAU, tau_max: float = np.inf, sample=None, seed: int = 0,
+                  tree=None) -> np.ndarray:
+    """Optical depth (dimensionless) from the source's surface to every particle.
+
+    particles : sphtau.Particles (code units; kappa in cm^2/g).
+    source : sphtau.Sink (its radius is r_start) or a (3,) position in code units with ``r_start``.
+    method : "outward" (thesis walk on 12*4**order HEALPix rays + interpolation), "exact" (exact SPH kernel
+        line integrals on the rays + interpolation), "inward" (thesis IRS: one walk per particle) or
+        "exact-inward" (exact line integral per particle; the accuracy reference).
+    order, rays, weight_power : HEALPix order; rays used in the interpolation (1, 4, 9); k of the 1/d^k weights.
+    companion : Sink (radius = opaque sphere) or (3,) position with ``companion_radius``; particles behind it get
+        ``shadow_value`` (default inf, so exp(-tau) = 0).
+    tau_max : stop outward rays once tau reaches it (default inf); particles beyond get the value where it stopped.
+    sample : inward methods only: an int N (a random subsample of N live particles, ``seed``) or indices; the
+        others are NaN in the result.
+    Returns an (N,) array aligned with the particles: dead particles (h < 0) get DEAD_TAU (NaN), particles inside
+    r_start get 0.
+    """
+    _check_particles(particles)
+    if method not in METHODS:
+        raise InputError(f"method: must be one of {METHODS}, got {method!r}")
+    check_interpolation(rays, weight_power)
+    if method in OUTWARD_METHODS:
+        if sample is not None:
+            raise InputError("sample: only the inward methods evaluate a subsample; outward methods give every particle")
+        trace = trace_rays(particles, source, method=method, order=order, companion=companion, r_start=r_start,
+                           companion_radius=companion_radius, tau_max=tau_max, tree=tree)
+        return tau_at_particles(particles, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)
+    geometry = make_geometry(source, r_start, companion, companion_radius)
+    check_source_outside_cloud(particles, geometry)
+    targets = sample_indices(particles, sample, seed)
+    shadow = in_shadow(particles.positions[targets], geometry)
+    lit = targets[~shadow]
+    out = np.full(particles.n, np.nan)
+    out[~particles.alive] = DEAD_TAU
+    out[targets[shadow]] = shadow_value
+    if method == "inward":
+        from .inward import inward_tau
+
+        tree = _build_tree(particles) if tree is None else tree
+        out[lit] = inward_tau(particles, tree, geometry.position, geometry.r_start, lit, tau_max)
+    else:
+        from .integrate.exact import exact_tau_at
+
+        out[lit] = exact_tau_at(particles, geometry.position, geometry.r_start, lit)
+    return out

@@ -1,0 +1,45 @@
+"""The inward reference scheme (IRS, thesis §3.3, appendix B ``get_tau_inwards``): one walk per particle.
+
+For each target particle a ray is walked from the particle towards the source until it reaches the
+stellar surface ``r_start``; the walk is the thesis walk of ``sphtau.integrate.walk`` (tree neighbours).
+Expensive (each particle pays a full ray) but free of the interpolation between outward rays, so it is the
+thesis's reference. Units as in the walk: code lengths/masses, kappa in cm^2/g, tau dimensionless.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .integrate.walk import search_limit, walk_ray
+from .kernel import RADKERN
+
+
+@njit(parallel=True, cache=True)
+def _inward_all(tree, pos, h, mass, kappa, column, sx, sy, sz, r_start, targets, tau_max, r_search_max, out):
+    dummy_d = np.empty(0)
+    dummy_t = np.empty(0)
+    for k in prange(targets.size):
+        i = targets[k]
+        dx = sx - pos[i, 0]
+        dy = sy - pos[i, 1]
+        dz = sz - pos[i, 2]
+        r = np.sqrt(dx * dx + dy * dy + dz * dz)
+        length = r - r_start
+        if length <= 0.0:
+            out[k] = 0.0
+            continue
+        _, tau, _ = walk_ray(tree, pos, h, mass, kappa, column, pos[i, 0], pos[i, 1], pos[i, 2],
+                             dx / r, dy / r, dz / r, 0.0, length, tau_max, RADKERN * h[i], i, r_search_max,
+                             dummy_d, dummy_t)
+        out[k] = tau
+
+
+def inward_tau(particles, tree, source_position, r_start, targets, tau_max=np.inf) -> np.ndarray:
+    """IRS tau (dimensionless) for the particle indices ``targets`` (live particles only), code units in."""
+    src = np.asarray(source_position, dtype=np.float64)
+    targets = np.ascontiguousarray(targets, dtype=np.int64)
+    out = np.empty(targets.size)
+    _inward_all(tree.data, particles.positions, particles.h, particles.masses, particles.kappa,
+                particles.units.column_to_cgs, src[0], src[1], src[2], float(r_start), targets, float(tau_max),
+                search_limit(tree.bounds, src), out)
+    return out

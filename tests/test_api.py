@@ -1,0 +1,152 @@
+"""optical_depth() end to end on fields with analytic tau (issue 2 acceptance tests).
+
+References: where the SPH density of the particle set differs from the intended density, the analytic formula
+is evaluated with the measured SPH density (stated per test).
+"""
+import numba
+import numpy as np
+import pytest
+
+from analytic_fields import lattice_sphere
+from sphtau import InputError, Particles, Sink, optical_depth
+from sphtau.api import trace_rays
+from sphtau.study.fields import sph_density
+from sphtau.tree import build_tree
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    p, dx = lattice_sphere(n_side=26)
+    rho_sph = sph_density(p, build_tree(p.positions, p.h))
+    r = np.linalg.norm(p.positions, axis=1)
+    bulk = r < 1.0 - 4 * p.h[0]
+    return p, dx, float(np.median(rho_sph[bulk]))
+
+
+@pytest.mark.parametrize("method", ["outward", "inward"])
+def test_uniform_sphere_source_at_centre(sphere, method):
+    """tau(r) = kappa rho_SPH (r - r_start) in the bulk (edge layer of 2 kernel radii excluded);
+    rho_SPH = the median SPH density of the lattice interior (it differs from the intended 1 by < 1%)."""
+    p, dx, rho_sph = sphere
+    assert abs(rho_sph - 1.0) < 0.01
+    r_start = 0.1
+    tau = optical_depth(p, Sink([0, 0, 0], radius=r_start), method=method, order=4, sample=None)
+    r = np.linalg.norm(p.positions, axis=1)
+    sel = (r > r_start + 4 * dx) & (r < 1.0 - 4 * p.h[0])
+    expected = 1.0 * rho_sph * (r[sel] - r_start)
+    rel = np.abs(tau[sel] / expected - 1)
+    assert np.median(rel) < 0.01
+    assert np.percentile(rel, 95) < 0.03
+    assert np.all(tau[r <= r_start] == 0.0)
+
+
+def test_off_centre_source_chord_lengths(sphere):
+    """Source off-centre inside the sphere: every ray's total tau is kappa rho times the chord from r_start to
+    the sphere's surface along it (the edge smearing of the kernel is symmetric to first order)."""
+    p, dx, rho_sph = sphere
+    s = np.array([0.3, -0.2, 0.1])
+    r_start = 0.05
+    trace = trace_rays(p, Sink(s, radius=r_start), order=3)
+    last = trace.tau.tau[trace.tau.offsets[1:] - 1]
+    u = trace.rays.directions
+    b = u @ s
+    chord = -b + np.sqrt(b**2 - s @ s + 1.0)
+    expected = rho_sph * (chord - r_start)
+    rel = np.abs(last / expected - 1)
+    assert np.median(rel) < 0.02 and rel.max() < 0.08
+
+
+def test_r2_wind_matches_analytic_and_improves_with_order():
+    from sphtau.models import binary_wind
+
+    model = binary_wind(30_000, spiral=False, companion=False, kappa=1.0, seed=3)
+    p = model.particles
+    r = np.linalg.norm(p.positions - model.star.position, axis=1)
+    r_in, r_out = model.params["r_in"], model.params["r_out"]
+    bulk = (r > r_in + 0.1 * (r_out - r_in)) & (r < 0.8 * r_out)
+    tree = build_tree(p.positions, p.h)
+    # the SPH density of shell sets is a few percent above the intended one: measure it along radius
+    ratio = sph_density(p, tree)[bulk] / model.density[bulk]
+    correction = float(np.median(ratio))
+    expected = model.analytic_tau(r[bulk]) * correction
+    errs = {}
+    for order in (3, 5):
+        tau = optical_depth(p, model.star, order=order, rays=4, weight_power=2, tree=tree)
+        errs[order] = np.abs(tau[bulk] / expected - 1)
+    assert np.median(errs[5]) < 0.02
+    assert np.percentile(errs[5], 95) < 0.05
+    assert np.median(errs[5]) < np.median(errs[3])
+
+
+def test_companion_shadow_values_and_front_lit(sphere):
+    p, dx, rho_sph = sphere
+    comp = Sink([0.6, 0.0, 0.0], radius=0.15)
+    tau = optical_depth(p, Sink([0, 0, 0], radius=0.1), order=4, companion=comp, shadow_value=99.0)
+    x = p.positions
+    r = np.linalg.norm(x, axis=1)
+    cos_t = x[:, 0] / r
+    theta0 = np.arcsin(0.15 / 0.6)
+    in_cone = np.arccos(np.clip(cos_t, -1, 1)) < theta0 - 1e-9
+    behind = in_cone & (r > 0.6 + 0.15)
+    front = in_cone & (r < 0.6 - 0.15 - 1e-9)
+    assert behind.sum() > 20 and front.sum() > 10
+    assert np.all(tau[behind] == 99.0)
+    assert np.all(tau[front] < 99.0) and np.all(np.isfinite(tau[front]))
+
+
+def test_deterministic_across_thread_counts(sphere):
+    p, dx, _ = sphere
+    comp = Sink([0.5, 0.2, 0.1], radius=0.1)
+    before = numba.get_num_threads()
+    out = []
+    try:
+        for t in (1, 2):
+            numba.set_num_threads(min(t, numba.config.NUMBA_NUM_THREADS))
+            out.append(optical_depth(p, Sink([0, 0, 0], radius=0.1), order=3, companion=comp))
+            out.append(optical_depth(p, Sink([0, 0, 0], radius=0.1), method="inward", sample=300, companion=comp))
+    finally:
+        numba.set_num_threads(before)
+    assert np.array_equal(out[0], out[2], equal_nan=True)
+    assert np.array_equal(out[1], out[3], equal_nan=True)
+
+
+def test_dead_particles_get_nan_and_do_not_contribute(sphere):
+    p, dx, _ = sphere
+    src = Sink([0, 0, 0], radius=0.1)
+    h = p.h.copy()
+    dead = np.arange(0, p.n, 7)
+    h[dead] = -1.0
+    pd = Particles(p.positions, h, p.masses, p.kappa)
+    tau = optical_depth(pd, src, order=3)
+    assert np.all(np.isnan(tau[dead]))
+    assert np.all(np.isfinite(tau[pd.alive]))
+    # fewer particles -> less matter -> smaller tau at the far side
+    full = optical_depth(p, src, order=3)
+    assert np.nanmedian(tau[pd.alive]) < np.median(full[pd.alive])
+
+
+def test_inward_sample_returns_nan_elsewhere(sphere):
+    p, dx, _ = sphere
+    tau = optical_depth(p, Sink([0, 0, 0], radius=0.1), method="inward", sample=50, seed=1)
+    assert np.count_nonzero(np.isfinite(tau)) == 50
+
+
+def test_bad_inputs(sphere):
+    p, dx, _ = sphere
+    src = Sink([0, 0, 0], radius=0.1)
+    with pytest.raises(InputError, match="method"):
+        optical_depth(p, src, method="magic")
+    with pytest.raises(InputError, match="rays"):
+        optical_depth(p, src, rays=5)
+    with pytest.raises(InputError, match="order"):
+        optical_depth(p, src, order=-1)
+    with pytest.raises(InputError, match="r_start"):
+        optical_depth(p, [0, 0, 0])
+    with pytest.raises(InputError, match="r_start"):
+        optical_depth(p, Sink([0, 0, 0], radius=5.0))  # the whole cloud inside the star
+    with pytest.raises(InputError, match="particles"):
+        optical_depth(np.zeros((3, 3)), src)
+    with pytest.raises(InputError, match="sample"):
+        optical_depth(p, src, sample=10)
+    with pytest.raises(InputError, match="tau_max"):
+        optical_depth(p, src, tau_max=0.0)
