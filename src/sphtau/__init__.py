@@ -6,6 +6,8 @@ from .units import UnitSystem, CGS, AU_MSUN
 from .particles import Particles, Sink, DEAD_TAU
 from .opacity import bowen_kappa
 from .api import optical_depth, trace_rays, tau_at_particles, sample_indices
+from .io import read_phantom, Snapshot
 
 __all__ = ["InputError", "UnitSystem", "CGS", "AU_MSUN", "Particles", "Sink", "DEAD_TAU", "bowen_kappa",
-           "optical_depth", "trace_rays", "tau_at_particles", "sample_indices"]
+           "optical_depth", "trace_rays", "tau_at_particles", "sample_indices",
+           "read_phantom", "Snapshot"]
