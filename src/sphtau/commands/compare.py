@@ -1,0 +1,152 @@
+"""``sphtau compare``: accuracy and speed of the outward schemes against a per-particle reference (thesis §3.4).
+
+Runs every combination of ``--methods``, ``--orders``, ``--rays`` and ``--weight-powers`` (the 1-ray scheme once
+per method and order: k plays no part there) on a PHANTOM dump or on the built-in binary-wind model
+(``--model``), against ``--reference`` (default exact-inward) on a random subsample (``--sample``, ``--seed``).
+Prints the table (see ``sphtau.study.compare``), and writes ``compare.csv`` and the figures
+``compare_rays.png`` (Fig. 3.6), ``compare_interpolation.png`` (Figs 3.11/3.12; 3.13 with ``--sharp-edge``)
+and ``compare_error_time.png`` (Fig. 3.14) into ``--output``.
+
+``--sharp-edge`` (thesis §3.4.4): before the study, the live particles inside an artificial sphere get the
+opacity ``--sharp-edge-kappa`` x the largest opacity of the snapshot, so the sphere casts a sharp-edged shadow.
+Default sphere: centred half-way from the star to the companion (no companion: half the median particle
+distance along +x), radius 0.2 x the star-to-centre distance; ``--sharp-edge-centre`` / ``--sharp-edge-radius``
+set them (code length units).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+from . import tau as tau_cmd
+
+CSV_NAME = "compare.csv"
+DEFAULT_OUTPUT = "sphtau-compare"
+DEFAULT_MODEL_PARTICLES = 100_000
+
+
+def register(sub) -> None:
+    from ..study.compare import (DEFAULT_REFERENCE, DEFAULT_SAMPLE, REFERENCES, SCHEME_METHODS,
+                                 SHARP_EDGE_KAPPA_FACTOR)
+
+    p = sub.add_parser("compare", help="accuracy/speed of the ray schemes against a reference (thesis §3.4)",
+                       description="Compare outward schemes (HEALPix orders, interpolation rays, weights, "
+                                   "integrators) with a per-particle reference on a random subsample; print a "
+                                   "table, write it as CSV and draw the thesis study figures.",
+                       epilog="Times exclude the shared tree build and numba compilation; the reference time is "
+                              "measured on the subsample and extrapolated linearly to all particles. eta = "
+                              "particles with eq.-3.13 error > 1 divided by that count for 1-ray interpolation "
+                              "at the same order and method.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("dump", nargs="?", metavar="DUMP", help="PHANTOM dump (or use --model)")
+    p.add_argument("--model", action="store_true", help="use the built-in synthetic binary wind instead of a dump")
+    p.add_argument("--particles", type=int, default=DEFAULT_MODEL_PARTICLES, help="particles of --model")
+    p.add_argument("--reference", default=DEFAULT_REFERENCE, choices=REFERENCES, help="per-particle reference")
+    p.add_argument("--sample", type=int, default=DEFAULT_SAMPLE, help="particles in the reference subsample")
+    p.add_argument("--seed", type=int, default=0, help="seed of the subsample (and of --model)")
+    p.add_argument("--methods", default="outward", help=f"comma list of ray integrators ({', '.join(SCHEME_METHODS)})")
+    p.add_argument("--orders", default="3,4,5", help="comma list of HEALPix orders")
+    p.add_argument("--rays", default="1,4,9", help="comma list of interpolation ray counts (1, 4, 9)")
+    p.add_argument("--weight-powers", default="1,2,3,4", help="comma list of k for the 1/d^k weights (1..4)")
+    p.add_argument("--shadow-value", type=float, default=float("inf"), help="tau in the companion's shadow")
+    p.add_argument("--sharp-edge", action="store_true", help="add the artificial high-opacity sphere (§3.4.4)")
+    p.add_argument("--sharp-edge-radius", type=float, metavar="R", help="sphere radius, code length units")
+    p.add_argument("--sharp-edge-centre", metavar="X,Y,Z", help="sphere centre, code units")
+    p.add_argument("--sharp-edge-kappa", type=float, default=SHARP_EDGE_KAPPA_FACTOR, metavar="F",
+                   help="opacity in the sphere = F x the largest opacity of the snapshot")
+    p.add_argument("--output", default=DEFAULT_OUTPUT, metavar="DIR", help="directory for the CSV and figures")
+    p.add_argument("--no-figures", action="store_true", help="write only the CSV")
+    p.add_argument("--force", action="store_true", help="overwrite existing CSV/figures in --output")
+    tau_cmd.add_input_options(p)
+    tau_cmd.add_threads_option(p)
+    p.set_defaults(func=run)
+
+
+def _inputs(args):
+    """(particles, source, companion, r_start, description)."""
+    if args.model:
+        if args.dump is not None:
+            raise InputError("give either DUMP or --model, not both")
+        for opt in ("source", "r_start", "kappa", "gamma", "mu", "companion_radius"):
+            if getattr(args, opt) is not None:
+                raise InputError(f"--{opt.replace('_', '-')}: not used with --model")
+        if not 1_000 <= args.particles <= 10_000_000:
+            raise InputError(f"--particles: expected between 1e3 and 1e7, got {args.particles}")
+        from ..models import binary_wind
+
+        model = binary_wind(args.particles, seed=args.seed, companion=args.companion is not False)
+        return (model.particles, model.star, model.companion, None,
+                f"built-in binary wind model ({model.particles.n:,} particles, seed {args.seed})")
+    if args.dump is None:
+        raise InputError("give a PHANTOM DUMP or --model")
+    snap = tau_cmd.load_snapshot(args.dump, args)
+    geom = tau_cmd.resolve_geometry(snap, args)
+    return (snap.particles, geom.source, geom.companion, geom.r_start,
+            f"{snap.path.name} ({snap.particles.n_alive:,} live particles, t = {snap.time:g}; "
+            f"kappa {snap.kappa_source})")
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ..study.compare import SCHEME_METHODS, add_sharp_edge_sphere, sweep_schemes
+    from .demo import Status
+
+    methods = tau_cmd.parse_name_list(args.methods, "--methods", SCHEME_METHODS)
+    orders = tau_cmd.parse_int_list(args.orders, "--orders")
+    rays = tau_cmd.parse_int_list(args.rays, "--rays")
+    ks = tau_cmd.parse_int_list(args.weight_powers, "--weight-powers")
+    if args.sample < 1:
+        raise InputError(f"--sample: must be >= 1, got {args.sample}")
+    if args.seed < 0:
+        raise InputError(f"--seed: must be >= 0, got {args.seed}")
+    if np.isnan(args.shadow_value) or args.shadow_value < 0:
+        raise InputError(f"--shadow-value: must be >= 0 (inf allowed), got {args.shadow_value}")
+    if not args.sharp_edge and (args.sharp_edge_radius is not None or args.sharp_edge_centre is not None):
+        raise InputError("--sharp-edge-radius/--sharp-edge-centre: only with --sharp-edge")
+    centre = tau_cmd.parse_vector(args.sharp_edge_centre, "--sharp-edge-centre") if args.sharp_edge_centre else None
+    out_dir = Path(args.output)
+    from ..study.plots import COMPARE_FIGURES
+
+    outputs = [out_dir / CSV_NAME] + ([] if args.no_figures else [out_dir / n for n in COMPARE_FIGURES])
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--output: {out_dir} exists and is not a directory")
+    for pth in outputs:
+        if pth.exists() and not args.force:
+            raise FileExistsError(f"{pth} exists; refusing to overwrite it (pass --force)")
+    tau_cmd.set_threads(args.threads)
+
+    status = Status()
+    status("reading the input")
+    particles, source, companion, r_start, what = _inputs(args)
+    status.done()
+    from ..study.compare import build_schemes
+
+    build_schemes(methods, orders, rays, ks)  # validate before the expensive work
+    sphere = None
+    if args.sharp_edge:
+        src_pos = getattr(source, "position", source)
+        r0 = r_start if r_start is not None else getattr(source, "radius", 0.0)
+        particles, sphere = add_sharp_edge_sphere(
+            particles, src_pos, None if companion is None else companion.position, centre=centre,
+            radius=args.sharp_edge_radius, kappa_factor=args.sharp_edge_kappa, r_start=r0)
+    comp = sweep_schemes(particles, source, companion=companion, r_start=r_start, reference=args.reference,
+                         sample=args.sample, seed=args.seed, methods=methods, orders=orders, rays=rays,
+                         weight_powers=ks, shadow_value=args.shadow_value, status=status)
+    comp.sharp_edge = sphere
+    out = sys.stdout
+    out.write(f"\nsphtau compare: {what}\n\n")
+    out.write(comp.format_table() + "\n")
+    os.makedirs(out_dir, exist_ok=True)
+    written = [comp.write_csv(out_dir / CSV_NAME, overwrite=args.force)]
+    if not args.no_figures:
+        from ..study.plots import compare_figures
+
+        status("drawing the figures")
+        written += compare_figures(comp, out_dir)
+        status.done()
+    out.write("\n" + "\n".join(f"  wrote {p}" for p in written) + "\n")
+    return 0

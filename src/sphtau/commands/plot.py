@@ -1,0 +1,129 @@
+"""``sphtau plot``: slices and a profile of rho, kappa and/or tau through the star (thesis Figs 4.3-4.4).
+
+One row per quantity (rho, kappa, tau, or any gas column of the dump such as Tdust, in code units); columns: the orbital (xy) and meridional (xz) slices through the star, then the profile
+along the x axis through both stars. With a companion the axes are the *binary frame* (x' from the star towards
+the companion projected on the orbital plane, z' = z; see ``sphtau.study.plots``), ``--frame world`` keeps
+the dump's axes. Fields are SPH interpolants with the M4 kernel (rho in g/cm^3, kappa in cm^2/g, tau
+dimensionless; kappa and tau normalised interpolants), on log scales, blank inside the star (r < r_start); shadowed particles (tau = inf) are drawn at tau = 20. tau comes from
+``--tau-file`` (a ``sphtau tau`` result for this dump, ids checked) or is computed with the scheme options.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+from . import tau as tau_cmd
+
+PLANE_CHOICES = {"xy": ("xy",), "xz": ("xz",), "both": ("xy", "xz")}
+
+
+def register(sub) -> None:
+    from ..study.plots import SLICE_PIXELS
+
+    p = sub.add_parser("plot", help="slices and profiles of rho, kappa, tau through the star (Figs 4.3-4.4)",
+                       description="Draw SPH-interpolated slices through the star in the orbital (xy) and "
+                                   "meridional (xz) planes and the profile along the axis through both stars, for "
+                                   "density, opacity and/or optical depth, with log colour scales.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("dump", metavar="DUMP", help="PHANTOM dump")
+    p.add_argument("--quantity", default="rho,kappa,tau",
+                   help="comma list of rho (g/cm^3), kappa (cm^2/g), tau (dimensionless), or gas columns of the "
+                        "dump (e.g. Tdust; code units)")
+    p.add_argument("--plane", default="both", choices=tuple(PLANE_CHOICES), help="slice plane(s)")
+    p.add_argument("--extent", type=float, metavar="R",
+                   help="half-width of slices and profile, code length units (default 2.5 x the separation, "
+                        "or the radius holding 90%% of the particles)")
+    p.add_argument("--pixels", type=int, default=SLICE_PIXELS, help="pixels per side of each slice")
+    p.add_argument("--frame", default="binary", choices=("binary", "world"),
+                   help="binary: x' towards the companion; world: the dump's axes")
+    p.add_argument("--no-profile", action="store_true", help="slices only")
+    p.add_argument("--tau-file", metavar="RESULT.h5", help="tau from a 'sphtau tau' result instead of computing it")
+    p.add_argument("-o", "--output", metavar="PNG", help="figure file (default NAME_QUANTITIES.png here)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing figure")
+    tau_cmd.add_scheme_options(p)
+    tau_cmd.add_input_options(p)
+    tau_cmd.add_threads_option(p)
+    p.set_defaults(func=run)
+
+
+def _tau_from_file(path, snap):
+    import numpy as np
+
+    from ..io import read_result
+
+    res = read_result(path)
+    tau = np.asarray(res["tau"], dtype=np.float64)
+    if tau.shape != (snap.n,):
+        raise InputError(f"--tau-file: {path} holds {tau.shape[0]} values but {snap.path.name} has {snap.n} "
+                         f"particles; is it the result for this dump?")
+    if not np.array_equal(np.asarray(res["ids"]), snap.ids):
+        bad = int(np.flatnonzero(np.asarray(res["ids"]) != snap.ids)[0])
+        raise InputError(f"--tau-file: particle ids of {path} differ from {snap.path.name} (first at index {bad})")
+    return tau
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ..study.plots import QUANTITIES, default_extent, structure_figure, tau_for_display
+    from ..tree import build_tree
+    from .demo import Status
+
+    quantities = tuple(dict.fromkeys(q for q in args.quantity.replace(" ", "").split(",") if q))
+    if not quantities:
+        raise InputError(f"--quantity: expected a comma-separated list, got {args.quantity!r}")
+    if args.extent is not None and not args.extent > 0:
+        raise InputError(f"--extent: must be > 0 (code length units), got {args.extent}")
+    if not 8 <= args.pixels <= 4000:
+        raise InputError(f"--pixels: expected 8..4000, got {args.pixels}")
+    if "tau" in quantities and args.tau_file is None:
+        tau_cmd.check_scheme_args(args)
+    dump = Path(args.dump)
+    out = Path(args.output) if args.output else Path.cwd() / f"{dump.name}_{'-'.join(quantities)}.png"
+    if out.suffix.lower() not in (".png", ".pdf", ".svg", ".jpg"):
+        raise InputError(f"-o/--output: expected a .png, .pdf, .svg or .jpg file, got {out}")
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out} exists; refusing to overwrite it (pass --force)")
+    if not out.parent.exists():
+        raise FileNotFoundError(f"-o/--output: directory {out.parent} does not exist")
+    tau_cmd.set_threads(args.threads)
+
+    status = Status()
+    status(f"reading {dump.name}")
+    snap = tau_cmd.load_snapshot(dump, args)
+    status.done()
+    geom = tau_cmd.resolve_geometry(snap, args)
+    p = snap.particles
+    columns = {q: snap.column(q) for q in quantities if q not in QUANTITIES}  # InputError for unknown names
+    status("building the tree")
+    tree = build_tree(p.positions, p.h)
+    status.done()
+    fields = {}
+    for q in quantities:
+        if q == "rho":
+            fields[q] = None
+        elif q == "kappa":
+            fields[q] = p.kappa
+        elif q in columns:
+            fields[q] = np.asarray(columns[q], dtype=np.float64)
+        else:
+            if args.tau_file is not None:
+                tau = _tau_from_file(args.tau_file, snap)
+            else:
+                status(f"computing tau ({args.method}, order {args.order})")
+                tau, _, _ = tau_cmd.compute_tau(snap, geom, args, tree=tree)
+                status.done()
+            fields[q] = tau_for_display(tau, p.alive)
+    comp_pos = None if geom.companion is None else geom.companion.position
+    extent = args.extent if args.extent is not None else default_extent(geom.source_position, comp_pos,
+                                                                       p.positions, p.alive)
+    status("drawing")
+    path = structure_figure(p, tree, fields, out, source_position=geom.source_position, companion_position=comp_pos,
+                            planes=PLANE_CHOICES[args.plane], extent=extent, npix=args.pixels, frame=args.frame,
+                            title=f"{dump.name}, t = {snap.time:g} code units", profile=not args.no_profile,
+                            mask_radius=geom.r_start_value)
+    status.done()
+    sys.stdout.write(f"wrote {path}\n")
+    return 0
