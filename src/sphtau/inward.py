@@ -10,12 +10,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .integrate.walk import search_limit, walk_ray
+from .integrate.walk import walk_ray
 from .kernel import RADKERN
 
 
 @njit(parallel=True, cache=True)
-def _inward_all(tree, pos, h, mass, kappa, column, sx, sy, sz, r_start, targets, tau_max, r_search_max, out):
+def _inward_all(tree, pos, h, mass, kappa, column, sx, sy, sz, r_start, targets, tau_max, out):
     dummy_d = np.empty(0)
     dummy_t = np.empty(0)
     for k in prange(targets.size):
@@ -29,8 +29,7 @@ def _inward_all(tree, pos, h, mass, kappa, column, sx, sy, sz, r_start, targets,
             out[k] = 0.0
             continue
         _, tau, _ = walk_ray(tree, pos, h, mass, kappa, column, pos[i, 0], pos[i, 1], pos[i, 2],
-                             dx / r, dy / r, dz / r, 0.0, length, tau_max, RADKERN * h[i], i, r_search_max,
-                             dummy_d, dummy_t)
+                             dx / r, dy / r, dz / r, 0.0, length, tau_max, RADKERN * h[i], i, dummy_d, dummy_t)
         out[k] = tau
 
 
@@ -40,6 +39,5 @@ def inward_tau(particles, tree, source_position, r_start, targets, tau_max=np.in
     targets = np.ascontiguousarray(targets, dtype=np.int64)
     out = np.empty(targets.size)
     _inward_all(tree.data, particles.positions, particles.h, particles.masses, particles.kappa,
-                particles.units.column_to_cgs, src[0], src[1], src[2], float(r_start), targets, float(tau_max),
-                search_limit(tree.bounds, src), out)
+                particles.units.column_to_cgs, src[0], src[1], src[2], float(r_start), targets, float(tau_max), out)
     return out

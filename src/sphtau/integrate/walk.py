@@ -63,19 +63,95 @@ def _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radiu
     return kr * C_NORM, best, best_dr, buf
 
 
+RAYCAST_STACK = 128  # traversal stack of the gap-crossing search (tree depth + 1 slots needed)
+
+
 @njit(cache=True)
-def _next_ahead(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, r_search_max, prev, buf):
-    """Like _kappa_rho_and_next, doubling the search radius until a particle ahead is found (or the cloud ends)."""
-    kr, nxt, dr, buf = _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, buf)
-    while nxt < 0 and radius < r_search_max:
-        radius *= 2.0
-        _, nxt, dr, buf = _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, buf)
+def _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s_min, exclude):
+    """The particle ahead of ``s_min`` (projection t > s_min, not ``exclude``) whose kernel the ray enters first.
+
+    A tree traversal pruned by the slab test of each node box widened by 2 hmax: cheap, and exact.
+    Returns (original index or -1, projection t of that particle)."""
+    pos, hs, perm, lo, hi, hmax, start, end, child = tree
+    best = -1
+    best_entry = np.inf
+    best_t = 0.0
+    stack = np.empty(RAYCAST_STACK, dtype=np.int64)
+    stack[0] = 0
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        i = stack[sp]
+        e = RADKERN * hmax[i]
+        tnear = s_min
+        tfar = best_entry
+        empty = False
+        for d in range(3):
+            o = ox if d == 0 else (oy if d == 1 else oz)
+            u = ux if d == 0 else (uy if d == 1 else uz)
+            a = lo[i, d] - e
+            b = hi[i, d] + e
+            if u == 0.0:
+                if o < a or o > b:
+                    empty = True
+                    break
+            else:
+                t1 = (a - o) / u
+                t2 = (b - o) / u
+                if t1 > t2:
+                    t1, t2 = t2, t1
+                if t1 > tnear:
+                    tnear = t1
+                if t2 < tfar:
+                    tfar = t2
+                if tnear > tfar:
+                    empty = True
+                    break
+        if empty:
+            continue
+        c = child[i, 0]
+        if c >= 0:
+            stack[sp] = child[i, 1]
+            stack[sp + 1] = c
+            sp += 2
+            continue
+        for k in range(start[i], end[i]):
+            dx = pos[k, 0] - ox
+            dy = pos[k, 1] - oy
+            dz = pos[k, 2] - oz
+            t = dx * ux + dy * uy + dz * uz
+            if t <= s_min:
+                continue
+            b2 = dx * dx + dy * dy + dz * dz - t * t
+            r2 = (RADKERN * hs[k]) ** 2
+            if b2 >= r2:
+                continue
+            entry = t - np.sqrt(r2 - b2)
+            j = perm[k]
+            if j == exclude:
+                continue
+            if entry < best_entry or (entry == best_entry and j < best):
+                best_entry = entry
+                best = j
+                best_t = t
+    return best, best_t
+
+
+@njit(cache=True)
+def _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s, radius, prev, buf):
+    """kappa*rho at origin + s u and the next particle: the one ahead closest to the ray within ``radius``,
+    or, across a gap, the particle whose kernel the ray enters next (-1 when the ray has left the cloud)."""
+    kr, nxt, dr, buf = _kappa_rho_and_next(tree, pos, h, mass, kappa, ox + s * ux, oy + s * uy, oz + s * uz,
+                                           ux, uy, uz, radius, prev, buf)
+    if nxt < 0:
+        nxt, t = _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s, prev)
+        dr = t - s
     return kr, nxt, dr, buf
 
 
 @njit(cache=True)
 def walk_ray(tree, pos, h, mass, kappa, column, ox, oy, oz, ux, uy, uz, s0, s_max, tau_max, radius0, prev0,
-             r_search_max, out_d, out_t):
+             out_d, out_t):
     """Walk one ray from ``origin + s0 u`` to ``s_max`` (inf: until the cloud ends) or until tau >= tau_max.
 
     Writes up to ``out_d.size`` samples (distance from origin, cumulative tau) and returns
@@ -84,8 +160,7 @@ def walk_ray(tree, pos, h, mass, kappa, column, ox, oy, oz, ux, uy, uz, s0, s_ma
     cap = out_d.size
     buf = np.empty(QUERY_BUFFER, dtype=np.int64)
     s = s0
-    kr_prev, nxt, dr, buf = _next_ahead(tree, pos, h, mass, kappa, ox + s * ux, oy + s * uy, oz + s * uz,
-                                        ux, uy, uz, radius0, r_search_max, prev0, buf)
+    kr_prev, nxt, dr, buf = _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s, radius0, prev0, buf)
     tau = 0.0
     n = 0
     if cap > 0:
@@ -104,11 +179,8 @@ def walk_ray(tree, pos, h, mass, kappa, column, ox, oy, oz, ux, uy, uz, s0, s_ma
         if s_new > s_max:
             s_new = s_max
         cur = nxt
-        px = ox + s_new * ux
-        py = oy + s_new * uy
-        pz = oz + s_new * uz
-        kr, nxt, dr, buf = _next_ahead(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, RADKERN * h[cur],
-                                       r_search_max, cur, buf)
+        kr, nxt, dr, buf = _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s_new, RADKERN * h[cur],
+                                       cur, buf)
         tau += 0.5 * (kr_prev + kr) * (s_new - s) * column
         s = s_new
         kr_prev = kr
@@ -123,20 +195,13 @@ def walk_ray(tree, pos, h, mass, kappa, column, ox, oy, oz, ux, uy, uz, s0, s_ma
 
 @njit(parallel=True, cache=True)
 def _walk_batch(tree, pos, h, mass, kappa, column, sx, sy, sz, dirs, first, count, r_start, ray_end, tau_max,
-                radius0, r_search_max, out_d, out_t, n_out, end_kind):
+                radius0, out_d, out_t, n_out, end_kind):
     for b in prange(count):
         i = first + b
         n, _, kind = walk_ray(tree, pos, h, mass, kappa, column, sx, sy, sz, dirs[i, 0], dirs[i, 1], dirs[i, 2],
-                              r_start, ray_end[i], tau_max, radius0, -1, r_search_max, out_d[b], out_t[b])
+                              r_start, ray_end[i], tau_max, radius0, -1, out_d[b], out_t[b])
         n_out[b] = n
         end_kind[b] = kind
-
-
-def search_limit(tree_bounds, origin) -> float:
-    """A radius beyond which no particle can lie: distance from ``origin`` to the far corner of the cloud's box."""
-    lo, hi = tree_bounds
-    far = np.maximum(np.abs(np.asarray(lo) - origin), np.abs(np.asarray(hi) - origin))
-    return float(2.0 * np.linalg.norm(far) + 1e-300)
 
 
 def trace_walk(particles, tree, source_position, r_start, rayset, ray_end=None, tau_max=np.inf) -> RayTau:
@@ -147,7 +212,6 @@ def trace_walk(particles, tree, source_position, r_start, rayset, ray_end=None, 
     ray_end = np.full(nray, np.inf) if ray_end is None else np.asarray(ray_end, dtype=np.float64)
     column = particles.units.column_to_cgs
     radius0 = max(START_RADIUS_FRACTION * r_start, 1e-3 * float(np.min(particles.h[particles.alive])))
-    r_search = search_limit(tree.bounds, src)
     args = (tree.data, particles.positions, particles.h, particles.masses, particles.kappa, column,
             src[0], src[1], src[2], rayset.directions)
     flats_d, flats_t, long_rays = [], [], {}
@@ -160,7 +224,7 @@ def trace_walk(particles, tree, source_position, r_start, rayset, ray_end=None, 
         out_t = np.empty((m, cap))
         n_out = np.empty(m, dtype=np.int64)
         kind = np.empty(m, dtype=np.int8)
-        _walk_batch(*args, first, m, r_start, ray_end, tau_max, radius0, r_search, out_d, out_t, n_out, kind)
+        _walk_batch(*args, first, m, r_start, ray_end, tau_max, radius0, out_d, out_t, n_out, kind)
         fits = n_out <= cap
         valid = (np.arange(cap)[None, :] < n_out[:, None]) & fits[:, None]
         flats_d.append(out_d[valid])  # row-major: the rays' samples one after the other
@@ -168,7 +232,7 @@ def trace_walk(particles, tree, source_position, r_start, rayset, ray_end=None, 
         for b in np.flatnonzero(~fits):  # redo the long rays with buffers of their exact length
             d2 = np.empty((1, n_out[b]))
             t2 = np.empty((1, n_out[b]))
-            _walk_batch(*args, first + b, 1, r_start, ray_end, tau_max, radius0, r_search, d2, t2,
+            _walk_batch(*args, first + b, 1, r_start, ray_end, tau_max, radius0, d2, t2,
                         np.empty(1, dtype=np.int64), np.empty(1, dtype=np.int8))
             long_rays[first + b] = (d2[0], t2[0])
         if not fits.all():
