@@ -261,6 +261,26 @@ def test_buffer_overflow_returns_full_count():
     np.testing.assert_array_equal(got, full)
 
 
+def test_batched_csr_builder_matches_single_batch(monkeypatch):
+    """Many tiny batches with overflowing rows and an adapting row capacity give the same CSR."""
+    import sphtau.tree as tree_mod
+    rng = np.random.default_rng(21)
+    n = 4000
+    x = clustered(rng, n)
+    h = loguniform_h(rng, n, 1e-4, 1e-1)
+    tree = build_tree(x, h)
+    pts = np.concatenate([x[::5], rng.uniform(-1, 1, size=(300, 3))])
+    radii = rng.uniform(0, 0.2, pts.shape[0]) ** 2
+    ref = tree.query(pts, radii, 2.0)
+    assert ref.counts.max() > 64 and ref.counts.min() == 0  # rows overflow the first batch's cap
+    monkeypatch.setattr(tree_mod, "BATCH_BUFFER_ENTRIES", 200)
+    monkeypatch.setattr(tree_mod, "ROW_CAPACITY0", 3)
+    got = tree.query(pts, radii, 2.0)
+    np.testing.assert_array_equal(got.offsets, ref.offsets)
+    np.testing.assert_array_equal(got.indices, ref.indices)
+    check_against_brute(tree, x, h, pts[::10], radii[::10], 2.0)
+
+
 def test_zero_radius_finds_nothing():
     rng = np.random.default_rng(2)
     x = rng.uniform(size=(100, 3))

@@ -41,6 +41,24 @@ index  name     shape / dtype     meaning
 8      child    (nnode, 2) int64  left, right child node ids; -1, -1 for a leaf
 =====  =======  ================  =====================================================================
 The index constants ``POS, H, PERM, LO, HI, HMAX, START, END, CHILD`` name these slots.
+
+Live means ``h >= 0``: a particle with ``h == 0`` is kept (only a gather with ``radius > 0`` finds it).
+
+Use from numba code (the buffer-retry pattern; ``query_ball_sorted`` gives tree slots k instead, to read
+``data[POS][k]``, ``data[H][k]`` contiguously and map back with ``data[PERM][k]``)::
+
+    @njit
+    def walk(data, points, out):
+        for q in range(points.shape[0]):
+            n = query_ball(data, points[q, 0], points[q, 1], points[q, 2], 0.0, 2.0, out)
+            if n > out.size:               # buffer too small: grow and redo this point
+                out = np.empty(2 * n, np.int64)
+                n = query_ball(data, points[q, 0], points[q, 1], points[q, 2], 0.0, 2.0, out)
+            for j in out[:n]:              # original particle indices, deterministic order
+                ...
+
+The traversal keeps its node stack (STACK_DEPTH slots) on the native stack, so a query allocates
+nothing and may run inside ``prange``.
 """
 from __future__ import annotations
 
@@ -61,6 +79,11 @@ STACK_DEPTH = 64      # traversal stack size; a tree of depth d needs d + 1 slot
 # adversarial inputs; never reached on ordinary data).
 SELECT_PASSES_PER_LOG2 = 3
 SELECT_EXTRA_PASSES = 8
+# KDTree.query works through the points in batches with a per-point hit buffer of cap entries:
+ROW_CAPACITY0 = 64           # cap of the first batch (an SPH neighbour set with HFACT = 1.2 holds ~58)
+ROW_CAPACITY_MIN = 8         # smallest cap
+ROW_CAPACITY_GROWTH = 2.0    # next cap = this x mean hits per point of the previous batch
+BATCH_BUFFER_ENTRIES = 1 << 22  # entries of the (batch, cap) buffer (32 MiB), sets the batch length
 MORTON_BITS = 21      # bits per axis of the z-order key that orders the points of KDTree.query (3 * 21 < 64)
 
 # slots of KDTree.data
@@ -364,19 +387,37 @@ def _morton_keys(pts, lo, hi, keys):
 
 
 @njit(parallel=True, cache=True)
-def _count_many(data, pts, radius, hfac, order, counts):
-    empty = np.empty(0, np.int64)
-    for t in prange(order.size):
-        i = order[t]
-        counts[i] = _query(data, pts[i, 0], pts[i, 1], pts[i, 2], radius[i], hfac, empty, False)
+def _batch_query(data, pts, radius, hfac, tree_order, idx, buf, counts):
+    """Query points idx[t] into row t of buf (capacity buf.shape[1]); counts[t] = total hits."""
+    for t in prange(idx.size):
+        i = idx[t]
+        counts[t] = _query(data, pts[i, 0], pts[i, 1], pts[i, 2], radius[i], hfac, buf[t], tree_order)
 
 
 @njit(parallel=True, cache=True)
-def _fill_many(data, pts, radius, hfac, tree_order, order, offsets, indices):
-    for t in prange(order.size):
-        i = order[t]
-        _query(data, pts[i, 0], pts[i, 1], pts[i, 2], radius[i], hfac, indices[offsets[i]:offsets[i + 1]],
-               tree_order)
+def _batch_compact(data, pts, radius, hfac, tree_order, idx, buf, counts, offs, flat):
+    """Pack the rows of buf into flat (row t at offs[t]); rows that overflowed buf are queried again,
+    straight into their exact slot."""
+    cap = buf.shape[1]
+    for t in prange(idx.size):
+        a = offs[t]
+        c = counts[t]
+        if c <= cap:
+            for k in range(c):
+                flat[a + k] = buf[t, k]
+        else:
+            i = idx[t]
+            _query(data, pts[i, 0], pts[i, 1], pts[i, 2], radius[i], hfac, flat[a:a + c], tree_order)
+
+
+@njit(parallel=True, cache=True)
+def _scatter_rows(idx, flat, offs, offsets, indices):
+    """Copy row t of the packed batch (flat[offs[t]:offs[t+1]]) to the CSR row of point idx[t]."""
+    for t in prange(idx.size):
+        a = offs[t]
+        b = offsets[idx[t]]
+        for k in range(offs[t + 1] - a):
+            indices[b + k] = flat[a + k]
 
 
 def _spatial_order(pts: np.ndarray) -> np.ndarray:
@@ -450,7 +491,7 @@ class KDTree:
         return self.data[PERM]
 
     def query(self, points, radius, hfac: float = 0.0, tree_order: bool = False) -> Neighbours:
-        """Hits of every query point, in parallel (two passes: count, then fill).
+        """Hits of every query point, in parallel (one traversal per point, see :func:`_query_csr`).
 
         points : (M, 3) or (3,) length units; radius : scalar or (M,) per point, >= 0, length units;
         hfac : >= 0, dimensionless. Particle j is a hit of point p when
@@ -474,14 +515,7 @@ class KDTree:
         if (rad < 0).any():
             raise InputError(f"radius: must be >= 0; bad value at index {int(np.flatnonzero(rad < 0)[0])}")
         hf = _check_hfac(hfac)
-        order = _spatial_order(pts)
-        counts = np.empty(m, np.int64)
-        _count_many(self.data, pts, rad, hf, order, counts)
-        offsets = np.zeros(m + 1, np.int64)
-        np.cumsum(counts, out=offsets[1:])
-        indices = np.empty(offsets[-1], np.int64)
-        _fill_many(self.data, pts, rad, hf, bool(tree_order), order, offsets, indices)
-        return Neighbours(offsets, indices)
+        return _query_csr(self.data, pts, rad, hf, bool(tree_order))
 
     def query_point(self, point, radius: float, hfac: float = 0.0, tree_order: bool = False) -> np.ndarray:
         """Hits of one point (3,), as an int64 array (see :meth:`query`)."""
@@ -489,6 +523,41 @@ class KDTree:
 
     def __repr__(self) -> str:
         return f"KDTree(n={self.n}, n_input={self.n_input}, depth={self.depth}, leaf_size={self.leaf_size})"
+
+
+def _query_csr(data, pts, rad, hfac, tree_order) -> Neighbours:
+    """One-pass CSR builder. Points are taken along a Morton curve in batches; each point of a batch
+    queries into its own row of a (batch, cap) buffer (a row that overflows is redone into its exact
+    slot), the batch is packed, and once all counts are known the packed rows are copied to the CSR
+    rows in the original point order. ``cap`` starts at ROW_CAPACITY0 and follows
+    ROW_CAPACITY_GROWTH x the mean hits per point of the last batch; a batch holds
+    BATCH_BUFFER_ENTRIES // cap points (at most all of them). Deterministic: only counts steer it."""
+    m = pts.shape[0]
+    order = _spatial_order(pts)
+    counts = np.empty(m, np.int64)
+    batches = []
+    cap = ROW_CAPACITY0
+    b0 = 0
+    while b0 < m:
+        nb = min(m - b0, max(1, BATCH_BUFFER_ENTRIES // cap))
+        idx = order[b0:b0 + nb]
+        buf = np.empty((nb, cap), np.int64)
+        cnt = np.empty(nb, np.int64)
+        _batch_query(data, pts, rad, hfac, tree_order, idx, buf, cnt)
+        offs = np.zeros(nb + 1, np.int64)
+        np.cumsum(cnt, out=offs[1:])
+        flat = np.empty(offs[-1], np.int64)
+        _batch_compact(data, pts, rad, hfac, tree_order, idx, buf, cnt, offs, flat)
+        counts[idx] = cnt
+        batches.append((idx, flat, offs))
+        cap = max(ROW_CAPACITY_MIN, int(np.ceil(ROW_CAPACITY_GROWTH * offs[-1] / nb)))
+        b0 += nb
+    offsets = np.zeros(m + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    indices = np.empty(offsets[-1], np.int64)
+    for idx, flat, offs in batches:
+        _scatter_rows(idx, flat, offs, offsets, indices)
+    return Neighbours(offsets, indices)
 
 
 def _check_hfac(hfac) -> float:
