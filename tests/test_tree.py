@@ -287,6 +287,8 @@ def test_zero_radius_finds_nothing():
     tree = build_tree(x, np.full(100, 0.1))
     nb = tree.query(x, 0.0, 0.0)  # even at the particles themselves: |d| < 0 is never true
     assert nb.indices.size == 0
+    none = tree.query(np.zeros((0, 3)), 1.0)  # no query points
+    assert np.array_equal(none.offsets, [0]) and none.indices.size == 0
 
 
 def test_thread_count_independent():

@@ -22,7 +22,10 @@ Nodes are split at the count median of the widest dimension of their particles' 
 child taking ``n // 2`` particles. All leaves therefore sit at the same depth ``depth`` (the smallest
 with ``ceil(n / 2**depth) <= leaf_size``) and hold ``floor`` or ``ceil`` of ``n / 2**depth`` particles.
 Nodes are stored in heap order (root 0, children of i are 2i+1 and 2i+2, leaves are the last
-``2**depth`` nodes), but callers should use the explicit ``child`` array, not the heap rule.
+``2**depth`` nodes), but callers should use the explicit ``child`` array, not the heap rule. Guaranteed
+for callers: node 0 is the root, a child's id is larger than its parent's (a reverse loop over the ids
+visits children before parents), and the leaves' ``start:end`` ranges tile ``0:n`` in tree order.
+Code that refits h in place (``data[H]`` and ``data[HMAX]``, positions unchanged) keeps the tree valid.
 Dead particles (``h < 0``) are not in the tree at all.
 
 ``KDTree.data`` tuple layout (``pos, h, perm, lo, hi, hmax, start, end, child = data``)
