@@ -1,0 +1,240 @@
+"""Density, smoothing length and the grad-h terms (Price et al. 2018, section 2.1.4; thesis eq. 2.33).
+
+For each particle a, h_a is the root of  rho_h(h) - rho_sum(h) = 0  with
+    rho_h(h) = m_a (hfact / h)^3,   rho_sum(h) = sum_b m_b W(|r_ab|, h)   (self included),
+solved by Newton-Raphson to |Delta h| / h < tolh; afterwards rho_a = rho_h(h_a) (PHANTOM stores h only) and
+    Omega_a = 1 + h_a / (3 rho_a) sum_b m_b dW_ab(h_a)/dh_a.
+The same pass computes, at the converged h, the SPH velocity gradient
+    (d v^j / d x^k)_a = -1 / (rho_a Omega_a) sum_b m_b v^j_ab (r^k_ab / r_ab) F_ab(h_a),
+with F(h) = C_NORM f'(q) / h^4, hence div v and curl v, the divergence of the previous acceleration and from
+them the Cullen & Dehnen (2010) shock indicator d(div v)/dt = div a - tr(grad v . grad v) and the local
+viscosity alpha_loc = clamp(10 h^2 xi max(-d(div v)/dt, 0) / c_s^2, alpha_min, alpha_max) with PHANTOM's
+limiter xi = max(-div v, 0)^2 / (max(-div v, 0)^2 + |curl v|^2).
+
+Units: code units; densities umass/udist^3, div v in 1/utime.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit, prange
+
+from ..kernel import C_NORM, RADKERN, kernel_df, kernel_f
+from .neighbours import NEIGH_CAP0, gather
+from .params import ALPHA_LOC_FACTOR
+
+HSAFE = 1.1          # gather radius = RADKERN * h * HSAFE: h may grow 10% during the iteration without a new query
+MAXITER = 100        # Newton-Raphson iterations before a particle is reported as not converged
+H_STEP_MAX = 2.0     # one Newton-Raphson step changes h by at most this factor (either way)
+CHUNK = 32           # particles per parallel work item (each item owns its neighbour buffers)
+TINY = 1e-300        # guard for 0/0 in the xi limiter
+
+
+@njit(cache=True)
+def _gather_grow(data, px, py, pz, radius, box_lo, box_len, periodic, idx, rx, ry, rz):
+    while True:
+        count = gather(data, px, py, pz, radius, 0.0, radius, box_lo, box_len, periodic, idx, rx, ry, rz)
+        if count <= idx.size:
+            return count, idx, rx, ry, rz
+        cap = 2 * count
+        idx = np.empty(cap, np.int64)
+        rx = np.empty(cap)
+        ry = np.empty(cap)
+        rz = np.empty(cap)
+
+
+@njit(cache=True)
+def _sums(h, count, idx, rx, ry, rz, mass):
+    """rho_sum(h) and d rho_sum / dh over the gathered neighbours (self included)."""
+    hi1 = 1.0 / h
+    hi21 = hi1 * hi1
+    cw = C_NORM * hi21 * hi1
+    rhosum = 0.0
+    dsum = 0.0
+    for t in range(count):
+        q2 = (rx[t] * rx[t] + ry[t] * ry[t] + rz[t] * rz[t]) * hi21
+        if q2 < RADKERN * RADKERN:
+            q = np.sqrt(q2)
+            f = kernel_f(q)
+            mb = mass[idx[t]]
+            rhosum += mb * f
+            dsum -= mb * (3.0 * f + q * kernel_df(q))
+    return rhosum * cw, dsum * cw * hi1
+
+
+@njit(parallel=True, cache=True)
+def _density_pass(data, vel, acc, mass, u, box_lo, box_len, periodic, hfact, tolh, gamma, alpha_min,
+                  alpha_max, h_out, rho_out, omega_out, divv_out, curl_out, ddivvdt_out, alphaloc_out,
+                  nneigh_out, niter_out):
+    pos = data[0]
+    hin = data[1]
+    n = pos.shape[0]
+    nchunk = (n + CHUNK - 1) // CHUNK
+    for c in prange(nchunk):
+        idx = np.empty(NEIGH_CAP0, np.int64)
+        rx = np.empty(NEIGH_CAP0)
+        ry = np.empty(NEIGH_CAP0)
+        rz = np.empty(NEIGH_CAP0)
+        for a in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            px = pos[a, 0]
+            py = pos[a, 1]
+            pz = pos[a, 2]
+            ma = mass[a]
+            h = hin[a]
+            radius = RADKERN * h * HSAFE
+            count, idx, rx, ry, rz = _gather_grow(data, px, py, pz, radius, box_lo, box_len, periodic,
+                                                  idx, rx, ry, rz)
+            niter = -1
+            omega = 1.0
+            for it in range(MAXITER):
+                rhosum, dsum = _sums(h, count, idx, rx, ry, rz, mass)
+                rhoh = ma * (hfact / h) ** 3
+                omega = 1.0 + h / (3.0 * rhoh) * dsum
+                func = rhoh - rhosum
+                dfdh = -3.0 * rhoh / h - dsum
+                if dfdh < 0.0:
+                    hnew = h - func / dfdh
+                else:  # non-monotonic region (should not happen for M4): step towards the root by halving
+                    hnew = h * (0.5 if func < 0.0 else H_STEP_MAX)
+                if hnew > H_STEP_MAX * h:
+                    hnew = H_STEP_MAX * h
+                elif hnew < h / H_STEP_MAX:
+                    hnew = h / H_STEP_MAX
+                converged = abs(hnew - h) < tolh * h
+                h = hnew
+                if RADKERN * h > radius:
+                    radius = RADKERN * h * HSAFE
+                    count, idx, rx, ry, rz = _gather_grow(data, px, py, pz, radius, box_lo, box_len, periodic,
+                                                          idx, rx, ry, rz)
+                if converged:
+                    niter = it + 1
+                    break
+            # final pass at the converged h: Omega, velocity gradient, div a, neighbour count
+            hi1 = 1.0 / h
+            hi21 = hi1 * hi1
+            rho = ma * (hfact * hi1) ** 3
+            dsum = 0.0
+            g00 = 0.0
+            g01 = 0.0
+            g02 = 0.0
+            g10 = 0.0
+            g11 = 0.0
+            g12 = 0.0
+            g20 = 0.0
+            g21 = 0.0
+            g22 = 0.0
+            diva = 0.0
+            nn = 0
+            vax = vel[a, 0]
+            vay = vel[a, 1]
+            vaz = vel[a, 2]
+            aax = acc[a, 0]
+            aay = acc[a, 1]
+            aaz = acc[a, 2]
+            for t in range(count):
+                r2 = rx[t] * rx[t] + ry[t] * ry[t] + rz[t] * rz[t]
+                q2 = r2 * hi21
+                if q2 < RADKERN * RADKERN:
+                    nn += 1
+                    b = idx[t]
+                    mb = mass[b]
+                    q = np.sqrt(q2)
+                    f = kernel_f(q)
+                    df = kernel_df(q)
+                    dsum -= mb * (3.0 * f + q * df)
+                    if r2 > 0.0:
+                        fac = mb * df / (q * h)  # m_b f'(q) / r  (C_NORM/h^4 applied below)
+                        ex = rx[t] * fac
+                        ey = ry[t] * fac
+                        ez = rz[t] * fac
+                        dvx = vax - vel[b, 0]
+                        dvy = vay - vel[b, 1]
+                        dvz = vaz - vel[b, 2]
+                        g00 += dvx * ex
+                        g01 += dvx * ey
+                        g02 += dvx * ez
+                        g10 += dvy * ex
+                        g11 += dvy * ey
+                        g12 += dvy * ez
+                        g20 += dvz * ex
+                        g21 += dvz * ey
+                        g22 += dvz * ez
+                        diva += (aax - acc[b, 0]) * ex + (aay - acc[b, 1]) * ey + (aaz - acc[b, 2]) * ez
+            cw = C_NORM * hi21 * hi21
+            omega = 1.0 + h / (3.0 * rho) * dsum * cw
+            gfac = -cw / (rho * omega)
+            g00 *= gfac
+            g01 *= gfac
+            g02 *= gfac
+            g10 *= gfac
+            g11 *= gfac
+            g12 *= gfac
+            g20 *= gfac
+            g21 *= gfac
+            g22 *= gfac
+            diva *= gfac
+            divv = g00 + g11 + g22
+            cx = g21 - g12   # d vz/dy - d vy/dz
+            cy = g02 - g20   # d vx/dz - d vz/dx
+            cz = g10 - g01   # d vy/dx - d vx/dy
+            trgv2 = (g00 * g00 + g11 * g11 + g22 * g22
+                     + 2.0 * (g01 * g10 + g02 * g20 + g12 * g21))
+            ddivvdt = diva - trgv2
+            comp = max(-divv, 0.0)
+            comp2 = comp * comp
+            curl2 = cx * cx + cy * cy + cz * cz
+            xi = comp2 / (comp2 + curl2) if comp2 + curl2 > TINY else 1.0
+            cs2 = gamma * (gamma - 1.0) * u[a]
+            source = ALPHA_LOC_FACTOR * h * h * xi * max(-ddivvdt, 0.0)
+            if cs2 > 0.0:
+                alphaloc = source / cs2
+            else:
+                alphaloc = alpha_max if source > 0.0 else alpha_min
+            alphaloc = min(max(alphaloc, alpha_min), alpha_max)
+            h_out[a] = h
+            rho_out[a] = rho
+            omega_out[a] = omega
+            divv_out[a] = divv
+            curl_out[a, 0] = cx
+            curl_out[a, 1] = cy
+            curl_out[a, 2] = cz
+            ddivvdt_out[a] = ddivvdt
+            alphaloc_out[a] = alphaloc
+            nneigh_out[a] = nn
+            niter_out[a] = niter
+
+
+class DensityResult(NamedTuple):
+    """Per-particle results of :func:`density_tree_order`, in tree order (code units)."""
+
+    h: np.ndarray
+    rho: np.ndarray
+    omega: np.ndarray
+    divv: np.ndarray
+    curlv: np.ndarray
+    ddivvdt: np.ndarray
+    alpha_loc: np.ndarray
+    nneigh: np.ndarray
+    niter: np.ndarray
+
+
+def density_tree_order(tree, vel, acc, mass, u, box, params) -> DensityResult:
+    """Solve h-rho for the particles of ``tree`` (initial guesses: the tree's h).
+
+    vel, acc (n, 3), mass, u (n,) are in tree order (``tree.perm``); box a :class:`~sphtau.sim.state.Box`;
+    params a :class:`~sphtau.sim.params.HydroParams`. Raises RuntimeError naming the first particle (original
+    index) whose iteration did not converge.
+    """
+    n = tree.n
+    out = DensityResult(np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3)), np.empty(n),
+                        np.empty(n), np.empty(n, np.int64), np.empty(n, np.int64))
+    lo, length, per = box.numba_args()
+    _density_pass(tree.data, vel, acc, mass, u, lo, length, per, params.hfact, params.tolh, params.gamma,
+                  params.alpha_min, params.alpha_max, *out)
+    bad = out.niter < 0
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise RuntimeError(f"density: h iteration did not converge in {MAXITER} steps for particle "
+                           f"{int(tree.perm[k])} (h = {out.h[k]:.6g})")
+    return out
