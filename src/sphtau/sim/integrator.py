@@ -1,0 +1,277 @@
+"""The SPH simulation: PHANTOM's leapfrog with substepped point-mass and external forces.
+
+One hydro step of length dt (thesis eqs. 2.37 and 2.40):
+
+    v += dt/2 a_sph ;  u += dt/2 du_sph
+    n_sub = ceil(dt / dt_ext) substeps of dt_e = dt / n_sub:
+        v += dt_e/2 a_ext ;  x += dt_e v ;  a_ext = a_ext(x) ;  v += dt_e/2 a_ext     (gas and sinks)
+    accretion onto sinks
+    v* = v + dt/2 a_sph ;  u* = u + dt/2 du_sph                                          (predictor)
+    tree, density and h, step hooks, then a_sph, du_sph at (x, v*, u*)
+    v = v* + dt/2 (a_sph_new - a_sph_old) ;  u = u* + dt/2 (du_new - du_old)             (corrector)
+
+The next hydro step is dt_hydro = min_a min(c_cour h_a / v_sig,a, c_force sqrt(h_a / |a_sph,a|)) (and dtmax);
+dt_ext = min(c_force sqrt(h / |a_ext|) over gas, c_sink sqrt(r^3 / (M_a + M_b)) over sink pairs).
+Between hydro evaluations alpha decays towards alpha_loc: alpha = alpha_loc + (alpha - alpha_loc) exp(-dt / tau),
+tau = h / (sigma_decay c_s), and jumps to alpha_loc when alpha_loc is larger. The predicted smoothing length
+h exp(dt div v / 3) is the initial guess of the density iteration.
+
+All state is in code units (G = 1). Every quantity a step needs is part of the stored state, so a run restarted
+from a snapshot continues bit for bit (see :mod:`sphtau.sim.snapshot`).
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+
+import numpy as np
+
+from ..errors import InputError
+from ..tree import build_tree
+from ..units import UnitSystem
+from .density import HSAFE, density_tree_order
+from .external import as_external_force
+from .forces import forces_tree_order
+from .gravity import accrete, gas_ext_timestep, sink_gas, sink_sink
+from .neighbours import check_box, refit_h
+from .params import HydroParams
+from .state import DEFAULT_UNITS, Box, GasState, SinkState
+
+MAX_SUBSTEPS = 1_000_000   # refuse a hydro step that would need more point-mass substeps than this
+TIMERS = ("tree", "density", "hook", "force", "ext", "step")
+
+
+class Simulation:
+    """An SPH simulation in code units (G = 1).
+
+    gas : GasState; sinks : SinkState or None; params : HydroParams; box : Box (None: open boundaries);
+    units : UnitSystem of the code units; external : list of external forces (ExternalForce or callables
+    ``f(sim, x, v, acc)``); hooks : list of callables ``hook(sim, tree)`` called once per hydro evaluation, after
+    the tree is built and h, rho are known, before the forces (``tree`` is the sphtau.tree.KDTree of the live gas,
+    with the converged h); time : start time.
+
+    After construction call :meth:`initialise` (computes the derivatives at the start time) unless the state
+    already holds them (restart). ``aux`` is a dict where hooks can leave per-step data (e.g. tau).
+    """
+
+    def __init__(self, gas: GasState, sinks: SinkState | None = None, params: HydroParams | None = None,
+                 box: Box | None = None, units: UnitSystem = DEFAULT_UNITS, external=(), hooks=(),
+                 time: float = 0.0):
+        if not isinstance(gas, GasState):
+            raise InputError(f"gas: expected a GasState, got {type(gas).__name__}")
+        self.gas = gas
+        self.sinks = sinks if sinks is not None else SinkState()
+        if not isinstance(self.sinks, SinkState):
+            raise InputError(f"sinks: expected a SinkState, got {type(sinks).__name__}")
+        self.params = params if params is not None else HydroParams()
+        if not isinstance(self.params, HydroParams):
+            raise InputError(f"params: expected a HydroParams, got {type(params).__name__}")
+        self.box = box if box is not None else Box.open()
+        if not isinstance(units, UnitSystem):
+            raise InputError(f"units: expected a UnitSystem, got {type(units).__name__}")
+        self.units = units
+        self.external = [as_external_force(f) for f in external]
+        self.hooks = list(hooks)
+        for i, hk in enumerate(self.hooks):
+            if not callable(hk):
+                raise InputError(f"hooks: entry {i} is not callable")
+        self.time = float(time)
+        self.nstep = 0
+        self.dt_hydro = math.inf     # next hydro step from the last evaluation
+        self.dt_ext = math.inf       # point-mass / external substep limit at the current positions
+        self.dt_last = 0.0           # length of the last step taken
+        self.nsub_last = 0
+        self.epot = 0.0              # sink-sink + sink-gas + external potential energy at the current positions
+        self.tree = None             # tree of the last hydro evaluation
+        self.aux: dict = {}
+        self.timings = dict.fromkeys(TIMERS, 0.0)   # wall seconds of the last step
+        self.n_accreted_last = 0
+        if self.box.any_periodic:
+            self.box.wrap(self.gas.x)
+
+    # ----------------------------------------------------------------------------------- derivatives
+    def initialise(self) -> None:
+        """Compute the external and hydro derivatives and both timestep limits at the current state."""
+        self._external_accelerations()
+        self._hydro(self.gas.v, self.gas.u, 0.0)
+
+    def _external_accelerations(self) -> None:
+        t0 = _time.perf_counter()
+        g, s, p = self.gas, self.sinks, self.params
+        g.a_ext[:] = 0.0
+        s.a[:] = 0.0
+        epot = 0.0
+        dt_ss = math.inf
+        if s.n:
+            epot_ss, dt_ss = sink_sink(s.x, s.m, s.hsoft, s.a, p.c_sink)
+            epot += epot_ss
+            epot += sink_gas(g.x, g.m, g.h, s.x, s.m, s.hsoft, g.a_ext, s.a)
+        for f in self.external:
+            f.gas_acceleration(self, g.x, g.v, g.a_ext)
+            if s.n:
+                f.sink_acceleration(self, s.x, s.v, s.a)
+            epot += float(f.potential_energy(self))
+        g.a_ext[g.h < 0] = 0.0
+        dt_gas = math.inf
+        if g.n and (s.n or self.external):
+            tmp = np.empty(g.n)
+            gas_ext_timestep(g.a_ext, g.h, p.c_force, tmp)
+            dt_gas = float(tmp.min())
+        self.dt_ext = min(dt_ss, dt_gas)
+        self.epot = epot
+        self.timings["ext"] += _time.perf_counter() - t0
+
+    def _hydro(self, v, u, dt_since: float) -> None:
+        """Tree, density, hooks and forces at the current positions with velocities v and energies u."""
+        g, p = self.gas, self.params
+        live = g.h > 0
+        if not live.any():
+            g.a_sph[:] = 0.0
+            g.du_sph[:] = 0.0
+            self.dt_hydro = math.inf
+            self.tree = None
+            return
+        if (u[live] < 0).any():
+            i = int(np.flatnonzero(live & (u < 0))[0])
+            raise RuntimeError(f"negative internal energy u = {u[i]:.6g} for particle {i} at t = {self.time:.6g}")
+        t0 = _time.perf_counter()
+        check_box(self.box, float(g.h[live].max()), HSAFE)
+        tree = build_tree(g.x, g.h)
+        perm = tree.perm
+        t1 = _time.perf_counter()
+        v_t = v[perm]
+        acc_prev = (g.a_sph + g.a_ext)[perm]
+        m_t = g.m[perm]
+        u_t = u[perm]
+        dens = density_tree_order(tree, v_t, acc_prev, m_t, u_t, self.box, p)
+        refit_h(tree.data, dens.h)
+        check_box(self.box, float(dens.h.max()))
+        cs = np.sqrt(p.gamma * (p.gamma - 1.0) * u_t)
+        alpha = g.alpha[perm]
+        aloc = dens.alpha_loc
+        with np.errstate(divide="ignore", invalid="ignore"):
+            decay = np.exp(-dt_since * p.sigma_decay * cs / dens.h) if dt_since > 0 else np.ones_like(cs)
+        alpha = np.where(aloc > alpha, aloc, aloc + (alpha - aloc) * decay)
+        h_all = g.h.copy()
+        h_all[perm] = dens.h
+        g.h[:] = h_all
+        g.rho[perm] = dens.rho
+        g.omega[perm] = dens.omega
+        g.divv[perm] = dens.divv
+        g.curlv[perm] = dens.curlv
+        g.alpha_loc[perm] = aloc
+        g.alpha[perm] = alpha
+        self.tree = tree
+        t2 = _time.perf_counter()
+        for hk in self.hooks:
+            hk(self, tree)
+        t3 = _time.perf_counter()
+        pres = (p.gamma - 1.0) * dens.rho * u_t
+        force = forces_tree_order(tree, v_t, m_t, u_t, dens.rho, dens.omega, pres, cs, alpha, self.box, p)
+        g.a_sph[:] = 0.0
+        g.du_sph[:] = 0.0
+        g.a_sph[perm] = force.acc
+        g.du_sph[perm] = force.dudt
+        self.dt_hydro = min(float(force.dt.min()), p.dtmax)
+        t4 = _time.perf_counter()
+        tm = self.timings
+        tm["tree"] += t1 - t0
+        tm["density"] += t2 - t1
+        tm["hook"] += t3 - t2
+        tm["force"] += t4 - t3
+
+    # ----------------------------------------------------------------------------------- stepping
+    def next_dt(self) -> float:
+        """The hydro timestep the state asks for (inf if there is no gas and no limit)."""
+        return min(self.dt_hydro, self.params.dtmax)
+
+    def step(self, dt: float | None = None) -> float:
+        """Advance by one hydro step of length ``dt`` (default :meth:`next_dt`); returns the dt taken."""
+        if dt is None:
+            dt = self.next_dt()
+        if not (math.isfinite(dt) and dt > 0):
+            raise InputError(f"dt: a step needs a finite dt > 0, got {dt!r} (no gas? set params.dtmax)")
+        self.timings = dict.fromkeys(TIMERS, 0.0)
+        t0 = _time.perf_counter()
+        g, s = self.gas, self.sinks
+        half = 0.5 * dt
+        g.v += half * g.a_sph
+        g.u += half * g.du_sph
+        nsub = 1 if not math.isfinite(self.dt_ext) else max(1, math.ceil(dt / self.dt_ext))
+        if nsub > MAX_SUBSTEPS:
+            raise RuntimeError(f"step: dt = {dt:.6g} would need {nsub} point-mass substeps of {self.dt_ext:.6g}")
+        dte = dt / nsub
+        live = g.h > 0
+        for _ in range(nsub):
+            g.v += (0.5 * dte) * g.a_ext
+            s.v += (0.5 * dte) * s.a
+            g.x[live] += dte * g.v[live]
+            s.x += dte * s.v
+            if self.box.any_periodic:
+                self.box.wrap(g.x)
+            self._external_accelerations()
+            g.v += (0.5 * dte) * g.a_ext
+            s.v += (0.5 * dte) * s.a
+        self.n_accreted_last = 0
+        if s.n and (s.racc > 0).any() and g.n:
+            self.n_accreted_last = int(accrete(g.x, g.v, g.m, g.h, s.x, s.v, s.m, s.racc, s.macc))
+            if self.n_accreted_last:
+                dead = g.h < 0
+                g.v[dead] = 0.0
+                g.a_sph[dead] = 0.0
+                g.du_sph[dead] = 0.0
+                self._external_accelerations()
+        v_star = g.v + half * g.a_sph
+        u_star = g.u + half * g.du_sph
+        live = g.h > 0
+        g.h[live] *= np.exp(dt * g.divv[live] / 3.0)
+        a_old = g.a_sph.copy()
+        du_old = g.du_sph.copy()
+        self.time += dt
+        self._hydro(v_star, u_star, dt)
+        g.v[:] = v_star + half * (g.a_sph - a_old)
+        g.u[:] = u_star + half * (g.du_sph - du_old)
+        self.nstep += 1
+        self.dt_last = dt
+        self.nsub_last = nsub
+        self.timings["step"] = _time.perf_counter() - t0
+        return dt
+
+    def evolve(self, tmax: float, callback=None) -> None:
+        """Step until ``time`` reaches tmax exactly (the last step is shortened); ``callback(sim)`` after each step."""
+        while self.time < tmax:
+            dt = self.next_dt()
+            remaining = tmax - self.time
+            last = dt >= remaining
+            self.step(remaining if last else dt)
+            if last:
+                self.time = float(tmax)
+            if callback is not None:
+                callback(self)
+
+    # ----------------------------------------------------------------------------------- diagnostics
+    def conserved(self) -> dict:
+        """Energies [umass udist^2/utime^2], momentum and angular momentum (about the origin) of gas + sinks."""
+        g, s = self.gas, self.sinks
+        live = g.h > 0
+        m = g.m[live]
+        x = g.x[live]
+        v = g.v[live]
+        ekin = 0.5 * float(np.sum(m * np.einsum("ij,ij->i", v, v)))
+        eint = float(np.sum(m * g.u[live]))
+        mom = np.sum(m[:, None] * v, axis=0)
+        ang = np.sum(m[:, None] * np.cross(x, v), axis=0)
+        if s.n:
+            ekin += 0.5 * float(np.sum(s.m * np.einsum("ij,ij->i", s.v, s.v)))
+            mom = mom + np.sum(s.m[:, None] * s.v, axis=0)
+            ang = ang + np.sum(s.m[:, None] * np.cross(s.x, s.v), axis=0)
+        return {"ekin": ekin, "eint": eint, "epot": self.epot, "etot": ekin + eint + self.epot,
+                "px": float(mom[0]), "py": float(mom[1]), "pz": float(mom[2]),
+                "lx": float(ang[0]), "ly": float(ang[1]), "lz": float(ang[2]),
+                "mtot": float(np.sum(m)) + float(np.sum(s.m))}
+
+    def pressure(self) -> np.ndarray:
+        """P = (gamma - 1) rho u per gas particle [code units] (0 for dead ones)."""
+        p = (self.params.gamma - 1.0) * self.gas.rho * self.gas.u
+        p[self.gas.h < 0] = 0.0
+        return p
