@@ -93,12 +93,16 @@ def test_accretion_conserves_mass_and_momentum():
     macc = np.zeros(1)
     p0 = ms[0] * vs[0] + mg[[0, 3]].sum(0) * 0 + (mg[:, None] * vg)[[0, 3]].sum(0)
     com0 = (ms[0] * xs[0] + (mg[:, None] * xg)[[0, 3]].sum(0)) / (ms[0] + 0.02)
-    n = accrete(xg, vg, mg, hg, xs, vs, ms, np.array([0.1]), macc)
+    L0 = ms[0] * np.cross(xs[0], vs[0]) + (mg[:, None] * np.cross(xg, vg))[[0, 3]].sum(0)
+    spin = np.zeros((1, 3))
+    n = accrete(xg, vg, mg, hg, xs, vs, ms, np.array([0.1]), macc, spin)
     assert n == 2
     assert list(hg > 0) == [False, True, True, False]
     assert ms[0] == pytest.approx(1.02) and macc[0] == pytest.approx(0.02)
     assert np.allclose(ms[0] * vs[0], p0, rtol=1e-14)
     assert np.allclose(xs[0], com0, rtol=1e-14)
+    assert np.allclose(ms[0] * np.cross(xs[0], vs[0]) + spin[0], L0, rtol=1e-14, atol=1e-16)
+    assert np.abs(spin).max() > 0
 
 
 def test_keplerian_binary_keeps_its_separation_over_ten_orbits():

@@ -28,6 +28,10 @@ class ExternalForce:
         """Potential energy of gas and sinks in this field (0 if not conservative or not known)."""
         return 0.0
 
+    def timestep(self, sim) -> float:
+        """Largest hydro step this force allows at the current state [utime] (inf: no limit)."""
+        return float("inf")
+
 
 class _CallableForce(ExternalForce):
     def __init__(self, func):

@@ -82,7 +82,7 @@ def sink_sink(xs, ms, eps, acc, c_sink):
 
 
 @njit(parallel=True, cache=True)
-def _sink_gas_blocks(xg, mg, hg, xs, ms, eps, acc_gas, part_acc, part_pot):
+def _sink_gas_blocks(xg, mg, hg, xs, ms, eps, acc_gas, omega2, part_acc, part_pot):
     ng = xg.shape[0]
     ns = xs.shape[0]
     nblock = part_acc.shape[0]
@@ -98,12 +98,15 @@ def _sink_gas_blocks(xg, mg, hg, xs, ms, eps, acc_gas, part_acc, part_pot):
             ax = 0.0
             ay = 0.0
             az = 0.0
+            w2 = 0.0
             for s in range(ns):
                 dx = xg[i, 0] - xs[s, 0]
                 dy = xg[i, 1] - xs[s, 1]
                 dz = xg[i, 2] - xs[s, 2]
                 r2 = dx * dx + dy * dy + dz * dz
                 fs = soft_force(r2, eps[s])
+                if ms[s] * fs > w2:
+                    w2 = ms[s] * fs
                 ax -= ms[s] * fs * dx
                 ay -= ms[s] * fs * dy
                 az -= ms[s] * fs * dz
@@ -114,12 +117,16 @@ def _sink_gas_blocks(xg, mg, hg, xs, ms, eps, acc_gas, part_acc, part_pot):
             acc_gas[i, 0] += ax
             acc_gas[i, 1] += ay
             acc_gas[i, 2] += az
+            if w2 > omega2[i]:
+                omega2[i] = w2
         part_pot[blk] = pot
 
 
-def sink_gas(xg, mg, hg, xs, ms, eps, acc_gas, acc_sink) -> float:
+def sink_gas(xg, mg, hg, xs, ms, eps, acc_gas, acc_sink, omega2=None) -> float:
     """Add sink gravity to the live gas accelerations acc_gas (N, 3) and the gas back-reaction to acc_sink
-    (S, 3); return the sink-gas potential energy. Deterministic for any thread count."""
+    (S, 3); return the sink-gas potential energy. If given, omega2 (N,) is raised to max_s M_s mu(q) / r^3, the
+    squared orbital (or, inside the softening, oscillation) frequency of each particle about its most
+    constraining sink [1/utime^2]. Deterministic for any thread count."""
     ng = xg.shape[0]
     ns = xs.shape[0]
     if ng == 0 or ns == 0:
@@ -127,7 +134,9 @@ def sink_gas(xg, mg, hg, xs, ms, eps, acc_gas, acc_sink) -> float:
     nblock = (ng + BLOCK - 1) // BLOCK
     part_acc = np.empty((nblock, ns, 3))
     part_pot = np.empty(nblock)
-    _sink_gas_blocks(xg, mg, hg, xs, ms, eps, acc_gas, part_acc, part_pot)
+    if omega2 is None:
+        omega2 = np.zeros(ng)
+    _sink_gas_blocks(xg, mg, hg, xs, ms, eps, acc_gas, omega2, part_acc, part_pot)
     for blk in range(nblock):   # fixed order
         acc_sink += part_acc[blk]
     return float(np.sum(part_pot))
@@ -145,10 +154,11 @@ def gas_ext_timestep(acc, h, c_force, out):
 
 
 @njit(cache=True)
-def accrete(xg, vg, mg, hg, xs, vs, ms, racc, macc):
+def accrete(xg, vg, mg, hg, xs, vs, ms, racc, macc, spin):
     """Accrete gas onto sinks (serial, in index order, so deterministic): a live particle inside a sink's accretion
     radius and bound to it (v_rel^2 / 2 + phi < 0, Newtonian) is given to the nearest such sink, conserving mass
-    and momentum (the sink moves to the centre of mass); the particle is marked dead (h -> -|h|).
+    and momentum (the sink moves to the centre of mass); the orbital angular momentum lost in the merger goes into
+    the sink's spin (S, 3), so total angular momentum is conserved; the particle is marked dead (h -> -|h|).
     Returns the number accreted."""
     ng = xg.shape[0]
     ns = xs.shape[0]
@@ -176,9 +186,15 @@ def accrete(xg, vg, mg, hg, xs, vs, ms, racc, macc):
         if best >= 0:
             s = best
             mt = ms[s] + mg[i]
+            lx = ms[s] * (xs[s, 1] * vs[s, 2] - xs[s, 2] * vs[s, 1]) + mg[i] * (xg[i, 1] * vg[i, 2] - xg[i, 2] * vg[i, 1])
+            ly = ms[s] * (xs[s, 2] * vs[s, 0] - xs[s, 0] * vs[s, 2]) + mg[i] * (xg[i, 2] * vg[i, 0] - xg[i, 0] * vg[i, 2])
+            lz = ms[s] * (xs[s, 0] * vs[s, 1] - xs[s, 1] * vs[s, 0]) + mg[i] * (xg[i, 0] * vg[i, 1] - xg[i, 1] * vg[i, 0])
             for d in range(3):
                 xs[s, d] = (ms[s] * xs[s, d] + mg[i] * xg[i, d]) / mt
                 vs[s, d] = (ms[s] * vs[s, d] + mg[i] * vg[i, d]) / mt
+            spin[s, 0] += lx - mt * (xs[s, 1] * vs[s, 2] - xs[s, 2] * vs[s, 1])
+            spin[s, 1] += ly - mt * (xs[s, 2] * vs[s, 0] - xs[s, 0] * vs[s, 2])
+            spin[s, 2] += lz - mt * (xs[s, 0] * vs[s, 1] - xs[s, 1] * vs[s, 0])
             ms[s] = mt
             macc[s] += mg[i]
             hg[i] = -abs(hg[i])

@@ -10,8 +10,12 @@ One hydro step of length dt (thesis eqs. 2.37 and 2.40):
     tree, density and h, step hooks, then a_sph, du_sph at (x, v*, u*)
     v = v* + dt/2 (a_sph_new - a_sph_old) ;  u = u* + dt/2 (du_new - du_old)             (corrector)
 
-The next hydro step is dt_hydro = min_a min(c_cour h_a / v_sig,a, c_force sqrt(h_a / |a_sph,a|)) (and dtmax);
-dt_ext = min(c_force sqrt(h / |a_ext|) over gas, c_sink sqrt(r^3 / (M_a + M_b)) over sink pairs).
+The next hydro step is dt_hydro = min_a min(c_cour h_a / v_sig,a, c_force sqrt(h_a / |a_sph,a|), c_force / Omega_a)
+(and dtmax, and the limits of the external forces), where Omega_a^2 = max_s M_s mu(q) / r_as^3 is the squared
+orbital frequency about the nearest sink (a tidal limit not in PHANTOM: without it, gas starting at rest takes a
+hydro step set by its sound speed while it falls onto a sink, and the stale SPH forces of that step break energy
+conservation); dt_ext = min(c_force sqrt(h / |a_ext|) over gas, c_sink sqrt(r^3 / (M_a + M_b)) over sink pairs)
+sets the substeps.
 Between hydro evaluations alpha decays towards alpha_loc: alpha = alpha_loc + (alpha - alpha_loc) exp(-dt / tau),
 tau = h / (sigma_decay c_s), and jumps to alpha_loc when alpha_loc is larger. The predicted smoothing length
 h exp(dt div v / 3) is the initial guess of the density iteration.
@@ -83,6 +87,7 @@ class Simulation:
         self.nsub_last = 0
         self.epot = 0.0              # sink-sink + sink-gas + external potential energy at the current positions
         self.tree = None             # tree of the last hydro evaluation
+        self._omega2 = np.zeros(gas.n)  # squared orbital frequency of each gas particle about its sinks
         self.aux: dict = {}
         self.timings = dict.fromkeys(TIMERS, 0.0)   # wall seconds of the last step
         self.n_accreted_last = 0
@@ -102,10 +107,11 @@ class Simulation:
         s.a[:] = 0.0
         epot = 0.0
         dt_ss = math.inf
+        self._omega2 = np.zeros(g.n)
         if s.n:
             epot_ss, dt_ss = sink_sink(s.x, s.m, s.hsoft, s.a, p.c_sink)
             epot += epot_ss
-            epot += sink_gas(g.x, g.m, g.h, s.x, s.m, s.hsoft, g.a_ext, s.a)
+            epot += sink_gas(g.x, g.m, g.h, s.x, s.m, s.hsoft, g.a_ext, s.a, self._omega2)
         for f in self.external:
             f.gas_acceleration(self, g.x, g.v, g.a_ext)
             if s.n:
@@ -172,7 +178,13 @@ class Simulation:
         g.du_sph[:] = 0.0
         g.a_sph[perm] = force.acc
         g.du_sph[perm] = force.dudt
-        self.dt_hydro = min(float(force.dt.min()), p.dtmax)
+        dt = min(float(force.dt.min()), p.dtmax)
+        w2 = float(self._omega2[live].max()) if self.sinks.n else 0.0
+        if w2 > 0:   # tidal limit: gas near a sink must not move far relative to its neighbours in one step
+            dt = min(dt, p.c_force / np.sqrt(w2))
+        for f in self.external:
+            dt = min(dt, float(f.timestep(self)))
+        self.dt_hydro = dt
         t4 = _time.perf_counter()
         tm = self.timings
         tm["tree"] += t1 - t0
@@ -214,7 +226,7 @@ class Simulation:
             s.v += (0.5 * dte) * s.a
         self.n_accreted_last = 0
         if s.n and (s.racc > 0).any() and g.n:
-            self.n_accreted_last = int(accrete(g.x, g.v, g.m, g.h, s.x, s.v, s.m, s.racc, s.macc))
+            self.n_accreted_last = int(accrete(g.x, g.v, g.m, g.h, s.x, s.v, s.m, s.racc, s.macc, s.spin))
             if self.n_accreted_last:
                 dead = g.h < 0
                 g.v[dead] = 0.0
@@ -251,7 +263,8 @@ class Simulation:
 
     # ----------------------------------------------------------------------------------- diagnostics
     def conserved(self) -> dict:
-        """Energies [umass udist^2/utime^2], momentum and angular momentum (about the origin) of gas + sinks."""
+        """Energies [umass udist^2/utime^2], momentum and angular momentum (about the origin, sink spins included)
+        of gas + sinks, and the total mass."""
         g, s = self.gas, self.sinks
         live = g.h > 0
         m = g.m[live]
@@ -264,7 +277,7 @@ class Simulation:
         if s.n:
             ekin += 0.5 * float(np.sum(s.m * np.einsum("ij,ij->i", s.v, s.v)))
             mom = mom + np.sum(s.m[:, None] * s.v, axis=0)
-            ang = ang + np.sum(s.m[:, None] * np.cross(s.x, s.v), axis=0)
+            ang = ang + np.sum(s.m[:, None] * np.cross(s.x, s.v), axis=0) + np.sum(s.spin, axis=0)
         return {"ekin": ekin, "eint": eint, "epot": self.epot, "etot": ekin + eint + self.epot,
                 "px": float(mom[0]), "py": float(mom[1]), "pz": float(mom[2]),
                 "lx": float(ang[0]), "ly": float(ang[1]), "lz": float(ang[2]),

@@ -138,10 +138,11 @@ class SinkState:
     x (S, 3), v (S, 3) [code units], m (S,) [umass], racc (S,) accretion radius [udist] (0: no accretion),
     hsoft (S,) softening length [udist] (cubic-spline softened gravity, Newtonian beyond 2 hsoft; 0: none),
     luminosity (S,) [erg/s] (for the wind physics), macc (S,) mass accreted so far [umass],
+    spin (S, 3) angular momentum gained in accretion [umass udist^2/utime],
     a (S, 3) acceleration from gas, other sinks and external forces.
     """
 
-    FIELDS = ("x", "v", "m", "racc", "hsoft", "luminosity", "macc", "a")
+    FIELDS = ("x", "v", "m", "racc", "hsoft", "luminosity", "macc", "spin", "a")
 
     def __init__(self, x=None, v=None, m=None, racc=0.0, hsoft=0.0, luminosity=0.0):
         x = np.zeros((0, 3)) if x is None else as_float_array("sinks.x", x)
@@ -165,6 +166,7 @@ class SinkState:
             if (getattr(self, name) < 0).any():
                 raise InputError(f"sinks.{name}: must be >= 0; bad value at index {_first(getattr(self, name) < 0)}")
         self.macc = np.zeros(s)
+        self.spin = np.zeros((s, 3))
         self.a = np.zeros((s, 3))
 
     @property
