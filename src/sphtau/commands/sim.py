@@ -1,0 +1,63 @@
+"""``sphtau sim``: run the SPH engine from a TOML configuration (``sphtau sim run CONFIG``), inspect a snapshot."""
+from __future__ import annotations
+
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sim", help="run the SPH hydrodynamics engine",
+                       description="Run SPH simulations (PHANTOM's formulation) from a TOML configuration.")
+    s = p.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
+    r = s.add_parser("run", help="run a simulation from a TOML configuration",
+                     description="Run the simulation described by CONFIG (see sphtau.sim.config for the keys). "
+                                 "Ctrl-C stops after the current step and writes <name>_interrupted.h5.")
+    r.add_argument("config", help="TOML configuration file")
+    r.add_argument("--restart", metavar="SNAPSHOT", default=None,
+                   help="continue from this sphtau snapshot (.h5) instead of the configured setup")
+    r.add_argument("--threads", type=int, default=None, help="numba threads (overrides [run] threads)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.set_defaults(func=run)
+    i = s.add_parser("info", help="summarise a sphtau snapshot", description="Print time, particle counts, "
+                                                                            "energies and parameters of a snapshot.")
+    i.add_argument("snapshot", help="sphtau snapshot (.h5)")
+    i.set_defaults(func=info)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def run(args) -> int:
+    from ..errors import InputError
+    from ..sim.config import load_config
+    from ..sim.run import build_simulation, run_simulation
+    from ..sim.snapshot import read_snapshot
+
+    cfg = load_config(args.config)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise InputError(f"--threads: expected an integer >= 1, got {args.threads}")
+        cfg.threads = args.threads
+    if cfg.threads is not None:
+        import numba
+
+        numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))
+    sim = read_snapshot(args.restart) if args.restart else build_simulation(cfg)
+    print(f"sphtau sim: {sim.gas.n_live} gas particles, {sim.sinks.n} sinks, t = {sim.time:.6g} -> {cfg.tmax:.6g}, "
+          f"output in {cfg.output_dir}", file=sys.stderr)
+    res = run_simulation(sim, cfg, progress=not args.no_progress)
+    state = "interrupted" if res["interrupted"] else "done"
+    print(f"sphtau sim: {state} at t = {res['time']:.6g} after {res['steps']} steps in {res['wall']:.1f} s; "
+          f"wrote {len(res['files'])} files, log {res['log']}", file=sys.stderr)
+    return 130 if res["interrupted"] else 0
+
+
+def info(args) -> int:
+    from ..sim.snapshot import read_snapshot
+
+    sim = read_snapshot(args.snapshot)
+    c = sim.conserved()
+    print(f"time      {sim.time:.10g} (step {sim.nstep}, next dt {sim.next_dt():.4g})")
+    print(f"gas       {sim.gas.n} particles ({sim.gas.n_live} live); sinks {sim.sinks.n}")
+    print(f"units     udist {sim.units.udist:.6g} cm, umass {sim.units.umass:.6g} g, utime {sim.units.utime:.6g} s")
+    print(f"energy    kin {c['ekin']:.10g}  int {c['eint']:.10g}  pot {c['epot']:.10g}  tot {c['etot']:.10g}")
+    print(f"momentum  {c['px']:.6g} {c['py']:.6g} {c['pz']:.6g}; angular {c['lx']:.6g} {c['ly']:.6g} {c['lz']:.6g}")
+    print(f"params    {sim.params.to_dict()}")
+    return 0

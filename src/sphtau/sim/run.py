@@ -1,0 +1,173 @@
+"""Run control: build a simulation from a configuration, step it to tmax writing snapshots and a per-step log,
+with a progress bar; SIGINT (Ctrl-C) stops after the current step and writes a final snapshot.
+
+Snapshots are written at t_k = k * dt_output (steps are shortened to land on them exactly) as
+``<name>_<k:05d>.h5`` (and ``<name>_<k:05d>`` PHANTOM dumps if asked), the state at tmax (if it is not an output
+time) as ``<name>_final.h5``, and an interrupted run as ``<name>_interrupted.h5``. Any of them restarts the run
+exactly. The log ``<name>_log.tsv`` has one row per step (see LOG_COLUMNS; energies and momenta in code units,
+timings in wall seconds).
+"""
+from __future__ import annotations
+
+import inspect
+import math
+import signal
+import sys
+import time as _time
+from pathlib import Path
+
+from ..errors import InputError
+from . import setups
+from .config import RunConfig
+from .external import as_external_force
+from .integrator import Simulation
+from .snapshot import read_snapshot, write_phantom_dump, write_snapshot
+
+SETUPS = {"sod": setups.sod_tube, "sedov": setups.sedov_blast, "kepler": setups.kepler_binary,
+          "rotating_sphere": setups.rotating_sphere}
+TIME_RTOL = 1e-12        # a step ending this close (relative) to an output time lands on it
+LOG_COLUMNS = ("step", "time", "dt", "nsub", "n_live", "ekin", "eint", "epot", "etot", "px", "py", "pz", "lx",
+               "ly", "lz", "t_tree", "t_density", "t_hook", "t_force", "t_ext", "t_step")
+
+
+def build_simulation(cfg: RunConfig, external=(), hooks=()) -> Simulation:
+    """The Simulation described by ``cfg.setup`` (initialised; or restored from a snapshot for kind = "snapshot")."""
+    setup = dict(cfg.setup)
+    kind = setup.pop("kind")
+    if kind == "snapshot":
+        if set(setup) - {"file"} or "file" not in setup:
+            raise InputError("config [setup]: kind = \"snapshot\" takes exactly one key, file")
+        return read_snapshot(setup["file"], external=external, hooks=hooks)
+    if kind not in SETUPS:
+        raise InputError(f"config [setup] kind: unknown setup {kind!r} (known: {', '.join(SETUPS)}, snapshot)")
+    func = SETUPS[kind]
+    sig = inspect.signature(func)
+    bad = sorted(set(setup) - (set(sig.parameters) - {"params", "units"}))
+    if bad:
+        raise InputError(f"config [setup]: unknown key {bad[0]!r} for kind {kind!r} "
+                         f"(known: {', '.join(p for p in sig.parameters if p not in ('params', 'units'))})")
+    kwargs = dict(setup, params=cfg.hydro)
+    if "units" in sig.parameters and cfg.units is not None:
+        kwargs["units"] = cfg.units
+    sim = func(**kwargs)
+    if cfg.units is not None:
+        sim.units = cfg.units
+    sim.external = list(sim.external) + [as_external_force(f) for f in external]
+    sim.hooks = list(sim.hooks) + list(hooks)
+    sim.initialise()
+    return sim
+
+
+class _StopFlag:
+    """SIGINT handler: the first Ctrl-C asks the loop to stop after the current step, the second one aborts."""
+
+    def __init__(self):
+        self.stop = False
+        self._old = None
+
+    def __enter__(self):
+        try:
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        except ValueError:   # not the main thread
+            self._old = None
+        return self
+
+    def _handle(self, signum, frame):
+        if self.stop:
+            raise KeyboardInterrupt
+        self.stop = True
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def _log_row(sim: Simulation) -> list:
+    c = sim.conserved()
+    tm = sim.timings
+    return [sim.nstep, sim.time, sim.dt_last, sim.nsub_last, sim.gas.n_live, c["ekin"], c["eint"], c["epot"],
+            c["etot"], c["px"], c["py"], c["pz"], c["lx"], c["ly"], c["lz"], tm["tree"], tm["density"], tm["hook"],
+            tm["force"], tm["ext"], tm["step"]]
+
+
+def output_index(t: float, dt_output: float) -> int:
+    """Index k of the last output time k * dt_output <= t (within TIME_RTOL)."""
+    return int(math.floor(t / dt_output * (1 + TIME_RTOL) + TIME_RTOL))
+
+
+def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, stream=sys.stderr) -> dict:
+    """Step ``sim`` to cfg.tmax writing snapshots and the log into cfg.output_dir; returns a summary dict
+    (steps, wall time, files, whether it was interrupted)."""
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads is not None:
+        import numba
+
+        numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))
+    name = cfg.name
+    files: list[Path] = []
+
+    def snap(label: str):
+        p = write_snapshot(sim, out / f"{name}_{label}.h5", config=cfg.raw)
+        files.append(p)
+        if cfg.phantom_dumps and sim.gas.n:
+            files.append(write_phantom_dump(sim, out / f"{name}_{label}"))
+
+    t_start = sim.time
+    dto = cfg.dt_output
+    if dto > 0:
+        k = output_index(sim.time, dto)
+        if abs(sim.time - k * dto) <= TIME_RTOL * max(1.0, abs(sim.time)) and not (out / f"{name}_{k:05d}.h5").exists():
+            snap(f"{k:05d}")
+        next_k = k + 1
+    log_path = out / f"{name}_log.tsv"
+    new_log = not log_path.exists()
+    log = open(log_path, "a")
+    if new_log:
+        log.write("\t".join(LOG_COLUMNS) + "\n")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        total = max(cfg.tmax - t_start, 0.0)
+        bar = tqdm(total=total, unit="t", file=stream, dynamic_ncols=True,
+                   bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} [{elapsed}<{remaining}{postfix}]")
+    wall0 = _time.perf_counter()
+    nsteps = 0
+    interrupted = False
+    with _StopFlag() as flag:
+        try:
+            while sim.time < cfg.tmax * (1 - TIME_RTOL) and nsteps < cfg.max_steps:
+                target = cfg.tmax
+                if dto > 0:
+                    target = min(target, next_k * dto)
+                dt = sim.next_dt()
+                remaining = target - sim.time
+                land = dt >= remaining * (1 - TIME_RTOL)
+                t_before = sim.time
+                sim.step(remaining if land else dt)
+                if land:
+                    sim.time = target
+                nsteps += 1
+                log.write("\t".join(repr(v) if isinstance(v, float) else str(v) for v in _log_row(sim)) + "\n")
+                if dto > 0 and land and target == next_k * dto:
+                    snap(f"{next_k:05d}")
+                    next_k += 1
+                if bar is not None:
+                    bar.update(sim.time - t_before)
+                    bar.set_postfix_str(f"step {sim.nstep}, N {sim.gas.n_live}, dt {sim.dt_last:.3g}, "
+                                        f"wall {_time.perf_counter() - wall0:.1f}s", refresh=False)
+                if flag.stop:
+                    interrupted = True
+                    break
+        finally:
+            log.close()
+            if bar is not None:
+                bar.close()
+    if interrupted:
+        snap("interrupted")
+    elif dto <= 0 or abs(sim.time - output_index(sim.time, dto) * dto) > TIME_RTOL * max(1.0, abs(sim.time)):
+        snap("final")
+    return {"steps": nsteps, "wall": _time.perf_counter() - wall0, "files": [str(f) for f in files],
+            "interrupted": interrupted, "time": sim.time, "log": str(log_path)}

@@ -1,0 +1,181 @@
+"""Snapshots, exact restart, Ctrl-C, PHANTOM dumps, TOML configuration and the ``sphtau sim`` CLI."""
+import os
+import signal
+
+import h5py
+import numpy as np
+import pytest
+
+from sphtau import cli
+from sphtau.errors import InputError
+from sphtau.sim import GasState, HydroParams, Simulation, SinkState, read_snapshot, write_phantom_dump, write_snapshot
+from sphtau.sim.config import load_config, parse_config
+from sphtau.sim.run import LOG_COLUMNS, build_simulation, run_simulation
+from sphtau.sim.setups import fcc_lattice, sod_tube
+from sphtau.sim.snapshot import GAS_FIELDS, SINK_FIELDS
+from sphtau.units import AU_MSUN
+
+
+def ball_with_sinks(hooks=()):
+    """Gas ball around an accreting sink plus an orbiting one: exercises every part of a step."""
+    a = 0.25
+    x = fcc_lattice((-1, -1, -1), (8, 8, 8), a)
+    x = x[np.einsum("ij,ij->i", x, x) < 1]
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=x.shape) * 0.02
+    gas = GasState(x, v, 0.03, 1e-3 / len(x), 1.2 * (a**3 / 4) ** (1 / 3), alpha=0.1)
+    sinks = SinkState([[0, 0, 0], [0.6, 0, 0]], [[0, -0.05, 0], [0, 0.9, 0]], [0.5, 0.02], racc=[0.15, 0.0],
+                      hsoft=[0.05, 0.05], luminosity=[3e36, 0])
+    return Simulation(gas, sinks, HydroParams(gamma=1.2, alpha_min=0.05), units=AU_MSUN, hooks=hooks)
+
+
+def cfg_for(tmp, tmax, dt_output, name="run"):
+    return parse_config({"run": {"tmax": tmax, "dt_output": dt_output, "output_dir": str(tmp), "name": name},
+                         "setup": {"kind": "sod"}})
+
+
+def same_state(path_a, path_b):
+    with h5py.File(path_a) as fa, h5py.File(path_b) as fb:
+        for grp, fields in (("gas", GAS_FIELDS), ("sinks", SINK_FIELDS)):
+            for k in fields:
+                a, b = fa[grp][k][()], fb[grp][k][()]
+                assert a.shape == b.shape and np.array_equal(a, b), f"{grp}/{k} differs"
+        for k in ("time", "nstep", "dt_hydro", "dt_ext", "epot"):
+            assert fa.attrs[k] == fb.attrs[k], k
+
+
+def test_snapshot_round_trip_is_exact(tmp_path):
+    sim = ball_with_sinks()
+    sim.initialise()
+    sim.step()
+    p = write_snapshot(sim, tmp_path / "s.h5", config={"run": {"tmax": 1.0}})
+    back = read_snapshot(p)
+    for k in GAS_FIELDS:
+        assert np.array_equal(getattr(back.gas, k), getattr(sim.gas, k)), k
+    for k in SINK_FIELDS:
+        assert np.array_equal(getattr(back.sinks, k), getattr(sim.sinks, k)), k
+    assert back.time == sim.time and back.nstep == sim.nstep and back.dt_hydro == sim.dt_hydro
+    assert back.params == sim.params and back.units == sim.units
+    with h5py.File(p) as f:
+        assert f["gas/temperature"].shape == (sim.gas.n,) and f.attrs["format"] == "sphtau-sim"
+        assert np.all(f["gas/temperature"][()][sim.gas.h > 0] > 0)
+    with pytest.raises(FileNotFoundError):
+        read_snapshot(tmp_path / "missing.h5")
+
+
+def test_split_run_is_bit_identical_to_uninterrupted(tmp_path):
+    t_end = 0.3
+    full = ball_with_sinks()
+    full.initialise()
+    run_simulation(full, cfg_for(tmp_path / "a", t_end, t_end / 2), progress=False)
+    first = ball_with_sinks()
+    first.initialise()
+    run_simulation(first, cfg_for(tmp_path / "b", t_end / 2, t_end / 2), progress=False)
+    assert full.sinks.macc.sum() > 0 and full.gas.n_live < full.gas.n      # accretion happened in the split run
+    resumed = read_snapshot(tmp_path / "b" / "run_00001.h5")
+    res = run_simulation(resumed, cfg_for(tmp_path / "b", t_end, t_end / 2), progress=False)
+    assert res["steps"] > 3
+    same_state(tmp_path / "a" / "run_00002.h5", tmp_path / "b" / "run_00002.h5")
+    # the log continues where it stopped: one row per step of the whole run
+    rows = (tmp_path / "b" / "run_log.tsv").read_text().splitlines()
+    assert rows[0].split("\t") == list(LOG_COLUMNS)
+    assert len(rows) - 1 == full.nstep
+
+
+def test_periodic_sod_restart_is_bit_identical(tmp_path):
+    sim = sod_tube(8, 4)
+    sim.initialise()
+    run_simulation(sim, cfg_for(tmp_path / "a", 0.04, 0.02), progress=False)
+    half = sod_tube(8, 4)
+    half.initialise()
+    run_simulation(half, cfg_for(tmp_path / "b", 0.02, 0.02), progress=False)
+    run_simulation(read_snapshot(tmp_path / "b" / "run_00001.h5"), cfg_for(tmp_path / "b", 0.04, 0.02), progress=False)
+    same_state(tmp_path / "a" / "run_00002.h5", tmp_path / "b" / "run_00002.h5")
+
+
+def test_sigint_stops_after_the_step_and_writes_a_restartable_snapshot(tmp_path):
+    calls = []
+
+    def interrupt(sim, tree):
+        calls.append(sim.nstep)
+        if len(calls) == 4:           # during the third step
+            os.kill(os.getpid(), signal.SIGINT)
+
+    sim = ball_with_sinks(hooks=[interrupt])
+    sim.initialise()
+    res = run_simulation(sim, cfg_for(tmp_path / "c", 0.3, 0.0), progress=False)
+    assert res["interrupted"] and res["steps"] == 3
+    snap = tmp_path / "c" / "run_interrupted.h5"
+    assert snap.exists()
+    resumed = read_snapshot(snap)
+    run_simulation(resumed, cfg_for(tmp_path / "c", 0.3, 0.0), progress=False)
+    ref = ball_with_sinks()
+    ref.initialise()
+    run_simulation(ref, cfg_for(tmp_path / "d", 0.3, 0.0), progress=False)
+    same_state(tmp_path / "c" / "run_final.h5", tmp_path / "d" / "run_final.h5")
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_phantom_dump_reads_back_with_sarracen(tmp_path):
+    sarracen = pytest.importorskip("sarracen")
+    sim = ball_with_sinks()
+    sim.initialise()
+    sim.step()
+    p = write_phantom_dump(sim, tmp_path / "dump_00000")
+    sdf, sinks = sarracen.read_phantom(str(p), ignore_inactive=False)   # keep accreted (h < 0) rows
+    g = sim.gas
+    assert len(sdf) == g.n
+    assert np.allclose(sdf[["x", "y", "z"]].to_numpy(), g.x, rtol=0, atol=0)
+    assert np.allclose(sdf["u"].to_numpy(), g.u) and np.allclose(sdf["h"].to_numpy(), g.h, rtol=1e-6)
+    assert sdf.params["massoftype"] == g.m[0] and sdf.params["gamma"] == 1.2 and sdf.params["time"] == sim.time
+    assert sdf.params["udist"] == AU_MSUN.udist
+    assert np.allclose(sinks["m"].to_numpy(), sim.sinks.m) and np.allclose(sinks["h"].to_numpy(), sim.sinks.racc)
+    assert np.allclose(sinks[["vx", "vy", "vz"]].to_numpy(), sim.sinks.v)
+    lum_code = 3e36 / (AU_MSUN.umass * AU_MSUN.udist**2 / AU_MSUN.utime**3)
+    assert sinks["lum"].to_numpy()[0] == pytest.approx(lum_code)
+    g.m[3] *= 2
+    with pytest.raises(InputError, match="one gas mass"):
+        write_phantom_dump(sim, tmp_path / "bad")
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"run": {"tmax": 1}, "setup": {"kind": "sod"}, "extra": {}}, "unknown section"),
+    ({"run": {}, "setup": {"kind": "sod"}}, "tmax is required"),
+    ({"run": {"tmax": 1, "dtout": 1}, "setup": {"kind": "sod"}}, "unknown key 'dtout'"),
+    ({"run": {"tmax": -1}, "setup": {"kind": "sod"}}, "tmax"),
+    ({"run": {"tmax": 1}, "setup": {}}, "'kind' is required"),
+    ({"run": {"tmax": 1}, "setup": {"kind": "sod"}, "hydro": {"gama": 1.4}}, "unknown parameter 'gama'"),
+    ({"run": {"tmax": 1}, "setup": {"kind": "sod"}, "hydro": {"gamma": 1.0}}, "gamma > 1"),
+    ({"run": {"tmax": 1}, "setup": {"kind": "sod"}, "units": {"udist": 0}}, "udist"),
+])
+def test_config_errors_name_the_key(bad, match):
+    with pytest.raises(InputError, match=match):
+        parse_config(bad)
+
+
+def test_build_simulation_rejects_unknown_setup_keys():
+    with pytest.raises(InputError, match="unknown setup"):
+        build_simulation(parse_config({"run": {"tmax": 1}, "setup": {"kind": "nope"}}))
+    with pytest.raises(InputError, match="unknown key 'ncells'"):
+        build_simulation(parse_config({"run": {"tmax": 1}, "setup": {"kind": "sedov", "ncells": 4}}))
+
+
+def test_cli_run_and_info(tmp_path, capsys):
+    toml = tmp_path / "sod.toml"
+    toml.write_text('[run]\ntmax = 0.02\ndt_output = 0.01\noutput_dir = "out"\nname = "sod"\nphantom_dumps = true\n'
+                    '[setup]\nkind = "sod"\nn_cells_left = 8\n[hydro]\ngamma = 1.4\n')
+    cfg = load_config(toml)
+    assert cfg.output_dir == tmp_path / "out" and cfg.hydro.gamma == 1.4
+    assert cli.main(["sim", "run", str(toml), "--no-progress"]) == 0
+    out = tmp_path / "out"
+    for name in ("sod_00000.h5", "sod_00001.h5", "sod_00002.h5", "sod_00002", "sod_log.tsv"):
+        assert (out / name).exists(), name
+    assert read_snapshot(out / "sod_00002.h5").time == 0.02
+    capsys.readouterr()
+    assert cli.main(["sim", "info", str(out / "sod_00002.h5")]) == 0
+    text = capsys.readouterr().out
+    assert "time      0.02" in text and "gamma': 1.4" in text
+    # a restart past the end does nothing but succeeds; a missing config is a one-line error
+    assert cli.main(["sim", "run", str(toml), "--no-progress", "--restart", str(out / "sod_00002.h5")]) == 0
+    assert cli.main(["sim", "run", str(tmp_path / "missing.toml")]) == 2
+    assert "no such configuration file" in capsys.readouterr().err
