@@ -92,13 +92,21 @@ def _inputs(args):
 def run(args) -> int:
     import numpy as np
 
-    from ..study.compare import SCHEME_METHODS, add_sharp_edge_sphere, sweep_schemes
+    from ..study.compare import SCHEME_METHODS, add_sharp_edge_sphere, build_schemes, sweep_schemes
     from .demo import Status
 
     methods = tau_cmd.parse_name_list(args.methods, "--methods", SCHEME_METHODS)
     orders = tau_cmd.parse_int_list(args.orders, "--orders")
     rays = tau_cmd.parse_int_list(args.rays, "--rays")
     ks = tau_cmd.parse_int_list(args.weight_powers, "--weight-powers")
+    try:  # validate the scheme lists before any expensive work, naming the options
+        build_schemes(methods, orders, rays, ks)
+    except InputError as exc:
+        msg = str(exc)
+        for key in ("weight_powers", "orders", "rays", "methods"):
+            if msg.startswith(key + ":"):
+                msg = "--" + key.replace("_", "-") + msg[len(key):]
+        raise InputError(msg) from None
     if args.sample < 1:
         raise InputError(f"--sample: must be >= 1, got {args.sample}")
     if args.seed < 0:
@@ -119,13 +127,10 @@ def run(args) -> int:
             raise FileExistsError(f"{pth} exists; refusing to overwrite it (pass --force)")
     tau_cmd.set_threads(args.threads)
 
-    status = Status()
+    status = Status(sys.stderr)  # the current stderr (Status binds its default at import)
     status("reading the input")
     particles, source, companion, r_start, what = _inputs(args)
     status.done()
-    from ..study.compare import build_schemes
-
-    build_schemes(methods, orders, rays, ks)  # validate before the expensive work
     sphere = None
     if args.sharp_edge:
         src_pos = getattr(source, "position", source)

@@ -90,8 +90,10 @@ def run(args) -> int:
         raise FileNotFoundError(f"-o/--output: directory {out.parent} does not exist")
     tau_cmd.set_threads(args.threads)
 
-    status = Status()
+    status = Status(sys.stderr)  # the current stderr (Status binds its default at import)
     status(f"reading {dump.name}")
+    if args.kappa is None and not {"kappa", "tau"} & set(quantities):
+        args.kappa = 0.0  # no opacity needed: do not insist that the dump can provide one
     snap = tau_cmd.load_snapshot(dump, args)
     status.done()
     geom = tau_cmd.resolve_geometry(snap, args)

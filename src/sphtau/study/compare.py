@@ -190,11 +190,14 @@ class Comparison:
         return "\n".join(lines) + "\n" + note
 
 
-def _noop_status(text):
-    class _S:
-        def done(self, extra=""):
-            return 0.0
-    return _S()
+class _NoStatus:
+    """Stand-in for a status printer (``status(text)`` ... ``status.done()``) that prints nothing."""
+
+    def __call__(self, text):
+        return self
+
+    def done(self, extra=""):
+        return 0.0
 
 
 def _int_list(name: str, values, allowed=None, lo=None, hi=None) -> tuple:
@@ -310,7 +313,7 @@ def sweep_schemes(particles: Particles, source, *, companion=None, r_start=None,
     if reference not in REFERENCES:
         raise InputError(f"reference: must be one of {REFERENCES}, got {reference!r}")
     schemes = build_schemes(methods, orders, rays, weight_powers)
-    status = status or _noop_status
+    status = status or _NoStatus()
     idx = api.sample_indices(particles, sample, seed)
     common = dict(companion=companion, r_start=r_start, companion_radius=companion_radius)
 
