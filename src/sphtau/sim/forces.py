@@ -25,9 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..kernel import C_NORM, RADKERN, kernel_df
-from .neighbours import NEIGH_CAP0, gather
-
-CHUNK = 32   # particles per parallel work item
+from .neighbours import NEIGH_CAP0, PAD_RTOL, cell_geometry, gather, gather_cell_grow, images_unique, leaf_nodes
 
 
 @njit(cache=True)
@@ -43,103 +41,131 @@ def _gather_sym(data, px, py, pz, radius, reach, box_lo, box_len, periodic, idx,
         rz = np.empty(cap)
 
 
+@njit(cache=True)
+def _force_one(a, count, idx, dx, dy, dz, offx, offy, offz, hs, vel, mass, u, rho, omega, pres, cs, alpha,
+               beta, alpha_u, c_cour, c_force, acc_out, du_out, dt_out, vsig_out):
+    """Forces on particle a from the candidates b with r_ab = off + d_b (those with |r_ab| < 2 max(h_a, h_b))."""
+    ha = hs[a]
+    hi1 = 1.0 / ha
+    hi21 = hi1 * hi1
+    cwa = C_NORM * hi21 * hi21
+    rhoa = rho[a]
+    rhoom_a = 1.0 / (rhoa * omega[a])          # 1 / (rho_a Omega_a)
+    pro2a = pres[a] * rhoom_a / rhoa           # P_a / (rho_a^2 Omega_a)
+    alphaa = alpha[a]
+    csa = cs[a]
+    pa = pres[a]
+    ua = u[a]
+    vax = vel[a, 0]
+    vay = vel[a, 1]
+    vaz = vel[a, 2]
+    aalpha_dt = max(alphaa, 1.0) * csa
+    vsigdt = aalpha_dt
+    fx = 0.0
+    fy = 0.0
+    fz = 0.0
+    dudt_p = 0.0     # sum m_b v_proj F_ab(h_a)
+    dudt_av = 0.0    # sum m_b v_sig,a v_proj^2 / 2 F_ab(h_a)  (approaching pairs)
+    dudt_c = 0.0     # conductivity
+    r2a = RADKERN * RADKERN * ha * ha
+    for t in range(count):
+        b = idx[t]
+        rx = offx + dx[t]
+        ry = offy + dy[t]
+        rz = offz + dz[t]
+        r2 = rx * rx + ry * ry + rz * rz
+        if r2 <= 0.0 or b == a:
+            continue
+        hb = hs[b]
+        if r2 >= r2a and r2 >= RADKERN * RADKERN * hb * hb:
+            continue
+        r = np.sqrt(r2)
+        rinv = 1.0 / r
+        if r2 < r2a:
+            Fa = cwa * kernel_df(r * hi1)
+        else:
+            Fa = 0.0
+        hb1 = 1.0 / hb
+        qb = r * hb1
+        if qb < RADKERN:
+            Fb = C_NORM * hb1 * hb1 * hb1 * hb1 * kernel_df(qb)
+        else:
+            Fb = 0.0
+        ex = rx * rinv
+        ey = ry * rinv
+        ez = rz * rinv
+        vproj = (vax - vel[b, 0]) * ex + (vay - vel[b, 1]) * ey + (vaz - vel[b, 2]) * ez
+        mb = mass[b]
+        rhob = rho[b]
+        rhoom_b = 1.0 / (rhob * omega[b])
+        pro2b = pres[b] * rhoom_b / rhob
+        term = pro2a * Fa + pro2b * Fb
+        avproj = abs(vproj)
+        vs_dt = aalpha_dt + beta * avproj
+        if vs_dt > vsigdt:
+            vsigdt = vs_dt
+        if vproj < 0.0:
+            vsiga = alphaa * csa + beta * avproj
+            vsigb = alpha[b] * cs[b] + beta * avproj
+            term -= 0.5 * vproj * (vsiga * Fa * rhoom_a + vsigb * Fb * rhoom_b)
+            dudt_av += mb * vsiga * 0.5 * vproj * vproj * Fa
+        fac = mb * term
+        fx -= fac * ex
+        fy -= fac * ey
+        fz -= fac * ez
+        dudt_p += mb * vproj * Fa
+        if alpha_u > 0.0:
+            vsigu = np.sqrt(abs(pa - pres[b]) / (0.5 * (rhoa + rhob)))
+            dudt_c += mb * vsigu * (ua - u[b]) * 0.5 * (Fa * rhoom_a + Fb * rhoom_b)
+    acc_out[a, 0] = fx
+    acc_out[a, 1] = fy
+    acc_out[a, 2] = fz
+    du_out[a] = pro2a * dudt_p - rhoom_a * dudt_av + alpha_u * dudt_c
+    dtc = c_cour * ha / vsigdt if vsigdt > 0.0 else np.inf
+    amag = np.sqrt(fx * fx + fy * fy + fz * fz)
+    dtf = c_force * np.sqrt(ha / amag) if amag > 0.0 else np.inf
+    dt_out[a] = min(dtc, dtf)
+    vsig_out[a] = vsigdt
+
+
 @njit(parallel=True, cache=True)
-def _force_pass(data, hmax, vel, mass, u, rho, omega, pres, cs, alpha, box_lo, box_len, periodic,
+def _force_pass(data, leaves, hmax, vel, mass, u, rho, omega, pres, cs, alpha, box_lo, box_len, periodic,
                 beta, alpha_u, c_cour, c_force, acc_out, du_out, dt_out, vsig_out):
     pos = data[0]
     hs = data[1]
-    n = pos.shape[0]
-    nchunk = (n + CHUNK - 1) // CHUNK
-    for c in prange(nchunk):
+    lstart = data[6]
+    lend = data[7]
+    for li in prange(leaves.size):
+        leaf = leaves[li]
+        s = lstart[leaf]
+        e = lend[leaf]
+        cx, cy, cz, rcell = cell_geometry(data, leaf)
+        hcell = 0.0
+        for a in range(s, e):
+            hcell = max(hcell, hs[a])
+        # candidates of the whole cell: |x_b - c| < max(rcell + 2 h_cell, 2 h_b + rcell)
+        grow = 1.0 + PAD_RTOL
+        reach = (rcell + RADKERN * max(hcell, hmax)) * grow
         idx = np.empty(NEIGH_CAP0, np.int64)
-        rx = np.empty(NEIGH_CAP0)
-        ry = np.empty(NEIGH_CAP0)
-        rz = np.empty(NEIGH_CAP0)
-        for a in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-            ha = hs[a]
-            radius = RADKERN * ha
-            reach = RADKERN * max(ha, hmax)
-            count, idx, rx, ry, rz = _gather_sym(data, pos[a, 0], pos[a, 1], pos[a, 2], radius, reach,
-                                                 box_lo, box_len, periodic, idx, rx, ry, rz)
-            hi1 = 1.0 / ha
-            hi21 = hi1 * hi1
-            cwa = C_NORM * hi21 * hi21
-            rhoa = rho[a]
-            rhoom_a = 1.0 / (rhoa * omega[a])          # 1 / (rho_a Omega_a)
-            pro2a = pres[a] * rhoom_a / rhoa           # P_a / (rho_a^2 Omega_a)
-            alphaa = alpha[a]
-            csa = cs[a]
-            pa = pres[a]
-            ua = u[a]
-            vax = vel[a, 0]
-            vay = vel[a, 1]
-            vaz = vel[a, 2]
-            aalpha_dt = max(alphaa, 1.0) * csa
-            vsigdt = aalpha_dt
-            fx = 0.0
-            fy = 0.0
-            fz = 0.0
-            dudt_p = 0.0     # sum m_b v_proj F_ab(h_a)
-            dudt_av = 0.0    # sum m_b v_sig,a v_proj^2 / 2 F_ab(h_a)  (approaching pairs)
-            dudt_c = 0.0     # conductivity
-            for t in range(count):
-                b = idx[t]
-                if b == a:
-                    continue
-                r2 = rx[t] * rx[t] + ry[t] * ry[t] + rz[t] * rz[t]
-                if r2 <= 0.0:
-                    continue
-                hb = hs[b]
-                q2a = r2 * hi21
-                q2b = r2 / (hb * hb)
-                if q2a >= RADKERN * RADKERN and q2b >= RADKERN * RADKERN:
-                    continue
-                r = np.sqrt(r2)
-                rinv = 1.0 / r
-                if q2a < RADKERN * RADKERN:
-                    Fa = cwa * kernel_df(r * hi1)
-                else:
-                    Fa = 0.0
-                if q2b < RADKERN * RADKERN:
-                    hb1 = 1.0 / hb
-                    Fb = C_NORM * hb1 * hb1 * hb1 * hb1 * kernel_df(r * hb1)
-                else:
-                    Fb = 0.0
-                ex = rx[t] * rinv
-                ey = ry[t] * rinv
-                ez = rz[t] * rinv
-                vproj = (vax - vel[b, 0]) * ex + (vay - vel[b, 1]) * ey + (vaz - vel[b, 2]) * ez
-                mb = mass[b]
-                rhob = rho[b]
-                rhoom_b = 1.0 / (rhob * omega[b])
-                pro2b = pres[b] * rhoom_b / rhob
-                term = pro2a * Fa + pro2b * Fb
-                avproj = abs(vproj)
-                vs_dt = aalpha_dt + beta * avproj
-                if vs_dt > vsigdt:
-                    vsigdt = vs_dt
-                if vproj < 0.0:
-                    vsiga = alphaa * csa + beta * avproj
-                    vsigb = alpha[b] * cs[b] + beta * avproj
-                    term -= 0.5 * vproj * (vsiga * Fa * rhoom_a + vsigb * Fb * rhoom_b)
-                    dudt_av += mb * vsiga * 0.5 * vproj * vproj * Fa
-                fac = mb * term
-                fx -= fac * ex
-                fy -= fac * ey
-                fz -= fac * ez
-                dudt_p += mb * vproj * Fa
-                if alpha_u > 0.0:
-                    vsigu = np.sqrt(abs(pa - pres[b]) / (0.5 * (rhoa + rhob)))
-                    dudt_c += mb * vsigu * (ua - u[b]) * 0.5 * (Fa * rhoom_a + Fb * rhoom_b)
-            acc_out[a, 0] = fx
-            acc_out[a, 1] = fy
-            acc_out[a, 2] = fz
-            du_out[a] = pro2a * dudt_p - rhoom_a * dudt_av + alpha_u * dudt_c
-            dtc = c_cour * ha / vsigdt if vsigdt > 0.0 else np.inf
-            amag = np.sqrt(fx * fx + fy * fy + fz * fz)
-            dtf = c_force * np.sqrt(ha / amag) if amag > 0.0 else np.inf
-            dt_out[a] = min(dtc, dtf)
-            vsig_out[a] = vsigdt
+        dx = np.empty(NEIGH_CAP0)
+        dy = np.empty(NEIGH_CAP0)
+        dz = np.empty(NEIGH_CAP0)
+        if images_unique(reach, box_len, periodic):
+            count, idx, dx, dy, dz = gather_cell_grow(data, cx, cy, cz, (rcell + RADKERN * hcell) * grow, RADKERN,
+                                                      rcell * grow, reach, box_lo, box_len, periodic,
+                                                      idx, dx, dy, dz)
+            for a in range(s, e):
+                _force_one(a, count, idx, dx, dy, dz, pos[a, 0] - cx, pos[a, 1] - cy, pos[a, 2] - cz, hs, vel,
+                           mass, u, rho, omega, pres, cs, alpha, beta, alpha_u, c_cour, c_force,
+                           acc_out, du_out, dt_out, vsig_out)
+        else:   # box too small for one cell-wide query per image: query per particle
+            for a in range(s, e):
+                ha = hs[a]
+                count, idx, dx, dy, dz = _gather_sym(data, pos[a, 0], pos[a, 1], pos[a, 2], RADKERN * ha,
+                                                     RADKERN * max(ha, hmax), box_lo, box_len, periodic,
+                                                     idx, dx, dy, dz)
+                _force_one(a, count, idx, dx, dy, dz, 0.0, 0.0, 0.0, hs, vel, mass, u, rho, omega, pres, cs,
+                           alpha, beta, alpha_u, c_cour, c_force, acc_out, du_out, dt_out, vsig_out)
 
 
 class ForceResult(NamedTuple):
@@ -161,6 +187,6 @@ def forces_tree_order(tree, vel, mass, u, rho, omega, pres, cs, alpha, box, para
     out = ForceResult(np.empty((n, 3)), np.empty(n), np.empty(n), np.empty(n))
     lo, length, per = box.numba_args()
     hmax = float(tree.data[5][0]) if n else 0.0
-    _force_pass(tree.data, hmax, vel, mass, u, rho, omega, pres, cs, alpha, lo, length, per,
+    _force_pass(tree.data, leaf_nodes(tree), hmax, vel, mass, u, rho, omega, pres, cs, alpha, lo, length, per,
                 params.beta, params.alpha_u, params.c_cour, params.c_force, *out)
     return out

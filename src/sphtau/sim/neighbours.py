@@ -15,7 +15,7 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..kernel import RADKERN
-from ..tree import CHILD, END, H, HMAX, START, query_ball_sorted
+from ..tree import CHILD, END, H, HMAX, STACK_DEPTH, START, query_ball_sorted
 
 NEIGH_CAP0 = 512      # initial size of the per-thread neighbour buffers (grown on demand)
 
@@ -108,3 +108,164 @@ def check_box(box, hmax: float, safety: float = 1.0) -> None:
 
 def neighbour_buffers(cap: int = NEIGH_CAP0):
     return (np.empty(cap, np.int64), np.empty(cap), np.empty(cap), np.empty(cap))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Cell (leaf) queries: one tree walk per leaf of the tree instead of one per particle, as PHANTOM does. The walk
+# collects every particle that can be a neighbour of any particle of the leaf; each particle then filters that
+# candidate list. Cuts the tree-walk cost by about the leaf size.
+# NOTE: query_pad is a variant of sphtau.tree's query with a padded scatter radius; it belongs in sphtau.tree.
+# ------------------------------------------------------------------------------------------------------------
+PAD_RTOL = 1e-10      # relative enlargement of cell-query radii, so that rounding never drops a true neighbour
+
+
+@njit(cache=True)
+def query_pad(data, px, py, pz, radius, hfac, pad, out):
+    """Tree slots j (ascending tree order) with |x_j - p| < max(radius, hfac h_j + pad); writes the first
+    out.size into ``out`` and returns the total count (grow and repeat if larger)."""
+    pos, hs, perm, lo, hi, hmax, start, end, child = data
+    cap = out.size
+    count = 0
+    stack = np.empty(STACK_DEPTH, np.int64)
+    stack[0] = 0
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        i = stack[sp]
+        d = 0.0
+        t = lo[i, 0] - px
+        if t > 0.0:
+            d += t * t
+        else:
+            t = px - hi[i, 0]
+            if t > 0.0:
+                d += t * t
+        t = lo[i, 1] - py
+        if t > 0.0:
+            d += t * t
+        else:
+            t = py - hi[i, 1]
+            if t > 0.0:
+                d += t * t
+        t = lo[i, 2] - pz
+        if t > 0.0:
+            d += t * t
+        else:
+            t = pz - hi[i, 2]
+            if t > 0.0:
+                d += t * t
+        reff = max(hfac * hmax[i] + pad, radius)
+        if not d < reff * reff:
+            continue
+        c = child[i, 0]
+        if c >= 0:
+            stack[sp] = child[i, 1]
+            stack[sp + 1] = c
+            sp += 2
+            continue
+        for j in range(start[i], end[i]):
+            dx = pos[j, 0] - px
+            dy = pos[j, 1] - py
+            dz = pos[j, 2] - pz
+            rj = max(hfac * hs[j] + pad, radius)
+            if dx * dx + dy * dy + dz * dz < rj * rj:
+                if count < cap:
+                    out[count] = j
+                count += 1
+    return count
+
+
+@njit(cache=True)
+def gather_cell(data, cx, cy, cz, radius, hfac, pad, reach, box_lo, box_len, periodic, idx, dx, dy, dz):
+    """As :func:`gather` for a cell centre c with the padded criterion of :func:`query_pad`; the separations
+    written are c' - x_b (c' = c or its periodic image), so that r_ab = (x_a - c) + (c' - x_b)."""
+    pos = data[0]
+    cap = idx.size
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    if periodic[0]:
+        if cx - box_lo[0] < reach:
+            s0 = box_len[0]
+        elif box_lo[0] + box_len[0] - cx < reach:
+            s0 = -box_len[0]
+    if periodic[1]:
+        if cy - box_lo[1] < reach:
+            s1 = box_len[1]
+        elif box_lo[1] + box_len[1] - cy < reach:
+            s1 = -box_len[1]
+    if periodic[2]:
+        if cz - box_lo[2] < reach:
+            s2 = box_len[2]
+        elif box_lo[2] + box_len[2] - cz < reach:
+            s2 = -box_len[2]
+    n0 = 2 if s0 != 0.0 else 1
+    n1 = 2 if s1 != 0.0 else 1
+    n2 = 2 if s2 != 0.0 else 1
+    count = 0
+    for a in range(n0):
+        qx = cx + (s0 if a == 1 else 0.0)
+        for b in range(n1):
+            qy = cy + (s1 if b == 1 else 0.0)
+            for c in range(n2):
+                qz = cz + (s2 if c == 1 else 0.0)
+                first = count if count < cap else cap
+                got = query_pad(data, qx, qy, qz, radius, hfac, pad, idx[first:])
+                stored = got if first + got <= cap else cap - first
+                for t in range(first, first + stored):
+                    j = idx[t]
+                    dx[t] = qx - pos[j, 0]
+                    dy[t] = qy - pos[j, 1]
+                    dz[t] = qz - pos[j, 2]
+                count += got
+    return count
+
+
+@njit(cache=True)
+def gather_cell_grow(data, cx, cy, cz, radius, hfac, pad, reach, box_lo, box_len, periodic, idx, dx, dy, dz):
+    """:func:`gather_cell`, growing the buffers until every hit fits; returns (count, idx, dx, dy, dz)."""
+    while True:
+        count = gather_cell(data, cx, cy, cz, radius, hfac, pad, reach, box_lo, box_len, periodic, idx, dx, dy, dz)
+        if count <= idx.size:
+            return count, idx, dx, dy, dz
+        cap = 2 * count
+        idx = np.empty(cap, np.int64)
+        dx = np.empty(cap)
+        dy = np.empty(cap)
+        dz = np.empty(cap)
+
+
+@njit(cache=True)
+def cell_geometry(data, leaf):
+    """Centre (middle of the tight bounding box) and radius (largest distance of a member from the centre) of a
+    tree node."""
+    pos = data[0]
+    lo = data[3]
+    hi = data[4]
+    cx = 0.5 * (lo[leaf, 0] + hi[leaf, 0])
+    cy = 0.5 * (lo[leaf, 1] + hi[leaf, 1])
+    cz = 0.5 * (lo[leaf, 2] + hi[leaf, 2])
+    r2 = 0.0
+    for k in range(data[6][leaf], data[7][leaf]):
+        dx = pos[k, 0] - cx
+        dy = pos[k, 1] - cy
+        dz = pos[k, 2] - cz
+        r2 = max(r2, dx * dx + dy * dy + dz * dz)
+    return cx, cy, cz, np.sqrt(r2)
+
+
+@njit(cache=True)
+def images_unique(radius, box_len, periodic):
+    """True if a sphere of this radius meets each periodic image of a point at most once (L > 2 radius)."""
+    for d in range(3):
+        if periodic[d] and not box_len[d] > 2.0 * radius:
+            return False
+    return True
+
+
+def leaf_nodes(tree) -> np.ndarray:
+    """Ids of the non-empty leaves of a tree, in tree (slot) order."""
+    d = tree.data
+    child, start, end = d[CHILD], d[START], d[END]
+    ids = np.flatnonzero((child[:, 0] < 0) & (end > start))
+    return ids[np.argsort(start[ids], kind="stable")].astype(np.int64)
