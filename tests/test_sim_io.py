@@ -179,3 +179,16 @@ def test_cli_run_and_info(tmp_path, capsys):
     assert cli.main(["sim", "run", str(toml), "--no-progress", "--restart", str(out / "sod_00002.h5")]) == 0
     assert cli.main(["sim", "run", str(tmp_path / "missing.toml")]) == 2
     assert "no such configuration file" in capsys.readouterr().err
+
+
+def test_kepler_setup_from_config_with_units(tmp_path):
+    cfg = parse_config({"run": {"tmax": 1.0, "output_dir": str(tmp_path)},
+                        "setup": {"kind": "kepler", "m1": 1.5, "m2": 1.0, "separation": 4.0},
+                        "hydro": {"dtmax": 0.5, "c_sink": 0.01},
+                        "units": {"udist": AU_MSUN.udist, "umass": AU_MSUN.umass}})
+    sim = build_simulation(cfg)
+    assert sim.units == AU_MSUN and sim.sinks.n == 2 and sim.gas.n == 0
+    res = run_simulation(sim, cfg, progress=False)
+    assert res["time"] == 1.0 and (tmp_path / "snap_final.h5").exists()
+    sep = np.linalg.norm(sim.sinks.x[0] - sim.sinks.x[1])
+    assert sep == pytest.approx(4.0, rel=1e-4)

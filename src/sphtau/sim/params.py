@@ -20,6 +20,8 @@ BETA_AV = 2.0            # quadratic (von Neumann-Richtmyer) viscosity coefficie
 ALPHA_U = 1.0            # artificial conductivity coefficient
 C_COUR = 0.3             # Courant factor
 C_FORCE = 0.25           # force timestep factor
+C_SINK = 0.05            # sink-sink substep factor: ~1e-3 relative error in a circular binary's separation over
+                         # 10 orbits (the error scales as C_SINK^2; 1.2e-3 gives 1e-6)
 SIGMA_DECAY = 0.1        # decay rate of alpha: tau_decay = h / (SIGMA_DECAY c_s)
 ALPHA_LOC_FACTOR = 10.0  # alpha_loc = ALPHA_LOC_FACTOR h^2 xi max(-d(div v)/dt, 0) / c_s^2 (CD10 / PHANTOM)
 
@@ -39,7 +41,8 @@ class HydroParams:
     c_cour : Courant factor of dt = c_cour h / v_sig.
     c_force : factor of the force timesteps dt = c_force sqrt(h / |a|) (hydro and external forces).
     c_sink : factor of the sink-sink substep dt = c_sink sqrt(r^3 / (G (M_a + M_b))) for each sink pair
-        (PHANTOM uses c_force; smaller values buy orbit accuracy, see the Kepler test).
+        (PHANTOM's leapfrog uses c_force = 0.25, which lets a circular binary's separation oscillate by ~3% over
+        10 orbits; the error scales as c_sink^2, see the Kepler test).
     sigma_decay : alpha decays to alpha_loc on the time h / (sigma_decay c_s).
     dtmax : largest hydro step [code time] (inf: no limit).
     """
@@ -54,7 +57,7 @@ class HydroParams:
     alpha_u: float = ALPHA_U
     c_cour: float = C_COUR
     c_force: float = C_FORCE
-    c_sink: float = C_FORCE
+    c_sink: float = C_SINK
     sigma_decay: float = SIGMA_DECAY
     dtmax: float = math.inf
 
