@@ -90,3 +90,26 @@ def test_partial_column_derivative_is_the_kernel():
         for z in (-1.3, -0.2, 0.1, 0.8, 1.5):
             num = (partial_column_kernel(q, z + eps) - partial_column_kernel(q, z - eps)) / (2 * eps)
             assert num == pytest.approx(_line_integrand(z, q), abs=1e-9)
+
+
+def test_column_eval_rate_matches_partial_column_and_kernel():
+    from sphtau.kernel import column_eval_rate, column_setup
+    for q in (0.0, 1e-8, 0.5, 0.999, 1.0, 1.5, 1.99):
+        consts = column_setup(q)
+        for z in np.linspace(-2.2, 2.2, 89):
+            g, rate = column_eval_rate(q, z, *consts)
+            assert g == pytest.approx(partial_column_kernel(q, z), abs=1e-16)
+            assert rate == pytest.approx(_line_integrand(z, q), abs=1e-15)
+
+
+def test_column_eval_derivs_matches_finite_differences():
+    from sphtau.kernel import column_eval_derivs, column_setup
+    eps = 1e-6
+    for q in (0.0, 1e-8, 0.5, 0.999, 1.0, 1.5, 1.99):
+        consts = column_setup(q)
+        for z in np.linspace(-2.2, 2.2, 89):
+            g, d1, d2 = column_eval_derivs(q, z, *consts)
+            assert g == pytest.approx(partial_column_kernel(q, z), abs=1e-16)
+            assert d1 == pytest.approx(_line_integrand(z, q), abs=1e-15)
+            num = (_line_integrand(z + eps, q) - _line_integrand(z - eps, q)) / (2 * eps)
+            assert d2 == pytest.approx(num, abs=1e-8)

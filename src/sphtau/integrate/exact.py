@@ -1,0 +1,798 @@
+"""Exact optical depth: line integrals of the SPH opacity field, kernel by kernel (issue 4).
+
+SPH defines ``kappa*rho(r) = sum_j m_j kappa_j W(|r - r_j|, h_j)`` everywhere, so the optical depth along a
+straight line is a sum of kernel columns: particle j, at projection ``t_j`` on the line and impact parameter
+``b_j``, adds ``m_j kappa_j / h_j^2 * [G(b_j/h_j, (s - t_j)/h_j) - G(b_j/h_j, (s0 - t_j)/h_j)]`` to the optical
+depth from ``s0`` to ``s`` (``sphtau.kernel.partial_column_kernel``, closed form). Nothing is sampled or
+interpolated except where the caller asks for tau at points between the stored samples of a ray.
+
+Two entry points:
+
+``trace_exact``  (method "exact")  tau along every ray of a RaySet, stored as RayTau samples.
+    1. Ray-particle overlaps without a neighbour walk: for each particle the set of ray directions whose ray
+       segment ``[r_start, ray_end]`` meets its support is a cap of half-angle ``asin(2h/r)`` around its direction
+       (smaller when ``r_start`` cuts into it, the whole sky when the kernel holds the start of every ray). A
+       descent of the nested HEALPix hierarchy (pixel centres within cap + pixel radius) finds the pixels at the
+       ray set's ``lookup_order`` that may hold such rays; each candidate (particle, ray) pair is then decided by
+       geometry alone (distance from the particle to the ray segment < 2h), so any ray set whose rays can be
+       located by a pixel at ``lookup_order`` works (mixed orders included). Count pass, prefix sum, fill pass,
+       written directly in ray-major order (per-chunk counting sort): memory 4 bytes per overlap.
+    2. Per ray, the overlapping kernels sorted by entry point are swept outwards with an adaptive step: tau and
+       its derivative kappa*rho are evaluated exactly at each trial point, and a step is accepted when the cubic
+       Hermite estimate of the linear-interpolation error is below ``rtol * tau + atol``. Samples therefore sit
+       where linear interpolation along the ray is accurate; there is no cap on their number. Gaps between
+       kernels get one sample at each end (tau is constant there).
+
+``exact_tau_at``  (method "exact-inward")  tau from ``r_start`` to each target particle along the line from the
+    source, as the exact sum over every particle whose support meets that segment (kd-tree traversal of the
+    segment's capsule). This is the accuracy reference.
+
+Units: positions, h in code length units, masses in code mass units, kappa in cm^2/g; the factor
+``particles.units.column_to_cgs`` makes tau dimensionless. Results do not depend on the number of threads.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from ..errors import InputError
+from ..healpix import max_pixel_radius, pix2vec, vec2pix, vec2pix_nest
+from ..kernel import C_NORM, RADKERN, RADKERN2, column_eval, column_eval_derivs, column_setup
+from ..particles import Particles, as_float_array
+from ..rays.base import RaySet
+from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
+
+# --- accuracy of the stored samples (linear interpolation along a ray) -----------------------------------
+DEFAULT_RTOL = 1e-3   # target error of tau read off the samples by linear interpolation: rtol * tau + atol
+DEFAULT_ATOL = 1e-9   # absolute floor of that tolerance (tau units): below it no sample is worth storing
+INITIAL_STEP_H = 0.5  # first trial node step after the ray start or a gap, in units of the smallest active h
+MAX_STEP_H = 2.0      # no node step longer than this many h of any kernel it crosses (resolves every kernel)
+MIN_STEP_H = 1e-6     # a step this short (in smallest-active-h) is accepted whatever the error estimate
+STEP_SAFETY = 0.9     # step controller: next step = step * SAFETY * (tol / err)^(1/4), clipped to
+STEP_GROW_MAX = 2.0   #   [STEP_SHRINK_MIN, STEP_GROW_MAX] (cubic Hermite error ~ step^4)
+STEP_SHRINK_MIN = 0.2
+STEP_REL_EPS = 1e-13  # and no step shorter than this fraction of the distance (floating-point resolution)
+NODE_TOL_FACTOR = 10.0  # node steps accept |H5 - H3| <= this * tol: the estimate bounds the cubic's error, while
+#                         the stored samples follow the quintic, measured ~100x more accurate (see tests)
+SUBSAMPLE_TOL_FACTOR = 0.5  # samples between nodes: linear interpolation within this * tol of the quintic
+SUBSAMPLE_PROBES = 5  # points where |H5''| is probed to space the samples between nodes
+SUBSAMPLE_MAX_NO_TOL = 64  # samples per node interval when rtol * tau + atol = 0 (only with atol = 0, tau = 0)
+
+# --- overlap search ---------------------------------------------------------------------------------------
+ANGLE_MARGIN = 1e-9           # rad added to every cap: the HEALPix pruning never drops a pair the exact test keeps
+COS_MARGIN = 1e-12            # and this much on the cosine thresholds of the descent
+MAX_CHUNKS = 64               # particle chunks of the counting sort (contiguous in direction order)
+BUFFER_SLACK = 1.25           # per-chunk hit buffer: BUFFER_SLACK * expected rays in each cap + BUFFER_EXTRA
+BUFFER_EXTRA = 8
+SORT_ORDER = 10               # particles are ordered by their HEALPix pixel at min(lookup_order, this)
+CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
+
+# --- output buffers ---------------------------------------------------------------------------------------
+BLOCK_SAMPLES = 1 << 22    # sample slots reserved per block of rays (bounds the scratch memory, 64 MB)
+CAP_BASE = 64              # first-pass sample slots per ray: CAP_BASE + overlaps * CAP_PER_OVERLAP;
+CAP_PER_OVERLAP = 0.5      #   rays needing more are redone with their exact count
+RAY_CHUNKS_PER_THREAD = 8  # rays of a block are dealt out round-robin over this many chunks per thread
+
+STACK_DEPTH = 64  # kd-tree traversal stack (sphtau.tree checks its trees need fewer)
+
+
+# =========================================================================================================
+# geometry
+# =========================================================================================================
+@njit(cache=True)
+def _cap(r, h, s0):
+    """Cosine of the half-angle of the cap of directions u whose ray s >= s0 meets the ball of radius
+    RADKERN*h at distance r from the source; > 1 when no ray does, <= -1 when every ray does."""
+    R = RADKERN * h
+    if r + R <= s0:
+        return 2.0
+    if r <= 0.0:
+        return -2.0 if s0 < R else 2.0
+    R2 = R * R
+    if r > R:
+        st = math.sqrt(r * r - R2)  # tangent distance: the widest direction
+        if s0 <= st:
+            theta = math.asin(R / r)
+            return math.cos(min(math.pi, theta + ANGLE_MARGIN))
+        s = s0
+    else:
+        if s0 <= 0.0:
+            return -2.0
+        s = s0
+    c = (s * s + r * r - R2) / (2.0 * s * r)
+    if c <= -1.0:
+        return -2.0
+    if c >= 1.0:
+        c = 1.0
+    theta = math.acos(c)
+    return math.cos(min(math.pi, theta + ANGLE_MARGIN))
+
+
+@njit(cache=True)
+def _segment_meets(x, y, z, r2, ux, uy, uz, s0, s1, R2):
+    """Whether the segment s in [s0, s1] along unit u comes closer than sqrt(R2) to the point (x, y, z)."""
+    t = x * ux + y * uy + z * uz
+    s = t
+    if s < s0:
+        s = s0
+    elif s > s1:
+        s = s1
+    d2 = r2 - 2.0 * s * t + s * s
+    return d2 < R2
+
+
+@njit(cache=True)
+def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays,
+             thr, stack_o, stack_p, mode, c, hist, pos, parts, buf, curs, cend):
+    """Every ray of the pixels at the finest level whose centre lies within (cap + pixel radius) of the
+    particle's direction ``v``, tested exactly. Mode 1: write j to ``parts`` at ``pos[c, ray]``; mode 2: count
+    the hit in ``hist[c, ray]`` and append the ray to ``buf`` at ``curs[c]`` while below ``cend[c]``.
+    Returns the number of hits."""
+    L = cos_r.size - 1
+    sinc = math.sqrt(max(0.0, 1.0 - cosc * cosc))
+    theta = math.acos(max(-1.0, min(1.0, cosc)))
+    for o in range(L + 1):
+        if cosc <= -1.0 or theta + rad[o] >= math.pi:
+            thr[o] = -2.0
+        else:
+            thr[o] = cosc * cos_r[o] - sinc * sin_r[o] - COS_MARGIN
+    vx, vy, vz = v[0], v[1], v[2]
+    x, y, z = rel[j, 0], rel[j, 1], rel[j, 2]
+    R2 = RADKERN2 * h[j] * h[j]
+    sp = 0
+    for p in range(11, -1, -1):
+        stack_o[sp] = 0
+        stack_p[sp] = p
+        sp += 1
+    hits = 0
+    while sp > 0:
+        sp -= 1
+        o = stack_o[sp]
+        p = stack_p[sp]
+        k = lev_off[o] + p
+        if cen[k, 0] * vx + cen[k, 1] * vy + cen[k, 2] * vz < thr[o]:
+            continue
+        if o < L:
+            for ch in range(3, -1, -1):
+                stack_o[sp] = o + 1
+                stack_p[sp] = 4 * p + ch
+                sp += 1
+            continue
+        for q in range(pix_off[p], pix_off[p + 1]):
+            i = pix_rays[q]
+            if _segment_meets(x, y, z, r2[j], dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], R2):
+                hits += 1
+                if mode == 1:
+                    parts[pos[c, i]] = j
+                    pos[c, i] += 1
+                else:
+                    hist[c, i] += 1
+                    if curs[c] < cend[c]:
+                        buf[curs[c]] = i
+                    curs[c] += 1
+    return hits
+
+
+@njit(parallel=True, cache=True)
+def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
+                  sin_r, pix_off, pix_rays, hist, pos, parts, buf, curs, cend, pcount):
+    """Overlaps of the particles of the listed chunks (contiguous ranges of the direction-sorted particles):
+    mode 2 counts them per (chunk, ray) and buffers each particle's rays; mode 1 writes them ray-major."""
+    n = vdir.shape[0]
+    L = cos_r.size - 1
+    for ic in prange(chunks.size):
+        c = chunks[ic]
+        thr = np.empty(L + 1)
+        stack_o = np.empty(12 + 4 * (L + 1), np.int64)
+        stack_p = np.empty(12 + 4 * (L + 1), np.int64)
+        for j in range(c * n // nchunk, (c + 1) * n // nchunk):
+            pcount[j] = _descend(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
+                                 sin_r, pix_off, pix_rays, thr, stack_o, stack_p, mode, c, hist, pos, parts, buf,
+                                 curs, cend)
+
+
+@njit(parallel=True, cache=True)
+def _scatter_buffered(chunks, nchunk, n, cbeg, pcount, buf, pos, parts):
+    """Ray-major fill from the per-chunk buffers of mode 2: particle j goes to parts[pos[c, ray]]."""
+    for ic in prange(chunks.size):
+        c = chunks[ic]
+        k = cbeg[c]
+        for j in range(c * n // nchunk, (c + 1) * n // nchunk):
+            for e in range(pcount[j]):
+                i = buf[k]
+                parts[pos[c, i]] = j
+                pos[c, i] += 1
+                k += 1
+
+
+@njit(parallel=True, cache=True)
+def _hit_estimates(cosc, nray, nchunk, out):
+    """Buffer slots per chunk: the expected number of rays in each particle's cap (uniform ray density),
+    with margin (BUFFER_SLACK, BUFFER_EXTRA); a chunk that needs more is redone without buffer."""
+    n = cosc.size
+    for c in prange(nchunk):
+        tot = 0.0
+        for j in range(c * n // nchunk, (c + 1) * n // nchunk):
+            frac = 0.5 * (1.0 - max(-1.0, cosc[j]))
+            tot += BUFFER_SLACK * nray * frac + BUFFER_EXTRA
+        out[c] = np.int64(tot)
+
+
+@njit(parallel=True, cache=True)
+def _chunk_positions(hist, ray_off, pos):
+    """pos[c, i] = where chunk c starts writing the particles of ray i (chunk-major within each ray)."""
+    nchunk, nray = hist.shape
+    for i in prange(nray):
+        p = ray_off[i]
+        for c in range(nchunk):
+            pos[c, i] = p
+            p += hist[c, i]
+
+
+def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
+    """Pixel centres of every level 0..order (flat, per-level offsets), pixel radii, and the CSR map from
+    a pixel at ``order`` to the rays whose direction it holds. The radius of the finest level is the largest
+    angle between a ray and its pixel's centre (0 for rays at pixel centres), not the pixel's own radius."""
+    lev_off = np.zeros(order + 2, dtype=np.int64)
+    for o in range(order + 1):
+        lev_off[o + 1] = lev_off[o] + 12 * 4 ** o
+    cen = np.empty((lev_off[-1], 3))
+    for o in range(order + 1):
+        cen[lev_off[o]:lev_off[o + 1]] = pix2vec(o)
+    rad = np.array([max_pixel_radius(o) for o in range(order + 1)])
+    local = dirs @ frame.T  # rows: frame @ d
+    home = vec2pix(order, local)
+    if dirs.shape[0]:
+        c = cen[lev_off[order] + home]
+        norm = np.linalg.norm(local, axis=1)
+        offset = np.arctan2(np.linalg.norm(np.cross(c, local), axis=1), np.einsum("ij,ij->i", c, local))
+        rad[order] = min(rad[order], float(offset.max()) if norm.size else 0.0)
+    rad = np.minimum(rad + ANGLE_MARGIN, math.pi)
+    npx = 12 * 4 ** order
+    pix_off = np.zeros(npx + 1, dtype=np.int64)
+    np.cumsum(np.bincount(home, minlength=npx), out=pix_off[1:])
+    pix_rays = np.argsort(home, kind="stable").astype(np.int64)
+    return cen, lev_off, rad, np.cos(rad), np.sin(rad), pix_off, pix_rays
+
+
+def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
+    """The (ray, particle) pairs whose ray segment [r_start, ray_end[i]] meets the particle's support 2h.
+
+    rel : (N, 3) positions relative to the source (world frame); h : (N,) (h <= 0: not taking part);
+    weight : (N,) column weights (only weight > 0 take part); dirs : (nray, 3) unit ray directions (world);
+    frame, lookup_order : the RaySet's HEALPix frame and order. Code length units.
+    Returns (ray_off, parts, members): the pairs of ray i are particles ``members[parts[ray_off[i]:ray_off[i+1]]]``;
+    ``members`` lists the participating particles sorted by direction (HEALPix nested order), so that the
+    particles of one ray sit close together in ``members``-ordered arrays.
+    """
+    nray = dirs.shape[0]
+    r2 = np.einsum("ij,ij->i", rel, rel)
+    r = np.sqrt(r2)
+    far = np.max(ray_end) if nray else 0.0
+    use = (h > 0) & (weight > 0) & (r + RADKERN * h > r_start) & (r - RADKERN * h < far)
+    members = np.flatnonzero(use).astype(np.int64)
+    cosc = _caps(r, h, r_start, members)
+    keep = cosc <= 1.0
+    members, cosc = members[keep], cosc[keep]
+    vdir = np.empty((members.size, 3))
+    key = np.empty(members.size, dtype=np.int64)
+    _directions(rel, r, members, frame, np.int64(2 ** min(int(lookup_order), SORT_ORDER)), vdir, key)
+    srt = np.argsort(key, kind="stable")
+    members, cosc, vdir = members[srt], np.ascontiguousarray(cosc[srt]), np.ascontiguousarray(vdir[srt])
+    m_rel = np.ascontiguousarray(rel[members])
+    m_r2 = np.ascontiguousarray(r2[members])
+    m_h = np.ascontiguousarray(h[members])
+    cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(lookup_order, frame, dirs)
+    n = members.size
+    nchunk = int(max(1, min(MAX_CHUNKS, CHUNK_TABLE_ENTRIES // max(nray, 1), n)))
+    hist = np.zeros((nchunk, nray), dtype=np.int64)
+    est = np.empty(nchunk, dtype=np.int64)
+    _hit_estimates(cosc, nray, nchunk, est)
+    cbeg = np.zeros(nchunk + 1, dtype=np.int64)
+    np.cumsum(est, out=cbeg[1:])
+    buf = np.empty(cbeg[-1], dtype=np.int32)
+    curs = cbeg[:-1].copy()
+    cend = cbeg[1:].copy()
+    pcount = np.empty(n, dtype=np.int64)
+    no_pos = np.zeros((1, 1), dtype=np.int64)
+    no_parts = np.zeros(0, dtype=np.int32)
+    args = (vdir, cosc, m_rel, m_r2, m_h, dirs, float(r_start), ray_end, cen, lev_off, rad, cos_r, sin_r,
+            pix_off, pix_rays)
+    all_chunks = np.arange(nchunk, dtype=np.int64)
+    _overlap_pass(2, all_chunks, nchunk, *args, hist, no_pos, no_parts, buf, curs, cend, pcount)
+    counts = hist.sum(axis=0)
+    ray_off = np.zeros(nray + 1, dtype=np.int64)
+    np.cumsum(counts, out=ray_off[1:])
+    pos = np.empty_like(hist)
+    _chunk_positions(hist, ray_off, pos)
+    del hist
+    parts = np.empty(ray_off[-1], dtype=np.int32)  # member indices < 2**31 (checked by the caller)
+    fits = curs <= cend
+    _scatter_buffered(all_chunks[fits], nchunk, n, cbeg, pcount, buf, pos, parts)
+    del buf
+    if not fits.all():  # chunks whose buffer was too small: descend again, writing ray-major directly
+        _overlap_pass(1, all_chunks[~fits], nchunk, *args, np.zeros((nchunk, 0), dtype=np.int64), pos, parts,
+                      np.zeros(0, dtype=np.int32), curs, cend, pcount)
+    return ray_off, parts, members
+
+
+@njit(parallel=True, cache=True)
+def _directions(rel, r, members, frame, nside, vdir, key):
+    """Unit direction of each member in the HEALPix frame (0 at the source) and its nested pixel at nside
+    (-1 at the source)."""
+    for k in prange(members.size):
+        j = members[k]
+        if r[j] > 0.0:
+            x = (frame[0, 0] * rel[j, 0] + frame[0, 1] * rel[j, 1] + frame[0, 2] * rel[j, 2]) / r[j]
+            y = (frame[1, 0] * rel[j, 0] + frame[1, 1] * rel[j, 1] + frame[1, 2] * rel[j, 2]) / r[j]
+            z = (frame[2, 0] * rel[j, 0] + frame[2, 1] * rel[j, 1] + frame[2, 2] * rel[j, 2]) / r[j]
+            vdir[k, 0] = x
+            vdir[k, 1] = y
+            vdir[k, 2] = z
+            key[k] = vec2pix_nest(nside, x, y, z)
+        else:
+            vdir[k, 0] = 0.0
+            vdir[k, 1] = 0.0
+            vdir[k, 2] = 0.0
+            key[k] = -1
+
+
+@njit(parallel=True, cache=True)
+def _caps_kernel(r, h, s0, active, out):
+    for k in prange(active.size):
+        j = active[k]
+        out[k] = _cap(r[j], h[j], s0)
+
+
+def _caps(r, h, s0, active):
+    out = np.empty(active.size)
+    _caps_kernel(r, h, float(s0), active, out)
+    return out
+
+
+# =========================================================================================================
+# one ray: exact tau at adaptively chosen samples
+# =========================================================================================================
+@njit(cache=True)
+def _evaluate(s, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done):
+    """Exact tau(s) (= done + window contributions), kappa*rho(s) and d(kappa*rho)/ds at s on the ray
+    (per code length, per code length^2)."""
+    tau = done
+    rate = 0.0
+    curv = 0.0
+    for w in range(nw):
+        j = win[w]
+        ihj = ih[j]
+        g, d1, d2 = column_eval_derivs(q[j], (s - t[j]) * ihj, za[j], zb[j], pin[j], pout[j], half[j])
+        if d1 == 0.0 and g == 0.0:
+            continue
+        aj = A[j]
+        tau += aj * (g - g0[j])
+        rate += aj * d1 * ihj
+        curv += aj * d2 * ihj * ihj
+    return tau, rate, curv
+
+
+@njit(cache=True)
+def _sort_by_key(key):
+    """Stable argsort of a float array in O(n) expected time for smooth distributions: a counting sort into
+    n equal-width bins, then an insertion sort (elements only move within their bin)."""
+    n = key.size
+    order = np.empty(n, np.int64)
+    if n == 0:
+        return order
+    lo = key.min()
+    hi = key.max()
+    if not hi > lo:
+        for i in range(n):
+            order[i] = i
+        return order
+    scale = (n - 1) / (hi - lo)
+    count = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        count[int((key[i] - lo) * scale) + 1] += 1
+    for b in range(n):
+        count[b + 1] += count[b]
+    for i in range(n):
+        b = int((key[i] - lo) * scale)
+        order[count[b]] = i
+        count[b] += 1
+    for i in range(1, n):
+        o = order[i]
+        v = key[o]
+        k = i - 1
+        while k >= 0 and key[order[k]] > v:
+            order[k + 1] = order[k]
+            k -= 1
+        order[k + 1] = o
+    return order
+
+
+@njit(cache=True)
+def _hermite_error(p0, p1, m0, m1, c0, c1):
+    """Bound on max |H5 - H3| over the interval (t in [0, 1]): the quintic Hermite interpolant (values,
+    first and second derivatives) minus the cubic one (values, first derivatives). m, c: derivatives
+    scaled to t (m = dl tau', c = dl^2 tau'')."""
+    dp = p1 - p0
+    d0 = 0.5 * (c0 - (6.0 * dp - 4.0 * m0 - 2.0 * m1))
+    d01 = 0.5 * (c1 - (-6.0 * dp + 2.0 * m0 + 4.0 * m1))
+    return max(abs(d0), abs(d01)) / 16.0
+
+
+@njit(cache=True)
+def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, weight, out_d, out_t):
+    """tau along one ray from s0 to s1 (inf: until the last kernel ends) through the particles ``plist``.
+
+    weight[j] = m_j kappa_j column_to_cgs / h_j^2. Nodes: exact tau, kappa*rho and its derivative; a step is
+    accepted when the quintic and cubic Hermite interpolants between nodes differ by less than
+    rtol * tau + atol, and never spans more than MAX_STEP_H smoothing lengths of any kernel it crosses.
+    Between nodes the samples follow the quintic Hermite interpolant (clamped to the node values: tau is
+    monotonic), spaced so that linear interpolation stays within the same tolerance.
+    Writes up to ``out_d.size`` samples (distance, cumulative tau) and returns (number of samples, end_kind,
+    end, trial nodes, kernel evaluations); a count above the buffer size means "call again with a buffer
+    this long".
+    """
+    n = plist.size
+    t0 = np.empty(n)
+    h0 = np.empty(n)
+    q0 = np.empty(n)
+    A0 = np.empty(n)
+    ent0 = np.empty(n)
+    ext0 = np.empty(n)
+    m = 0
+    for k in range(n):
+        j = plist[k]
+        x = rel[j, 0]
+        y = rel[j, 1]
+        z = rel[j, 2]
+        tj = x * ux + y * uy + z * uz
+        b2 = r2[j] - tj * tj
+        if b2 < 0.0:
+            b2 = 0.0
+        hj = h[j]
+        qj = math.sqrt(b2) / hj
+        if not qj < RADKERN:
+            continue
+        c = hj * math.sqrt(RADKERN2 - qj * qj)
+        if tj + c <= s0 or tj - c >= s1:
+            continue
+        t0[m] = tj
+        h0[m] = hj
+        q0[m] = qj
+        A0[m] = weight[j]
+        ent0[m] = tj - c
+        ext0[m] = tj + c
+        m += 1
+    order = _sort_by_key(ent0[:m])
+    # per-kernel data in entry order (the window then walks memory forwards)
+    t = np.empty(m)
+    hh = np.empty(m)
+    ih = np.empty(m)
+    q = np.empty(m)
+    A = np.empty(m)
+    ent = np.empty(m)
+    ext = np.empty(m)
+    za = np.empty(m)
+    zb = np.empty(m)
+    pin = np.empty(m)
+    pout = np.empty(m)
+    half = np.empty(m)
+    g0 = np.zeros(m)
+    full = np.empty(m)
+    s_last = s0
+    for k in range(m):
+        o = order[k]
+        t[k] = t0[o]
+        hh[k] = h0[o]
+        ih[k] = 1.0 / h0[o]
+        q[k] = q0[o]
+        A[k] = A0[o]
+        ent[k] = ent0[o]
+        ext[k] = ext0[o]
+        za[k], zb[k], pin[k], pout[k], half[k] = column_setup(q[k])
+        full[k] = 2.0 * C_NORM * half[k]
+        if ent[k] < s0:
+            g0[k] = column_eval(q[k], (s0 - t[k]) * ih[k], za[k], zb[k], pin[k], pout[k], half[k])
+        if ext[k] > s_last:
+            s_last = ext[k]
+    s_end = s1 if s1 < np.inf else s_last
+    cap = out_d.size
+    win = np.empty(m, np.int64)
+    nw = 0
+    nxt = 0
+    done = 0.0
+    a = s0
+    while nxt < m and ent[nxt] < a:
+        win[nw] = nxt
+        nw += 1
+        nxt += 1
+    tau_a, r1_a, r2_a = _evaluate(a, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done)
+    if cap > 0:
+        out_d[0] = a
+        out_t[0] = tau_a
+    ns = 1
+    kind = END_SHADOW if s1 < np.inf else END_FREE
+    step = -1.0
+    n_eval = 0
+    n_node = 0
+    while a < s_end:
+        if tau_a >= tau_max:
+            kind = END_TAU_MAX
+            break
+        while nxt < m and ent[nxt] <= a:
+            win[nw] = nxt
+            nw += 1
+            nxt += 1
+        # drop the kernels the ray has left; find the smallest active h and the next entry
+        hmin = np.inf
+        emin = np.inf
+        nw2 = 0
+        for w in range(nw):
+            j = win[w]
+            if ext[j] <= a:
+                done += A[j] * (full[j] - g0[j])
+                continue
+            win[nw2] = j
+            nw2 += 1
+            if ent[j] <= a:
+                if hh[j] < hmin:
+                    hmin = hh[j]
+            elif ent[j] < emin:
+                emin = ent[j]
+        nw = nw2
+        if nxt < m and ent[nxt] < emin:
+            emin = ent[nxt]
+        if hmin == np.inf:
+            # no kernel covers a: tau stays constant up to the next entry (or the end)
+            b = emin if emin < s_end else s_end
+            if ns < cap:
+                out_d[ns] = b
+                out_t[ns] = tau_a
+            ns += 1
+            a = b
+            r1_a = 0.0
+            r2_a = 0.0
+            step = -1.0
+            continue
+        dl_min = max(MIN_STEP_H * hmin, STEP_REL_EPS * abs(a))
+        if step < 0.0:
+            step = INITIAL_STEP_H * hmin
+        while True:
+            if step < dl_min:
+                step = dl_min
+            b = a + step
+            if b >= s_end:
+                b = s_end
+            while nxt < m and ent[nxt] < b:
+                win[nw] = nxt
+                nw += 1
+                nxt += 1
+            # no step longer than MAX_STEP_H h of any kernel it crosses
+            hcross = hmin
+            for w in range(nw):
+                j = win[w]
+                if ent[j] < b and hh[j] < hcross:
+                    hcross = hh[j]
+            if b - a > MAX_STEP_H * hcross and step > MAX_STEP_H * hcross and MAX_STEP_H * hcross > dl_min:
+                step = MAX_STEP_H * hcross
+                continue
+            tau_b, r1_b, r2_b = _evaluate(b, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done)
+            n_eval += nw
+            n_node += 1
+            dl = b - a
+            err = _hermite_error(tau_a, tau_b, dl * r1_a, dl * r1_b, dl * dl * r2_a, dl * dl * r2_b)
+            tol = rtol * 0.5 * (tau_a + tau_b) + atol
+            tol_node = NODE_TOL_FACTOR * tol
+            if err <= tol_node or dl <= dl_min:
+                break
+            step = dl * max(STEP_SHRINK_MIN, STEP_SAFETY * math.sqrt(math.sqrt(tol_node / err)))
+        ns = _subsample(a, b, tau_a, tau_b, dl * r1_a, dl * r1_b, dl * dl * r2_a, dl * dl * r2_b,
+                        SUBSAMPLE_TOL_FACTOR * tol, out_d, out_t, ns)
+        if err > 0.0:
+            step = dl * min(STEP_GROW_MAX, max(STEP_SHRINK_MIN, STEP_SAFETY * math.sqrt(math.sqrt(tol_node / err))))
+        else:
+            step = dl * STEP_GROW_MAX
+        a = b
+        tau_a = tau_b
+        r1_a = r1_b
+        r2_a = r2_b
+    if kind == END_SHADOW:
+        a = s1
+    return ns, kind, a, n_node, n_eval
+
+
+@njit(cache=True)
+def _subsample(a, b, p0, p1, m0, m1, c0, c1, tol, out_d, out_t, ns):
+    """Store samples on (a, b] from the quintic Hermite interpolant H5 (t in [0, 1]), spaced so that linear
+    interpolation between them deviates from H5 by less than ``tol``; the last sample is the node b."""
+    dp = p1 - p0
+    a2 = 0.5 * c0
+    a3 = 10.0 * dp - 6.0 * m0 - 4.0 * m1 - 1.5 * c0 + 0.5 * c1
+    a4 = -15.0 * dp + 8.0 * m0 + 7.0 * m1 + 1.5 * c0 - c1
+    a5 = 6.0 * dp - 3.0 * m0 - 3.0 * m1 - 0.5 * c0 + 0.5 * c1
+    # max |H5''| over t in [0, 1] (sampled at SUBSAMPLE_PROBES points; H5'' is a cubic)
+    m2 = 0.0
+    for i in range(SUBSAMPLE_PROBES):
+        x = i / (SUBSAMPLE_PROBES - 1.0)
+        d2 = 2.0 * a2 + x * (6.0 * a3 + x * (12.0 * a4 + x * 20.0 * a5))
+        if abs(d2) > m2:
+            m2 = abs(d2)
+    k = 1
+    if tol > 0.0 and m2 > 8.0 * tol:
+        k = int(math.ceil(math.sqrt(m2 / (8.0 * tol))))
+    elif tol <= 0.0 and m2 > 0.0:
+        k = SUBSAMPLE_MAX_NO_TOL
+    cap = out_d.size
+    lo = min(p0, p1)
+    hi = max(p0, p1)
+    for i in range(1, k):
+        x = i / k
+        v = p0 + x * (m0 + x * (a2 + x * (a3 + x * (a4 + x * a5))))
+        if v < lo:
+            v = lo
+        elif v > hi:
+            v = hi
+        if ns < cap:
+            out_d[ns] = a + x * (b - a)
+            out_t[ns] = v
+        ns += 1
+    if ns < cap:
+        out_d[ns] = b
+        out_t[ns] = p1
+    return ns + 1
+
+
+@njit(parallel=True, cache=True)
+def _trace_block(rays, nchunk, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel, r2, h, weight,
+                 cap_off, out_d, out_t, n_out, kinds, ends):
+    for c in prange(nchunk):
+        for k in range(c, rays.size, nchunk):
+            i = rays[k]
+            a = cap_off[k]
+            b = cap_off[k + 1]
+            ns, kind, end, _, _ = integrate_ray(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], tau_max, rtol, atol,
+                                          parts[ray_off[i]:ray_off[i + 1]], rel, r2, h, weight,
+                                          out_d[a:b], out_t[a:b])
+            n_out[k] = ns
+            kinds[k] = kind
+            ends[k] = end
+
+
+@njit(parallel=True, cache=True)
+def _gather_samples(n_out, cap_off, out_d, out_t, dst_off, dist, tau):
+    for k in prange(n_out.size):
+        if n_out[k] > cap_off[k + 1] - cap_off[k]:
+            continue  # did not fit: redone separately
+        a = cap_off[k]
+        d = dst_off[k]
+        for s in range(n_out[k]):
+            dist[d + s] = out_d[a + s]
+            tau[d + s] = out_t[a + s]
+
+
+# =========================================================================================================
+# Python API
+# =========================================================================================================
+def _check_common(particles, source_position, r_start):
+    if not isinstance(particles, Particles):
+        raise InputError(f"particles: expected sphtau.Particles, got {type(particles).__name__}")
+    if particles.n >= 2**31:
+        raise InputError(f"particles: at most 2**31 - 1 particles supported, got {particles.n}")
+    src = as_float_array("source_position", source_position, (3,))
+    if not np.isfinite(src).all():
+        raise InputError(f"source_position: must be finite, got {src}")
+    try:
+        r_start = float(r_start)
+    except (TypeError, ValueError):
+        raise InputError(f"r_start: expected a number (code length units), got {r_start!r}") from None
+    if not (np.isfinite(r_start) and r_start >= 0.0):
+        raise InputError(f"r_start: must be finite and >= 0 (code length units), got {r_start!r}")
+    rel = np.ascontiguousarray(particles.positions - src)
+    alive = particles.alive
+    h = np.where(alive, particles.h, -1.0)
+    rel[~alive] = 0.0
+    weight = np.zeros(particles.n)
+    weight[alive] = (particles.masses[alive] * particles.kappa[alive] * particles.units.column_to_cgs
+                     / particles.h[alive] ** 2)
+    return src, r_start, rel, np.ascontiguousarray(h), weight
+
+
+def _check_tolerances(rtol, atol, tau_max):
+    if not (np.isfinite(rtol) and rtol > 0):
+        raise InputError(f"rtol: must be finite and > 0, got {rtol!r}")
+    if not (np.isfinite(atol) and atol >= 0):
+        raise InputError(f"atol: must be finite and >= 0 (tau units), got {atol!r}")
+    if not tau_max > 0:
+        raise InputError(f"tau_max: must be > 0 (inf for full rays), got {tau_max!r}")
+
+
+def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, ray_end=None, *,
+                tau_max: float = np.inf, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> RayTau:
+    """Exact tau along every ray of ``rayset`` (method "exact"), as RayTau samples.
+
+    particles : sphtau.Particles (code units, kappa in cm^2/g); source_position : (3,) code length units;
+    r_start : where every ray starts (code length units); rayset : RaySet (world-frame directions; its
+    ``frame`` and ``lookup_order`` locate a ray by HEALPix pixel); ray_end : (nray,) distance where each ray
+    stops (a companion surface, code length units) or inf (default: all inf).
+    tau_max : stop a ray once tau reaches it (END_TAU_MAX). rtol, atol : accuracy of linear interpolation
+    between the stored samples (relative to tau, absolute in tau). Samples hold the exact column sum.
+    Free rays end at the last kernel exit (END_FREE); finite ``ray_end`` gives END_SHADOW, end = ray_end.
+    """
+    src, r_start, rel, h, weight = _check_common(particles, source_position, r_start)
+    _check_tolerances(rtol, atol, tau_max)
+    if not isinstance(rayset, RaySet):
+        raise InputError(f"rayset: expected a sphtau RaySet, got {type(rayset).__name__}")
+    dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
+    nray = dirs.shape[0]
+    if ray_end is None:
+        ray_end = np.full(nray, np.inf)
+    ray_end = as_float_array("ray_end", ray_end, (nray,))
+    bad = np.isnan(ray_end) | (ray_end < r_start)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"ray_end: must be >= r_start = {r_start:g} or inf; bad value {ray_end[i]!r} at index {i}")
+    frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
+    ray_off, parts, members = find_overlaps(rel, h, weight, dirs, frame, int(rayset.lookup_order), r_start,
+                                            ray_end)
+    rel = np.ascontiguousarray(rel[members])
+    h = np.ascontiguousarray(h[members])
+    weight = np.ascontiguousarray(weight[members])
+    r2 = np.einsum("ij,ij->i", rel, rel)
+    n_ov = np.diff(ray_off)
+    caps = CAP_BASE + (n_ov * CAP_PER_OVERLAP).astype(np.int64)
+    cum = np.cumsum(caps)
+    nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
+    counts = np.empty(nray, dtype=np.int64)
+    kinds = np.empty(nray, dtype=np.int8)
+    ends = np.empty(nray)
+    pieces_d, pieces_t = [], []
+    i0 = 0
+    args = (dirs, r_start, ray_end, float(tau_max), float(rtol), float(atol), ray_off, parts, rel, r2, h, weight)
+    while i0 < nray:
+        base = cum[i0 - 1] if i0 else 0
+        i1 = int(np.searchsorted(cum, base + BLOCK_SAMPLES, side="right"))
+        i1 = min(nray, max(i1, i0 + 1))
+        rays = np.arange(i0, i1, dtype=np.int64)
+        cap_off = np.zeros(rays.size + 1, dtype=np.int64)
+        np.cumsum(caps[i0:i1], out=cap_off[1:])
+        out_d = np.empty(cap_off[-1])
+        out_t = np.empty(cap_off[-1])
+        n_out = np.empty(rays.size, dtype=np.int64)
+        kb = np.empty(rays.size, dtype=np.int8)
+        eb = np.empty(rays.size)
+        _trace_block(rays, nchunk, *args, cap_off, out_d, out_t, n_out, kb, eb)
+        dst_off = np.zeros(rays.size + 1, dtype=np.int64)
+        np.cumsum(n_out, out=dst_off[1:])
+        dist = np.empty(dst_off[-1])
+        tau = np.empty(dst_off[-1])
+        _gather_samples(n_out, cap_off, out_d, out_t, dst_off, dist, tau)
+        long = np.flatnonzero(n_out > np.diff(cap_off))
+        if long.size:  # redo the rays that needed more samples than reserved, with exact buffers
+            cap2 = np.zeros(long.size + 1, dtype=np.int64)
+            np.cumsum(n_out[long], out=cap2[1:])
+            d2 = np.empty(cap2[-1])
+            t2 = np.empty(cap2[-1])
+            n2 = np.empty(long.size, dtype=np.int64)
+            _trace_block(rays[long], nchunk, *args, cap2, d2, t2, n2, kb[long].copy(), eb[long].copy())
+            _gather_samples(n2, cap2, d2, t2, dst_off[long], dist, tau)
+        del out_d, out_t
+        counts[i0:i1] = n_out
+        kinds[i0:i1] = kb
+        ends[i0:i1] = eb
+        pieces_d.append(dist)
+        pieces_t.append(tau)
+        i0 = i1
+    offsets = np.zeros(nray + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    distance = np.concatenate(pieces_d) if pieces_d else np.zeros(0)
+    tau = np.concatenate(pieces_t) if pieces_t else np.zeros(0)
+    return RayTau(offsets, distance, tau, ends, kinds, r_start)
+
+
+def numba_threads() -> int:
+    """Threads numba's parallel loops use now (scheduling only: results do not depend on it)."""
+    import numba
+
+    return int(numba.get_num_threads())
