@@ -3,7 +3,7 @@ pairwise sums, and a uniform state that must stay at rest."""
 import numpy as np
 import pytest
 
-from sphtau.kernel import C_NORM, RADKERN
+from sphtau.kernel import C_NORM
 from sphtau.sim.density import density_tree_order
 from sphtau.sim.forces import forces_tree_order
 from sphtau.sim.neighbours import refit_h

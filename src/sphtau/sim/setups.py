@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
-from ..kernel import C_NORM, HFACT, RADKERN, kernel_f
+from ..kernel import C_NORM
 from .integrator import Simulation
 from .params import HydroParams
 from .state import Box, GasState, SinkState
@@ -44,6 +44,11 @@ def fcc_lattice(lo, ncells, cell: float) -> np.ndarray:
     corners = np.stack([ix.ravel(), iy.ravel(), iz.ravel()], axis=1).astype(np.float64)
     pos = (corners[:, None, :] + FCC_OFFSETS[None, :, :]).reshape(-1, 3) * cell
     return pos + np.asarray(lo, dtype=np.float64)
+
+
+def _kernel_f_array(q):
+    """The M4 shape f(q) of sphtau.kernel.kernel_f, vectorised."""
+    return np.where(q < 1.0, 1.0 - 1.5 * q**2 + 0.75 * q**3, np.where(q < 2.0, 0.25 * (2.0 - q) ** 3, 0.0))
 
 
 def _h_of(m, rho, hfact):
@@ -104,7 +109,7 @@ def sedov_blast(n_cells: int = 8, energy: float = SEDOV_ENERGY, rho0: float = SE
     m = rho0 / npart
     h0 = _h_of(m, rho0, p.hfact)
     r = np.sqrt(np.einsum("ij,ij->i", x, x))
-    w = np.array([kernel_f(q) for q in r / h0]) * C_NORM / h0 ** 3
+    w = _kernel_f_array(r / h0) * C_NORM / h0 ** 3
     if not w.sum() > 0:
         raise InputError("n_cells: no particle within the injection radius")
     u = np.full(npart, p0 / ((p.gamma - 1.0) * rho0))
