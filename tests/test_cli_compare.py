@@ -186,3 +186,18 @@ def test_compare_on_the_wind_dump(tmp_path, capsys):
                "--weight-powers", "2", "--output", str(tmp_path), "--no-figures"])
     assert rc == 0
     assert "windbin_00004" in capsys.readouterr().out
+
+
+def test_default_reference_is_exact_inward_and_exact_schemes_run(model, tmp_path, capsys):
+    """The default reference (exact line integrals) and the 'exact' ray integrator through the command; the
+    exact scheme's error against the exact reference is far below the walk's (same rays, same interpolation)."""
+    pytest.importorskip("sphtau.integrate.exact")
+    out = tmp_path / "ex"
+    rc = main(["compare", "--model", "--particles", str(N_MODEL), "--seed", "1", "--sample", "100", "--orders", "2",
+               "--rays", "4", "--weight-powers", "2", "--methods", "outward,exact", "--output", str(out),
+               "--no-figures"])
+    assert rc == 0
+    rows = list(csv.DictReader(open(out / "compare.csv")))
+    assert rows[0]["scheme"].startswith("reference exact-inward")
+    err = {r["method"]: float(r["rel_error"]) for r in rows[1:]}
+    assert err["exact"] < err["outward"]

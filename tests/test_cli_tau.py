@@ -217,3 +217,16 @@ def test_bad_options_are_usage_errors(argv, capsys):
         main(["tau", "dump", *argv])
     assert e.value.code == 2
     assert "usage" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["exact", "exact-inward"])
+def test_exact_methods_match_the_api(method, tmp_path, capsys):
+    pytest.importorskip("sphtau.integrate.exact")
+    _need(WIND)
+    rc, _, _ = _run(capsys, "tau", WIND, "--method", method, "--order", "1", "-o", tmp_path / "e.h5", "--quiet")
+    assert rc == 0
+    snap = read_phantom(WIND)
+    exp = optical_depth(snap.particles, snap.source, method=method, order=1, companion=snap.companion)
+    res = read_result(tmp_path / "e.h5")
+    np.testing.assert_array_equal(res["tau"], exp)
+    assert res["attrs"]["method"] == method

@@ -277,10 +277,9 @@ def figure_interpolation(comparison, path) -> str:
                              transform=axs[row, 1].transAxes, fontsize=9)
         edge = " (sharp-edge sphere)" if comparison.sharp_edge is not None else ""
         axs[row, 0].set_ylabel(f"relative error vs {comparison.reference.method}")
-        axs[row, 0].set_title(f"{method}: error against interpolation rays{edge} (cf. Fig. 3.11"
-                              f"{'/3.13' if edge else ''})")
+        axs[row, 0].set_title(f"{method}: error{edge} (cf. Fig. {'3.13' if edge else '3.11'})")
         axs[row, 1].set_ylabel(r"$\eta$ (sharp-edge count / 1-ray count)")
-        axs[row, 1].set_title(rf"{method}: $\eta$ against interpolation rays{edge} (cf. Fig. 3.12)")
+        axs[row, 1].set_title(rf"{method}: $\eta${edge} (cf. Fig. 3.12)")
         for ax in axs[row]:
             ax.set_xlabel("rays used in the interpolation")
             ax.set_xticks(sorted({r.scheme.rays for r in mres}))
