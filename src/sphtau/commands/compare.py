@@ -40,7 +40,7 @@ def register(sub) -> None:
                               "measured on the subsample and extrapolated linearly to all particles. eta = "
                               "particles with eq.-3.13 error > 1 divided by that count for 1-ray interpolation "
                               "at the same order and method.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=tau_cmd.HelpFormatter)
     p.add_argument("dump", nargs="?", metavar="DUMP", help="PHANTOM dump (or use --model)")
     p.add_argument("--model", action="store_true", help="use the built-in synthetic binary wind instead of a dump")
     p.add_argument("--particles", type=int, default=DEFAULT_MODEL_PARTICLES, help="particles of --model")

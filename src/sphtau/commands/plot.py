@@ -26,7 +26,7 @@ def register(sub) -> None:
                        description="Draw SPH-interpolated slices through the star in the orbital (xy) and "
                                    "meridional (xz) planes and the profile along the axis through both stars, for "
                                    "density, opacity and/or optical depth, with log colour scales.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=tau_cmd.HelpFormatter)
     p.add_argument("dump", metavar="DUMP", help="PHANTOM dump")
     p.add_argument("--quantity", default="rho,kappa,tau",
                    help="comma list of rho (g/cm^3), kappa (cm^2/g), tau (dimensionless), or gas columns of the "

@@ -37,6 +37,16 @@ METHOD_CHOICES = ("outward", "exact", "inward", "exact-inward")
 
 
 # ------------------------------------------------------------------------------------------ shared options
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows '(default: X)' only where the help text does not already name the default and X is informative."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
+
+
 def parse_vector(text: str, name: str = "--source") -> tuple:
     """'x,y,z' -> three finite floats; InputError otherwise."""
     parts = [p for p in str(text).replace(" ", "").split(",") if p != ""]
@@ -308,7 +318,7 @@ def register(sub) -> None:
                               "(file name without suffix) or {name} (file name), e.g. -o 'out/{stem}.h5'. "
                               "Default NAME.tau.h5 in the current directory. Existing files are kept unless "
                               "--force. Lengths are in the dump's code units.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     p.add_argument("dumps", nargs="+", metavar="DUMP", help="PHANTOM dump file(s)")
     p.add_argument("-o", "--output", metavar="OUT", help="results file, directory or {stem} pattern (see below)")
     p.add_argument("--write-dump", metavar="OUT",
