@@ -165,3 +165,15 @@ def test_bad_inputs(sphere):
         optical_depth(p, src, sample=10)
     with pytest.raises(InputError, match="tau_max"):
         optical_depth(p, src, tau_max=0.0)
+
+
+def test_walk_does_not_stall_on_equal_projections():
+    """Regression: two particles with the same projection to rounding made the walk alternate between them
+    forever (binary_wind(4000, seed=0), IRS of particle 132). Steps must make progress."""
+    from sphtau.models import binary_wind
+
+    model = binary_wind(4000, seed=0)
+    tau = optical_depth(model.particles, model.star, method="inward", sample=[132], companion=model.companion)
+    assert np.isfinite(tau[132]) and tau[132] >= 0
+    out = optical_depth(model.particles, model.star, order=3, companion=model.companion)
+    assert np.count_nonzero(np.isnan(out)) == 0

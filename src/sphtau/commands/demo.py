@@ -27,8 +27,8 @@ def register(sub) -> None:
 class Status:
     """One status line per stage with its wall time (stderr, so stdout holds just the table)."""
 
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
+    def __init__(self, stream=None):
+        self.stream = stream if stream is not None else sys.stderr
 
     def __call__(self, text):
         self.stream.write(f"  {text} ...")

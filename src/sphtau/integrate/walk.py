@@ -23,6 +23,8 @@ QUERY_BUFFER = 256          # initial neighbour buffer per ray (grows on demand)
 START_RADIUS_FRACTION = 0.02  # first search radius at the ray start, as a fraction of r_start (thesis: 2 * Rstar/100)
 RAY_BATCH = 4096            # rays traced per parallel batch (bounds the scratch memory)
 INITIAL_CAPACITY = 128      # samples per ray reserved in the first pass; longer rays are redone with exact size
+STEP_EPS = 1e-12            # a particle must lie ahead by more than STEP_EPS * (s + radius) to be the next point:
+                            # ties in projection (common on geodesic shells) would otherwise stall the walk
 
 
 @njit(cache=True)
@@ -35,7 +37,7 @@ def _query(tree, px, py, pz, radius, hfac, buf):
 
 
 @njit(cache=True)
-def _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, buf):
+def _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, dr_min, buf):
     """kappa*rho at p (scatter: every particle whose support reaches p) and the particle ahead closest to the
     ray among those within ``radius`` of p. Returns (kappa_rho, next index or -1, projected step, buf)."""
     count, buf = _query(tree, px, py, pz, radius, RADKERN, buf)
@@ -54,7 +56,7 @@ def _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radiu
             kr += mass[j] * kappa[j] * kernel_f(np.sqrt(d2) / hj) / (hj * hj * hj)
         if j != prev and d2 < radius * radius:
             dr = dx * ux + dy * uy + dz * uz
-            if dr > 0.0:
+            if dr > dr_min:
                 perp = d2 - dr * dr
                 if perp < best_perp or (perp == best_perp and j < best):
                     best_perp = perp
@@ -141,10 +143,11 @@ def _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s_min, exclude):
 def _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s, radius, prev, buf):
     """kappa*rho at origin + s u and the next particle: the one ahead closest to the ray within ``radius``,
     or, across a gap, the particle whose kernel the ray enters next (-1 when the ray has left the cloud)."""
+    dr_min = STEP_EPS * (abs(s) + radius)
     kr, nxt, dr, buf = _kappa_rho_and_next(tree, pos, h, mass, kappa, ox + s * ux, oy + s * uy, oz + s * uz,
-                                           ux, uy, uz, radius, prev, buf)
+                                           ux, uy, uz, radius, prev, dr_min, buf)
     if nxt < 0:
-        nxt, t = _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s, prev)
+        nxt, t = _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s + dr_min, prev)
         dr = t - s
     return kr, nxt, dr, buf
 
