@@ -54,11 +54,12 @@ STEP_SAFETY = 0.9     # step controller: next step = step * SAFETY * (tol / err)
 STEP_GROW_MAX = 2.0   #   [STEP_SHRINK_MIN, STEP_GROW_MAX] (cubic Hermite error ~ step^4)
 STEP_SHRINK_MIN = 0.2
 STEP_REL_EPS = 1e-13  # and no step shorter than this fraction of the distance (floating-point resolution)
-NODE_TOL_FACTOR = 10.0  # node steps accept |H5 - H3| <= this * tol: the estimate bounds the cubic's error, while
-#                         the stored samples follow the quintic, measured ~100x more accurate (see tests)
+ROUNDING_FLOOR = 1e-13  # tolerances never go below this fraction of the columns of the kernels at a node
 SUBSAMPLE_TOL_FACTOR = 0.5  # samples between nodes: linear interpolation within this * tol of the quintic
-SUBSAMPLE_PROBES = 5  # points where |H5''| is probed to space the samples between nodes
-SUBSAMPLE_MAX_NO_TOL = 64  # samples per node interval when rtol * tau + atol = 0 (only with atol = 0, tau = 0)
+SUBSAMPLE_ITER = 8    # step halvings tried when spacing the samples between nodes by the curvature of H5 ...
+SUBSAMPLE_CURVATURE_MARGIN = 1.25  # ... probed at both ends and the middle of a step, with this margin
+SUBSAMPLE_MERGE = 0.25  # a last sample closer than this fraction of a step to the node is dropped
+SUBSAMPLE_MAX = 4096  # at most this many samples between two nodes (only reached with atol = 0 at tau = 0)
 
 # --- overlap search ---------------------------------------------------------------------------------------
 ANGLE_MARGIN = 1e-9           # rad added to every cap: the HEALPix pruning never drops a pair the exact test keeps
@@ -76,6 +77,7 @@ CAP_PER_OVERLAP = 0.5      #   rays needing more are redone with their exact cou
 RAY_CHUNKS_PER_THREAD = 8  # rays of a block are dealt out round-robin over this many chunks per thread
 
 STACK_DEPTH = 64  # kd-tree traversal stack (sphtau.tree checks its trees need fewer)
+NODE_MARGIN = 1.0 + 1e-9  # node pruning reaches this much beyond 2 hmax: rounding never drops a particle
 
 
 # =========================================================================================================
@@ -358,10 +360,11 @@ def _caps(r, h, s0, active):
 @njit(cache=True)
 def _evaluate(s, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done):
     """Exact tau(s) (= done + window contributions), kappa*rho(s) and d(kappa*rho)/ds at s on the ray
-    (per code length, per code length^2)."""
+    (per code length, per code length^2), and the scale of the window's columns (sets the rounding floor)."""
     tau = done
     rate = 0.0
     curv = 0.0
+    scale = 0.0
     for w in range(nw):
         j = win[w]
         ihj = ih[j]
@@ -372,7 +375,8 @@ def _evaluate(s, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done):
         tau += aj * (g - g0[j])
         rate += aj * d1 * ihj
         curv += aj * d2 * ihj * ihj
-    return tau, rate, curv
+        scale += aj * half[j]
+    return tau, rate, curv, scale
 
 
 @njit(cache=True)
@@ -508,7 +512,7 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
         win[nw] = nxt
         nw += 1
         nxt += 1
-    tau_a, r1_a, r2_a = _evaluate(a, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done)
+    tau_a, r1_a, r2_a, _ = _evaluate(a, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done)
     if cap > 0:
         out_d[0] = a
         out_t[0] = tau_a
@@ -578,20 +582,22 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
             if b - a > MAX_STEP_H * hcross and step > MAX_STEP_H * hcross and MAX_STEP_H * hcross > dl_min:
                 step = MAX_STEP_H * hcross
                 continue
-            tau_b, r1_b, r2_b = _evaluate(b, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done)
+            tau_b, r1_b, r2_b, scale = _evaluate(b, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done)
             n_eval += nw
             n_node += 1
             dl = b - a
             err = _hermite_error(tau_a, tau_b, dl * r1_a, dl * r1_b, dl * dl * r2_a, dl * dl * r2_b)
-            tol = rtol * 0.5 * (tau_a + tau_b) + atol
-            tol_node = NODE_TOL_FACTOR * tol
-            if err <= tol_node or dl <= dl_min:
+            # tau is monotonic: the smaller end bounds it from below; below the rounding floor of the kernel
+            # columns summed at a node no tolerance can be met
+            floor = atol + ROUNDING_FLOOR * scale
+            tol = rtol * min(tau_a, tau_b) + floor
+            if err <= tol or dl <= dl_min:
                 break
-            step = dl * max(STEP_SHRINK_MIN, STEP_SAFETY * math.sqrt(math.sqrt(tol_node / err)))
+            step = dl * max(STEP_SHRINK_MIN, STEP_SAFETY * math.sqrt(math.sqrt(tol / err)))
         ns = _subsample(a, b, tau_a, tau_b, dl * r1_a, dl * r1_b, dl * dl * r2_a, dl * dl * r2_b,
-                        SUBSAMPLE_TOL_FACTOR * tol, out_d, out_t, ns)
+                        SUBSAMPLE_TOL_FACTOR * rtol, SUBSAMPLE_TOL_FACTOR * floor, out_d, out_t, ns)
         if err > 0.0:
-            step = dl * min(STEP_GROW_MAX, max(STEP_SHRINK_MIN, STEP_SAFETY * math.sqrt(math.sqrt(tol_node / err))))
+            step = dl * min(STEP_GROW_MAX, max(STEP_SHRINK_MIN, STEP_SAFETY * math.sqrt(math.sqrt(tol / err))))
         else:
             step = dl * STEP_GROW_MAX
         a = b
@@ -604,36 +610,46 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
 
 
 @njit(cache=True)
-def _subsample(a, b, p0, p1, m0, m1, c0, c1, tol, out_d, out_t, ns):
-    """Store samples on (a, b] from the quintic Hermite interpolant H5 (t in [0, 1]), spaced so that linear
-    interpolation between them deviates from H5 by less than ``tol``; the last sample is the node b."""
+def _h5_curvature(a2, a3, a4, a5, x):
+    return abs(2.0 * a2 + x * (6.0 * a3 + x * (12.0 * a4 + x * 20.0 * a5)))
+
+
+@njit(cache=True)
+def _subsample(a, b, p0, p1, m0, m1, c0, c1, rtol, atol, out_d, out_t, ns):
+    """Store samples on (a, b] from the quintic Hermite interpolant H5 (t in [0, 1]; values p, derivatives m,
+    second derivatives c scaled to t), marching from a with steps dt = sqrt(8 (rtol H5(t) + atol) / |H5''|),
+    |H5''| the largest of its values at both ends and the middle of the step (times a margin), so that linear
+    interpolation between consecutive samples deviates from H5 by less than rtol * tau + atol at every point
+    (tau grows along the ray: the tolerance at the left end of a step binds). Values are kept monotonic and
+    within [p0, p1] (tau is); the last sample is the node b itself."""
     dp = p1 - p0
     a2 = 0.5 * c0
     a3 = 10.0 * dp - 6.0 * m0 - 4.0 * m1 - 1.5 * c0 + 0.5 * c1
     a4 = -15.0 * dp + 8.0 * m0 + 7.0 * m1 + 1.5 * c0 - c1
     a5 = 6.0 * dp - 3.0 * m0 - 3.0 * m1 - 0.5 * c0 + 0.5 * c1
-    # max |H5''| over t in [0, 1] (sampled at SUBSAMPLE_PROBES points; H5'' is a cubic)
-    m2 = 0.0
-    for i in range(SUBSAMPLE_PROBES):
-        x = i / (SUBSAMPLE_PROBES - 1.0)
-        d2 = 2.0 * a2 + x * (6.0 * a3 + x * (12.0 * a4 + x * 20.0 * a5))
-        if abs(d2) > m2:
-            m2 = abs(d2)
-    k = 1
-    if tol > 0.0 and m2 > 8.0 * tol:
-        k = int(math.ceil(math.sqrt(m2 / (8.0 * tol))))
-    elif tol <= 0.0 and m2 > 0.0:
-        k = SUBSAMPLE_MAX_NO_TOL
     cap = out_d.size
     lo = min(p0, p1)
     hi = max(p0, p1)
-    for i in range(1, k):
-        x = i / k
-        v = p0 + x * (m0 + x * (a2 + x * (a3 + x * (a4 + x * a5))))
-        if v < lo:
-            v = lo
-        elif v > hi:
-            v = hi
+    x = 0.0
+    v = p0
+    dt_min = 1.0 / SUBSAMPLE_MAX
+    while x < 1.0:
+        tol = rtol * v + atol
+        dt = 1.0 - x
+        for _ in range(SUBSAMPLE_ITER):  # shrink the step until the curvature it spans allows it
+            c = max(_h5_curvature(a2, a3, a4, a5, x), _h5_curvature(a2, a3, a4, a5, x + 0.5 * dt),
+                    _h5_curvature(a2, a3, a4, a5, x + dt)) * SUBSAMPLE_CURVATURE_MARGIN
+            if c * dt * dt <= 8.0 * tol:
+                break
+            dt = max(dt_min, min(0.5 * dt, math.sqrt(8.0 * tol / c)))
+        x += dt
+        if x >= 1.0 - SUBSAMPLE_MERGE * dt:
+            break
+        w = p0 + x * (m0 + x * (a2 + x * (a3 + x * (a4 + x * a5))))
+        if w > hi:
+            w = hi
+        if w > v:  # monotonic (and >= lo, since v starts at p0 = lo)
+            v = w
         if ns < cap:
             out_d[ns] = a + x * (b - a)
             out_t[ns] = v
@@ -670,6 +686,91 @@ def _gather_samples(n_out, cap_off, out_d, out_t, dst_off, dist, tau):
         for s in range(n_out[k]):
             dist[d + s] = out_d[a + s]
             tau[d + s] = out_t[a + s]
+
+
+# =========================================================================================================
+# exact tau to points (the "exact inward" reference): kd-tree traversal of each segment's capsule
+# =========================================================================================================
+@njit(cache=True)
+def _slab(o, u, lo, hi, tmin, tmax):
+    """Clip the parameter range [tmin, tmax] of o + t u to the slab lo <= x <= hi (one axis)."""
+    if u == 0.0:
+        if o < lo or o > hi:
+            return 1.0, 0.0
+        return tmin, tmax
+    t1 = (lo - o) / u
+    t2 = (hi - o) / u
+    if t1 > t2:
+        t1, t2 = t2, t1
+    return max(tmin, t1), min(tmax, t2)
+
+
+@njit(cache=True)
+def segment_column(data, wtree, sx, sy, sz, ux, uy, uz, s0, s1, stack):
+    """Exact optical depth along s in [s0, s1] from the source (sx, sy, sz) along unit u: the sum of partial
+    kernel columns of every tree particle whose support 2h meets the segment. ``data`` is KDTree.data,
+    ``wtree`` the column weights m kappa column_to_cgs / h^2 in tree order. Sum in tree order."""
+    pos, hs, perm, lo, hi, hmax, start, end, child = data
+    tau = 0.0
+    stack[0] = 0
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        i = stack[sp]
+        R = RADKERN * hmax[i] * NODE_MARGIN
+        a = s0
+        b = s1
+        a, b = _slab(sx, ux, lo[i, 0] - R, hi[i, 0] + R, a, b)
+        if a > b:
+            continue
+        a, b = _slab(sy, uy, lo[i, 1] - R, hi[i, 1] + R, a, b)
+        if a > b:
+            continue
+        a, b = _slab(sz, uz, lo[i, 2] - R, hi[i, 2] + R, a, b)
+        if a > b:
+            continue
+        c = child[i, 0]
+        if c >= 0:
+            stack[sp] = child[i, 1]
+            stack[sp + 1] = c
+            sp += 2
+            continue
+        for j in range(start[i], end[i]):
+            wj = wtree[j]
+            if wj == 0.0:
+                continue
+            x = pos[j, 0] - sx
+            y = pos[j, 1] - sy
+            z = pos[j, 2] - sz
+            hj = hs[j]
+            r2 = x * x + y * y + z * z
+            if not _segment_meets(x, y, z, r2, ux, uy, uz, s0, s1, RADKERN2 * hj * hj):
+                continue
+            t = x * ux + y * uy + z * uz
+            b2 = r2 - t * t
+            if b2 < 0.0:
+                b2 = 0.0
+            q = math.sqrt(b2) / hj
+            za, zb, pin, pout, half = column_setup(q)
+            g1 = column_eval(q, (s1 - t) / hj, za, zb, pin, pout, half)
+            g0 = column_eval(q, (s0 - t) / hj, za, zb, pin, pout, half)
+            tau += wj * (g1 - g0)
+    return tau
+
+
+@njit(parallel=True, cache=True)
+def _tau_points(data, wtree, sx, sy, sz, s0, points, order, out):
+    for kk in prange(points.shape[0]):
+        k = order[kk]
+        x = points[k, 0] - sx
+        y = points[k, 1] - sy
+        z = points[k, 2] - sz
+        L = math.sqrt(x * x + y * y + z * z)
+        if not L > s0:
+            out[k] = 0.0
+            continue
+        stack = np.empty(STACK_DEPTH, np.int64)
+        out[k] = segment_column(data, wtree, sx, sy, sz, x / L, y / L, z / L, s0, L, stack)
 
 
 # =========================================================================================================
@@ -796,3 +897,64 @@ def numba_threads() -> int:
     import numba
 
     return int(numba.get_num_threads())
+
+
+def exact_tau_points(particles: Particles, source_position, r_start, points, *, tree=None) -> np.ndarray:
+    """Exact tau from ``r_start`` to each point (M, 3) along the line from the source [dimensionless].
+
+    The sum over every live particle whose support meets the segment of its partial kernel column (closed
+    form). Points closer to the source than ``r_start`` get 0. ``tree``: a sphtau.tree.KDTree of these
+    particles (built here if None). Code units; kappa in cm^2/g.
+    """
+    from ..tree import PERM, build_tree
+
+    src, r_start, rel, h, weight = _check_common(particles, source_position, r_start)
+    pts = as_float_array("points", points)
+    if pts.ndim == 1 and pts.shape == (3,):
+        pts = pts.reshape(1, 3)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"points: expected shape (M, 3), got {pts.shape}")
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"points: non-finite point at index {i}: {pts[i]}")
+    if tree is None:
+        tree = build_tree(particles.positions, particles.h)
+    wtree = np.ascontiguousarray(weight[tree.data[PERM]])
+    out = np.empty(pts.shape[0])
+    if pts.shape[0] == 0:
+        return out
+    rel_p = pts - src
+    nonzero = np.any(rel_p != 0.0, axis=1)
+    key = np.full(pts.shape[0], -1, dtype=np.int64)
+    if nonzero.any():
+        key[nonzero] = vec2pix(SORT_ORDER, rel_p[nonzero])
+    order = np.argsort(key, kind="stable").astype(np.int64)  # neighbouring lines share tree nodes
+    _tau_points(tree.data, wtree, src[0], src[1], src[2], r_start, np.ascontiguousarray(pts), order, out)
+    return out
+
+
+def exact_tau_at(particles: Particles, source_position, r_start, targets, *, tree=None) -> np.ndarray:
+    """Exact tau (method "exact-inward") from ``r_start`` to each target particle's own position, along the
+    line from the source: the reference of the accuracy tests. ``targets``: live particle indices (or a
+    boolean mask). Returns (len(targets),) dimensionless; targets within r_start of the source get 0.
+    """
+    if not isinstance(particles, Particles):
+        raise InputError(f"particles: expected sphtau.Particles, got {type(particles).__name__}")
+    idx = np.asarray(targets)
+    if idx.dtype == bool:
+        if idx.shape != (particles.n,):
+            raise InputError(f"targets: boolean mask must have shape ({particles.n},), got {idx.shape}")
+        idx = np.flatnonzero(idx)
+    if idx.size and idx.dtype.kind not in "iu":
+        raise InputError(f"targets: expected particle indices, got dtype {idx.dtype}")
+    idx = idx.astype(np.int64, copy=False).reshape(-1)
+    bad = (idx < 0) | (idx >= particles.n)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"targets: index {idx[i]} at position {i} outside [0, {particles.n})")
+    dead = ~particles.alive[idx]
+    if dead.any():
+        i = int(np.flatnonzero(dead)[0])
+        raise InputError(f"targets: particle {idx[i]} (position {i}) is dead (h < 0) and has no tau")
+    return exact_tau_points(particles, source_position, r_start, particles.positions[idx], tree=tree)

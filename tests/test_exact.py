@@ -1,0 +1,357 @@
+"""The exact integrator (issue 4): kernel-column line integrals, outward rays and the exact-inward reference.
+
+Oracles: brute-force Gauss-Legendre quadrature of the SPH field kappa*rho(r) = sum_j m_j kappa_j W(|r - r_j|, h_j)
+(summed over all particles in numpy, breakpoints at every kernel edge), brute-force ray-particle overlaps, the
+closed-form column of a single particle, and analytic uniform-sphere / r^-2 wind columns.
+"""
+import numba
+import numpy as np
+import pytest
+
+from sphtau import AU_MSUN, CGS, InputError, Particles
+from sphtau.healpix import pix2vec
+from sphtau.integrate import END_FREE, END_SHADOW, END_TAU_MAX
+from sphtau.integrate.exact import (DEFAULT_ATOL, DEFAULT_RTOL, _check_common, exact_tau_at, exact_tau_points,
+                                    find_overlaps, trace_exact)
+from sphtau.kernel import C_NORM, COLUMN_KERNEL_0, column_kernel, kernel_f
+from sphtau.rays import RaySet, uniform_rays
+
+GAUSS_NODES = 8  # Gauss-Legendre nodes per smooth piece of the brute-force quadrature
+QUAD_CHUNK = 256  # quadrature points summed over all particles at once (bounds the memory)
+
+
+# ----------------------------------------------------------------------------------------------- oracles
+def sph_kappa_rho(points, p: Particles):
+    """kappa*rho [code mass / code length^3 * cm^2/g] at points (M, 3): direct sum over every live particle."""
+    live = p.alive
+    pos, h, w = p.positions[live], p.h[live], (p.masses * p.kappa)[live]
+    d = np.sqrt(((points[:, None, :] - pos[None, :, :]) ** 2).sum(-1)) / h[None, :]
+    f = np.where(d < 1, 1 - 1.5 * d**2 + 0.75 * d**3, np.where(d < 2, 0.25 * (2 - d) ** 3, 0.0))
+    return (f * (C_NORM * w / h**3)[None, :]).sum(1)
+
+
+def quadrature_tau(p: Particles, src, s0, s1, u):
+    """int_{s0}^{s1} kappa*rho(src + s u) ds * column_to_cgs by Gauss-Legendre on pieces between every point
+    where some kernel's r crosses 0, h or 2h (the integrand is smooth on each piece)."""
+    live = p.alive
+    x = p.positions[live] - src
+    h = p.h[live]
+    t = x @ u
+    b2 = np.maximum((x * x).sum(1) - t * t, 0.0)
+    cuts = [s0, s1]
+    for rad in (1.0, 2.0):
+        c2 = (rad * h) ** 2 - b2
+        ok = c2 > 0
+        cuts += list(t[ok] - np.sqrt(c2[ok])) + list(t[ok] + np.sqrt(c2[ok]))
+    cuts += list(t[b2 < (2.0 * h) ** 2])
+    cuts = np.unique(np.clip(cuts, s0, s1))
+    xg, wg = np.polynomial.legendre.leggauss(GAUSS_NODES)
+    a, b = cuts[:-1], cuts[1:]
+    s = (0.5 * (b - a)[:, None] * xg[None, :] + 0.5 * (a + b)[:, None]).ravel()
+    ww = (0.5 * (b - a)[:, None] * wg[None, :]).ravel()
+    total = 0.0
+    for k in range(0, s.size, QUAD_CHUNK):
+        pts = src[None, :] + s[k:k + QUAD_CHUNK, None] * u[None, :]
+        total += (sph_kappa_rho(pts, p) * ww[k:k + QUAD_CHUNK]).sum()
+    return total * p.units.column_to_cgs
+
+
+def brute_overlaps(rel, h, dirs, s0, ray_end):
+    """Set of (ray, particle) pairs whose segment [s0, ray_end] comes within 2h (same test, all pairs)."""
+    t = dirs @ rel.T
+    r2 = (rel * rel).sum(1)
+    s = np.clip(t, s0, ray_end[:, None])
+    d2 = r2[None, :] - 2 * s * t + s * s
+    i, j = np.nonzero(d2 < 4 * h[None, :] ** 2)
+    return set(zip(i.tolist(), j.tolist()))
+
+
+def random_cloud(n, seed, units=CGS, spread=(0.05, 1.5), box=4.0):
+    """Particles with unequal masses and opacities and h log-uniform over a factor ~30."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-box, box, (n, 3))
+    h = np.exp(rng.uniform(np.log(spread[0]), np.log(spread[1]), n))
+    m = rng.uniform(0.2, 3.0, n)
+    kap = rng.uniform(0.5, 2.0, n)
+    return Particles(pos, h, m, kap, units)
+
+
+# ----------------------------------------------------------------------------------------------- (a) oracle
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_exact_inward_matches_brute_force_quadrature(seed):
+    p = random_cloud(150, seed, units=AU_MSUN)
+    src = np.array([0.3, -0.2, 0.1])
+    r_start = 0.4
+    rng = np.random.default_rng(100 + seed)
+    targets = rng.choice(p.n, 12, replace=False)
+    tau = exact_tau_at(p, src, r_start, targets)
+    for k, j in enumerate(targets):
+        rel = p.positions[j] - src
+        L = np.linalg.norm(rel)
+        ref = quadrature_tau(p, src, r_start, L, rel / L) if L > r_start else 0.0
+        assert tau[k] == pytest.approx(ref, rel=1e-6, abs=1e-300), (j, tau[k], ref)
+
+
+def test_exact_points_matches_quadrature_with_dead_and_source_inside_kernels():
+    p0 = random_cloud(120, 7, spread=(0.3, 3.0), box=2.0)
+    h = p0.h.copy()
+    h[::10] = -1.0  # dead particles take no part
+    p = Particles(p0.positions, h, p0.masses, p0.kappa)
+    src = np.zeros(3)  # many kernels contain the source
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(6, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    for r_start in (0.0, 0.7):
+        pts = src + 3.0 * u
+        tau = exact_tau_points(p, src, r_start, pts)
+        for k in range(len(pts)):
+            ref = quadrature_tau(p, src, r_start, 3.0, u[k])
+            assert tau[k] == pytest.approx(ref, rel=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------- (b) one particle
+def test_single_particle_column():
+    m, kap, hh = 2.0, 3.0, 0.5
+    p = Particles(np.array([[5.0, 0.0, 0.0]]), np.array([hh]), m, kap, AU_MSUN)
+    col = m * kap / hh**2 * COLUMN_KERNEL_0 * AU_MSUN.column_to_cgs
+    # through the centre and beyond: the full column; to the centre: half of it
+    assert exact_tau_points(p, np.zeros(3), 1.0, [[9.0, 0, 0]])[0] == pytest.approx(col, rel=1e-13)
+    assert exact_tau_at(p, np.zeros(3), 1.0, [0])[0] == pytest.approx(0.5 * col, rel=1e-13)
+    # off-centre: impact parameter b = 0.3
+    assert exact_tau_points(p, np.array([0.0, 0.3, 0.0]), 1.0, [[12.0, 0.3, 0]])[0] == pytest.approx(
+        m * kap / hh**2 * column_kernel(0.6) * AU_MSUN.column_to_cgs, rel=1e-12)
+    # a ray straight through it (particle on a pixel centre): tau at the end = the full column
+    rays = uniform_rays(2)
+    i = 37
+    p2 = Particles(5.0 * rays.directions[i:i + 1], np.array([hh]), m, kap, AU_MSUN)
+    rt = trace_exact(p2, np.zeros(3), 1.0, rays)
+    d, tau = rt.ray(i)
+    assert tau[-1] == pytest.approx(col, rel=1e-12)
+    assert d[0] == 1.0 and tau[0] == 0.0
+    assert d[-1] == pytest.approx(5.0 + 2 * hh, rel=1e-12) and rt.end[i] == d[-1] and rt.end_kind[i] == END_FREE
+    assert np.all(np.diff(d) > 0) and np.all(np.diff(tau) >= 0)
+    assert np.interp(5.0, d, tau) == pytest.approx(0.5 * col, rel=2 * DEFAULT_RTOL)
+    # rays that miss the kernel carry a single sample, tau = 0
+    miss = rt.points_per_ray == 1
+    assert miss.sum() > rays.nray - 20
+    assert np.all(rt.tau[rt.offsets[:-1][miss]] == 0.0) and np.all(rt.end[miss] == 1.0)
+
+
+# ----------------------------------------------------------------------------------------------- overlaps
+def _random_frame(seed):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def _mixed_order_rays(frame):
+    """A non-uniform RaySet: order-3 rays in the first 6 base pixels, order-2 rays in the others."""
+    fine = np.arange(6 * 64)
+    coarse = np.arange(6 * 16, 12 * 16)
+    local = np.concatenate([pix2vec(3, fine), pix2vec(2, coarse)])
+    dirs = np.ascontiguousarray(local @ frame)
+    lookup = np.concatenate([np.arange(fine.size), fine.size + np.repeat(np.arange(coarse.size), 4)])
+    return RaySet(dirs, frame, 3, lookup, np.r_[np.full(fine.size, 3), np.full(coarse.size, 2)].astype(np.int8),
+                  np.r_[fine, coarse].astype(np.int64))
+
+
+@pytest.mark.parametrize("case", ["uniform", "rotated", "mixed", "shadow"])
+def test_overlaps_equal_brute_force(case):
+    p = random_cloud(300, 11, spread=(0.02, 2.5), box=3.0)
+    src = np.array([0.1, 0.2, -0.1])
+    frame = np.eye(3) if case == "uniform" else _random_frame(5)
+    rays = _mixed_order_rays(frame) if case == "mixed" else uniform_rays(3, frame)
+    r_start = 0.5
+    ends = np.full(rays.nray, np.inf)
+    if case == "shadow":
+        ends[::3] = np.random.default_rng(1).uniform(r_start, 3.0, ends[::3].size)
+        ends[5] = r_start
+    _, s0, rel, h, w = _check_common(p, src, r_start)
+    ray_off, parts, members = find_overlaps(rel, h, w, rays.directions, rays.frame, rays.lookup_order, s0, ends)
+    got = set()
+    for i in range(rays.nray):
+        for j in members[parts[ray_off[i]:ray_off[i + 1]]]:
+            got.add((i, int(j)))
+    want = brute_overlaps(rel, h, rays.directions, s0, ends)
+    assert got == want
+    assert len(got) == ray_off[-1]  # no duplicates
+
+
+# ----------------------------------------------------------------------------------------------- (c) rays vs inward
+def test_trace_samples_equal_exact_points():
+    p = random_cloud(400, 21, spread=(0.1, 1.0), box=3.0)
+    src = np.zeros(3)
+    rays = uniform_rays(2, _random_frame(2))
+    r_start = 0.3
+    rt = trace_exact(p, src, r_start, rays)
+    assert np.all(rt.distance[rt.offsets[:-1]] == r_start) and np.all(rt.tau[rt.offsets[:-1]] == 0.0)
+    assert np.all(rt.end_kind == END_FREE)
+    for i in range(0, rays.nray, 7):
+        d, tau = rt.ray(i)
+        assert np.all(np.diff(d) > 0) and np.all(np.diff(tau) >= 0)
+        ref = exact_tau_points(p, src, r_start, src + d[:, None] * rays.directions[i][None, :])
+        # every sample holds tau to the requested tolerance (nodes exactly, samples between them from the
+        # quintic Hermite interpolant of exact values; its error is estimated, hence the factor 2)
+        assert np.all(np.abs(tau - ref) <= 2 * (DEFAULT_RTOL * ref + DEFAULT_ATOL) + 1e-13 * ref.max()), i
+        assert tau[-1] == pytest.approx(ref[-1], rel=1e-12)
+        # linear interpolation between samples: within the tolerance
+        s = np.random.default_rng(i).uniform(d[0], d[-1], 60)
+        ref_s = exact_tau_points(p, src, r_start, src + s[:, None] * rays.directions[i][None, :])
+        assert np.all(np.abs(np.interp(s, d, tau) - ref_s) <= 2 * (DEFAULT_RTOL * ref_s + DEFAULT_ATOL)), i
+
+
+def test_particles_on_rays_get_their_exact_tau():
+    # particles placed exactly on ray directions: interpolating their ray at their distance = exact_tau_at
+    rng = np.random.default_rng(4)
+    rays = uniform_rays(3)
+    base = random_cloud(300, 31, spread=(0.15, 0.8), box=3.0)
+    on = rng.choice(rays.nray, 40, replace=False)
+    dist = rng.uniform(0.5, 3.5, on.size)
+    pos = np.concatenate([base.positions, dist[:, None] * rays.directions[on]])
+    n_on = on.size
+    p = Particles(pos, np.r_[base.h, rng.uniform(0.1, 0.5, n_on)], np.r_[base.masses, np.ones(n_on)],
+                  np.r_[base.kappa, np.ones(n_on)])
+    rt = trace_exact(p, np.zeros(3), 0.25, rays, rtol=1e-5)
+    ref = exact_tau_at(p, np.zeros(3), 0.25, np.arange(base.n, p.n))
+    got = np.array([np.interp(dist[k], *rt.ray(on[k])) for k in range(n_on)])
+    np.testing.assert_allclose(got, ref, rtol=3e-5, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------- (d) analytic
+def test_uniform_sphere_matches_analytic_column():
+    from sphtau.models import uniform_sphere
+
+    rho, kap, R = 2.0, 0.7, 1.0
+    model = uniform_sphere(6000, radius=R, rho=rho, kappa=kap, seed=1)
+    p = model.particles
+    r = np.linalg.norm(p.positions, axis=1)
+    r_start = 0.1
+    bulk = np.flatnonzero((r > 0.3) & (r < 0.6))[:60]
+    tau = exact_tau_at(p, np.zeros(3), r_start, bulk)
+    analytic = kap * rho * (r[bulk] - r_start)
+    # inside the sphere the SPH density of the lattice equals rho to ~0.1% (checked here), so the exact
+    # line integral must equal the analytic kappa rho (r - r_start) to that level
+    mid = 0.5 * p.positions[bulk[:10]]
+    dens = sph_kappa_rho(mid, p) / kap
+    assert np.allclose(dens, rho, rtol=3e-3)
+    np.testing.assert_allclose(tau, analytic, rtol=5e-3)
+    # tau through the whole sphere along random lines: the analytic chord 2 kappa rho R, less the SPH edge
+    # (the density falls off over ~2h at the surface; the SPH field's own line integral is the reference)
+    u = np.random.default_rng(0).normal(size=(2, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    full = exact_tau_points(p, np.zeros(3), 0.0, 3 * R * u)
+    for k in range(2):
+        assert full[k] == pytest.approx(quadrature_tau(p, np.zeros(3), 0.0, 3 * R, u[k]), rel=1e-6)
+        assert full[k] == pytest.approx(kap * rho * R, rel=0.03)
+
+
+def test_wind_matches_analytic_tau_in_the_bulk():
+    from sphtau.interpolate import interpolate_to_points
+    from sphtau.models import binary_wind
+
+    model = binary_wind(20_000, spiral=False, companion=False, kappa=1.0, seed=3)
+    p, star = model.particles, model.star
+    r = np.linalg.norm(p.positions - star.position, axis=1)
+    r_in, r_out = model.params["r_in"], model.params["r_out"]
+    bulk = np.flatnonzero((r > r_in + 0.25 * (r_out - r_in)) & (r < r_in + 0.7 * (r_out - r_in)))
+    sel = bulk[np.random.default_rng(0).choice(bulk.size, 200, replace=False)]
+    ref = exact_tau_at(p, star.position, star.radius, sel)
+    analytic = model.analytic_tau(r[sel], star.radius)
+    # the shells' SPH density is ~0.75x intended on the innermost shell and ~1.00-1.02x in the bulk (see
+    # sphtau.models.wind): tau from r_in picks up the inner deficit, so the exact reference sits a few per
+    # cent below the analytic value; compare the bulk increments tau(r) - tau(r_a) too, where they agree better
+    assert np.median(ref / analytic) == pytest.approx(1.0, abs=0.05)
+    # outward exact rays + 4-ray interpolation reproduce the exact per-particle reference
+    rays = uniform_rays(4)
+    rt = trace_exact(p, star.position, star.radius, rays)
+    tau = interpolate_to_points(p.positions[sel], star.position, rays, rt, rays=4, weight_power=2)
+    assert np.median(np.abs(tau / ref - 1)) < 0.01
+
+
+# ----------------------------------------------------------------------------------------------- (e) threads
+def test_results_independent_of_thread_count():
+    p = random_cloud(500, 41, spread=(0.05, 1.0), box=3.0)
+    rays = uniform_rays(3, _random_frame(9))
+    ends = np.full(rays.nray, np.inf)
+    ends[::4] = 2.0
+    old = numba.get_num_threads()
+    res = []
+    try:
+        for nt in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(nt)
+            rt = trace_exact(p, np.zeros(3), 0.2, rays, ends)
+            res.append((rt, exact_tau_at(p, np.zeros(3), 0.2, np.arange(p.n))))
+    finally:
+        numba.set_num_threads(old)
+    (a, ta), (b, tb) = res
+    for name in ("offsets", "distance", "tau", "end", "end_kind"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert np.array_equal(ta, tb)
+
+
+# ----------------------------------------------------------------------------------------------- (f) shadows
+def test_shadowed_rays_stop_at_their_end():
+    p = random_cloud(400, 51, spread=(0.1, 0.8), box=3.0)
+    src = np.zeros(3)
+    rays = uniform_rays(2)
+    r_start = 0.3
+    ends = np.full(rays.nray, np.inf)
+    rng = np.random.default_rng(2)
+    shadow = rng.choice(rays.nray, 60, replace=False)
+    ends[shadow] = rng.uniform(r_start, 2.5, shadow.size)
+    ends[shadow[0]] = r_start
+    rt = trace_exact(p, src, r_start, rays, ends)
+    free = np.setdiff1d(np.arange(rays.nray), shadow)
+    assert np.all(rt.end_kind[shadow] == END_SHADOW) and np.all(rt.end[shadow] == ends[shadow])
+    assert np.all(rt.end_kind[free] == END_FREE)
+    last = rt.distance[rt.offsets[1:] - 1]
+    assert np.all(last[shadow] == ends[shadow])
+    tau_end = rt.tau[rt.offsets[1:] - 1]
+    ref = exact_tau_points(p, src, r_start, ends[shadow, None] * rays.directions[shadow])
+    np.testing.assert_allclose(tau_end[shadow], ref, rtol=1e-12, atol=1e-14)
+    assert rt.points_per_ray[shadow[0]] == 1
+    # the same rays unshadowed agree up to the end
+    rt_free = trace_exact(p, src, r_start, rays)
+    for i in shadow[1:10]:
+        d, t = rt.ray(i)
+        df, tf = rt_free.ray(i)
+        assert np.interp(d[-1], df, tf) == pytest.approx(t[-1], rel=3 * DEFAULT_RTOL, abs=1e-12)
+
+
+def test_tau_max_and_empty_rays():
+    p = random_cloud(300, 61, spread=(0.2, 0.8), box=2.0)
+    rays = uniform_rays(2)
+    full = trace_exact(p, np.zeros(3), 0.1, rays)
+    cap = 0.5 * np.median(full.tau[full.offsets[1:] - 1])
+    rt = trace_exact(p, np.zeros(3), 0.1, rays, tau_max=cap)
+    stopped = rt.end_kind == END_TAU_MAX
+    assert stopped.any()
+    last = rt.tau[rt.offsets[1:] - 1]
+    assert np.all(last[stopped] >= cap) and np.all(last[~stopped] < cap + 1e-300)
+    # a cloud far off to one side: most rays meet nothing
+    far = Particles(np.array([[50.0, 0.0, 0.0]]), np.array([1.0]), 1.0, 1.0)
+    rt = trace_exact(far, np.zeros(3), 0.1, rays)
+    empty = rt.points_per_ray == 1
+    assert empty.sum() >= rays.nray - 4
+    assert np.all(rt.end[empty] == 0.1) and np.all(rt.end_kind == END_FREE)
+
+
+def test_bad_input():
+    p = random_cloud(20, 1)
+    rays = uniform_rays(1)
+    with pytest.raises(InputError, match="ray_end"):
+        trace_exact(p, np.zeros(3), 0.5, rays, np.r_[np.inf, 0.1, np.full(rays.nray - 2, np.inf)])
+    with pytest.raises(InputError, match="ray_end"):
+        trace_exact(p, np.zeros(3), 0.5, rays, np.full(rays.nray - 1, np.inf))
+    with pytest.raises(InputError, match="r_start"):
+        trace_exact(p, np.zeros(3), -1.0, rays)
+    with pytest.raises(InputError, match="rtol"):
+        trace_exact(p, np.zeros(3), 0.5, rays, rtol=0.0)
+    with pytest.raises(InputError, match="rayset"):
+        trace_exact(p, np.zeros(3), 0.5, "rays")
+    with pytest.raises(InputError, match="source_position"):
+        exact_tau_at(p, [0.0, np.nan, 0.0], 0.5, [1])
+    with pytest.raises(InputError, match="targets"):
+        exact_tau_at(p, np.zeros(3), 0.5, [3, 25])
+    dead = Particles(p.positions, np.r_[-1.0, p.h[1:]], p.masses, p.kappa)
+    with pytest.raises(InputError, match="dead"):
+        exact_tau_at(dead, np.zeros(3), 0.5, [0])
