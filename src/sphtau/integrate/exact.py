@@ -67,7 +67,7 @@ COS_MARGIN = 1e-12            # and this much on the cosine thresholds of the de
 MAX_CHUNKS = 64               # particle chunks of the counting sort (contiguous in direction order)
 BUFFER_SLACK = 1.25           # per-chunk hit buffer: BUFFER_SLACK * expected rays in each cap + BUFFER_EXTRA
 BUFFER_EXTRA = 8
-SORT_ORDER = 10               # particles are ordered by their HEALPix pixel at min(lookup_order, this)
+SORT_ORDER = 8                # particles are ordered by their HEALPix pixel at min(lookup_order, this)
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
 
 # --- output buffers ---------------------------------------------------------------------------------------
@@ -269,25 +269,32 @@ def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
     ``members`` lists the participating particles sorted by direction (HEALPix nested order), so that the
     particles of one ray sit close together in ``members``-ordered arrays.
     """
+    ray_off, parts, members, _ = _find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end)
+    return ray_off, parts, members
+
+
+def _find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
+    """find_overlaps, also returning the members' (rel, r2, h, weight) in members order."""
     nray = dirs.shape[0]
-    r2 = np.einsum("ij,ij->i", rel, rel)
-    r = np.sqrt(r2)
-    far = np.max(ray_end) if nray else 0.0
-    use = (h > 0) & (weight > 0) & (r + RADKERN * h > r_start) & (r - RADKERN * h < far)
-    members = np.flatnonzero(use).astype(np.int64)
-    cosc = _caps(r, h, r_start, members)
-    keep = cosc <= 1.0
-    members, cosc = members[keep], cosc[keep]
-    vdir = np.empty((members.size, 3))
+    far = float(np.max(ray_end)) if nray else 0.0
+    n_all = rel.shape[0]
+    r2 = np.empty(n_all)
+    cosc_all = np.empty(n_all)
+    _select(rel, h, weight, float(r_start), far, r2, cosc_all)
+    members = np.flatnonzero(cosc_all <= 1.0).astype(np.int64)
+    sort_order = min(int(lookup_order), SORT_ORDER)
     key = np.empty(members.size, dtype=np.int64)
-    _directions(rel, r, members, frame, np.int64(2 ** min(int(lookup_order), SORT_ORDER)), vdir, key)
-    srt = np.argsort(key, kind="stable")
-    members, cosc, vdir = members[srt], np.ascontiguousarray(cosc[srt]), np.ascontiguousarray(vdir[srt])
-    m_rel = np.ascontiguousarray(rel[members])
-    m_r2 = np.ascontiguousarray(r2[members])
-    m_h = np.ascontiguousarray(h[members])
-    cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(lookup_order, frame, dirs)
+    _direction_keys(rel, r2, members, frame, np.int64(2 ** sort_order), key)
+    members = members[_counting_argsort(key, 12 * 4 ** sort_order + 1)]
     n = members.size
+    vdir = np.empty((n, 3))
+    cosc = np.empty(n)
+    m_rel = np.empty((n, 3))
+    m_r2 = np.empty(n)
+    m_h = np.empty(n)
+    m_w = np.empty(n)
+    _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
+    cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(lookup_order, frame, dirs)
     nchunk = int(max(1, min(MAX_CHUNKS, CHUNK_TABLE_ENTRIES // max(nray, 1), n)))
     hist = np.zeros((nchunk, nray), dtype=np.int64)
     est = np.empty(nchunk, dtype=np.int64)
@@ -317,41 +324,83 @@ def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
     if not fits.all():  # chunks whose buffer was too small: descend again, writing ray-major directly
         _overlap_pass(1, all_chunks[~fits], nchunk, *args, np.zeros((nchunk, 0), dtype=np.int64), pos, parts,
                       np.zeros(0, dtype=np.int32), curs, cend, pcount)
-    return ray_off, parts, members
+    return ray_off, parts, members, (m_rel, m_r2, m_h, m_w)
 
 
 @njit(parallel=True, cache=True)
-def _directions(rel, r, members, frame, nside, vdir, key):
-    """Unit direction of each member in the HEALPix frame (0 at the source) and its nested pixel at nside
-    (-1 at the source)."""
+def _select(rel, h, weight, s0, far, r2, cosc):
+    """|rel|^2 and the cap cosine of every particle; cosc = 2 (> 1) for those taking no part: dead, zero
+    weight, support inside the start sphere or beyond every ray's end."""
+    for j in prange(h.size):
+        x = rel[j, 0]
+        y = rel[j, 1]
+        z = rel[j, 2]
+        rr = x * x + y * y + z * z
+        r2[j] = rr
+        hj = h[j]
+        if not (hj > 0.0 and weight[j] > 0.0):
+            cosc[j] = 2.0
+            continue
+        r = math.sqrt(rr)
+        if r - RADKERN * hj >= far:
+            cosc[j] = 2.0
+            continue
+        cosc[j] = _cap(r, hj, s0)
+
+
+@njit(parallel=True, cache=True)
+def _direction_keys(rel, r2, members, frame, nside, key):
+    """Nested pixel at nside of each member's direction in the HEALPix frame (-1 at the source)."""
     for k in prange(members.size):
         j = members[k]
-        if r[j] > 0.0:
-            x = (frame[0, 0] * rel[j, 0] + frame[0, 1] * rel[j, 1] + frame[0, 2] * rel[j, 2]) / r[j]
-            y = (frame[1, 0] * rel[j, 0] + frame[1, 1] * rel[j, 1] + frame[1, 2] * rel[j, 2]) / r[j]
-            z = (frame[2, 0] * rel[j, 0] + frame[2, 1] * rel[j, 1] + frame[2, 2] * rel[j, 2]) / r[j]
-            vdir[k, 0] = x
-            vdir[k, 1] = y
-            vdir[k, 2] = z
+        if r2[j] > 0.0:
+            x = frame[0, 0] * rel[j, 0] + frame[0, 1] * rel[j, 1] + frame[0, 2] * rel[j, 2]
+            y = frame[1, 0] * rel[j, 0] + frame[1, 1] * rel[j, 1] + frame[1, 2] * rel[j, 2]
+            z = frame[2, 0] * rel[j, 0] + frame[2, 1] * rel[j, 1] + frame[2, 2] * rel[j, 2]
             key[k] = vec2pix_nest(nside, x, y, z)
+        else:
+            key[k] = -1
+
+
+@njit(cache=True)
+def _counting_argsort(key, nkeys):
+    """Stable argsort of integer keys in [-1, nkeys - 1) (O(n + nkeys))."""
+    count = np.zeros(nkeys + 1, np.int64)
+    for i in range(key.size):
+        count[key[i] + 2] += 1
+    for b in range(nkeys):
+        count[b + 1] += count[b]
+    order = np.empty(key.size, np.int64)
+    for i in range(key.size):
+        b = key[i] + 1
+        order[count[b]] = i
+        count[b] += 1
+    return order
+
+
+@njit(parallel=True, cache=True)
+def _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w):
+    """Member arrays in members order, with each member's unit direction in the HEALPix frame (0 at the source)."""
+    for k in prange(members.size):
+        j = members[k]
+        x = rel[j, 0]
+        y = rel[j, 1]
+        z = rel[j, 2]
+        m_rel[k, 0] = x
+        m_rel[k, 1] = y
+        m_rel[k, 2] = z
+        m_r2[k] = r2[j]
+        m_h[k] = h[j]
+        m_w[k] = weight[j]
+        cosc[k] = cosc_all[j]
+        if r2[j] > 0.0:
+            ir = 1.0 / math.sqrt(r2[j])
+            for d in range(3):
+                vdir[k, d] = (frame[d, 0] * x + frame[d, 1] * y + frame[d, 2] * z) * ir
         else:
             vdir[k, 0] = 0.0
             vdir[k, 1] = 0.0
             vdir[k, 2] = 0.0
-            key[k] = -1
-
-
-@njit(parallel=True, cache=True)
-def _caps_kernel(r, h, s0, active, out):
-    for k in prange(active.size):
-        j = active[k]
-        out[k] = _cap(r[j], h[j], s0)
-
-
-def _caps(r, h, s0, active):
-    out = np.empty(active.size)
-    _caps_kernel(r, h, float(s0), active, out)
-    return out
 
 
 # =========================================================================================================
@@ -835,12 +884,8 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
         i = int(np.flatnonzero(bad)[0])
         raise InputError(f"ray_end: must be >= r_start = {r_start:g} or inf; bad value {ray_end[i]!r} at index {i}")
     frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
-    ray_off, parts, members = find_overlaps(rel, h, weight, dirs, frame, int(rayset.lookup_order), r_start,
-                                            ray_end)
-    rel = np.ascontiguousarray(rel[members])
-    h = np.ascontiguousarray(h[members])
-    weight = np.ascontiguousarray(weight[members])
-    r2 = np.einsum("ij,ij->i", rel, rel)
+    ray_off, parts, members, (rel, r2, h, weight) = _find_overlaps(rel, h, weight, dirs, frame,
+                                                                   int(rayset.lookup_order), r_start, ray_end)
     n_ov = np.diff(ray_off)
     caps = CAP_BASE + (n_ov * CAP_PER_OVERLAP).astype(np.int64)
     cum = np.cumsum(caps)
