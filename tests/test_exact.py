@@ -11,8 +11,9 @@ import pytest
 from sphtau import AU_MSUN, CGS, InputError, Particles
 from sphtau.healpix import pix2vec
 from sphtau.integrate import END_FREE, END_SHADOW, END_TAU_MAX
-from sphtau.integrate.exact import (DEFAULT_ATOL, DEFAULT_RTOL, _check_common, exact_tau_at, exact_tau_points,
-                                    find_overlaps, trace_exact)
+from sphtau.integrate.exact import (BUFFER_EXTRA, BUFFER_SLACK, DEFAULT_ATOL, DEFAULT_RTOL, DESCENT_MAX_ORDER,
+                                    _check_common, _find_overlaps, exact_tau_at, exact_tau_points, find_overlaps,
+                                    trace_exact)
 from sphtau.kernel import C_NORM, COLUMN_KERNEL_0, column_kernel, kernel_f
 from sphtau.rays import RaySet, uniform_rays
 
@@ -154,24 +155,35 @@ def _mixed_order_rays(frame):
                   np.r_[fine, coarse].astype(np.int64))
 
 
-@pytest.mark.parametrize("case", ["uniform", "rotated", "mixed", "shadow"])
+@pytest.mark.parametrize("case", ["uniform", "rotated", "mixed", "shadow", "no-buffer", "fine-rays"])
 def test_overlaps_equal_brute_force(case):
     p = random_cloud(300, 11, spread=(0.02, 2.5), box=3.0)
     src = np.array([0.1, 0.2, -0.1])
     frame = np.eye(3) if case == "uniform" else _random_frame(5)
     rays = _mixed_order_rays(frame) if case == "mixed" else uniform_rays(3, frame)
+    if case == "fine-rays":  # rays finer than the pixel descent goes: located by their coarser pixel
+        fine = DESCENT_MAX_ORDER + 1
+        pix = np.sort(np.random.default_rng(3).choice(12 * 4**fine, 6000, replace=False))
+        rays = RaySet(np.ascontiguousarray(pix2vec(fine, pix) @ frame), frame, fine, np.zeros(1, np.int64),
+                      np.full(pix.size, fine, np.int8), pix)
     r_start = 0.5
     ends = np.full(rays.nray, np.inf)
     if case == "shadow":
         ends[::3] = np.random.default_rng(1).uniform(r_start, 3.0, ends[::3].size)
         ends[5] = r_start
     _, s0, rel, h, w = _check_common(p, src, r_start)
-    ray_off, parts, members = find_overlaps(rel, h, w, rays.directions, rays.frame, rays.lookup_order, s0, ends)
+    if case == "uniform":
+        ray_off, parts, members = find_overlaps(rel, h, w, rays.directions, rays.frame, rays.lookup_order, s0, ends)
+    else:
+        slack = (0.0, 0.0) if case == "no-buffer" else (BUFFER_SLACK, BUFFER_EXTRA)  # no-buffer: chunks redone
+        ray_off, parts, members, _ = _find_overlaps(rel, h, w, rays.directions, rays.frame, rays.lookup_order, s0,
+                                                    ends, *slack)
     got = set()
     for i in range(rays.nray):
         for j in members[parts[ray_off[i]:ray_off[i + 1]]]:
             got.add((i, int(j)))
     want = brute_overlaps(rel, h, rays.directions, s0, ends)
+    assert len(want) > 10 * rays.nray ** 0.5  # plenty of pairs to compare
     assert got == want
     assert len(got) == ray_off[-1]  # no duplicates
 

@@ -92,16 +92,6 @@ def test_partial_column_derivative_is_the_kernel():
             assert num == pytest.approx(_line_integrand(z, q), abs=1e-9)
 
 
-def test_column_eval_rate_matches_partial_column_and_kernel():
-    from sphtau.kernel import column_eval_rate, column_setup
-    for q in (0.0, 1e-8, 0.5, 0.999, 1.0, 1.5, 1.99):
-        consts = column_setup(q)
-        for z in np.linspace(-2.2, 2.2, 89):
-            g, rate = column_eval_rate(q, z, *consts)
-            assert g == pytest.approx(partial_column_kernel(q, z), abs=1e-16)
-            assert rate == pytest.approx(_line_integrand(z, q), abs=1e-15)
-
-
 def test_column_eval_derivs_matches_finite_differences():
     from sphtau.kernel import column_eval_derivs, column_setup
     eps = 1e-6

@@ -159,39 +159,6 @@ def partial_column_kernel(q, z):
 
 
 @njit(cache=True)
-def column_eval_rate(q, z, za, zb, pin, pout, half):
-    """(G(q, z), dG/dz) from the constants of ``column_setup(q)``: the partial column and the normalised
-    kernel on the line, dG/dz = C_NORM f(sqrt(q^2 + z^2)), sharing one square root and one logarithm."""
-    az = abs(z)
-    if az >= zb:
-        if z >= 0.0:
-            return 2.0 * C_NORM * half, 0.0
-        return 0.0, 0.0
-    q2 = q * q
-    z2 = az * az
-    r = np.sqrt(q2 + z2)
-    ash = 0.0
-    if q > 0.0:
-        ash = np.log((az + r) / q)
-    i2 = q2 * az + z2 * az / 3.0
-    i3 = 0.25 * az * r * r * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
-    if az <= za and q < 1.0:
-        f = az - 1.5 * i2 + 0.75 * i3
-        rate = 1.0 - 1.5 * r * r + 0.75 * r * r * r
-    else:
-        i1 = 0.5 * (az * r + q2 * ash)
-        f = pin + (2.0 * az - 3.0 * i1 + 1.5 * i2 - 0.25 * i3) - pout
-        if f > half:
-            f = half
-        t = 2.0 - r
-        rate = 0.25 * t * t * t if t > 0.0 else 0.0
-    if z >= 0.0:
-        return C_NORM * (half + f), C_NORM * rate
-    g = C_NORM * (half - f)
-    return (g if g > 0.0 else 0.0), C_NORM * rate
-
-
-@njit(cache=True)
 def column_eval_derivs(q, z, za, zb, pin, pout, half):
     """(G(q, z), dG/dz, d2G/dz2) from the constants of ``column_setup(q)``: the partial column, the
     normalised kernel C_NORM f(r) on the line and its z-derivative C_NORM f'(r) z / r, r = sqrt(q^2 + z^2)."""

@@ -15,13 +15,16 @@ Two entry points:
        descent of the nested HEALPix hierarchy (pixel centres within cap + pixel radius) finds the pixels at the
        ray set's ``lookup_order`` that may hold such rays; each candidate (particle, ray) pair is then decided by
        geometry alone (distance from the particle to the ray segment < 2h), so any ray set whose rays can be
-       located by a pixel at ``lookup_order`` works (mixed orders included). Count pass, prefix sum, fill pass,
-       written directly in ray-major order (per-chunk counting sort): memory 4 bytes per overlap.
-    2. Per ray, the overlapping kernels sorted by entry point are swept outwards with an adaptive step: tau and
-       its derivative kappa*rho are evaluated exactly at each trial point, and a step is accepted when the cubic
-       Hermite estimate of the linear-interpolation error is below ``rtol * tau + atol``. Samples therefore sit
-       where linear interpolation along the ray is accurate; there is no cap on their number. Gaps between
-       kernels get one sample at each end (tau is constant there).
+       located by a pixel at ``lookup_order`` works (mixed orders included). Particles are processed in
+       direction order, in chunks: one descent pass counts the hits per (chunk, ray) and buffers each particle's
+       rays, a prefix sum gives every (chunk, ray) its slot, and a scatter writes the ray-major CSR (chunks whose
+       buffer estimate was too small descend again). Peak memory ~8 bytes per overlap.
+    2. Per ray, the overlapping kernels sorted by entry point are swept outwards. At nodes tau, kappa*rho and
+       d(kappa*rho)/ds are exact (closed-form column kernels); a node step is accepted when the quintic and cubic
+       Hermite interpolants between nodes differ by less than ``rtol * tau + atol`` and it spans at most
+       ``MAX_STEP_H`` smoothing lengths of any kernel it crosses. Between nodes samples follow the quintic
+       interpolant, spaced so that linear interpolation between them stays within ``rtol * tau + atol``
+       pointwise. Gaps between kernels get one sample at each end (tau is constant there). No cap on samples.
 
 ``exact_tau_at``  (method "exact-inward")  tau from ``r_start`` to each target particle along the line from the
     source, as the exact sum over every particle whose support meets that segment (kd-tree traversal of the
@@ -68,6 +71,7 @@ MAX_CHUNKS = 64               # particle chunks of the counting sort (contiguous
 BUFFER_SLACK = 1.25           # per-chunk hit buffer: BUFFER_SLACK * expected rays in each cap + BUFFER_EXTRA
 BUFFER_EXTRA = 8
 SORT_ORDER = 8                # particles are ordered by their HEALPix pixel at min(lookup_order, this)
+DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, this) (tables: 25 MB at order 8)
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
 
 # --- output buffers ---------------------------------------------------------------------------------------
@@ -127,7 +131,7 @@ def _segment_meets(x, y, z, r2, ux, uy, uz, s0, s1, R2):
 
 @njit(cache=True)
 def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays,
-             thr, stack_o, stack_p, mode, c, hist, pos, parts, buf, curs, cend):
+             thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts, buf, curs, cend):
     """Every ray of the pixels at the finest level whose centre lies within (cap + pixel radius) of the
     particle's direction ``v``, tested exactly. Mode 1: write j to ``parts`` at ``pos[c, ray]``; mode 2: count
     the hit in ``hist[c, ray]`` and append the ray to ``buf`` at ``curs[c]`` while below ``cend[c]``.
@@ -136,13 +140,25 @@ def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r
     sinc = math.sqrt(max(0.0, 1.0 - cosc * cosc))
     theta = math.acos(max(-1.0, min(1.0, cosc)))
     for o in range(L + 1):
+        # thr: the pixel may hold rays in the cap; thr_in: every ray of the pixel lies in the cap
         if cosc <= -1.0 or theta + rad[o] >= math.pi:
             thr[o] = -2.0
         else:
             thr[o] = cosc * cos_r[o] - sinc * sin_r[o] - COS_MARGIN
+        if cosc <= -1.0:
+            thr_in[o] = -2.0
+        elif theta > rad[o]:
+            thr_in[o] = cosc * cos_r[o] + sinc * sin_r[o] + COS_MARGIN
+        else:
+            thr_in[o] = 2.0
     vx, vy, vz = v[0], v[1], v[2]
     x, y, z = rel[j, 0], rel[j, 1], rel[j, 2]
+    rr = r2[j]
     R2 = RADKERN2 * h[j] * h[j]
+    hrow = hist[c]
+    prow = pos[c]
+    cur = curs[c]
+    cend_c = cend[c]
     sp = 0
     for p in range(11, -1, -1):
         stack_o[sp] = 0
@@ -154,26 +170,30 @@ def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r
         o = stack_o[sp]
         p = stack_p[sp]
         k = lev_off[o] + p
-        if cen[k, 0] * vx + cen[k, 1] * vy + cen[k, 2] * vz < thr[o]:
+        dot = cen[k, 0] * vx + cen[k, 1] * vy + cen[k, 2] * vz
+        if dot < thr[o]:
             continue
-        if o < L:
+        if o < L and dot < thr_in[o]:
             for ch in range(3, -1, -1):
                 stack_o[sp] = o + 1
                 stack_p[sp] = 4 * p + ch
                 sp += 1
             continue
-        for q in range(pix_off[p], pix_off[p + 1]):
+        # rays homed in the pixel (or, for a pixel inside the cap, in all its descendants at level L)
+        shift = 2 * (L - o)
+        for q in range(pix_off[p << shift], pix_off[(p + 1) << shift]):
             i = pix_rays[q]
-            if _segment_meets(x, y, z, r2[j], dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], R2):
+            if _segment_meets(x, y, z, rr, dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], R2):
                 hits += 1
                 if mode == 1:
-                    parts[pos[c, i]] = j
-                    pos[c, i] += 1
+                    parts[prow[i]] = j
+                    prow[i] += 1
                 else:
-                    hist[c, i] += 1
-                    if curs[c] < cend[c]:
-                        buf[curs[c]] = i
-                    curs[c] += 1
+                    hrow[i] += 1
+                    if cur < cend_c:
+                        buf[cur] = i
+                    cur += 1
+    curs[c] = cur
     return hits
 
 
@@ -187,12 +207,13 @@ def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_en
     for ic in prange(chunks.size):
         c = chunks[ic]
         thr = np.empty(L + 1)
+        thr_in = np.empty(L + 1)
         stack_o = np.empty(12 + 4 * (L + 1), np.int64)
         stack_p = np.empty(12 + 4 * (L + 1), np.int64)
         for j in range(c * n // nchunk, (c + 1) * n // nchunk):
             pcount[j] = _descend(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
-                                 sin_r, pix_off, pix_rays, thr, stack_o, stack_p, mode, c, hist, pos, parts, buf,
-                                 curs, cend)
+                                 sin_r, pix_off, pix_rays, thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts,
+                                 buf, curs, cend)
 
 
 @njit(parallel=True, cache=True)
@@ -210,15 +231,15 @@ def _scatter_buffered(chunks, nchunk, n, cbeg, pcount, buf, pos, parts):
 
 
 @njit(parallel=True, cache=True)
-def _hit_estimates(cosc, nray, nchunk, out):
-    """Buffer slots per chunk: the expected number of rays in each particle's cap (uniform ray density),
-    with margin (BUFFER_SLACK, BUFFER_EXTRA); a chunk that needs more is redone without buffer."""
+def _hit_estimates(cosc, nray, nchunk, slack, extra, out):
+    """Buffer slots per chunk: the expected number of rays in each particle's cap (uniform ray density) times
+    ``slack``, plus ``extra`` per particle; a chunk that needs more is redone without buffer."""
     n = cosc.size
     for c in prange(nchunk):
         tot = 0.0
         for j in range(c * n // nchunk, (c + 1) * n // nchunk):
             frac = 0.5 * (1.0 - max(-1.0, cosc[j]))
-            tot += BUFFER_SLACK * nray * frac + BUFFER_EXTRA
+            tot += slack * nray * frac + extra
         out[c] = np.int64(tot)
 
 
@@ -236,7 +257,8 @@ def _chunk_positions(hist, ray_off, pos):
 def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
     """Pixel centres of every level 0..order (flat, per-level offsets), pixel radii, and the CSR map from
     a pixel at ``order`` to the rays whose direction it holds. The radius of the finest level is the largest
-    angle between a ray and its pixel's centre (0 for rays at pixel centres), not the pixel's own radius."""
+    angle between a ray and its pixel's centre (0 for rays at pixel centres, the pixel radius for rays finer
+    than ``order``), not the pixel's own radius."""
     lev_off = np.zeros(order + 2, dtype=np.int64)
     for o in range(order + 1):
         lev_off[o + 1] = lev_off[o] + 12 * 4 ** o
@@ -248,9 +270,8 @@ def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
     home = vec2pix(order, local)
     if dirs.shape[0]:
         c = cen[lev_off[order] + home]
-        norm = np.linalg.norm(local, axis=1)
         offset = np.arctan2(np.linalg.norm(np.cross(c, local), axis=1), np.einsum("ij,ij->i", c, local))
-        rad[order] = min(rad[order], float(offset.max()) if norm.size else 0.0)
+        rad[order] = min(rad[order], float(offset.max()))
     rad = np.minimum(rad + ANGLE_MARGIN, math.pi)
     npx = 12 * 4 ** order
     pix_off = np.zeros(npx + 1, dtype=np.int64)
@@ -273,8 +294,10 @@ def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
     return ray_off, parts, members
 
 
-def _find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
-    """find_overlaps, also returning the members' (rel, r2, h, weight) in members order."""
+def _find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end, buffer_slack=BUFFER_SLACK,
+                   buffer_extra=BUFFER_EXTRA):
+    """find_overlaps, also returning the members' (rel, r2, h, weight) in members order. ``buffer_slack``,
+    ``buffer_extra``: sizing of the per-chunk hit buffers (tests force the no-buffer fallback with 0, 0)."""
     nray = dirs.shape[0]
     far = float(np.max(ray_end)) if nray else 0.0
     n_all = rel.shape[0]
@@ -294,18 +317,19 @@ def _find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
     m_h = np.empty(n)
     m_w = np.empty(n)
     _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
-    cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(lookup_order, frame, dirs)
+    cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
+                                                                        frame, dirs)
     nchunk = int(max(1, min(MAX_CHUNKS, CHUNK_TABLE_ENTRIES // max(nray, 1), n)))
     hist = np.zeros((nchunk, nray), dtype=np.int64)
     est = np.empty(nchunk, dtype=np.int64)
-    _hit_estimates(cosc, nray, nchunk, est)
+    _hit_estimates(cosc, nray, nchunk, float(buffer_slack), float(buffer_extra), est)
     cbeg = np.zeros(nchunk + 1, dtype=np.int64)
     np.cumsum(est, out=cbeg[1:])
     buf = np.empty(cbeg[-1], dtype=np.int32)
     curs = cbeg[:-1].copy()
     cend = cbeg[1:].copy()
     pcount = np.empty(n, dtype=np.int64)
-    no_pos = np.zeros((1, 1), dtype=np.int64)
+    no_pos = np.zeros((nchunk, 0), dtype=np.int64)
     no_parts = np.zeros(0, dtype=np.int32)
     args = (vdir, cosc, m_rel, m_r2, m_h, dirs, float(r_start), ray_end, cen, lev_off, rad, cos_r, sin_r,
             pix_off, pix_rays)
