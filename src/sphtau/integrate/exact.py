@@ -67,7 +67,8 @@ SUBSAMPLE_MAX = 4096  # at most this many samples between two nodes (only reache
 # --- overlap search ---------------------------------------------------------------------------------------
 ANGLE_MARGIN = 1e-9           # rad added to every cap: the HEALPix pruning never drops a pair the exact test keeps
 COS_MARGIN = 1e-12            # and this much on the cosine thresholds of the descent
-MAX_CHUNKS = 64               # particle chunks of the counting sort (contiguous in direction order)
+CHUNKS_PER_THREAD = 4         # particle chunks of the counting sort (contiguous in direction order) per thread,
+MAX_CHUNKS = 64               #   at most this many
 BUFFER_SLACK = 1.25           # per-chunk hit buffer: BUFFER_SLACK * expected rays in each cap + BUFFER_EXTRA
 BUFFER_EXTRA = 8
 SORT_ORDER = 8                # particles are ordered by their HEALPix pixel at min(lookup_order, this)
@@ -319,7 +320,10 @@ def _find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end, 
     _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
     cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
                                                                         frame, dirs)
-    nchunk = int(max(1, min(MAX_CHUNKS, CHUNK_TABLE_ENTRIES // max(nray, 1), n)))
+    # chunks are contiguous ranges of the direction-sorted members, so every ray lists its particles in members
+    # order whatever the number of chunks: it may follow the thread count without changing any result
+    nchunk = int(max(1, min(CHUNKS_PER_THREAD * numba_threads(), MAX_CHUNKS, CHUNK_TABLE_ENTRIES // max(nray, 1),
+                            n)))
     hist = np.zeros((nchunk, nray), dtype=np.int64)
     est = np.empty(nchunk, dtype=np.int64)
     _hit_estimates(cosc, nray, nchunk, float(buffer_slack), float(buffer_extra), est)
