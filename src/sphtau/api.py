@@ -16,8 +16,8 @@ from .interpolate import check_interpolation, interpolate_to_points
 from .particles import DEAD_TAU, Particles
 from .rays import RaySet, uniform_rays
 
-OUTWARD_METHODS = ("outward", "exact")      # rays from the source + interpolation
-INWARD_METHODS = ("inward", "exact-inward")  # one ray per particle (references)
+OUTWARD_METHODS = ("outward", "exact", "adaptive")  # rays from the source + interpolation
+INWARD_METHODS = ("inward", "exact-inward", "inward-delaunay")  # one ray per particle (references)
 METHODS = OUTWARD_METHODS + INWARD_METHODS
 DEFAULT_METHOD = "outward"
 SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
@@ -31,6 +31,7 @@ class RayTrace:
     rays: RaySet
     tau: RayTau
     method: str
+    adaptive: object = None  # method "adaptive": the sphtau.rays.adaptive.AdaptiveTrace (passes, rays traced, times)
 
 
 def _check_particles(particles):
@@ -56,10 +57,13 @@ def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry) -
 
 def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, companion=None,
                r_start=None, companion_radius=None, tau_max: float = np.inf, rayset: RaySet | None = None,
-               tree=None) -> RayTrace:
+               tree=None, min_order=None, max_order=None, criterion=None, tolerance=None) -> RayTrace:
     """Cast rays from the source and compute tau along each (stages 2-3).
 
-    method : "outward" (the thesis walk) or "exact" (exact kernel line integrals).
+    method : "outward" (the thesis walk), "exact" (exact kernel line integrals) or "adaptive" (exact integrals on
+        a mixed-order HEALPix ray set, ``sphtau.rays.adaptive``: ``criterion`` "error" (default; refine until the
+        estimated mean relative error is below ``tolerance``, default 1e-3), "halving" or "overdense" (thesis),
+        rays of orders ``min_order`` (default 3) to ``max_order`` (default 8); tau_max must be inf).
     order : HEALPix order of the uniform ray set (12 * 4**order rays), unless ``rayset`` is given.
     companion : Sink (or (3,) position with ``companion_radius``), an opaque sphere; rays stop at its surface.
     r_start : where rays start, code length units (default: the source Sink's radius).
@@ -73,6 +77,12 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         raise InputError(f"tau_max: must be > 0 (inf for full rays), got {tau_max!r}")
     geometry = make_geometry(source, r_start, companion, companion_radius)
     check_source_outside_cloud(particles, geometry)
+    adaptive_opts = dict(min_order=min_order, max_order=max_order, criterion=criterion, tolerance=tolerance)
+    if method == "adaptive":
+        return _trace_adaptive(particles, geometry, rayset, tau_max, adaptive_opts)
+    given = [k for k, v in adaptive_opts.items() if v is not None]
+    if given:
+        raise InputError(f"{given[0]}: only used with method 'adaptive', not {method!r}")
     rays = uniform_rays(order, geometry.frame()) if rayset is None else rayset
     ends = ray_ends(rays.directions, geometry)
     if method == "outward":
@@ -85,6 +95,20 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
 
         raytau = trace_exact(particles, geometry.position, geometry.r_start, rays, ends)
     return RayTrace(geometry, rays, raytau, method)
+
+
+def _trace_adaptive(particles, geometry, rayset, tau_max, opts) -> RayTrace:
+    from .rays import adaptive
+
+    if rayset is not None:
+        raise InputError("rayset: method 'adaptive' builds its own rays (trace a prebuilt mixed RaySet with 'exact')")
+    if np.isfinite(tau_max):
+        raise InputError(f"tau_max: method 'adaptive' traces full rays (tau_max = inf), got {tau_max!r}")
+    defaults = dict(min_order=adaptive.DEFAULT_MIN_ORDER, max_order=adaptive.DEFAULT_MAX_ORDER,
+                    criterion=adaptive.DEFAULT_CRITERION, tolerance=adaptive.DEFAULT_TOLERANCE)
+    kw = {k: (defaults[k] if v is None else v) for k, v in opts.items()}
+    result = adaptive.adaptive_trace(particles, geometry, **kw)
+    return RayTrace(geometry, result.rays, result.tau, "adaptive", result)
 
 
 def tau_at_particles(particles: Particles, trace: RayTrace, *, rays: int = 4, weight_power: int = 2,
@@ -125,14 +149,19 @@ def sample_indices(particles: Particles, sample, seed: int = 0) -> np.ndarray:
 def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, rays: int = 4,
                   weight_power: int = 2, companion=None, r_start=None, companion_radius=None,
                   shadow_value: float = SHADOW_TAU, tau_max: float = np.inf, sample=None, seed: int = 0,
-                  tree=None) -> np.ndarray:
+                  tree=None, min_order=None, max_order=None, criterion=None, tolerance=None,
+                  delaunay_max_particles=None) -> np.ndarray:
     """Optical depth (dimensionless) from the source's surface to every particle.
 
     particles : sphtau.Particles (code units; kappa in cm^2/g).
     source : sphtau.Sink (its radius is r_start) or a (3,) position in code units with ``r_start``.
     method : "outward" (thesis walk on 12*4**order HEALPix rays + interpolation), "exact" (exact SPH kernel
         line integrals on the rays + interpolation), "inward" (thesis IRS: one walk per particle) or
-        "exact-inward" (exact line integral per particle; the accuracy reference).
+        "exact-inward" (exact line integral per particle; the accuracy reference), "adaptive" (exact integrals on
+        adaptive mixed-order rays + interpolation; see ``trace_rays``) or "inward-delaunay" (the IRS walking the
+        Delaunay neighbour graph, thesis §3.3; at most ``delaunay_max_particles`` live particles, default
+        sphtau.inward_delaunay.DEFAULT_MAX_PARTICLES).
+    min_order, max_order, criterion, tolerance : options of method "adaptive" (see ``trace_rays``).
     order, rays, weight_power : HEALPix order; rays used in the interpolation (1, 4, 9); k of the 1/d^k weights.
     companion : Sink (radius = opaque sphere) or (3,) position with ``companion_radius``; particles behind it get
         ``shadow_value`` (default inf, so exp(-tau) = 0).
@@ -149,9 +178,18 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     if method in OUTWARD_METHODS:
         if sample is not None:
             raise InputError("sample: only the inward methods evaluate a subsample; outward methods give every particle")
+        if delaunay_max_particles is not None:
+            raise InputError("delaunay_max_particles: only used with method 'inward-delaunay'")
         trace = trace_rays(particles, source, method=method, order=order, companion=companion, r_start=r_start,
-                           companion_radius=companion_radius, tau_max=tau_max, tree=tree)
+                           companion_radius=companion_radius, tau_max=tau_max, tree=tree, min_order=min_order,
+                           max_order=max_order, criterion=criterion, tolerance=tolerance)
         return tau_at_particles(particles, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)
+    given = [k for k, v in dict(min_order=min_order, max_order=max_order, criterion=criterion,
+                                tolerance=tolerance).items() if v is not None]
+    if given:
+        raise InputError(f"{given[0]}: only used with method 'adaptive', not {method!r}")
+    if delaunay_max_particles is not None and method != "inward-delaunay":
+        raise InputError("delaunay_max_particles: only used with method 'inward-delaunay'")
     geometry = make_geometry(source, r_start, companion, companion_radius)
     check_source_outside_cloud(particles, geometry)
     targets = sample_indices(particles, sample, seed)
@@ -165,6 +203,13 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
 
         tree = _build_tree(particles) if tree is None else tree
         out[lit] = inward_tau(particles, tree, geometry.position, geometry.r_start, lit, tau_max)
+    elif method == "inward-delaunay":
+        from .inward_delaunay import DEFAULT_MAX_PARTICLES, delaunay_inward_tau
+
+        tree = _build_tree(particles) if tree is None else tree
+        limit = DEFAULT_MAX_PARTICLES if delaunay_max_particles is None else delaunay_max_particles
+        out[lit] = delaunay_inward_tau(particles, tree, geometry.position, geometry.r_start, lit, tau_max,
+                                       max_particles=limit)
     else:
         from .integrate.exact import exact_tau_at
 

@@ -7,6 +7,13 @@ distance from the particle to the point of the ray at the same radius r (PHANTOM
 perpendicular distance to second order in the pixel size). Along each ray tau is linear in distance
 between samples.
 
+Mixed-order ray sets (``sphtau.rays.adaptive``; leaves from o_min to o_max, lookup table at o_max): the 8
+neighbours of a fine pixel often map to one coarse ray, so the candidates are gathered level by level
+(``mixed_candidates``): the point's own pixel at every order up to one finer than its leaf (this picks up
+rays traced through the centres of coarser pixels, kept by the error-driven refinement), and the 3x3
+neighbourhood at the leaf's order and one order either side; each pixel maps to the ray through its centre
+or else to the leaf ray covering its centre. A uniform ray set gives exactly the candidates above.
+
 Defined values (documented in ``optical_depth``):
 - particle exactly on a ray (d == 0): that ray's tau, exactly;
 - particle at r <= r_start: 0;
@@ -92,6 +99,13 @@ def _interpolate_one(rx, ry, rz, frame, nside, lookup, directions, offsets, dist
         cand[m] = ray
         cdist[m] = d
         nc += 1
+    return _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+
+
+@njit(cache=True)
+def _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind):
+    """The 1/d^k mean over the ``n_use`` nearest of the ``nc`` candidates (sorted by distance), with the
+    module's rules for a particle on a ray and for shadowed rays."""
     nuse = min(n_use, nc)
     if cdist[0] == 0.0:
         val, ok = tau_on_ray(offsets, distance, tau, end, end_kind, cand[0], r)
@@ -143,6 +157,131 @@ def _interpolate_all(positions, sx, sy, sz, r_start, alive, shadow, shadow_value
     return out
 
 
+# ---------------------------------------------------------------------------------------------------------
+# mixed-order ray sets (sphtau.rays.adaptive): rays from order o_min to o_max, lookup table at o_max
+# ---------------------------------------------------------------------------------------------------------
+MIXED_NEIGHBOUR_LEVELS = 1  # 3x3 neighbourhoods are searched at the particle's leaf order and this many orders
+                            # either side of it (a 2:1-balanced refinement has every adjacent leaf in that range)
+
+
+@njit(cache=True)
+def _add_candidate(ray, rx, ry, rz, r, directions, cand, cdist, nc):
+    """Insert ``ray`` (unless already there) into the candidates sorted by (distance at radius r, ray index)."""
+    for m in range(nc):
+        if cand[m] == ray:
+            return nc
+    dx = rx - r * directions[ray, 0]
+    dy = ry - r * directions[ray, 1]
+    dz = rz - r * directions[ray, 2]
+    d = np.sqrt(dx * dx + dy * dy + dz * dz)
+    m = nc
+    while m > 0 and (cdist[m - 1] > d or (cdist[m - 1] == d and cand[m - 1] > ray)):
+        cand[m] = cand[m - 1]
+        cdist[m] = cdist[m - 1]
+        m -= 1
+    cand[m] = ray
+    cdist[m] = d
+    return nc + 1
+
+
+@njit(cache=True)
+def node_ray(level, p, omin, omax, node_off, node_rays, lookup):
+    """The ray of nested pixel ``p`` at ``level``: the ray cast through that pixel's centre if there is one,
+    else the leaf ray covering the pixel's centre (looked up at o_max through the finest pixel whose southern
+    corner is that centre)."""
+    k = node_rays[node_off[level - omin] + p]
+    if k >= 0:
+        return k
+    d = omax - level
+    if d == 0:
+        return lookup[p]
+    return lookup[(4 * p + 3) << (2 * (d - 1))]
+
+
+@njit(cache=True)
+def mixed_candidates(rx, ry, rz, r, vx, vy, vz, omin, omax, lookup, ray_order, node_off, node_rays, directions,
+                     cand, cdist, nb):
+    """Candidate rays of a point (rx, ry, rz) relative to the source (direction v in the HEALPix frame) in a
+    mixed-order ray set: at every order from o_min to o0 + 1 (o0: order of the leaf ray covering the point) the
+    ray of the point's own pixel, and at orders o0 - 1 .. o0 + 1 the rays of its 8 neighbour pixels too. Sorted
+    by distance into ``cand``/``cdist``; returns their number."""
+    q = vec2pix_nest(np.int64(1) << omax, vx, vy, vz)
+    o0 = np.int64(ray_order[lookup[q]])
+    top = min(o0 + MIXED_NEIGHBOUR_LEVELS, omax)
+    nc = 0
+    for lev in range(omin, top + 1):
+        p = q >> (2 * (omax - lev))
+        nc = _add_candidate(node_ray(lev, p, omin, omax, node_off, node_rays, lookup), rx, ry, rz, r, directions,
+                            cand, cdist, nc)
+        if lev >= o0 - MIXED_NEIGHBOUR_LEVELS:
+            neighbours_nest(np.int64(1) << lev, p, nb)
+            for k in range(8):
+                if nb[k] >= 0:
+                    nc = _add_candidate(node_ray(lev, nb[k], omin, omax, node_off, node_rays, lookup), rx, ry, rz,
+                                        r, directions, cand, cdist, nc)
+    return nc
+
+
+def mixed_candidate_capacity(omin: int, omax: int) -> int:
+    """Largest number of candidates ``mixed_candidates`` can return for orders omin..omax."""
+    return (omax - omin + 1) + 8 * (2 * MIXED_NEIGHBOUR_LEVELS + 1)
+
+
+@njit(parallel=True, cache=True)
+def _interpolate_mixed_all(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, omin,
+                           omax, lookup, ray_order, node_off, node_rays, directions, offsets, distance, tau, end,
+                           end_kind, n_use, power, ncap):
+    n = positions.shape[0]
+    out = np.empty(n)
+    for i in prange(n):
+        if not alive[i]:
+            out[i] = dead_value
+            continue
+        if shadow[i]:
+            out[i] = shadow_value
+            continue
+        rx = positions[i, 0] - sx
+        ry = positions[i, 1] - sy
+        rz = positions[i, 2] - sz
+        r = np.sqrt(rx * rx + ry * ry + rz * rz)
+        if r <= r_start:
+            out[i] = 0.0
+            continue
+        cand = np.empty(ncap, dtype=np.int64)
+        cdist = np.empty(ncap)
+        nb = np.empty(8, dtype=np.int64)
+        vx = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
+        vy = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
+        vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
+        nc = mixed_candidates(rx, ry, rz, r, vx, vy, vz, omin, omax, lookup, ray_order, node_off, node_rays,
+                              directions, cand, cdist, nb)
+        out[i] = _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+    return out
+
+
+def node_table(rayset: RaySet) -> tuple[int, np.ndarray, np.ndarray]:
+    """(o_min, node_off, node_rays) of a mixed-order ray set: ``node_rays[node_off[o - o_min] + p]`` is the ray
+    cast through the centre of nested pixel p at order o, or -1 (orders o_min .. lookup_order)."""
+    omax = int(rayset.lookup_order)
+    order = np.asarray(rayset.ray_order, dtype=np.int64)
+    pixel = np.asarray(rayset.ray_pixel, dtype=np.int64)
+    omin = int(order.min()) if order.size else omax
+    if order.size and (order.max() > omax or omin < 0):
+        raise InputError(f"rayset: ray orders must lie in [0, lookup_order = {omax}], got [{omin}, {order.max()}]")
+    sizes = 12 * 4 ** np.arange(omin, omax + 1, dtype=np.int64)
+    node_off = np.zeros(sizes.size + 1, dtype=np.int64)
+    np.cumsum(sizes, out=node_off[1:])
+    slot = node_off[order - omin] + pixel
+    if order.size and (np.any(pixel < 0) or np.any(pixel >= sizes[order - omin])):
+        i = int(np.flatnonzero((pixel < 0) | (pixel >= sizes[order - omin]))[0])
+        raise InputError(f"rayset: ray {i} has pixel {pixel[i]} outside order {order[i]}")
+    node_rays = np.full(node_off[-1], -1, dtype=np.int64)
+    node_rays[slot] = np.arange(order.size, dtype=np.int64)
+    if np.count_nonzero(node_rays >= 0) != order.size:
+        raise InputError("rayset: two rays share one (order, pixel)")
+    return omin, node_off, node_rays
+
+
 def check_interpolation(rays: int, weight_power) -> None:
     if rays not in ALLOWED_RAYS:
         raise InputError(f"rays: number of rays used in the interpolation must be one of {ALLOWED_RAYS}, got {rays!r}")
@@ -164,6 +303,16 @@ def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, ra
     alive = np.ones(n, dtype=bool) if alive is None else alive
     shadow = np.zeros(n, dtype=bool) if shadow is None else shadow
     s = np.asarray(source_position, dtype=np.float64)
+    if not rayset.is_uniform:
+        omin, node_off, node_rays = node_table(rayset)
+        omax = int(rayset.lookup_order)
+        return _interpolate_mixed_all(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2],
+                                      raytau.r_start, alive, shadow, float(shadow_value), float(dead_value),
+                                      rayset.frame, np.int64(omin), np.int64(omax), rayset.lookup,
+                                      np.asarray(rayset.ray_order, dtype=np.int64), node_off, node_rays,
+                                      rayset.directions, raytau.offsets, raytau.distance, raytau.tau, raytau.end,
+                                      raytau.end_kind, int(rays), float(weight_power),
+                                      mixed_candidate_capacity(omin, omax))
     return _interpolate_all(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], raytau.r_start,
                             alive, shadow, float(shadow_value), float(dead_value),
                             rayset.frame, np.int64(1) << rayset.lookup_order, rayset.lookup, rayset.directions,
