@@ -303,3 +303,72 @@ def test_adaptive_bad_inputs(small_binary):
         optical_depth(p, s, method="exact", order=2, tolerance=1e-3)
     with pytest.raises(InputError, match="tau_max"):
         optical_depth(p, s, method="adaptive", tau_max=5.0, max_order=3)
+
+
+# ------------------------------------------------------------------------------------------------ CLI and study
+DATA = __import__("pathlib").Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def test_tau_command_method_adaptive_matches_the_api(tmp_path, capsys):
+    from sphtau import read_phantom
+    from sphtau.cli import main
+    from sphtau.io import read_result
+
+    dump = DATA / "windbin_00004"
+    if not dump.exists():
+        pytest.skip(f"test dump {dump} not found (expected the shared data folder at {DATA})")
+    out = tmp_path / "a.h5"
+    argv = ["tau", str(dump), "--method", "adaptive", "--min-order", "1", "--max-order", "4", "--tolerance", "3e-3",
+            "-o", str(out), "--quiet"]
+    assert main(argv) == 0
+    res = read_result(out)
+    snap = read_phantom(dump)
+    tau = optical_depth(snap.particles, snap.source, method="adaptive", companion=snap.companion, min_order=1,
+                        max_order=4, tolerance=3e-3)
+    assert np.array_equal(res["tau"], tau, equal_nan=True)
+    at = res["attrs"]
+    assert {k: at[f"params.adaptive.{k}"] for k in ("min_order", "max_order", "criterion", "tolerance")} == \
+        {"min_order": 1, "max_order": 4, "criterion": "error", "tolerance": 3e-3}
+    assert at["timings.n_rays_traced"] >= at["timings.n_rays"] > 0
+    capsys.readouterr()
+    assert main(["tau", str(dump), "--method", "exact", "--tolerance", "1e-3", "-o", str(tmp_path / "b.h5")]) == 2
+    assert "--tolerance: only used with --method adaptive" in capsys.readouterr().err
+
+
+def test_compare_study_with_adaptive_cases(small_binary, tmp_path):
+    from sphtau.study import compare as sc
+
+    m, _ = small_binary
+    cases = [("error", 1, 4, 3e-3), ("halving", 2, 4)]
+    comp = sc.sweep_schemes(m.particles, m.star, companion=m.companion, sample=300, seed=2, methods=("exact",),
+                            orders=(2, 3), rays=(4,), weight_powers=(2,), adaptive=cases)
+    assert [r.case.criterion for r in comp.adaptive] == ["error", "halving"]
+    for r in comp.adaptive:
+        c = r.case
+        tau = optical_depth(m.particles, m.star, method="adaptive", companion=m.companion, min_order=c.min_order,
+                            max_order=c.max_order, criterion=c.criterion, tolerance=c.tolerance)
+        assert r.rel_error == relative_error(tau[comp.reference.sample], comp.reference.tau)
+        assert r.rays_traced >= r.leaves > 0 and r.time > 0
+    rows = comp.rows()
+    assert len(rows) == 1 + len(comp.results) + 2 and rows[-1]["method"] == "adaptive"
+    assert "adapt-error o1-4 t=0.003" in comp.format_table()
+    assert (tmp_path / "f.png").exists() is False
+    sc.adaptive_figure(comp, tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 0
+    with pytest.raises(InputError, match="tolerance"):
+        sc.build_adaptive_cases([("halving", 2, 4, 1e-3)])
+    with pytest.raises(InputError, match="criterion"):
+        sc.build_adaptive_cases([("densest", 2, 4)])
+
+
+def test_compare_command_adaptive_option(tmp_path, capsys):
+    from sphtau.cli import main
+
+    out = tmp_path / "cmp"
+    argv = ["compare", "--model", "--particles", "3000", "--sample", "100", "--methods", "exact", "--orders", "1,2",
+            "--rays", "4", "--weight-powers", "2", "--adaptive", "error:1:3:1e-2,overdense:1:3", "--output", str(out)]
+    assert main(argv) == 0
+    assert "adapt-overdense o1-3" in capsys.readouterr().out
+    assert (out / "compare_adaptive.png").stat().st_size > 0
+    assert main(["compare", "--model", "--adaptive", "error:1", "--output", str(tmp_path / "x")]) == 2
+    assert "--adaptive" in capsys.readouterr().err

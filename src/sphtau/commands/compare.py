@@ -7,6 +7,10 @@ Prints the table (see ``sphtau.study.compare``), and writes ``compare.csv`` and 
 ``compare_rays.png`` (Fig. 3.6), ``compare_interpolation.png`` (Figs 3.11/3.12; 3.13 with ``--sharp-edge``)
 and ``compare_error_time.png`` (Fig. 3.14) into ``--output``.
 
+``--adaptive SPEC[,SPEC...]`` adds adaptive cases (method "adaptive", thesis §3.4.3), SPEC =
+``criterion:min_order:max_order[:tolerance]``, e.g. ``error:3:8:1e-3,halving:4:6,overdense:4:5``; their rows
+follow the uniform schemes and ``compare_adaptive.png`` shows error against time and rays (Figs 3.8-3.9).
+
 ``--sharp-edge`` (thesis §3.4.4): before the study, the live particles inside an artificial sphere get the
 opacity ``--sharp-edge-kappa`` x the largest opacity of the snapshot, so the sphere casts a sharp-edged shadow.
 Default sphere: centred half-way from the star to the companion (no companion: half the median particle
@@ -51,6 +55,9 @@ def register(sub) -> None:
     p.add_argument("--orders", default="3,4,5", help="comma list of HEALPix orders")
     p.add_argument("--rays", default="1,4,9", help="comma list of interpolation ray counts (1, 4, 9)")
     p.add_argument("--weight-powers", default="1,2,3,4", help="comma list of k for the 1/d^k weights (1..4)")
+    p.add_argument("--adaptive", default="", metavar="SPECS",
+                   help="comma list of adaptive cases criterion:min_order:max_order[:tolerance] (criterion error, "
+                        "halving or overdense), e.g. error:3:8:1e-3,halving:4:6")
     p.add_argument("--shadow-value", type=float, default=float("inf"), help="tau in the companion's shadow")
     p.add_argument("--sharp-edge", action="store_true", help="add the artificial high-opacity sphere (§3.4.4)")
     p.add_argument("--sharp-edge-radius", type=float, metavar="R", help="sphere radius, code length units")
@@ -89,6 +96,25 @@ def _inputs(args):
             f"kappa {snap.kappa_source})")
 
 
+def parse_adaptive(text: str) -> list:
+    """'error:3:8:1e-3,halving:4:6' -> validated AdaptiveCase list (InputError naming --adaptive otherwise)."""
+    from ..study.compare import build_adaptive_cases
+
+    specs = []
+    for part in (p for p in str(text).replace(" ", "").split(",") if p):
+        f = part.split(":")
+        try:
+            if len(f) not in (3, 4):
+                raise ValueError
+            specs.append((f[0], int(f[1]), int(f[2])) + ((float(f[3]),) if len(f) == 4 else ()))
+        except ValueError:
+            raise InputError(f"--adaptive: expected criterion:min_order:max_order[:tolerance], got {part!r}") from None
+    try:
+        return build_adaptive_cases(specs)
+    except InputError as exc:
+        raise InputError("--" + str(exc)) from None
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -99,6 +125,7 @@ def run(args) -> int:
     orders = tau_cmd.parse_int_list(args.orders, "--orders")
     rays = tau_cmd.parse_int_list(args.rays, "--rays")
     ks = tau_cmd.parse_int_list(args.weight_powers, "--weight-powers")
+    cases = parse_adaptive(args.adaptive)
     try:  # validate the scheme lists before any expensive work, naming the options
         build_schemes(methods, orders, rays, ks)
     except InputError as exc:
@@ -120,6 +147,10 @@ def run(args) -> int:
     from ..study.plots import COMPARE_FIGURES
 
     outputs = [out_dir / CSV_NAME] + ([] if args.no_figures else [out_dir / n for n in COMPARE_FIGURES])
+    if cases and not args.no_figures:
+        from ..study.compare import ADAPTIVE_FIGURE
+
+        outputs.append(out_dir / ADAPTIVE_FIGURE)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--output: {out_dir} exists and is not a directory")
     for pth in outputs:
@@ -140,7 +171,7 @@ def run(args) -> int:
             radius=args.sharp_edge_radius, kappa_factor=args.sharp_edge_kappa, r_start=r0)
     comp = sweep_schemes(particles, source, companion=companion, r_start=r_start, reference=args.reference,
                          sample=args.sample, seed=args.seed, methods=methods, orders=orders, rays=rays,
-                         weight_powers=ks, shadow_value=args.shadow_value, status=status)
+                         weight_powers=ks, shadow_value=args.shadow_value, status=status, adaptive=cases)
     comp.sharp_edge = sphere
     out = sys.stdout
     out.write(f"\nsphtau compare: {what}\n\n")
@@ -152,6 +183,10 @@ def run(args) -> int:
 
         status("drawing the figures")
         written += compare_figures(comp, out_dir)
+        if cases:
+            from ..study.compare import ADAPTIVE_FIGURE, adaptive_figure
+
+            written.append(adaptive_figure(comp, out_dir / ADAPTIVE_FIGURE))
         status.done()
     out.write("\n" + "\n".join(f"  wrote {p}" for p in written) + "\n")
     return 0

@@ -33,7 +33,8 @@ from ..errors import InputError
 
 HDF5_SUFFIX = ".tau.h5"        # default results file: NAME + this
 DUMP_SUFFIX = "_tau"           # default --write-dump file: NAME + this
-METHOD_CHOICES = ("outward", "exact", "inward", "exact-inward")
+METHOD_CHOICES = ("outward", "exact", "adaptive", "inward", "exact-inward", "inward-delaunay")
+ADAPTIVE_OPTIONS = ("min_order", "max_order", "criterion", "tolerance")  # --min-order ... of method adaptive
 
 
 # ------------------------------------------------------------------------------------------ shared options
@@ -102,7 +103,9 @@ def add_scheme_options(p, method_default: str = "outward") -> None:
     g = p.add_argument_group("optical depth scheme")
     g.add_argument("--method", default=method_default, choices=METHOD_CHOICES,
                    help=f"outward: thesis ray walk + interpolation; exact: exact kernel line integrals on the rays + "
-                        f"interpolation; inward / exact-inward: one ray per particle (slow references) "
+                        f"interpolation; adaptive: exact integrals on adaptive mixed-order rays (--criterion, "
+                        f"--min-order, --max-order, --tolerance); inward / exact-inward / inward-delaunay: one ray "
+                        f"per particle (slow references; inward-delaunay walks the Delaunay graph, thesis §3.3) "
                         f"(default {method_default})")
     g.add_argument("--order", type=int, default=5, help="HEALPix order: 12*4**order rays (default 5)")
     g.add_argument("--rays", type=int, default=4, choices=(1, 4, 9), help="rays in the interpolation (default 4)")
@@ -112,6 +115,19 @@ def add_scheme_options(p, method_default: str = "outward") -> None:
                    help="tau given to particles in the companion's shadow (default inf; PHANTOM uses 99)")
     g.add_argument("--tau-max", type=float, default=math.inf,
                    help="stop outward rays once tau reaches this (default inf: full rays)")
+    from ..rays.adaptive import CRITERIA, DEFAULT_CRITERION, DEFAULT_MAX_ORDER, DEFAULT_MIN_ORDER, DEFAULT_TOLERANCE
+
+    a = p.add_argument_group("adaptive rays (--method adaptive)")
+    a.add_argument("--criterion", choices=CRITERIA, default=None,
+                   help=f"error: refine until the estimated mean relative error is below --tolerance; halving / "
+                        f"overdense: the thesis's particle-count criteria (default {DEFAULT_CRITERION})")
+    a.add_argument("--min-order", type=int, default=None,
+                   help=f"HEALPix order of the coarsest rays (default {DEFAULT_MIN_ORDER})")
+    a.add_argument("--max-order", type=int, default=None,
+                   help=f"HEALPix order of the finest rays, the companion's rim (default {DEFAULT_MAX_ORDER})")
+    a.add_argument("--tolerance", type=float, default=None,
+                   help=f"criterion error: target mean relative error of tau (thesis eq. 3.13) "
+                        f"(default {DEFAULT_TOLERANCE:g})")
 
 
 def add_threads_option(p) -> None:
@@ -135,6 +151,18 @@ def check_scheme_args(args) -> None:
         raise InputError(f"--tau-max: must be > 0, got {args.tau_max}")
     if math.isnan(args.shadow_value) or args.shadow_value < 0:
         raise InputError(f"--shadow-value: must be >= 0 (inf allowed), got {args.shadow_value}")
+    given = [k for k in ADAPTIVE_OPTIONS if getattr(args, k, None) is not None]
+    if given and args.method != "adaptive":
+        raise InputError(f"--{given[0].replace('_', '-')}: only used with --method adaptive")
+    if args.method == "adaptive" and args.tau_max != math.inf:
+        raise InputError("--tau-max: --method adaptive traces full rays")
+    if args.method == "adaptive" and args.criterion in ("halving", "overdense") and args.tolerance is not None:
+        raise InputError(f"--tolerance: only used with --criterion error, not {args.criterion}")
+
+
+def adaptive_kwargs(args) -> dict:
+    """The adaptive options given on the command line (the API's defaults fill the rest)."""
+    return {k: getattr(args, k) for k in ADAPTIVE_OPTIONS if getattr(args, k, None) is not None}
 
 
 def load_snapshot(path, args):
@@ -202,20 +230,24 @@ def compute_tau(snap, geom: Geometry, args, tree=None):
     p = snap.particles
     timings = {}
     common = dict(companion=geom.companion, r_start=geom.r_start)
-    if args.method in ("outward", "inward") and tree is None:
+    if args.method in ("outward", "inward", "inward-delaunay") and tree is None:
         t0 = time.perf_counter()
         tree = build_tree(p.positions, p.h)
         timings["tree_s"] = time.perf_counter() - t0
-    if args.method in ("outward", "exact"):
+    if args.method in ("outward", "exact", "adaptive"):
         t0 = time.perf_counter()
         trace = api.trace_rays(p, geom.source, method=args.method, order=args.order, tau_max=args.tau_max,
-                               tree=tree, **common)
+                               tree=tree, **common, **adaptive_kwargs(args))
         timings["trace_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         tau = api.tau_at_particles(p, trace, rays=args.rays, weight_power=args.weight_power,
                                    shadow_value=args.shadow_value)
         timings["interp_s"] = time.perf_counter() - t0
         timings["points_per_ray_mean"] = float(trace.tau.points_per_ray.mean())
+        if trace.adaptive is not None:
+            a = trace.adaptive
+            timings.update({"n_rays": int(trace.rays.nray), "n_rays_traced": int(a.n_traced),
+                            "adaptive_passes": len(a.passes), "estimated_error": float(a.estimated_error)})
     else:
         t0 = time.perf_counter()
         tau = api.optical_depth(p, geom.source, method=args.method, shadow_value=args.shadow_value,
@@ -228,8 +260,18 @@ def compute_tau(snap, geom: Geometry, args, tree=None):
 def scheme_params(args, geom: Geometry, threads: int) -> dict:
     """The parameters of a run, for provenance attributes."""
     comp = geom.companion
+    extra = {}
+    if args.method == "adaptive":
+        from ..rays import adaptive as ad
+
+        kw = {"min_order": ad.DEFAULT_MIN_ORDER, "max_order": ad.DEFAULT_MAX_ORDER, "criterion": ad.DEFAULT_CRITERION,
+              "tolerance": ad.DEFAULT_TOLERANCE, **adaptive_kwargs(args)}
+        if kw["criterion"] != "error":
+            kw["tolerance"] = None
+        extra = {"adaptive": kw}  # the ray counts are in the timings ("n_rays", "n_rays_traced")
     return {
-        "order": int(args.order), "n_rays": 12 * 4 ** int(args.order), "rays": int(args.rays),
+        **extra,
+        "order": int(args.order), "n_rays": None if extra else 12 * 4 ** int(args.order), "rays": int(args.rays),
         "weight_power": int(args.weight_power), "shadow_value": float(args.shadow_value),
         "tau_max": float(args.tau_max), "source": geom.source_label,
         "source_position": [float(x) for x in geom.source_position], "r_start": geom.r_start_value,
@@ -388,7 +430,11 @@ def run(args) -> int:
             t0 = time.perf_counter()
             write_result(h5_paths[i], tau=tau, kappa=p.kappa, ids=snap.ids, attrs=attrs, overwrite=args.force)
             t_write = time.perf_counter() - t0
-            msg = (f"{dump.name}: {p.n_alive:,} particles, {args.method} o={args.order} -> {h5_paths[i]} "
+            scheme = f"o={args.order}"
+            if args.method == "adaptive":
+                scheme = (f"{attrs['params']['adaptive']['criterion']} {timings['n_rays']:,} rays "
+                          f"({timings['n_rays_traced']:,} traced)")
+            msg = (f"{dump.name}: {p.n_alive:,} particles, {args.method} {scheme} -> {h5_paths[i]} "
                    f"(read {t_read:.2f} s, tau {timings['tau_s']:.2f} s, write {t_write:.2f} s)")
             if dump_paths is not None:
                 t0 = time.perf_counter()

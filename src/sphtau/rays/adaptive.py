@@ -50,8 +50,8 @@ MAX_ORDER = 10                # o_max at most 10: a lookup table of 12 * 4**10 =
 # --- error-driven refinement ---------------------------------------------------------------------------------
 ERROR_INTERP_RAYS = 4         # the estimate looks at the rays of the 4-ray interpolation ...
 ERROR_WEIGHT_POWER = 2        # ... with 1/d^2 weights (the defaults of optical_depth)
-ERROR_CALIBRATION = 0.08      # true error ~ this x the spread estimate (measured on the binary model and the
-                              #   PHANTOM wind dump at orders 3-6: 0.15-0.35; documented in docs/adaptive.md)
+ERROR_CALIBRATION = 0.1       # true eq.-3.13 error ~ this x the mean spread estimate (measured on the refined sets
+                              #   of the binary model and the PHANTOM wind dump: 0.09-0.11; uniform rays 0.065-0.1)
 ERROR_REDUCTION = 2.5         # a refined leaf's error is predicted to drop by this factor (uniform rays: the
                               #   error falls 2.3-2.9x per order on both test snapshots)
 MAX_ITERATIONS = 12           # refinement passes at most (each traces the new rays once)

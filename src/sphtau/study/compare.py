@@ -16,6 +16,11 @@ Sharp-edge test (§3.4.4): ``add_sharp_edge_sphere`` raises the opacity of the p
 sphere placed between the star and the gas, so that it casts a sharp-edged shadow; the study is then run on the
 modified particles (reference included).
 
+Adaptive cases (``AdaptiveCase``: criterion, o_min, o_max, tolerance; method "adaptive" of the API, exact
+integrals on mixed-order rays, 4-ray 1/d^2 interpolation): each is traced once; its time is the whole adaptive
+trace (refinement passes included) + interpolation; its row reports the rays traced (refined ones included).
+``adaptive_figure`` draws their error against time and rays with the uniform schemes (thesis Figs 3.8-3.9).
+
 Units: particle arrays in code units, kappa in cm^2/g, tau dimensionless, times in s (wall clock).
 """
 from __future__ import annotations
@@ -94,6 +99,46 @@ class SchemeResult:
         return self.time_trace + self.time_interp
 
 
+@dataclass(frozen=True)
+class AdaptiveCase:
+    """An adaptive scheme: ``criterion`` ("error", "halving", "overdense"), HEALPix orders ``min_order`` ..
+    ``max_order`` and ``tolerance`` (criterion "error" only; None otherwise)."""
+
+    criterion: str
+    min_order: int
+    max_order: int
+    tolerance: float | None = None
+
+    @property
+    def label(self) -> str:
+        tol = "" if self.tolerance is None else f" t={self.tolerance:g}"
+        return f"adapt-{self.criterion} o{self.min_order}-{self.max_order}{tol}"
+
+
+@dataclass
+class AdaptiveResult:
+    """An adaptive case's cost (s), rays and errors on the reference subsample (4-ray, k = 2 interpolation)."""
+
+    case: AdaptiveCase
+    time_trace: float        # s, the adaptive trace (estimates and refinement passes included)
+    time_interp: float       # s, interpolating to all particles
+    rays_traced: int         # every ray traced, refined ones included
+    leaves: int              # rays used by the interpolation
+    passes: int              # tracing passes
+    rel_error: float
+    sharp_count: int
+    eta: float               # sharp_count / that of 1-ray interpolation on the same rays
+    att_mean: float
+    att_max: float
+    speedup: float
+    points_per_ray: float
+    tau: np.ndarray = field(repr=False)
+
+    @property
+    def time(self) -> float:
+        return self.time_trace + self.time_interp
+
+
 @dataclass
 class Reference:
     """The reference on the subsample: indices, tau, measured time and the extrapolation to all particles."""
@@ -132,6 +177,7 @@ class Comparison:
     n_alive: int
     seed: int
     sharp_edge: SharpEdgeSphere | None = None
+    adaptive: list = field(default_factory=list)   # AdaptiveResult per AdaptiveCase
 
     def rows(self) -> list[dict]:
         """The table as dicts (reference first, then the schemes); times in s."""
@@ -151,6 +197,15 @@ class Comparison:
                 "time_s": r.time, "time_trace_s": r.time_trace, "time_interp_s": r.time_interp,
                 "speedup": r.speedup, "rel_error": r.rel_error, "eta": r.eta, "sharp_count": r.sharp_count,
                 "att_mean": r.att_mean, "att_max": r.att_max, "points_per_ray": r.points_per_ray,
+            })
+        for r in self.adaptive:
+            c = r.case
+            out.append({
+                "scheme": c.label, "method": "adaptive", "order": f"{c.min_order}..{c.max_order}",
+                "rays_traced": r.rays_traced, "interp_rays": 4, "weight_power": 2, "time_s": r.time,
+                "time_trace_s": r.time_trace, "time_interp_s": r.time_interp, "speedup": r.speedup,
+                "rel_error": r.rel_error, "eta": r.eta, "sharp_count": r.sharp_count, "att_mean": r.att_mean,
+                "att_max": r.att_max, "points_per_ray": r.points_per_ray,
             })
         return out
 
@@ -179,10 +234,17 @@ class Comparison:
             eta = "-" if not np.isfinite(r.eta) else f"{r.eta:.2f}"
             lines.append(f"{r.scheme.label:<26}{r.scheme.n_rays_traced:>12,}{r.time:>11.3g}{r.speedup:>10.3g}"
                          f"{r.rel_error:>12.3%}{eta:>7}{r.att_mean:>18.3e}{r.att_max:>17.3e}")
+        for r in self.adaptive:
+            eta = "-" if not np.isfinite(r.eta) else f"{r.eta:.2f}"
+            lines.append(f"{r.case.label:<26}{r.rays_traced:>12,}{r.time:>11.3g}{r.speedup:>10.3g}"
+                         f"{r.rel_error:>12.3%}{eta:>7}{r.att_mean:>18.3e}{r.att_max:>17.3e}")
         note = (f"reference: {ref.method} on {ref.sample.size:,} of {self.n_alive:,} live particles "
                 f"(seed {self.seed}); its time, {ref.time_sample:.3g} s measured, is extrapolated to all particles "
                 f"({ref.time_all:.3g} s); times exclude the shared tree build ({self.tree_time:.3g} s); "
                 f"eta = count(error > {SHARP_EDGE_THRESHOLD:g}) / count for the 1-ray scheme")
+        if self.adaptive:
+            note += ("; adaptive rows: exact integrals, 4-ray k=2 interpolation, rays traced include refined "
+                     "ones, time includes the refinement passes")
         if self.sharp_edge is not None:
             se = self.sharp_edge
             note += (f"; sharp-edge sphere at ({', '.join(f'{c:.3g}' for c in se.centre)}), radius {se.radius:.3g}, "
@@ -236,6 +298,34 @@ def build_schemes(methods=("outward",), orders=DEFAULT_ORDERS, rays=DEFAULT_RAYS
             out.append(Scheme(m, o, 1, None))
         else:
             out.extend(Scheme(m, o, n, k) for k in ks)
+    return out
+
+
+def build_adaptive_cases(specs) -> list:
+    """AdaptiveCase list from specs: AdaptiveCase objects or tuples (criterion, min_order, max_order[, tolerance]);
+    validated like the API (criteria of sphtau.rays.adaptive, orders 0..10, tolerance > 0 for "error" only)."""
+    from ..rays.adaptive import CRITERIA, DEFAULT_TOLERANCE, MAX_ORDER as ADAPTIVE_MAX_ORDER
+
+    out = []
+    for i, spec in enumerate(specs):
+        c = spec if isinstance(spec, AdaptiveCase) else AdaptiveCase(*spec)
+        if c.criterion not in CRITERIA:
+            raise InputError(f"adaptive: case {i}: criterion {c.criterion!r} is not one of {CRITERIA}")
+        for name in ("min_order", "max_order"):
+            v = getattr(c, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= ADAPTIVE_MAX_ORDER:
+                raise InputError(f"adaptive: case {i}: {name} must be an integer in [0, {ADAPTIVE_MAX_ORDER}], got {v!r}")
+        if c.max_order < c.min_order:
+            raise InputError(f"adaptive: case {i}: max_order {c.max_order} < min_order {c.min_order}")
+        if c.criterion == "error":
+            tol = DEFAULT_TOLERANCE if c.tolerance is None else c.tolerance
+            if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+                raise InputError(f"adaptive: case {i}: tolerance must be > 0, got {c.tolerance!r}")
+            c = AdaptiveCase(c.criterion, int(c.min_order), int(c.max_order), float(tol))
+        elif c.tolerance is not None:
+            raise InputError(f"adaptive: case {i}: a tolerance is only used by criterion 'error', not {c.criterion!r}")
+        if c not in out:
+            out.append(c)
     return out
 
 
@@ -298,21 +388,23 @@ def sweep_schemes(particles: Particles, source, *, companion=None, r_start=None,
                   reference: str = DEFAULT_REFERENCE, sample=DEFAULT_SAMPLE, seed: int = 0,
                   methods=("outward",), orders=DEFAULT_ORDERS, rays=DEFAULT_RAYS,
                   weight_powers=DEFAULT_WEIGHT_POWERS, shadow_value: float = np.inf, tau_max: float = np.inf,
-                  tree=None, status=None, warmup: bool = True) -> Comparison:
+                  tree=None, status=None, warmup: bool = True, adaptive=()) -> Comparison:
     """Run every scheme of ``build_schemes(methods, orders, rays, weight_powers)`` and the reference.
 
     particles, source, companion, r_start, companion_radius, shadow_value, tau_max : as for
     ``sphtau.optical_depth`` (code units, kappa cm^2/g). reference : "exact-inward" or "inward".
     sample : number of live particles in the reference subsample (drawn with ``seed``) or indices.
     status : optional callable(text) -> object with ``done()`` (like ``sphtau.commands.demo.Status``) for
-    progress lines. Returns a Comparison (see the module docstring for times and metrics).
+    progress lines. adaptive : AdaptiveCase specs (see ``build_adaptive_cases``); methods may then be empty
+    (no uniform schemes). Returns a Comparison (see the module docstring for times and metrics).
     """
     from .. import api
     from ..tree import build_tree
 
     if reference not in REFERENCES:
         raise InputError(f"reference: must be one of {REFERENCES}, got {reference!r}")
-    schemes = build_schemes(methods, orders, rays, weight_powers)
+    cases = build_adaptive_cases(adaptive)
+    schemes = build_schemes(methods, orders, rays, weight_powers) if (methods or not cases) else []
     status = status or _NoStatus()
     idx = api.sample_indices(particles, sample, seed)
     common = dict(companion=companion, r_start=r_start, companion_radius=companion_radius)
@@ -378,7 +470,86 @@ def sweep_schemes(particles: Particles, source, *, companion=None, r_start=None,
                 scheme=s, time_trace=t_trace, time_interp=t_int, rel_error=relative_error(tau, ref_tau),
                 sharp_count=count, eta=(count / count1) if count1 > 0 else float("nan"), att_mean=m, att_max=x,
                 speedup=ref.time_all / t if t > 0 else float("inf"), points_per_ray=ppr, tau=tau))
-    return Comparison(ref, results, tree_time, particles.n, particles.n_alive, int(seed))
+    adaptive_results = []
+    for case in cases:
+        kw = dict(min_order=case.min_order, max_order=case.max_order, criterion=case.criterion,
+                  tolerance=case.tolerance)
+        if warmup:
+            w = api.trace_rays(particles, source, method="adaptive", tree=tree, **common,
+                               **dict(kw, min_order=WARMUP_ORDER, max_order=WARMUP_ORDER + 1,
+                                      tolerance=None if case.tolerance is None else 1.0))
+            for n in (1, 4):
+                api.tau_at_particles(particles, w, rays=n, weight_power=2, shadow_value=shadow_value)
+        status(f"adaptive: {case.label}")
+        t0 = time.perf_counter()
+        trace = api.trace_rays(particles, source, method="adaptive", tree=tree, **common, **kw)
+        t_trace = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        tau = api.tau_at_particles(particles, trace, rays=4, weight_power=2, shadow_value=shadow_value)[idx]
+        t_int = time.perf_counter() - t0
+        status.done()
+        tau1 = api.tau_at_particles(particles, trace, rays=1, shadow_value=shadow_value)[idx]
+        count1 = sharp_edge_count(tau1, ref_tau, SHARP_EDGE_THRESHOLD)
+        count = sharp_edge_count(tau, ref_tau, SHARP_EDGE_THRESHOLD)
+        m, x = attenuation_error(tau, ref_tau)
+        t = t_trace + t_int
+        adaptive_results.append(AdaptiveResult(
+            case=case, time_trace=t_trace, time_interp=t_int, rays_traced=int(trace.adaptive.n_traced),
+            leaves=int(trace.rays.nray), passes=len(trace.adaptive.passes), rel_error=relative_error(tau, ref_tau),
+            sharp_count=count, eta=(count / count1) if count1 > 0 else float("nan"), att_mean=m, att_max=x,
+            speedup=ref.time_all / t if t > 0 else float("inf"),
+            points_per_ray=float(trace.tau.points_per_ray.mean()), tau=tau))
+    return Comparison(ref, results, tree_time, particles.n, particles.n_alive, int(seed),
+                      adaptive=adaptive_results)
+
+
+ADAPTIVE_FIGURE = "compare_adaptive.png"
+ADAPTIVE_MARKERS = {"error": "o", "halving": "s", "overdense": "^"}
+
+
+def adaptive_figure(comparison: Comparison, path) -> str:
+    """Thesis Figs 3.8-3.9 for the adaptive cases: relative error against time and against rays traced, with the
+    uniform 4-ray k=2 schemes of each method as lines (one point per order). Writes a PNG; returns its path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.3))
+    for method in dict.fromkeys(r.scheme.method for r in comparison.results):
+        sel = sorted((r for r in comparison.results if r.scheme.method == method and r.scheme.rays == 4
+                      and r.scheme.weight_power == 2), key=lambda r: r.scheme.order)
+        if sel:
+            for ax, x in ((a1, [r.time for r in sel]), (a2, [r.scheme.n_rays_traced for r in sel])):
+                ax.plot(x, [r.rel_error for r in sel], "k-" if method == "exact" else "k--", marker=".",
+                        label=f"uniform {method} (o={sel[0].scheme.order}..{sel[-1].scheme.order})")
+    groups = {}
+    for r in comparison.adaptive:
+        c = r.case
+        key = (c.criterion, c.min_order) if c.criterion != "error" else ("error", c.min_order, c.max_order)
+        groups.setdefault(key, []).append(r)
+    for key, rs in groups.items():
+        rs = sorted(rs, key=lambda r: r.rays_traced)
+        lab = f"{key[0]} o_min={key[1]}" + (f" o_max={key[2]}" if len(key) > 2 else "")
+        for ax, x in ((a1, [r.time for r in rs]), (a2, [r.rays_traced for r in rs])):
+            ax.plot(x, [r.rel_error for r in rs], marker=ADAPTIVE_MARKERS.get(key[0], "o"), ls=":", label=lab)
+    from matplotlib.ticker import NullFormatter
+
+    for ax, xl in ((a1, "time [s]"), (a2, "rays traced")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel(xl)
+        ax.set_ylabel(f"relative error (eq. 3.13) vs {comparison.reference.method}")
+        ax.grid(alpha=0.3, which="both")
+    a1.set_title("adaptive rays: error against time (cf. Figs 3.8-3.9)")
+    a2.set_title("error against rays traced")
+    a2.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
 
 
 def relative_difference_stats(tau, other, mask=None) -> dict:

@@ -1,0 +1,200 @@
+"""Issue-5 benchmark: adaptive HEALPix rays (thesis criteria and the error-driven criterion) against uniform rays.
+
+For the built-in binary wind model (companion shadow, spiral) and the shared PHANTOM wind dump, prints one table:
+uniform exact rays at several orders; the thesis's "halving" and "overdense" criteria at several (o_min, o_ref)
+(thesis Figs 3.8-3.9); the error-driven criterion at several tolerances. Columns: rays traced (every ray the
+scheme paid for, refined ones included), leaves (rays used by the interpolation), time (trace + estimate +
+interpolation to all particles, best of --repeat, after JIT warm-up), the thesis relative error eq. 3.13 against
+exact-inward on all live particles, and rays and time relative to uniform order --match-order (default 6).
+The summary line interpolates (log-log) the error-driven runs to the error of uniform --match-order and states the
+acceptance ratios (>= 2x fewer rays, >= 1.5x less time).
+
+``--oracle`` adds a bound no direction-only refinement can beat: every pixel of order --oracle-base gets the order
+(among the uniform runs) that minimises rays for the total error, using the measured per-particle errors of the
+uniform runs (a Lagrangian allocation with perfect knowledge of the error, leaves only).
+
+Run:  python benchmarks/bench_adaptive.py [--data model,dump] [--particles 100000] [--repeat 2] [--oracle]
+Times are wall clock on a shared machine: compare ratios within one run, not seconds across runs.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sphtau import api
+from sphtau.geometry import make_geometry
+from sphtau.healpix import vec2pix
+from sphtau.models import binary_wind
+from sphtau.rays import adaptive
+from sphtau.study.metrics import relative_error
+from sphtau.tree import build_tree
+
+DUMP = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "windbin_00004"
+
+
+def load(which, n_particles, seed):
+    if which == "model":
+        m = binary_wind(n_particles, seed=seed)
+        return f"binary wind model ({m.particles.n:,} particles)", m.particles, m.star, m.companion
+    from sphtau.io import read_phantom
+
+    s = read_phantom(DUMP)
+    return f"{DUMP.name} ({s.particles.n_alive:,} live particles)", s.particles, s.source, s.companion
+
+
+def per_particle_error(tau, ref):
+    ok = np.isfinite(tau) & np.isfinite(ref)
+    e = np.zeros(tau.size)
+    m = 0.5 * (tau + ref)
+    nz = ok & (m > 0)
+    e[nz] = np.abs(tau[nz] - ref[nz]) / m[nz]
+    return e, ok
+
+
+def run_uniform(p, star, comp, order, repeat):
+    best = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        tr = api.trace_rays(p, star, method="exact", order=order, companion=comp)
+        tau = api.tau_at_particles(p, tr)
+        t = time.perf_counter() - t0
+        best = t if best is None else min(best, t)
+    return {"scheme": f"uniform o={order}", "traced": tr.rays.nray, "leaves": tr.rays.nray, "time": best,
+            "tau": tau}
+
+
+def run_adaptive(p, star, comp, repeat, label, **kw):
+    best = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        tr = api.trace_rays(p, star, method="adaptive", companion=comp, **kw)
+        tau = api.tau_at_particles(p, tr)
+        t = time.perf_counter() - t0
+        best = t if best is None else min(best, t)
+    a = tr.adaptive
+    return {"scheme": label, "traced": a.n_traced, "leaves": a.rays.nray, "time": best, "tau": tau,
+            "passes": len(a.passes), "estimate": a.estimated_error}
+
+
+def oracle_bound(p, geometry, ref, uniform, base, target):
+    """Fewest leaves reaching total error <= target with one uniform order per pixel of order ``base``."""
+    live = np.flatnonzero(p.alive)
+    rel = (p.positions[live] - geometry.position) @ geometry.frame().T
+    orders = sorted(o for o in uniform if o >= base)
+    errs = {o: per_particle_error(uniform[o]["tau"][live], ref[live]) for o in orders}
+    ok = errs[orders[0]][1]
+    n = ok.sum()
+    pix = vec2pix(base, rel[ok])
+    npx = 12 * 4 ** base
+    E = np.array([np.bincount(pix, weights=errs[o][0][ok], minlength=npx) for o in orders]) / n
+    R = np.array([4.0 ** (o - base) for o in orders])[:, None] * np.ones((1, npx))
+    best = None
+    for lam in np.logspace(-14, 0, 600):
+        ch = np.argmin(E + lam * R, axis=0)
+        err = E[ch, np.arange(npx)].sum()
+        rays = R[ch, np.arange(npx)].sum()
+        if err <= target and (best is None or rays < best):
+            best = rays
+    return best
+
+
+def loglog_at(xs, ys, x0):
+    """y at x0 by log-log interpolation of the points (xs, ys) bracketing x0 (None when not bracketed)."""
+    pts = sorted(zip(xs, ys))
+    for (x1, y1), (x2, y2) in zip(pts, pts[1:]):
+        if x1 <= x0 <= x2 and x1 > 0 and x2 > x1:
+            f = (math.log(x0) - math.log(x1)) / (math.log(x2) - math.log(x1))
+            return math.exp(math.log(y1) + f * (math.log(y2) - math.log(y1)))
+    return None
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="model,dump", help="comma list: model, dump")
+    ap.add_argument("--particles", type=int, default=100_000, help="particles of the built-in model")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--orders", default="3,4,5,6,7", help="uniform orders")
+    ap.add_argument("--match-order", type=int, default=6, help="uniform order whose error the adaptive runs match")
+    ap.add_argument("--thesis", default="3:1,3:2,4:1,4:2,5:1", help="o_min:o_ref pairs for halving and overdense")
+    ap.add_argument("--tolerances", default="3e-3,1e-3,5e-4,3e-4,2e-4,1.5e-4", help="error-driven tolerances")
+    ap.add_argument("--min-order", type=int, default=adaptive.DEFAULT_MIN_ORDER)
+    ap.add_argument("--max-order", type=int, default=adaptive.DEFAULT_MAX_ORDER)
+    ap.add_argument("--repeat", type=int, default=2, help="best of this many timings")
+    ap.add_argument("--oracle", action="store_true", help="add the perfect-knowledge allocation bound")
+    ap.add_argument("--oracle-base", type=int, default=3, help="pixel order of the oracle allocation")
+    args = ap.parse_args(argv)
+    orders = [int(o) for o in args.orders.split(",")]
+    if args.match_order not in orders:
+        orders.append(args.match_order)
+    thesis = [tuple(int(x) for x in s.split(":")) for s in args.thesis.split(",") if s]
+    tols = [float(t) for t in args.tolerances.split(",") if t]
+
+    warm = binary_wind(3000)  # JIT warm-up of every kernel used below
+    for kw in (dict(criterion="halving", min_order=1, max_order=2), dict(criterion="error", min_order=1, max_order=3,
+                                                                          tolerance=1e-2)):
+        api.optical_depth(warm.particles, warm.star, method="adaptive", companion=warm.companion, **kw)
+    api.optical_depth(warm.particles, warm.star, method="exact", order=1, companion=warm.companion)
+    api.optical_depth(warm.particles, warm.star, method="exact-inward", sample=5, companion=warm.companion)
+
+    for which in args.data.split(","):
+        what, p, star, comp = load(which, args.particles, args.seed)
+        geometry = make_geometry(star, None, comp)
+        t0 = time.perf_counter()
+        ref = api.optical_depth(p, star, method="exact-inward", companion=comp, tree=build_tree(p.positions, p.h))
+        t_ref = time.perf_counter() - t0
+        print(f"\n== {what}: reference exact-inward on all live particles ({t_ref:.1f} s)", flush=True)
+        rows, uniform = [], {}
+        for o in sorted(orders):
+            r = run_uniform(p, star, comp, o, args.repeat)
+            uniform[o] = r
+            rows.append(r)
+        for crit in ("halving", "overdense"):
+            for omin, oref in thesis:
+                rows.append(run_adaptive(p, star, comp, args.repeat, f"{crit} o={omin}..{omin + oref}",
+                                         criterion=crit, min_order=omin, max_order=omin + oref))
+        err_rows = []
+        for tol in tols:
+            r = run_adaptive(p, star, comp, args.repeat,
+                             f"error tol={tol:g} o={args.min_order}..{args.max_order}", criterion="error",
+                             min_order=args.min_order, max_order=args.max_order, tolerance=tol)
+            rows.append(r)
+            err_rows.append(r)
+        base = uniform[args.match_order]
+        for r in rows:
+            r["err"] = relative_error(r["tau"][p.alive], ref[p.alive])
+        e_match = base["err"]
+        hdr = (f"{'scheme':<30}{'rays traced':>12}{'leaves':>9}{'time [s]':>10}{'rel. error':>12}"
+               f"{'rays/u' + str(args.match_order):>10}{'time/u' + str(args.match_order):>10}")
+        print(hdr)
+        print("-" * len(hdr))
+        for r in rows:
+            print(f"{r['scheme']:<30}{r['traced']:>12,}{r['leaves']:>9,}{r['time']:>10.2f}{r['err']:>12.4%}"
+                  f"{r['traced'] / base['traced']:>10.3f}{r['time'] / base['time']:>10.3f}", flush=True)
+        rays_at = loglog_at([r["err"] for r in err_rows], [r["traced"] for r in err_rows], e_match)
+        time_at = loglog_at([r["err"] for r in err_rows], [r["time"] for r in err_rows], e_match)
+        u_errs = [uniform[o]["err"] for o in sorted(uniform)]
+        u_rays = [uniform[o]["traced"] for o in sorted(uniform)]
+        print(f"uniform o={args.match_order}: {base['traced']:,} rays, {base['time']:.2f} s, error {e_match:.4%}")
+        if rays_at is None:
+            print(f"error-driven runs do not bracket that error (errors {[round(r['err'] * 100, 4) for r in err_rows]}%)")
+        else:
+            print(f"error-driven at that error (log-log interpolation): {rays_at:,.0f} rays traced "
+                  f"({base['traced'] / rays_at:.2f}x fewer; acceptance >= 2), {time_at:.2f} s "
+                  f"({base['time'] / time_at:.2f}x less time; acceptance >= 1.5)")
+        if args.oracle:
+            bound = oracle_bound(p, geometry, ref, uniform, args.oracle_base, e_match)
+            if bound is None:
+                print("oracle: target not reachable with the uniform orders run")
+            else:
+                print(f"oracle bound (perfect per-pixel error knowledge, one uniform order per order-"
+                      f"{args.oracle_base} pixel, leaves only): {bound:,.0f} rays ({base['traced'] / bound:.2f}x "
+                      f"fewer than uniform o={args.match_order})")
+        print("uniform error vs rays:", ", ".join(f"{n:,}: {e:.4%}" for n, e in zip(u_rays, u_errs)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
