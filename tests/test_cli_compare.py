@@ -55,8 +55,8 @@ def test_metrics_match_the_api(model, study):
     assert len(study.results) == 2 * (1 + 2)
     for r in study.results:
         s = r.scheme
-        tau = api.optical_depth(p, model.star, order=s.order, rays=s.rays, weight_power=s.weight_power or 2,
-                                companion=model.companion)[idx]
+        tau = api.optical_depth(p, model.star, method=s.method, order=s.order, rays=s.rays,
+                                weight_power=s.weight_power or 2, companion=model.companion)[idx]
         np.testing.assert_array_equal(r.tau, tau)
         assert r.rel_error == pytest.approx(relative_error(tau, ref), rel=1e-12)
         assert (r.att_mean, r.att_max) == pytest.approx(attenuation_error(tau, ref), rel=1e-12)
@@ -149,7 +149,7 @@ def test_compare_command_on_the_model(tmp_path, capsys):
     assert "speed-up" in stdout and "sharp-edge sphere" in stdout and "extrapolated" in stdout
     for name in ("compare.csv", "compare_rays.png", "compare_interpolation.png", "compare_error_time.png"):
         assert (out / name).stat().st_size > 0
-    assert len(list(csv.DictReader(open(out / "compare.csv")))) == 1 + 2 * 2
+    assert len(list(csv.DictReader(open(out / "compare.csv")))) == 1 + 2 * 2 * 2  # reference + 2 methods x 2 orders x 2 schemes
     # never overwritten silently
     assert main(argv) == 2
     assert "exists" in capsys.readouterr().err

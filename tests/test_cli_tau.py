@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from sphtau import optical_depth, read_phantom
+from sphtau.api import DEFAULT_METHOD
 from sphtau.cli import main
 from sphtau.io import read_result
 
@@ -66,8 +67,8 @@ def test_help_every_command(command, capsys):
 def test_hdf5_matches_api_and_round_trips(wind_result):
     h5, _ = wind_result
     snap = read_phantom(WIND)
-    expect = optical_depth(snap.particles, snap.source, order=int(ORDER), rays=4, weight_power=2,
-                           companion=snap.companion)
+    expect = optical_depth(snap.particles, snap.source, method=DEFAULT_METHOD, order=int(ORDER), rays=4,
+                           weight_power=2, companion=snap.companion)
     res = read_result(h5)
     np.testing.assert_array_equal(res["tau"], expect)          # identical, NaN (dead) included
     np.testing.assert_array_equal(res["ids"], snap.ids)
@@ -75,7 +76,7 @@ def test_hdf5_matches_api_and_round_trips(wind_result):
     a = res["attrs"]
     assert a["input.sha256"] == hashlib.sha256(WIND.read_bytes()).hexdigest()
     assert a["input.name"] == WIND.name
-    assert a["method"] == "outward"
+    assert a["method"] == DEFAULT_METHOD
     assert a["params.order"] == int(ORDER) and a["params.rays"] == 4 and a["params.weight_power"] == 2
     assert a["params.companion"] is True and a["params.source"] == "sink 1"
     assert a["kappa_source"] == snap.kappa_source

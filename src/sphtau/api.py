@@ -19,7 +19,7 @@ from .rays import RaySet, uniform_rays
 OUTWARD_METHODS = ("outward", "exact", "adaptive")  # rays from the source + interpolation
 INWARD_METHODS = ("inward", "exact-inward", "inward-delaunay")  # one ray per particle (references)
 METHODS = OUTWARD_METHODS + INWARD_METHODS
-DEFAULT_METHOD = "outward"
+DEFAULT_METHOD = "exact"  # exact kernel columns: ~5x more accurate than the walk at equal cost (bench_tau.py)
 SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
 
 
@@ -93,7 +93,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     else:
         from .integrate.exact import trace_exact
 
-        raytau = trace_exact(particles, geometry.position, geometry.r_start, rays, ends)
+        raytau = trace_exact(particles, geometry.position, geometry.r_start, rays, ends, tau_max=tau_max)
     return RayTrace(geometry, rays, raytau, method)
 
 
@@ -213,5 +213,5 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     else:
         from .integrate.exact import exact_tau_at
 
-        out[lit] = exact_tau_at(particles, geometry.position, geometry.r_start, lit)
+        out[lit] = exact_tau_at(particles, geometry.position, geometry.r_start, lit, tree=tree)
     return out

@@ -51,7 +51,7 @@ def register(sub) -> None:
     p.add_argument("--reference", default=DEFAULT_REFERENCE, choices=REFERENCES, help="per-particle reference")
     p.add_argument("--sample", type=int, default=DEFAULT_SAMPLE, help="particles in the reference subsample")
     p.add_argument("--seed", type=int, default=0, help="seed of the subsample (and of --model)")
-    p.add_argument("--methods", default="outward", help=f"comma list of ray integrators ({', '.join(SCHEME_METHODS)})")
+    p.add_argument("--methods", default="outward,exact", help=f"comma list of ray integrators ({', '.join(SCHEME_METHODS)})")
     p.add_argument("--orders", default="3,4,5", help="comma list of HEALPix orders")
     p.add_argument("--rays", default="1,4,9", help="comma list of interpolation ray counts (1, 4, 9)")
     p.add_argument("--weight-powers", default="1,2,3,4", help="comma list of k for the 1/d^k weights (1..4)")

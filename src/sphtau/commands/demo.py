@@ -15,7 +15,8 @@ def register(sub) -> None:
     p.add_argument("--order", type=int, default=5, help="HEALPix order: 12*4**order rays (default 5)")
     p.add_argument("--rays", type=int, default=4, choices=(1, 4, 9), help="rays in the interpolation (default 4)")
     p.add_argument("--weight-power", type=int, default=2, choices=(1, 2, 3, 4), help="k of the 1/d^k weights (default 2)")
-    p.add_argument("--method", default="outward", choices=("outward", "exact"), help="ray integrator (default outward: the thesis walk)")
+    p.add_argument("--method", default="exact", choices=("outward", "exact"),
+                   help="ray integrator: exact kernel line integrals (default) or outward, the thesis walk")
     p.add_argument("--threads", type=int, default=None, help="numba threads (default: all cores)")
     p.add_argument("--sample", type=int, default=1000, help="particles in the reference subsample (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the model and of the subsample (default 0)")

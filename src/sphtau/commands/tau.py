@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..api import DEFAULT_METHOD
 from ..errors import InputError
 
 HDF5_SUFFIX = ".tau.h5"        # default results file: NAME + this
@@ -99,7 +100,7 @@ def add_input_options(p) -> None:
     g.add_argument("--mu", type=float, help="mean molecular weight for T from u (default 2.381)")
 
 
-def add_scheme_options(p, method_default: str = "outward") -> None:
+def add_scheme_options(p, method_default: str = DEFAULT_METHOD) -> None:
     g = p.add_argument_group("optical depth scheme")
     g.add_argument("--method", default=method_default, choices=METHOD_CHOICES,
                    help=f"outward: thesis ray walk + interpolation; exact: exact kernel line integrals on the rays + "
