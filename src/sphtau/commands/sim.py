@@ -21,6 +21,26 @@ def register(sub) -> None:
                                                                             "energies and parameters of a snapshot.")
     i.add_argument("snapshot", help="sphtau snapshot (.h5)")
     i.set_defaults(func=info)
+    n = s.add_parser("init", help="write a commented TOML configuration for a preset setup",
+                     description="Write a commented TOML configuration of a preset (for `sphtau sim run`).")
+    n.add_argument("setup", choices=["wind"], help="kind of setup")
+    n.add_argument("--preset", choices=["spherical", "binary"], default="spherical",
+                   help="spherical: the benchmark's single dusty star; binary: thesis Table 4.1 (default: %(default)s)")
+    n.add_argument("-o", "--output", default=None, help="file to write (default: <preset>_wind.toml)")
+    n.add_argument("--force", action="store_true", help="overwrite an existing file")
+    n.set_defaults(func=init)
+    b = s.add_parser("benchmark", help="run a validation benchmark of the wind physics",
+                     description="spherical: SPH dusty winds without and with attenuation vs the 1D stationary "
+                                 "solutions (thesis Fig. 3.17); prints the comparison, writes the figure and a JSON "
+                                 "summary. Exit status 1 if a check fails.")
+    b.add_argument("case", choices=["spherical"], help="benchmark to run")
+    b.add_argument("--quick", action="store_true", help="the reduced CI version (coarser, looser tolerances)")
+    b.add_argument("--out", default="benchmark_spherical", help="output folder (default: %(default)s)")
+    b.add_argument("--threads", type=int, default=None, help="numba threads (default: all)")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument("--no-tau-scan", action="store_true",
+                   help="skip the scan of the tau cost fraction vs particle number (full benchmark only)")
+    b.set_defaults(func=benchmark)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -39,7 +59,14 @@ def run(args) -> int:
         import numba
 
         numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))
-    sim = read_snapshot(args.restart) if args.restart else build_simulation(cfg)
+    if args.restart:
+        sim = read_snapshot(args.restart)
+        if sim.aux.get("setup", {}).get("name") == "wind":      # continue a wind run with its wind physics
+            from ..wind.presets import restore_wind
+
+            sim = restore_wind(sim)
+    else:
+        sim = build_simulation(cfg)
     print(f"sphtau sim: {sim.gas.n_live} gas particles, {sim.sinks.n} sinks, t = {sim.time:.6g} -> {cfg.tmax:.6g}, "
           f"output in {cfg.output_dir}", file=sys.stderr)
     res = run_simulation(sim, cfg, progress=not args.no_progress)
@@ -61,3 +88,48 @@ def info(args) -> int:
     print(f"momentum  {c['px']:.6g} {c['py']:.6g} {c['pz']:.6g}; angular {c['lx']:.6g} {c['ly']:.6g} {c['lz']:.6g}")
     print(f"params    {sim.params.to_dict()}")
     return 0
+
+
+def init(args) -> int:
+    from pathlib import Path
+
+    from ..wind.presets import write_preset
+
+    out = Path(args.output) if args.output else Path(f"{args.preset}_wind.toml")
+    write_preset(args.preset, out, overwrite=args.force)
+    print(f"sphtau sim: wrote {out} (preset {args.preset}); run it with `sphtau sim run {out}`", file=sys.stderr)
+    return 0
+
+
+def benchmark(args) -> int:
+    from ..errors import InputError
+    from ..wind.benchmark import format_summary, run_benchmark
+
+    if args.threads is not None:
+        if args.threads < 1:
+            raise InputError(f"--threads: expected an integer >= 1, got {args.threads}")
+        import numba
+
+        numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+    factory = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bars = {}
+
+        def factory(att):
+            def progress(sim, t_end):
+                bar = bars.get(att)
+                if bar is None:
+                    bar = bars[att] = tqdm(total=t_end, file=sys.stderr, dynamic_ncols=True,
+                                           desc="attenuated" if att else "no attenuation",
+                                           bar_format="{desc}: {l_bar}{bar}| t={n:.3g}/{total:.3g} [{elapsed}<{remaining}]")
+                bar.update(sim.time - bar.n)
+                if sim.time >= t_end * (1 - 1e-12):
+                    bar.close()
+            return progress
+
+    res = run_benchmark("ci" if args.quick else "full", args.out, progress_factory=factory,
+                        scan=not (args.quick or args.no_tau_scan))
+    print(format_summary(res))
+    return 0 if res.passed else 1

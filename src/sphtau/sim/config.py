@@ -12,7 +12,7 @@ Example (all times in code units)::
     max_steps = 1000000   # stop after this many steps
 
     [setup]
-    kind = "sod"          # sod | sedov | kepler | rotating_sphere | snapshot
+    kind = "sod"          # sod | sedov | kepler | rotating_sphere | wind | snapshot
     n_cells_left = 32     # further keys are the arguments of the setup function (sphtau.sim.setups)
     # kind = "snapshot" takes: file = "run_00004.h5"  (a sphtau snapshot: continue from it)
 
@@ -106,7 +106,7 @@ def parse_config(d: dict, base: Path = Path(".")) -> RunConfig:
         raise InputError(f"config [run] max_steps: expected an integer >= 0, got {max_steps!r}")
     setup = dict(d.get("setup", {}))
     if "kind" not in setup:
-        raise InputError("config [setup]: 'kind' is required (sod, sedov, kepler, rotating_sphere, snapshot)")
+        raise InputError("config [setup]: 'kind' is required (sod, sedov, kepler, rotating_sphere, wind, snapshot)")
     if setup["kind"] == "snapshot" and "file" in setup:
         setup["file"] = str((base / setup["file"]).resolve()) if not Path(setup["file"]).is_absolute() else setup["file"]
     hydro_d = d.get("hydro", {})

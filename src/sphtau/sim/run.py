@@ -37,10 +37,18 @@ def build_simulation(cfg: RunConfig, external=(), hooks=()) -> Simulation:
     if kind == "snapshot":
         if set(setup) - {"file"} or "file" not in setup:
             raise InputError("config [setup]: kind = \"snapshot\" takes exactly one key, file")
-        return read_snapshot(setup["file"], external=external, hooks=hooks)
-    if kind not in SETUPS:
-        raise InputError(f"config [setup] kind: unknown setup {kind!r} (known: {', '.join(SETUPS)}, snapshot)")
-    func = SETUPS[kind]
+        sim = read_snapshot(setup["file"], external=external, hooks=hooks)
+        if sim.aux.get("setup", {}).get("name") == "wind":     # continue a wind run with its wind physics
+            from ..wind.presets import restore_wind
+
+            sim = restore_wind(sim, external=external, hooks=hooks)
+        return sim
+    if kind == "wind":                      # the wind physics lives in sphtau.wind (imported on demand)
+        from ..wind.presets import wind_setup as func
+    elif kind not in SETUPS:
+        raise InputError(f"config [setup] kind: unknown setup {kind!r} (known: {', '.join(SETUPS)}, wind, snapshot)")
+    else:
+        func = SETUPS[kind]
     sig = inspect.signature(func)
     bad = sorted(set(setup) - (set(sig.parameters) - {"params", "units"}))
     if bad:

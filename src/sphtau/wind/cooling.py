@@ -1,0 +1,188 @@
+"""HI cooling: electron-impact excitation of neutral hydrogen (thesis §2.5.1; PHANTOM's ``excitation_HI``).
+
+The volumetric cooling rate (Spitzer 1978, with the high-temperature factor of Cen 1992) is
+
+    Lambda = LAMBDA_HI n_e n_H exp(-T_HI / T) / (1 + sqrt(T / T_CEN))   [erg cm^-3 s^-1],  T_MIN < T < T_MAX
+
+and 0 outside that window (LAMBDA_HI = 7.3e-19 erg cm^3 s^-1, T_HI = 118400 K, T_CEN = 1e5 K, T_MIN = 3000 K,
+T_MAX = 1.2e4 K by default). The specific internal energy obeys du/dt = -Lambda / rho at fixed density.
+
+How n_H and n_e are modelled (as PHANTOM's ``cooling_neutral_hydrogen``): all hydrogen is atomic and
+n_H = rho / (MASS_PER_H m_H) with MASS_PER_H = 1.4 (the gas mass per hydrogen nucleus of a solar H/He mixture);
+the electron density is n_e = eps_e(T) n_H with the equilibrium electron abundance eps_e(T) of Palla, Salpeter &
+Stahler (1983, the network of PHANTOM's ``calc_eps_e``: radiative recombination k1, H- formation k2, associative
+detachment k3, collisional ionisation k8 and its electron-catalysed channel k9 = 1.7e-4 k8), which does not depend
+on density. The temperature is T = (gamma - 1) mu m_H u / k_B (as in :mod:`sphtau.sim.eos`). Deviation from PHANTOM:
+PHANTOM omits the Cen (1992) factor and the upper cut-off T_MAX; both are parameters here (t_max = inf removes the
+cut-off).
+
+Integration (:func:`cool_implicit`): backward Euler over the whole step at fixed rho,
+u_new = u_old - dt Lambda(u_new) / rho, solved per particle by bisection on [u(T_MIN), u_old]. Lambda grows
+monotonically with T inside the window, so the root is unique; the result never falls below u(T_MIN) (nor below
+0) and never exceeds u_old, for any dt, so the scheme is unconditionally stable. For dt -> 0 it reduces to the
+explicit rate; for dt -> inf the gas relaxes to T_MIN.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from ..errors import InputError
+from ..units import K_BOLTZMANN, M_HYDROGEN, UnitSystem
+
+LAMBDA_HI = 7.3e-19        # erg cm^3 s^-1, HI excitation coefficient (Spitzer 1978)
+T_HI = 118400.0            # K, excitation temperature of the n = 2 level of H (10.2 eV / k_B)
+T_CEN = 1.0e5              # K, Cen (1992) high-temperature correction 1 / (1 + sqrt(T / T_CEN))
+T_MIN = 3000.0             # K, lower end of the validity window (Dalgarno & McCray 1972 start at 3000 K)
+T_MAX = 1.2e4              # K, upper end of the window (above, hydrogen ionises; the formula is not used)
+MASS_PER_H = 1.4           # gas mass per H nucleus in units of m_H (n_H = rho / (1.4 m_H), as PHANTOM)
+# Palla, Salpeter & Stahler (1983) rate coefficients (cgs) of the equilibrium electron abundance
+PALLA_K1 = 1.88e-10        # radiative recombination, times T^-PALLA_K1_EXP
+PALLA_K1_EXP = 0.644
+PALLA_K2 = 1.83e-18        # H- formation, times T
+PALLA_K3 = 1.35e-9         # associative detachment
+PALLA_K8 = 5.80e-11        # collisional ionisation, times sqrt(T) exp(-PALLA_T8 / T)
+PALLA_T8 = 1.58e5          # K
+PALLA_K9_FRACTION = 1.7e-4  # k9 = PALLA_K9_FRACTION k8
+BISECT_RTOL = 1e-13        # bisection stops when the bracket is below this fraction of u_old
+BISECT_MAX_ITER = 200
+
+
+@njit(cache=True)
+def electron_fraction_scalar(T):
+    """Equilibrium n_e / n_H at temperature T [K] (Palla et al. 1983; 0 for T <= 0)."""
+    if not T > 0.0:
+        return 0.0
+    k1 = PALLA_K1 / T ** PALLA_K1_EXP
+    k2 = PALLA_K2 * T
+    k3 = PALLA_K3
+    k8 = PALLA_K8 * math.sqrt(T) * math.exp(-PALLA_T8 / T)
+    k9 = PALLA_K9_FRACTION * k8
+    if k9 <= 0.0:      # exp underflow at very low T: no collisional ionisation at all
+        return 0.0
+    p = 0.5 * k8 / k9
+    q = k1 * (k2 + k3) / (k3 * k9)
+    return (p + math.sqrt(q + p * p)) / q
+
+
+@njit(cache=True)
+def cooling_rate_scalar(T, rho_cgs, t_min, t_max):
+    """Lambda [erg cm^-3 s^-1] at temperature T [K] and density rho_cgs [g cm^-3] (0 outside (t_min, t_max))."""
+    if not (T > t_min and T < t_max):
+        return 0.0
+    n_h = rho_cgs / (MASS_PER_H * M_HYDROGEN)
+    n_e = electron_fraction_scalar(T) * n_h
+    return LAMBDA_HI * n_e * n_h * math.exp(-T_HI / T) / (1.0 + math.sqrt(T / T_CEN))
+
+
+@njit(parallel=True, cache=True)
+def _rates(T, rho, t_min, t_max, out):
+    for i in prange(T.size):
+        out[i] = cooling_rate_scalar(T[i], rho[i], t_min, t_max)
+
+
+@njit(parallel=True, cache=True)
+def _fractions(T, out):
+    for i in prange(T.size):
+        out[i] = electron_fraction_scalar(T[i])
+
+
+def electron_fraction(T):
+    """Equilibrium electron abundance n_e / n_H (dimensionless) at temperature T [K] (scalar or array)."""
+    t = np.ascontiguousarray(np.atleast_1d(np.asarray(T, dtype=np.float64)))
+    out = np.empty_like(t)
+    _fractions(t.ravel(), out.ravel())
+    return out.reshape(np.shape(T)) if np.ndim(T) else float(out[0])
+
+
+def hi_cooling_rate(T, rho, *, t_min: float = T_MIN, t_max: float = T_MAX):
+    """HI cooling rate Lambda [erg cm^-3 s^-1] at temperature T [K] and density rho [g cm^-3] (broadcast)."""
+    t, r = np.broadcast_arrays(np.asarray(T, dtype=np.float64), np.asarray(rho, dtype=np.float64))
+    tt = np.ascontiguousarray(t).ravel()
+    rr = np.ascontiguousarray(r).ravel()
+    out = np.empty_like(tt)
+    _rates(tt, rr, float(t_min), float(t_max), out)
+    return out.reshape(t.shape) if t.ndim else float(out[0])
+
+
+@njit(parallel=True, cache=True)
+def _cool_implicit(u, rho, active, dt, u_to_t, rho_to_cgs, dudt_fac, t_min, t_max, out):
+    """Backward-Euler cooling per particle (see the module docstring); u in code units, out = u_new."""
+    for i in prange(u.size):
+        ui = u[i]
+        out[i] = ui
+        if not active[i] or not ui > 0.0 or not rho[i] > 0.0:
+            continue
+        T = ui * u_to_t
+        if not (T > t_min and T < t_max):
+            continue
+        rc = rho[i] * rho_to_cgs
+        # g(u') = u' - ui + dt * Lambda(T(u'), rho) / rho   (code units; dudt_fac converts erg/g/s)
+        lo = t_min / u_to_t
+        hi = ui
+        g_hi = dt * dudt_fac * cooling_rate_scalar(T, rc, t_min, t_max) / rc
+        if not g_hi > 0.0:
+            continue
+        for _ in range(BISECT_MAX_ITER):
+            if hi - lo <= BISECT_RTOL * ui:
+                break
+            mid = 0.5 * (lo + hi)
+            g = mid - ui + dt * dudt_fac * cooling_rate_scalar(mid * u_to_t, rc, t_min, t_max) / rc
+            if g > 0.0:
+                hi = mid
+            else:
+                lo = mid
+        out[i] = hi
+
+
+def _check_window(t_min, t_max):
+    t_min = float(t_min)
+    t_max = float(t_max)
+    if not (math.isfinite(t_min) and t_min > 0):
+        raise InputError(f"t_min: must be a positive temperature [K], got {t_min!r}")
+    if not t_max > t_min:
+        raise InputError(f"t_max: must exceed t_min = {t_min!r} K, got {t_max!r}")
+    return t_min, t_max
+
+
+def cool_implicit(u, rho, dt: float, *, units: UnitSystem, gamma: float, mu: float, active=None,
+                  t_min: float = T_MIN, t_max: float = T_MAX) -> np.ndarray:
+    """Specific internal energies [code units] after cooling for ``dt`` [code time] at fixed density.
+
+    u (N,) [udist^2/utime^2], rho (N,) [umass/udist^3]; active (N,) bool: which particles cool (default all).
+    Backward Euler (unconditionally stable; see the module docstring). Returns a new (N,) array.
+    """
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    rho = np.ascontiguousarray(rho, dtype=np.float64)
+    if rho.shape != u.shape or u.ndim != 1:
+        raise InputError(f"rho: expected shape {u.shape} like u, got {rho.shape}")
+    if not (math.isfinite(dt) and dt >= 0):
+        raise InputError(f"dt: must be finite and >= 0, got {dt!r}")
+    t_min, t_max = _check_window(t_min, t_max)
+    act = np.ones(u.shape, dtype=np.bool_) if active is None else np.ascontiguousarray(active, dtype=np.bool_)
+    if act.shape != u.shape:
+        raise InputError(f"active: expected shape {u.shape}, got {act.shape}")
+    u_to_t = (gamma - 1.0) * mu * M_HYDROGEN * units.energy_per_mass / K_BOLTZMANN
+    dudt_fac = units.utime / units.energy_per_mass      # (erg/g/s) * this = code du/dt times code time
+    out = np.empty_like(u)
+    _cool_implicit(u, rho, act, float(dt), u_to_t, units.density, dudt_fac, t_min, t_max, out)
+    return out
+
+
+class HICooling:
+    """HI cooling applied to a simulation after each step (operator split): ``cooling.apply(sim, dt, active)``
+    replaces ``sim.gas.u`` of the active live particles by :func:`cool_implicit` over dt. Temperatures in K."""
+
+    def __init__(self, t_min: float = T_MIN, t_max: float = T_MAX):
+        self.t_min, self.t_max = _check_window(t_min, t_max)
+
+    def apply(self, sim, dt: float, active=None) -> None:
+        g = sim.gas
+        act = g.h > 0 if active is None else (np.asarray(active, dtype=bool) & (g.h > 0))
+        g.u[:] = cool_implicit(g.u, g.rho, dt, units=sim.units, gamma=sim.params.gamma, mu=sim.params.mu,
+                               active=act, t_min=self.t_min, t_max=self.t_max)
+
+    def to_dict(self) -> dict:
+        return {"t_min": self.t_min, "t_max": self.t_max}

@@ -1,0 +1,328 @@
+"""Radiation and dust for the SPH wind: tau once per hydro step, dust temperature, Bowen opacity and the
+attenuated radiation force (thesis §2.5.3 eq. 2.44 and §3.5).
+
+Per hydro evaluation (the step hook, called after the tree, h and rho, before the forces):
+
+1. tau from the primary's surface to every gas particle with :func:`sphtau.api.optical_depth` (method
+   ``"outward"``, the thesis walk, by default, reusing the engine's kd-tree of that evaluation, which is built over
+   the same particle arrays and order (``build_tree(gas.x, gas.h)``, dead particles excluded, open boundaries);
+   or ``"exact"``); the opacities given to it are Bowen(T_d) at the particles' current positions with tau
+   predicted to first order from the previous evaluation (``predict_opacity``; PHANTOM uses the previous step's
+   opacities, which lags the condensation front by one step's motion); the companion (if any) is an opaque
+   sphere that shadows the particles behind it (tau = inf there);
+2. the dust temperature T_d = T_eff (W exp(-tau))^(1/4) with the geometric dilution factor of a uniformly bright
+   disc of radius R_star, W(r) = (1 - sqrt(1 - (R_star/r)^2)) / 2 (W = 1/2 for r <= R_star) — or, without
+   attenuation, T_d = T_eff W^(1/4) (optically thin, no tau needed at all);
+3. the opacity kappa = Bowen(T_d) (:func:`sphtau.opacity.bowen_kappa`) or a constant.
+
+tau, T_d and kappa are stored per particle in ``sim.aux["tau"]``, ``["T_dust"]``, ``["kappa"]`` and held fixed
+during the point-mass substeps, where :class:`RadiationForce` adds, on every live gas particle,
+
+    a = (alpha M mu(q) / r^2 + Gamma exp(-tau) M / r^2) r_hat,   Gamma = kappa L / (4 pi c G M),
+
+i.e. kappa L exp(-tau) / (4 pi c r^2) for the radiation part, from the primary (position, mass and luminosity of
+sink ``source``). Together with the primary's own (softened) gravity, which the engine already applies, the net
+radial force is -G M / r^2 (1 - alpha - Gamma exp(-tau)) (the alpha term uses the primary's softening so that
+alpha = 1 cancels its gravity exactly). The companion's gravity is the engine's sink gravity. These quantities
+match the 1D solver's (:mod:`sphtau.wind.wind1d`, ``dust_temperature="attenuated"`` / ``"diluted"``).
+
+Units: positions code lengths, kappa cm^2/g, L erg/s, temperatures K, accelerations code units.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from ..errors import InputError
+from ..opacity import BOWEN_DELTA, BOWEN_KAPPA_MAX, BOWEN_T_COND, KAPPA_GAS, bowen_kappa
+from ..sim.external import ExternalForce
+from ..sim.gravity import soft_force
+from ..units import C_CGS, G_CGS, UnitSystem
+
+TAU_METHODS = ("outward", "exact")
+OPACITIES = ("bowen", "constant")
+TAU_ORDER = 5              # HEALPix order of the default ray set (12 * 4^5 rays)
+TAU_RAYS = 4               # rays in the interpolation
+TAU_WEIGHT_POWER = 2       # k of the 1/d^k interpolation weights
+MAX_INSIDE_FRACTION = 0.5  # optical_depth refuses a cloud with more live particles than this inside r_start
+
+
+@dataclass(frozen=True)
+class RadiationParams:
+    """Radiation and dust parameters (temperatures K, opacities cm^2/g, lengths code units).
+
+    alpha : fraction of the primary's gravity cancelled (F = -GM/r^2 (1 - alpha - Gamma e^-tau)).
+    eddington : include the dust Eddington factor Gamma at all (False: only the alpha term).
+    attenuation : multiply Gamma by exp(-tau) and use the attenuated dust temperature (needs tau each step).
+    opacity : "bowen" (kappa = Bowen(T_d) with kappa_max, t_cond, delta, kappa_gas) or "constant" (kappa_constant).
+    star_radius : R_star [code length] of the dilution factor and where the rays start (the primary's surface).
+    t_eff : stellar effective temperature [K].
+    tau_method, tau_order, tau_rays, tau_weight_power : optical-depth options (see sphtau.api.optical_depth).
+    predict_opacity : give the ray tracer the opacity at the particles' current positions with tau predicted from
+        the previous evaluation (True), instead of the previous step's opacity (False, PHANTOM); the latter shifts
+        the condensation front outwards by the distance the gas moves in one step and lowers tau by ~kappa rho v dt.
+    source : index of the primary (the light source) among the sinks.
+    companion : index of the companion sink (None: no shadow); companion_radius [code length]: its opaque sphere.
+    """
+
+    alpha: float = 0.0
+    eddington: bool = True
+    attenuation: bool = True
+    opacity: str = "bowen"
+    kappa_max: float = BOWEN_KAPPA_MAX
+    t_cond: float = BOWEN_T_COND
+    delta: float = BOWEN_DELTA
+    kappa_gas: float = KAPPA_GAS
+    kappa_constant: float = 0.0
+    star_radius: float = 1.0
+    t_eff: float = 3000.0
+    tau_method: str = "outward"
+    tau_order: int = TAU_ORDER
+    tau_rays: int = TAU_RAYS
+    tau_weight_power: int = TAU_WEIGHT_POWER
+    predict_opacity: bool = True
+    source: int = 0
+    companion: int | None = None
+    companion_radius: float = 0.0
+
+    def __post_init__(self):
+        for name in ("alpha", "kappa_max", "t_cond", "delta", "kappa_gas", "kappa_constant", "star_radius", "t_eff",
+                     "companion_radius"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise InputError(f"radiation.{name}: expected a finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        for name in ("kappa_max", "kappa_gas", "kappa_constant", "companion_radius"):
+            if getattr(self, name) < 0:
+                raise InputError(f"radiation.{name}: must be >= 0, got {getattr(self, name)!r}")
+        for name in ("delta", "star_radius", "t_eff"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"radiation.{name}: must be > 0, got {getattr(self, name)!r}")
+        if self.opacity not in OPACITIES:
+            raise InputError(f"radiation.opacity: must be one of {OPACITIES}, got {self.opacity!r}")
+        if self.tau_method not in TAU_METHODS:
+            raise InputError(f"radiation.tau_method: must be one of {TAU_METHODS}, got {self.tau_method!r}")
+        for name in ("tau_order", "tau_rays", "tau_weight_power", "source"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise InputError(f"radiation.{name}: expected an integer >= 0, got {v!r}")
+        if self.companion is not None and (isinstance(self.companion, bool) or not isinstance(self.companion, int)
+                                           or self.companion < 0 or self.companion == self.source):
+            raise InputError(f"radiation.companion: expected a sink index other than source, got {self.companion!r}")
+        for name in ("eddington", "attenuation", "predict_opacity"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"radiation.{name}: expected true or false, got {getattr(self, name)!r}")
+
+    @property
+    def needs_tau(self) -> bool:
+        """tau is computed only when it changes the physics (attenuated Gamma or T_d)."""
+        return self.attenuation and self.eddington
+
+    @property
+    def bowen(self) -> dict:
+        return {"kappa_max": self.kappa_max, "t_cond": self.t_cond, "delta": self.delta, "kappa_gas": self.kappa_gas}
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ------------------------------------------------------------------------------------------------ dust physics
+def dilution_factor(r, r_star: float):
+    """Geometric dilution W(r) = (1 - sqrt(1 - (R_star/r)^2)) / 2 of a uniform stellar disc (1/2 for r <= R_star).
+
+    r and r_star in the same length unit; computed as x^2 / (2 (1 + sqrt(1 - x^2))), x = R_star/r, without
+    cancellation far out (W -> (R_star / 2r)^2)."""
+    r = np.asarray(r, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        x2 = np.minimum((r_star / r) ** 2, 1.0)
+    w = 0.5 * x2 / (1.0 + np.sqrt(1.0 - x2))
+    return w if w.ndim else float(w)
+
+
+def dust_temperature(r, tau, r_star: float, t_eff: float):
+    """T_d = T_eff (W(r) exp(-tau))^(1/4) [K]; tau = inf (shadow) gives 0, pass tau = 0 for the optically thin T_d."""
+    w = dilution_factor(r, r_star)
+    with np.errstate(over="ignore"):
+        td = t_eff * (w * np.exp(-np.asarray(tau, dtype=np.float64))) ** 0.25
+    return td if np.ndim(td) else float(td)
+
+
+def eddington_factor(kappa, luminosity: float, mass: float):
+    """Gamma = kappa L / (4 pi c G M) (dimensionless) for kappa [cm^2/g], L [erg/s], M [g]."""
+    return np.asarray(kappa, dtype=np.float64) * luminosity / (4.0 * math.pi * C_CGS * G_CGS * mass)
+
+
+def radiation_constant(luminosity: float, units: UnitSystem) -> float:
+    """K with a_rad = K kappa exp(-tau) / r^2 in code units (kappa in cm^2/g, r in code lengths):
+    K = L utime^2 / (4 pi c udist^3)."""
+    return luminosity * units.utime ** 2 / (4.0 * math.pi * C_CGS * units.udist ** 3)
+
+
+@njit(parallel=True, cache=True)
+def _radiation_acc(x, h, kappa, tau, xs, m_src, eps_src, alpha, k_rad, use_gamma, acc):
+    """acc_i += (alpha M mu/r^3 + k_rad kappa_i exp(-tau_i) / r^3) (x_i - x_s) for live particles."""
+    for i in prange(x.shape[0]):
+        if not h[i] > 0.0:
+            continue
+        dx = x[i, 0] - xs[0]
+        dy = x[i, 1] - xs[1]
+        dz = x[i, 2] - xs[2]
+        r2 = dx * dx + dy * dy + dz * dz
+        if not r2 > 0.0:
+            continue
+        f = alpha * m_src * soft_force(r2, eps_src)
+        if use_gamma:
+            t = tau[i]
+            att = math.exp(-t) if t == t else 1.0      # NaN (not yet computed) counts as unattenuated
+            f += k_rad * kappa[i] * att / (r2 * math.sqrt(r2))
+        acc[i, 0] += f * dx
+        acc[i, 1] += f * dy
+        acc[i, 2] += f * dz
+
+
+# ------------------------------------------------------------------------------------------------ the coupling
+class WindRadiation:
+    """The radiation/dust coupling of a simulation: use ``radiation`` as a step hook (``hooks=[radiation]``) and
+    ``radiation.force`` as an external force (``external=[radiation.force]``). See the module docstring."""
+
+    AUX_KEYS = ("tau", "kappa", "T_dust", "r_tau")
+
+    def __init__(self, params: RadiationParams):
+        if not isinstance(params, RadiationParams):
+            raise InputError(f"params: expected a RadiationParams, got {type(params).__name__}")
+        self.params = params
+        self.force = RadiationForce(self)
+
+    # per-particle storage ----------------------------------------------------------------------------------
+    def ensure_arrays(self, sim) -> None:
+        """Make sure sim.aux holds (N,) tau, kappa, T_dust arrays (new slots: NaN, filled at the next hook)."""
+        n = sim.gas.n
+        for key in self.AUX_KEYS:
+            arr = sim.aux.get(key)
+            if arr is None or arr.shape != (n,):
+                new = np.full(n, np.nan)
+                if arr is not None:
+                    k = min(arr.size, n)
+                    new[:k] = arr[:k]
+                sim.aux[key] = new
+
+    def _source(self, sim):
+        s = sim.sinks
+        p = self.params
+        if p.source >= s.n:
+            raise InputError(f"radiation.source: sink {p.source} does not exist ({s.n} sinks)")
+        return s.x[p.source], float(s.m[p.source]), float(s.hsoft[p.source]), float(s.luminosity[p.source])
+
+    def opacity(self, r, tau) -> np.ndarray:
+        """(T_d [K], kappa [cm^2/g]) at distances r [code] from the primary and optical depths tau."""
+        p = self.params
+        td = dust_temperature(r, tau if p.attenuation else 0.0, p.star_radius, p.t_eff)
+        td = np.broadcast_to(td, np.shape(r)).astype(np.float64)
+        if p.opacity == "constant":
+            return td, np.full(np.shape(r), p.kappa_constant)
+        return td, np.asarray(bowen_kappa(td, **p.bowen), dtype=np.float64) * np.ones(np.shape(r))
+
+    def _fill_fresh(self, sim, r=None) -> None:
+        """New particles (kappa NaN): opacity of the unattenuated field until the next hook computes theirs."""
+        g = sim.gas
+        kappa = sim.aux["kappa"]
+        fresh = (g.h > 0) & np.isnan(kappa)
+        if fresh.any():
+            if r is None:
+                d = g.x[fresh] - self._source(sim)[0]
+                rf = np.sqrt(np.einsum("ij,ij->i", d, d))
+            else:
+                rf = r[fresh]
+            td, kap = self.opacity(rf, np.zeros(rf.size))
+            kappa[fresh] = kap
+            sim.aux["T_dust"][fresh] = td
+
+    def _tracer_opacity(self, sim, r) -> np.ndarray:
+        """Opacities given to the ray tracer [cm^2/g]: with ``predict_opacity``, Bowen(T_d) at the current distance r
+        with tau predicted to first order from the previous evaluation, tau_prev + kappa_prev rho (r - r_prev) (the
+        radial optical-depth gradient is kappa rho); otherwise the previous step's kappa (PHANTOM)."""
+        kappa = sim.aux["kappa"]
+        if not self.params.predict_opacity:
+            return kappa
+        r_old = sim.aux["r_tau"]
+        tau_old = sim.aux["tau"]
+        ok = (sim.gas.h > 0) & np.isfinite(r_old) & ~np.isnan(tau_old)
+        out = kappa.copy()
+        if ok.any():
+            dtau = kappa[ok] * sim.gas.rho[ok] * sim.units.column_to_cgs * (r[ok] - r_old[ok])
+            tau_pred = np.maximum(tau_old[ok] + dtau, 0.0)
+            out[ok] = self.opacity(r[ok], tau_pred)[1]
+        return out
+
+    # the hook -------------------------------------------------------------------------------------------------
+    def __call__(self, sim, tree) -> None:
+        """Step hook: tau (if attenuated), T_d and kappa for every live particle, into sim.aux."""
+        from ..api import optical_depth
+        from ..particles import Particles, Sink
+
+        t0 = _time.perf_counter()
+        p = self.params
+        g = sim.gas
+        self.ensure_arrays(sim)
+        live = g.h > 0
+        xs, ms, _, lum = self._source(sim)
+        d = g.x - xs
+        r = np.sqrt(np.einsum("ij,ij->i", d, d))
+        tau = sim.aux["tau"]
+        kappa = sim.aux["kappa"]
+        self._fill_fresh(sim, r)
+        t_tau = 0.0
+        if p.needs_tau and live.any():
+            inside = np.count_nonzero(live & (r <= p.star_radius))
+            if inside > MAX_INSIDE_FRACTION * np.count_nonzero(live):
+                new_tau = np.where(live, 0.0, np.nan)      # a wind still inside its star: nothing to attenuate
+            else:
+                kap = np.where(live, self._tracer_opacity(sim, r), 0.0)
+                parts = Particles(g.x, g.h, g.m, kap, sim.units)
+                src = Sink(xs, ms, p.star_radius, lum, name="primary")
+                comp = None
+                if p.companion is not None and p.companion < sim.sinks.n and p.companion_radius > 0:
+                    comp = Sink(sim.sinks.x[p.companion], float(sim.sinks.m[p.companion]), p.companion_radius,
+                                0.0, name="companion")
+                ta = _time.perf_counter()
+                new_tau = optical_depth(parts, src, method=p.tau_method, order=p.tau_order, rays=p.tau_rays,
+                                        weight_power=p.tau_weight_power, companion=comp,
+                                        tree=tree if p.tau_method == "outward" else None)
+                t_tau = _time.perf_counter() - ta
+            tau[:] = new_tau
+        elif live.any():
+            tau[:] = np.where(live, 0.0, np.nan)
+        td, kap = self.opacity(r, np.where(np.isfinite(tau) | np.isinf(tau), tau, 0.0))
+        sim.aux["T_dust"][:] = np.where(live, td, np.nan)
+        kappa[:] = np.where(live, kap, np.nan)
+        sim.aux["r_tau"][:] = np.where(live, r, np.nan)
+        sim.aux["t_tau"] = sim.aux.get("t_tau", 0.0) + t_tau
+        sim.aux["t_radiation"] = sim.aux.get("t_radiation", 0.0) + (_time.perf_counter() - t0)
+
+    def to_dict(self) -> dict:
+        return self.params.to_dict()
+
+
+class RadiationForce(ExternalForce):
+    """External force (alpha + Gamma exp(-tau)) G M / r^2 r_hat from the primary on the gas (code units); reads
+    kappa and tau from ``sim.aux`` (held fixed during the substeps). Not conservative: no potential energy."""
+
+    name = "radiation"
+
+    def __init__(self, radiation: WindRadiation):
+        self.radiation = radiation
+
+    def gas_acceleration(self, sim, x, v, acc) -> None:
+        p = self.radiation.params
+        if sim.gas.n == 0 or not (p.alpha != 0.0 or p.eddington):
+            return
+        self.radiation.ensure_arrays(sim)
+        self.radiation._fill_fresh(sim)
+        xs, ms, eps, lum = self.radiation._source(sim)
+        k_rad = radiation_constant(lum, sim.units)
+        _radiation_acc(x, sim.gas.h, sim.aux["kappa"], sim.aux["tau"], np.ascontiguousarray(xs), ms, eps, p.alpha,
+                       k_rad, bool(p.eddington), acc)

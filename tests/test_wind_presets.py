@@ -1,0 +1,110 @@
+"""Specifications of the wind presets (sphtau.wind.presets) and their CLI: commented TOML that round-trips through
+the sim config loader into a WindSimulation; `sphtau sim init wind`, `sphtau sim run` and restarts."""
+import math
+
+import numpy as np
+import pytest
+
+from sphtau.cli import main
+from sphtau.errors import InputError
+from sphtau.sim.config import load_config, parse_config
+from sphtau.sim.run import build_simulation
+from sphtau.sim.snapshot import read_snapshot
+from sphtau.wind import TABLE_4_1
+from sphtau.wind.inject import WindSimulation
+from sphtau.wind.presets import PRESETS, WindConfig, preset_config, preset_toml, restore_wind, write_preset
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_preset_round_trips_through_the_config_loader(name, tmp_path):
+    path = write_preset(name, tmp_path / f"{name}.toml")
+    text = path.read_text()
+    cfg = load_config(path)
+    setup = dict(cfg.setup)
+    assert setup.pop("kind") == "wind"
+    assert WindConfig(**setup) == preset_config(name)
+    # every setup key is commented
+    in_setup = False
+    for line in text.splitlines():
+        if line.startswith("["):
+            in_setup = line.startswith("[setup]")
+        elif in_setup and "=" in line and not line.startswith("kind"):
+            assert "#" in line, line
+    assert cfg.hydro.gamma == 1.2 and cfg.tmax > 0
+    with pytest.raises(FileExistsError):
+        write_preset(name, path)
+
+
+def test_binary_preset_is_table_4_1():
+    c = preset_config("binary")
+    assert (c.mass_msun, c.companion_mass_msun, c.r_eff_au, c.v_ini_km_s, c.mdot_msun_yr, c.t_eff,
+            c.luminosity_lsun) == (1.5, 1.0, 1.27, 7.0, 5e-7, 3000.0, 4300.0)
+    assert (c.t_cond, c.delta, c.kappa_max, c.alpha) == (1500.0, 60.0, 6.0, 1.0)
+    assert (c.tau_order, c.tau_rays, c.tau_weight_power, c.attenuation, c.shadow) == (5, 4, 2, True, True)
+    assert c.mdot_msun_yr == TABLE_4_1["mdot_msun_yr"]
+    s = preset_config("spherical")
+    assert s.companion_mass_msun == 0.0 and s.mdot_msun_yr == pytest.approx(10 * c.mdot_msun_yr, rel=1e-15)
+
+
+def _small(name, tmp_path, **over):
+    text = preset_toml(name, tmax=0.25, dt_output=0.125, output_dir=str(tmp_path / "out"),
+                       resolution=2, **over)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def test_binary_setup_builds_and_runs(tmp_path):
+    cfg = load_config(_small("binary", tmp_path, tau_order=2, fill_au=3.0))
+    sim = build_simulation(cfg)
+    assert isinstance(sim, WindSimulation)
+    s = sim.sinks
+    assert s.n == 2
+    np.testing.assert_allclose(s.m, [1.5, 1.0])
+    np.testing.assert_allclose(np.linalg.norm(s.x[1] - s.x[0]), 4.0, rtol=1e-14)
+    np.testing.assert_allclose(s.m @ s.x, 0.0, atol=1e-14)        # centre-of-mass frame
+    np.testing.assert_allclose(s.m @ s.v, 0.0, atol=1e-14)
+    v_rel = np.linalg.norm(s.v[1] - s.v[0])
+    assert v_rel == pytest.approx(math.sqrt(2.5 / 4.0), rel=1e-14)  # circular orbit, G = 1
+    np.testing.assert_allclose(s.racc, [0.2568, 0.1])
+    assert sim.radiation.params.companion == 1 and sim.radiation.params.companion_radius == 0.1
+    for _ in range(2):
+        sim.step()
+    assert np.all(np.isfinite(sim.aux["tau"][sim.gas.h > 0]))
+    assert sim.bookkeeping()["exact"]
+
+
+def test_config_errors_name_the_key():
+    base = {"run": {"tmax": 1.0}, "setup": {"kind": "wind", "resolution": 2}}
+    cfg = parse_config({**base, "setup": {**base["setup"], "mdot_msun_yr": "lots"}})
+    with pytest.raises(InputError, match="mdot_msun_yr"):
+        build_simulation(cfg)
+    with pytest.raises(InputError, match="unknown key 'mdot'"):
+        build_simulation(parse_config({**base, "setup": {**base["setup"], "mdot": 1.0}}))
+    with pytest.raises(InputError, match="racc_au"):
+        WindConfig(racc_au=2.0)
+    with pytest.raises(InputError, match="preset"):
+        preset_config("triple")
+
+
+def test_cli_init_run_and_restart(tmp_path, capsys):
+    out = tmp_path / "sph.toml"
+    assert main(["sim", "init", "wind", "--preset", "spherical", "-o", str(out)]) == 0
+    assert load_config(out).setup["kind"] == "wind"
+    assert main(["sim", "init", "wind", "--preset", "spherical", "-o", str(out)]) == 2     # exists
+    assert main(["sim", "init", "wind", "--preset", "binary", "-o", str(out), "--force"]) == 0
+    assert load_config(out).setup["companion_mass_msun"] == 1.0
+    path = _small("spherical", tmp_path, attenuation=False, fill_au=6.0, r_out_au=6.0)
+    assert main(["sim", "run", str(path), "--no-progress"]) == 0
+    snaps = sorted((tmp_path / "out").glob("spherical_*.h5"))
+    assert len(snaps) == 3                                   # t = 0, 0.125, 0.25
+    sim = restore_wind(read_snapshot(snaps[-1]))
+    assert isinstance(sim, WindSimulation)
+    b = sim.bookkeeping()
+    assert b["exact"] and b["n_injected"] > b["n_present"] - 1 and sim.wind["shell_last"] is not None
+    n_inj = b["n_injected"]
+    for _ in range(3):
+        sim.step()
+    assert sim.bookkeeping()["exact"] and sim.wind["n_injected"] >= n_inj
+    # the CLI restart path takes the same route
+    assert main(["sim", "run", str(path), "--no-progress", "--restart", str(snaps[1])]) == 0

@@ -1,0 +1,193 @@
+"""Specifications of the radiation/dust coupling (sphtau.wind.radiation): dilution, dust temperature, the
+attenuated radiation force against F = -GM/r^2 (1 - alpha - Gamma e^-tau), and tau per hydro step in the hook."""
+import math
+
+import numpy as np
+import pytest
+
+from sphtau.api import optical_depth
+from sphtau.errors import InputError
+from sphtau.models.wind import binary_wind
+from sphtau.opacity import bowen_kappa
+from sphtau.particles import Particles, Sink
+from sphtau.sim import GasState, Simulation, SinkState
+from sphtau.tree import build_tree
+from sphtau.units import AU_MSUN, C_CGS, G_CGS, LSUN, MSUN
+from sphtau.wind.radiation import (RadiationParams, WindRadiation, dilution_factor, dust_temperature,
+                                   eddington_factor, radiation_constant)
+
+L_STAR = 4300 * LSUN
+M_STAR = 1.5          # Msun = code mass
+R_STAR = 1.27         # au
+
+
+def test_dilution_factor():
+    assert dilution_factor(R_STAR, R_STAR) == 0.5
+    assert dilution_factor(0.5 * R_STAR, R_STAR) == 0.5
+    assert dilution_factor(2 * R_STAR, R_STAR) == pytest.approx((1 - math.sqrt(0.75)) / 2, rel=1e-14)
+    r = np.array([1e3, 1e5]) * R_STAR
+    np.testing.assert_allclose(dilution_factor(r, R_STAR), (R_STAR / (2 * r)) ** 2, rtol=1e-5)
+
+
+def test_dust_temperature():
+    r = np.array([1.5, 3.0, 6.0])
+    tau = np.array([0.0, 0.7, np.inf])
+    td = dust_temperature(r, tau, R_STAR, 3000.0)
+    w = dilution_factor(r, R_STAR)
+    np.testing.assert_allclose(td[:2], 3000.0 * (w[:2] * np.exp(-tau[:2])) ** 0.25, rtol=1e-14)
+    assert td[2] == 0.0                                  # behind the companion: no light, no heating
+
+
+def _sim_with_gas(x, tau, kappa, alpha, hsoft=0.0, eddington=True):
+    n = len(x)
+    h = np.full(n, 0.1)
+    h[-1] = -0.1                                         # the last particle is dead
+    gas = GasState(x, np.zeros((n, 3)), 1e-3, 1e-10, h)
+    sinks = SinkState([[0.3, -0.2, 0.1]], None, [M_STAR], racc=0.0, hsoft=hsoft, luminosity=L_STAR)
+    rad = WindRadiation(RadiationParams(alpha=alpha, eddington=eddington, star_radius=R_STAR))
+    sim = Simulation(gas, sinks, units=AU_MSUN, external=[rad.force])
+    sim.aux["tau"] = np.asarray(tau, dtype=float)
+    sim.aux["kappa"] = np.asarray(kappa, dtype=float)
+    sim.aux["T_dust"] = np.zeros(n)
+    sim.aux["r_tau"] = np.zeros(n)
+    return sim
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.4, 1.0])
+def test_total_force_is_the_attenuated_radial_law(alpha):
+    """Engine gravity of the star + RadiationForce = -G M / r^2 (1 - alpha - Gamma e^-tau) r_hat (computed in cgs)."""
+    rng = np.random.default_rng(3)
+    n = 8
+    x = rng.normal(size=(n, 3)) * 4.0
+    tau = np.array([0.0, 0.3, 1.0, 2.5, np.inf, 0.05, 5.0, 0.2])
+    kappa = np.array([6.0, 2e-4, 3.0, 6.0, 6.0, 1.0, 0.5, 6.0])
+    sim = _sim_with_gas(x, tau, kappa, alpha)
+    sim._external_accelerations()
+    u = AU_MSUN
+    d = (x - sim.sinks.x[0]) * u.udist
+    r = np.linalg.norm(d, axis=1)
+    gamma = kappa * L_STAR / (4 * math.pi * C_CGS * G_CGS * M_STAR * MSUN)
+    np.testing.assert_allclose(gamma, eddington_factor(kappa, L_STAR, M_STAR * MSUN), rtol=1e-14)
+    a_cgs = (-G_CGS * M_STAR * MSUN / r ** 2 * (1 - alpha - gamma * np.exp(-tau)))[:, None] * d / r[:, None]
+    expected = a_cgs / (u.udist / u.utime ** 2)
+    np.testing.assert_allclose(sim.gas.a_ext[:-1], expected[:-1], rtol=1e-10, atol=1e-14 * np.abs(expected).max())
+    assert np.all(sim.gas.a_ext[-1] == 0)                 # dead particles feel nothing
+    # the radiation part alone is kappa L e^-tau / (4 pi c r^2), independent of the stellar mass
+    k = radiation_constant(L_STAR, u)
+    assert k == pytest.approx(L_STAR * u.utime ** 2 / (4 * math.pi * C_CGS * u.udist ** 3))
+
+
+def test_alpha_one_cancels_softened_gravity_exactly():
+    """With alpha = 1 and no Eddington term the net force vanishes even inside the sink's softening length."""
+    x = np.array([[0.35, -0.2, 0.1], [1.0, 0.0, 0.0], [3.0, 2.0, 1.0], [5.0, 0.0, 0.0]])
+    sim = _sim_with_gas(x, np.zeros(4), np.zeros(4), alpha=1.0, hsoft=0.5, eddington=False)
+    sim._external_accelerations()
+    scale = M_STAR / 0.05 ** 2
+    assert np.abs(sim.gas.a_ext).max() < 1e-14 * scale
+
+
+def _wind_sim(n=6000, companion=False, **rad_kw):
+    m = binary_wind(n, spiral=False, companion=companion, seed=2)
+    p = m.particles
+    gas = GasState(p.positions, np.zeros_like(p.positions), 1e-3, p.masses, p.h)
+    xs = [m.star.position] + ([m.companion.position] if companion else [])
+    ms = [m.star.mass] + ([m.companion.mass] if companion else [])
+    sinks = SinkState(xs, None, ms, luminosity=[m.star.luminosity] + ([0.0] if companion else []))
+    kw = dict(alpha=1.0, star_radius=m.star.radius, t_eff=3000.0, tau_order=3, predict_opacity=False,
+              companion=1 if companion else None, companion_radius=m.companion.radius if companion else 0.0,
+              kappa_max=6.0)
+    kw.update(rad_kw)
+    rad = WindRadiation(RadiationParams(**kw))
+    sim = Simulation(gas, sinks, units=p.units, external=[rad.force], hooks=[rad])
+    return sim, rad, m
+
+
+def test_hook_tau_matches_the_api_with_and_without_the_engine_tree():
+    """The hook's tau is optical_depth of the particles with the previous opacities, computed on the engine's own
+    kd-tree (same arrays and order: identical result to a fresh tree); T_d and kappa follow from the new tau."""
+    sim, rad, m = _wind_sim()
+    rad.ensure_arrays(sim)
+    g = sim.gas
+    k_prev = np.full(g.n, 2.0)
+    sim.aux["kappa"][:] = k_prev
+    tree = build_tree(g.x, g.h)
+    rad(sim, tree)
+    parts = Particles(g.x, g.h, g.m, k_prev, sim.units)
+    src = Sink(m.star.position, m.star.mass, m.star.radius, m.star.luminosity)
+    expected = optical_depth(parts, src, order=3)
+    np.testing.assert_array_equal(sim.aux["tau"], expected)
+    r = np.linalg.norm(g.x - m.star.position, axis=1)
+    td = dust_temperature(r, expected, m.star.radius, 3000.0)
+    np.testing.assert_allclose(sim.aux["T_dust"], td, rtol=1e-14)
+    np.testing.assert_allclose(sim.aux["kappa"], bowen_kappa(td, kappa_max=6.0), rtol=1e-14)
+    assert sim.aux["t_tau"] > 0
+    # inside a Simulation: the hook gets the engine's tree (built over gas.x, gas.h) after the density solve
+    sim2, rad2, _ = _wind_sim()
+    rad2.ensure_arrays(sim2)
+    sim2.aux["kappa"][:] = k_prev
+    sim2.initialise()
+    g2 = sim2.gas
+    again = optical_depth(Particles(g2.x, g2.h, g2.m, k_prev, sim2.units), src, order=3)
+    np.testing.assert_array_equal(sim2.aux["tau"], again)
+
+
+def test_exact_method_and_unattenuated_mode():
+    sim, rad, m = _wind_sim(n=3000, tau_method="exact")
+    rad.ensure_arrays(sim)
+    sim.aux["kappa"][:] = 1.5
+    rad(sim, None)
+    g = sim.gas
+    src = Sink(m.star.position, m.star.mass, m.star.radius, m.star.luminosity)
+    exact = optical_depth(Particles(g.x, g.h, g.m, 1.5, sim.units), src, method="exact", order=3)
+    np.testing.assert_array_equal(sim.aux["tau"], exact)
+    # without attenuation no tau is traced: tau = 0 and T_d = T_eff W^(1/4)
+    sim, rad, m = _wind_sim(n=3000, attenuation=False)
+    rad(sim, None)
+    assert np.all(sim.aux["tau"] == 0.0)
+    r = np.linalg.norm(sim.gas.x - m.star.position, axis=1)
+    np.testing.assert_allclose(sim.aux["T_dust"], 3000.0 * dilution_factor(r, m.star.radius) ** 0.25, rtol=1e-14)
+
+
+def test_companion_shadow_removes_the_push():
+    """Particles behind the companion get tau = inf, hence T_d = 0, kappa = kappa_max + kappa_gas, and only the
+    alpha term of the force."""
+    sim, rad, m = _wind_sim(n=8000, companion=True, alpha=0.0, companion_radius=0.8)
+    sim.initialise()
+    tau = sim.aux["tau"]
+    shadow = np.isinf(tau)
+    assert shadow.sum() > 10
+    assert np.all(sim.aux["T_dust"][shadow] == 0.0)
+    np.testing.assert_allclose(sim.aux["kappa"][shadow], 6.0 + 2e-4)
+    # the radiation force alone (alpha = 0): zero in the shadow, outward elsewhere
+    acc = np.zeros_like(sim.gas.x)
+    rad.force.gas_acceleration(sim, sim.gas.x, sim.gas.v, acc)
+    assert np.all(acc[shadow] == 0.0)
+    d = sim.gas.x - sim.sinks.x[0]
+    assert np.all(np.einsum("ij,ij->i", acc[~shadow], d[~shadow]) > 0)
+
+
+def test_opacity_predictor_uses_current_positions():
+    """With predict_opacity the tracer gets Bowen(T_d(r_now, tau_prev + kappa rho (r_now - r_prev)))."""
+    sim, rad, m = _wind_sim(n=3000, predict_opacity=True)
+    rad.ensure_arrays(sim)
+    g = sim.gas
+    sim.gas.rho[:] = 1e-9
+    r = np.linalg.norm(g.x - m.star.position, axis=1)
+    sim.aux["tau"][:] = 0.5
+    sim.aux["kappa"][:] = 3.0
+    sim.aux["r_tau"][:] = r - 0.05
+    k = rad._tracer_opacity(sim, r)
+    tau_pred = 0.5 + 3.0 * 1e-9 * sim.units.column_to_cgs * 0.05
+    np.testing.assert_allclose(k, bowen_kappa(dust_temperature(r, tau_pred, m.star.radius, 3000.0), kappa_max=6.0),
+                               rtol=1e-13)
+
+
+def test_parameter_validation():
+    with pytest.raises(InputError, match="tau_method"):
+        RadiationParams(tau_method="inward")
+    with pytest.raises(InputError, match="star_radius"):
+        RadiationParams(star_radius=0.0)
+    with pytest.raises(InputError, match="companion"):
+        RadiationParams(companion=0)
+    with pytest.raises(InputError, match="opacity"):
+        RadiationParams(opacity="grey")
