@@ -13,7 +13,7 @@ acceptance ratios (>= 2x fewer rays, >= 1.5x less time).
 (among the uniform runs) that minimises rays for the total error, using the measured per-particle errors of the
 uniform runs (a Lagrangian allocation with perfect knowledge of the error, leaves only).
 
-Run:  python benchmarks/bench_adaptive.py [--data model,dump] [--particles 100000] [--repeat 2] [--oracle]
+Run:  python benchmarks/bench_adaptive.py [--data model,dump] [--particles 100000] [--repeat 3] [--threads 1] [--oracle]
 Times are wall clock on a shared machine: compare ratios within one run, not seconds across runs.
 """
 from __future__ import annotations
@@ -55,29 +55,35 @@ def per_particle_error(tau, ref):
     return e, ok
 
 
-def run_uniform(p, star, comp, order, repeat):
-    best = None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+def uniform_case(p, star, comp, order):
+    def run():
         tr = api.trace_rays(p, star, method="exact", order=order, companion=comp)
-        tau = api.tau_at_particles(p, tr)
-        t = time.perf_counter() - t0
-        best = t if best is None else min(best, t)
-    return {"scheme": f"uniform o={order}", "traced": tr.rays.nray, "leaves": tr.rays.nray, "time": best,
-            "tau": tau}
+        return tr.rays.nray, tr.rays.nray, api.tau_at_particles(p, tr)
+    return f"uniform o={order}", run
 
 
-def run_adaptive(p, star, comp, repeat, label, **kw):
-    best = None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+def adaptive_case(p, star, comp, label, **kw):
+    def run():
         tr = api.trace_rays(p, star, method="adaptive", companion=comp, **kw)
-        tau = api.tau_at_particles(p, tr)
-        t = time.perf_counter() - t0
-        best = t if best is None else min(best, t)
-    a = tr.adaptive
-    return {"scheme": label, "traced": a.n_traced, "leaves": a.rays.nray, "time": best, "tau": tau,
-            "passes": len(a.passes), "estimate": a.estimated_error}
+        return tr.adaptive.n_traced, tr.rays.nray, api.tau_at_particles(p, tr)
+    return label, run
+
+
+def timed_rounds(cases, rounds):
+    """Run every case once per round, the rounds one after the other (so that a burst of load on the shared
+    machine hits every scheme alike); keep each case's best time and its first result."""
+    rows = [None] * len(cases)
+    for k in range(rounds):
+        for i, (label, run) in enumerate(cases):
+            t0 = time.perf_counter()
+            traced, leaves, tau = run()
+            t = time.perf_counter() - t0
+            if rows[i] is None:
+                rows[i] = {"scheme": label, "traced": traced, "leaves": leaves, "time": t, "tau": tau}
+            else:
+                rows[i]["time"] = min(rows[i]["time"], t)
+        print(f"  timing round {k + 1}/{rounds} done", flush=True)
+    return rows
 
 
 def oracle_bound(p, geometry, ref, uniform, base, target):
@@ -112,26 +118,39 @@ def loglog_at(xs, ys, x0):
     return None
 
 
+def numba_threads() -> int:
+    import numba
+
+    return int(numba.get_num_threads())
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="model,dump", help="comma list: model, dump")
     ap.add_argument("--particles", type=int, default=100_000, help="particles of the built-in model")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--orders", default="3,4,5,6,7", help="uniform orders")
+    ap.add_argument("--orders", default="4,5,6,7", help="uniform orders in the table")
+    ap.add_argument("--oracle-orders", default="auto",
+                    help="uniform orders for the oracle (error only, not timed; auto: 3..7 for the model, 3..8 for "
+                         "the dump, whose error flattens at the integrator's sampling floor)")
     ap.add_argument("--match-order", type=int, default=6, help="uniform order whose error the adaptive runs match")
     ap.add_argument("--thesis", default="3:1,3:2,4:1,4:2,5:1", help="o_min:o_ref pairs for halving and overdense")
-    ap.add_argument("--tolerances", default="3e-3,1e-3,5e-4,3e-4,2e-4,1.5e-4", help="error-driven tolerances")
+    ap.add_argument("--tolerances", default="auto", help="error-driven tolerances (auto: around the error of uniform "
+                                                         "--match-order 6 on each snapshot)")
     ap.add_argument("--min-order", type=int, default=adaptive.DEFAULT_MIN_ORDER)
     ap.add_argument("--max-order", type=int, default=adaptive.DEFAULT_MAX_ORDER)
-    ap.add_argument("--repeat", type=int, default=2, help="best of this many timings")
+    ap.add_argument("--repeat", type=int, default=3, help="timing rounds over all schemes (best time kept)")
+    ap.add_argument("--threads", type=int, default=None, help="numba threads (default: numba's)")
     ap.add_argument("--oracle", action="store_true", help="add the perfect-knowledge allocation bound")
     ap.add_argument("--oracle-base", type=int, default=3, help="pixel order of the oracle allocation")
     args = ap.parse_args(argv)
-    orders = [int(o) for o in args.orders.split(",")]
-    if args.match_order not in orders:
-        orders.append(args.match_order)
+    auto_oracle = {"model": [3, 4, 5, 6, 7], "dump": [3, 4, 5, 6, 7, 8]}
+    if args.threads is not None:
+        import numba
+
+        numba.set_num_threads(args.threads)
+    auto_tols = {"model": [2e-3, 1e-3, 7e-4], "dump": [5e-4, 3e-4, 2.5e-4, 2e-4]}
     thesis = [tuple(int(x) for x in s.split(":")) for s in args.thesis.split(",") if s]
-    tols = [float(t) for t in args.tolerances.split(",") if t]
 
     warm = binary_wind(3000)  # JIT warm-up of every kernel used below
     for kw in (dict(criterion="halving", min_order=1, max_order=2), dict(criterion="error", min_order=1, max_order=3,
@@ -142,27 +161,27 @@ def main(argv=None):
 
     for which in args.data.split(","):
         what, p, star, comp = load(which, args.particles, args.seed)
+        orders = sorted({int(o) for o in args.orders.split(",")} | {args.match_order})
+        tols = auto_tols[which] if args.tolerances == "auto" else [float(t) for t in args.tolerances.split(",") if t]
         geometry = make_geometry(star, None, comp)
         t0 = time.perf_counter()
         ref = api.optical_depth(p, star, method="exact-inward", companion=comp, tree=build_tree(p.positions, p.h))
         t_ref = time.perf_counter() - t0
-        print(f"\n== {what}: reference exact-inward on all live particles ({t_ref:.1f} s)", flush=True)
-        rows, uniform = [], {}
-        for o in sorted(orders):
-            r = run_uniform(p, star, comp, o, args.repeat)
-            uniform[o] = r
-            rows.append(r)
+        print(f"\n== {what}: reference exact-inward on all live particles ({t_ref:.1f} s); "
+              f"{numba_threads()} threads, best of {args.repeat} rounds", flush=True)
+        cases = [uniform_case(p, star, comp, o) for o in orders]
         for crit in ("halving", "overdense"):
             for omin, oref in thesis:
-                rows.append(run_adaptive(p, star, comp, args.repeat, f"{crit} o={omin}..{omin + oref}",
-                                         criterion=crit, min_order=omin, max_order=omin + oref))
-        err_rows = []
+                cases.append(adaptive_case(p, star, comp, f"{crit} o={omin}..{omin + oref}", criterion=crit,
+                                           min_order=omin, max_order=omin + oref))
+        n_err = len(tols)
         for tol in tols:
-            r = run_adaptive(p, star, comp, args.repeat,
-                             f"error tol={tol:g} o={args.min_order}..{args.max_order}", criterion="error",
-                             min_order=args.min_order, max_order=args.max_order, tolerance=tol)
-            rows.append(r)
-            err_rows.append(r)
+            cases.append(adaptive_case(p, star, comp, f"error tol={tol:g} o={args.min_order}..{args.max_order}",
+                                       criterion="error", min_order=args.min_order, max_order=args.max_order,
+                                       tolerance=tol))
+        rows = timed_rounds(cases, args.repeat)
+        uniform = {o: r for o, r in zip(orders, rows)}
+        err_rows = rows[-n_err:]
         base = uniform[args.match_order]
         for r in rows:
             r["err"] = relative_error(r["tau"][p.alive], ref[p.alive])
@@ -176,8 +195,8 @@ def main(argv=None):
                   f"{r['traced'] / base['traced']:>10.3f}{r['time'] / base['time']:>10.3f}", flush=True)
         rays_at = loglog_at([r["err"] for r in err_rows], [r["traced"] for r in err_rows], e_match)
         time_at = loglog_at([r["err"] for r in err_rows], [r["time"] for r in err_rows], e_match)
-        u_errs = [uniform[o]["err"] for o in sorted(uniform)]
-        u_rays = [uniform[o]["traced"] for o in sorted(uniform)]
+        u_errs = [uniform[o]["err"] for o in orders]
+        u_rays = [uniform[o]["traced"] for o in orders]
         print(f"uniform o={args.match_order}: {base['traced']:,} rays, {base['time']:.2f} s, error {e_match:.4%}")
         if rays_at is None:
             print(f"error-driven runs do not bracket that error (errors {[round(r['err'] * 100, 4) for r in err_rows]}%)")
@@ -186,6 +205,11 @@ def main(argv=None):
                   f"({base['traced'] / rays_at:.2f}x fewer; acceptance >= 2), {time_at:.2f} s "
                   f"({base['time'] / time_at:.2f}x less time; acceptance >= 1.5)")
         if args.oracle:
+            o_orders = auto_oracle[which] if args.oracle_orders == "auto" else \
+                [int(o) for o in args.oracle_orders.split(",")]
+            for o in o_orders:
+                if o not in uniform:
+                    uniform[o] = {"tau": uniform_case(p, star, comp, o)[1]()[2]}
             bound = oracle_bound(p, geometry, ref, uniform, args.oracle_base, e_match)
             if bound is None:
                 print("oracle: target not reachable with the uniform orders run")

@@ -372,3 +372,17 @@ def test_compare_command_adaptive_option(tmp_path, capsys):
     assert (out / "compare_adaptive.png").stat().st_size > 0
     assert main(["compare", "--model", "--adaptive", "error:1", "--output", str(tmp_path / "x")]) == 2
     assert "--adaptive" in capsys.readouterr().err
+
+
+def test_balance_keeps_adjacent_leaves_within_one_order():
+    from sphtau.healpix import neighbours
+    from sphtau.rays.adaptive import balance_leaves
+
+    lo, lp = random_leaves(0, 5, seed=9, p_refine=0.35)
+    bo, bp, ro, rp = balance_leaves(lo, lp, 5)
+    rs = mixed_rays(bo, bp)  # still a tiling
+    level = rs.ray_order[rs.lookup].astype(int)  # leaf order of every order-5 pixel
+    nb = neighbours(5)
+    ok = nb >= 0
+    assert (np.abs(level[:, None] - np.where(ok, level[np.maximum(nb, 0)], level[:, None])) <= 1).all()
+    assert ro.size > 0 and bo.size == lo.size + 3 * ro.size  # every refinement adds 3 leaves

@@ -10,7 +10,7 @@ between samples.
 Mixed-order ray sets (``sphtau.rays.adaptive``; leaves from o_min to o_max, lookup table at o_max): the 8
 neighbours of a fine pixel often map to one coarse ray, so the candidates are gathered level by level
 (``mixed_candidates``): the point's own pixel at every order up to one finer than its leaf (this picks up
-rays traced through the centres of coarser pixels, kept by the error-driven refinement), and the 3x3
+rays through the centres of coarser pixels, where a ray set has such internal rays), and the 3x3
 neighbourhood at the leaf's order and one order either side; each pixel maps to the ray through its centre
 or else to the leaf ray covering its centre. A uniform ray set gives exactly the candidates above.
 

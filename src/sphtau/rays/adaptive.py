@@ -1,11 +1,13 @@
 """Adaptive (mixed-order) HEALPix ray sets: thesis §3.4.3 / appendix B ``get_rays``, and error-driven refinement.
 
 A mixed-order ray set has *leaves*: nested HEALPix pixels of orders ``o_min .. o_max`` that tile the sphere, one
-ray through the centre of each, and optionally *internal* rays through the centres of pixels that were refined
-(the error-driven scheme traced them before refining; they cost nothing more and help the interpolation). The
-RaySet's ``lookup`` is the thesis's table at ``lookup_order = o_max``: the leaf ray covering each o_max pixel, so
-finding the ray of a direction is one ``vec2pix`` and one array read. ``sphtau.interpolate`` interpolates from the
-4 nearest rays across refinement levels (see its module docstring).
+ray through the centre of each. The RaySet's ``lookup`` is the thesis's table at ``lookup_order = o_max``: the leaf
+ray covering each o_max pixel, so finding the ray of a direction is one ``vec2pix`` and one array read.
+``sphtau.interpolate`` interpolates from the 4 nearest rays across refinement levels (see its module docstring).
+``mixed_rays`` also accepts *internal* rays (through the centres of refined pixels), but the adaptive schemes
+keep leaves only: the error-driven scheme traces the parents of refined pixels before refining them, yet adding
+those rays to the interpolation made it less accurate (on the wind dump, 0.050% -> 0.063% where o4 rays were
+added to o5 leaves: the 4 nearest rays then cluster on one side), so they count as cost only (``n_traced``).
 
 Criteria (``criterion``):
 
@@ -441,8 +443,8 @@ def _rim_refined(min_order, max_order, theta0):
 
 @dataclass
 class AdaptiveTrace:
-    """What ``adaptive_trace`` produced: the RaySet (leaves + traced internal rays), tau along every ray, and a
-    record of the refinement passes (each a dict: new rays traced, estimated error before refining, times in s)."""
+    """What ``adaptive_trace`` produced: the RaySet (the leaves), tau along its rays, and a record of the passes
+    (each a dict: new rays traced, estimated error after tracing them, threshold, leaves refined, trace time s)."""
 
     rays: RaySet
     tau: RayTau
@@ -523,10 +525,18 @@ class _Leaves:
         self.pixel = np.asarray(pixel, np.int64)
         self.ray = np.full(self.order.size, -1, np.int64)
 
-    def refine(self, which):
-        co = np.repeat(self.order[which] + 1, 4)
-        cp = _children(self.pixel[which])
+    def refine(self, which, depth=None):
+        """Replace the leaves ``which`` (bool) by their descendants ``depth`` (int per leaf, default 1) orders finer."""
+        depth = np.ones(self.order.size, np.int64) if depth is None else np.asarray(depth, np.int64)
+        co, cp = [], []
+        for d in np.unique(depth[which]):
+            sel = which & (depth == d)
+            k = 4 ** int(d)
+            co.append(np.repeat(self.order[sel] + d, k))
+            cp.append((self.pixel[sel][:, None] * k + np.arange(k, dtype=np.int64)[None, :]).ravel())
         keep = ~which
+        co = np.concatenate(co) if co else np.zeros(0, np.int64)
+        cp = np.concatenate(cp) if cp else np.zeros(0, np.int64)
         self.order = np.concatenate([self.order[keep], co])
         self.pixel = np.concatenate([self.pixel[keep], cp])
         self.ray = np.concatenate([self.ray[keep], np.full(co.size, -1, np.int64)])
