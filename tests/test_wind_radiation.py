@@ -114,7 +114,7 @@ def test_hook_tau_matches_the_api_with_and_without_the_engine_tree():
     rad(sim, tree)
     parts = Particles(g.x, g.h, g.m, k_prev, sim.units)
     src = Sink(m.star.position, m.star.mass, m.star.radius, m.star.luminosity)
-    expected = optical_depth(parts, src, order=3)
+    expected = optical_depth(parts, src, method="outward", order=3)
     np.testing.assert_array_equal(sim.aux["tau"], expected)
     r = np.linalg.norm(g.x - m.star.position, axis=1)
     td = dust_temperature(r, expected, m.star.radius, 3000.0)
@@ -127,7 +127,7 @@ def test_hook_tau_matches_the_api_with_and_without_the_engine_tree():
     sim2.aux["kappa"][:] = k_prev
     sim2.initialise()
     g2 = sim2.gas
-    again = optical_depth(Particles(g2.x, g2.h, g2.m, k_prev, sim2.units), src, order=3)
+    again = optical_depth(Particles(g2.x, g2.h, g2.m, k_prev, sim2.units), src, method="outward", order=3)
     np.testing.assert_array_equal(sim2.aux["tau"], again)
 
 
