@@ -386,3 +386,18 @@ def test_balance_keeps_adjacent_leaves_within_one_order():
     ok = nb >= 0
     assert (np.abs(level[:, None] - np.where(ok, level[np.maximum(nb, 0)], level[:, None])) <= 1).all()
     assert ro.size > 0 and bo.size == lo.size + 3 * ro.size  # every refinement adds 3 leaves
+
+
+def test_adaptive_results_do_not_depend_on_the_thread_count(small_binary):
+    import numba
+
+    m, _ = small_binary
+    kw = dict(method="adaptive", companion=m.companion, min_order=1, max_order=4, tolerance=3e-3)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        a = optical_depth(m.particles, m.star, **kw)
+    finally:
+        numba.set_num_threads(before)
+    b = optical_depth(m.particles, m.star, **kw)
+    assert np.array_equal(a, b, equal_nan=True)
