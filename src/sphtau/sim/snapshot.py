@@ -1,15 +1,22 @@
 """Simulation snapshots: HDF5 (complete, for analysis and exact restart) and PHANTOM dumps (through sarracen).
 
-HDF5 layout (``format`` attribute "sphtau-sim", version 1)
+HDF5 layout (``format`` attribute "sphtau-sim", version 2)
 ---------------------------------------------------------
 ``/gas/<field>``   every GasState array: x, v, u, m, h, alpha, ids, rho, omega, divv, curlv, alpha_loc, a_sph,
                    du_sph, a_ext (code units; h < 0 marks dead particles), plus derived ``pressure`` [code units]
                    and ``temperature`` [K] (not read back).
 ``/sinks/<field>`` every SinkState array: x, v, m, racc, hsoft, luminosity [erg/s], macc, spin, a.
+``/aux/<key>``     (version 2) every per-particle array of ``sim.aux`` (a numpy array whose first axis has the gas
+                   length, e.g. the wind's tau, kappa, T_dust, r_tau, wind_shell, wind_boundary): state that hooks
+                   and external forces carry from one step to the next. Scalars in ``sim.aux`` (wall-clock timings
+                   such as t_tau) are diagnostics and are not stored; dicts are stored only as the setup/config
+                   attributes below.
 root attributes    format, version, sphtau_version, time, nstep, dt_hydro, dt_ext, dt_last, epot (code units),
                    udist [cm], umass [g], utime [s], and JSON strings params (HydroParams), box, setup, config.
 Everything the integrator needs is stored bit for bit (float64), so a run restarted from a snapshot continues
 exactly as the uninterrupted run. External forces and hooks are code, not state: pass them again on restart.
+Version-1 files (no ``/aux``) are read with an empty aux (apart from setup and config); a hook that needs its
+per-particle state then starts it afresh (the wind warns that such a restart is close but not bit for bit).
 """
 from __future__ import annotations
 
@@ -28,10 +35,19 @@ from .params import HydroParams
 from .state import Box, GasState, SinkState
 
 FORMAT_NAME = "sphtau-sim"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 GAS_FIELDS = ("x", "v", "u", "m", "h", "alpha", "ids") + GasState.DERIVED
 SINK_FIELDS = SinkState.FIELDS
 SCALARS = ("time", "nstep", "dt_hydro", "dt_ext", "dt_last", "epot")
+AUX_GROUP = "aux"
+
+
+def per_particle_aux(sim: Simulation) -> dict:
+    """The entries of ``sim.aux`` stored in a snapshot: numeric or boolean numpy arrays whose first axis is the gas
+    length (per-particle state of hooks and external forces). Scalars (timings) and dicts are left out."""
+    n = sim.gas.n
+    return {k: v for k, v in sim.aux.items()
+            if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == n and v.dtype.kind in "biuf"}
 
 
 def _atomic_path(path: Path) -> Path:
@@ -71,6 +87,9 @@ def write_snapshot(sim: Simulation, path, *, config: dict | None = None, overwri
             sg = f.create_group("sinks")
             for k in SINK_FIELDS:
                 sg.create_dataset(k, data=getattr(s, k))
+            ag = f.create_group(AUX_GROUP)
+            for k, v in per_particle_aux(sim).items():
+                ag.create_dataset(k, data=v)
         os.replace(tmp, path)
     except BaseException:
         if tmp.exists():
@@ -94,6 +113,7 @@ def read_snapshot(path, *, external=(), hooks=()) -> Simulation:
             raise InputError(f"{path}: snapshot version {int(f.attrs['version'])} is newer than this sphtau reads")
         gas_d = {k: f["gas"][k][()] for k in GAS_FIELDS}
         sink_d = {k: f["sinks"][k][()] for k in SINK_FIELDS}
+        aux_d = {k: f[AUX_GROUP][k][()] for k in f[AUX_GROUP]} if AUX_GROUP in f else {}
         attrs = {k: f.attrs[k] for k in f.attrs}
     params = HydroParams.from_dict(json.loads(attrs["params"]))
     bd = json.loads(attrs["box"])
@@ -112,6 +132,10 @@ def read_snapshot(path, *, external=(), hooks=()) -> Simulation:
         setattr(sim, k, float(attrs[k]))
     sim.aux["setup"] = json.loads(attrs["setup"])
     sim.aux["config"] = json.loads(attrs["config"])
+    for k, v in aux_d.items():
+        if v.ndim < 1 or v.shape[0] != gas.n:
+            raise InputError(f"{path}: aux/{k} has shape {v.shape}, expected first axis {gas.n} (the gas length)")
+        sim.aux[k] = np.ascontiguousarray(v)
     return sim
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import warnings
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -203,9 +204,15 @@ def build_wind(cfg: WindConfig, params: HydroParams | None = None, units: UnitSy
 
 def restore_wind(sim, external=(), hooks=()):
     """A WindSimulation continuing the plain Simulation ``sim`` read from a wind run's snapshot
-    (:func:`sphtau.sim.read_snapshot`; ``external`` and ``hooks`` are added to the wind's own): the setup keys and counters come from ``sim.aux["setup"]``, the shell of
-    each particle from its id. tau, T_dust and kappa are not stored in snapshots, so the first hydro evaluation after
-    a restart computes tau with the unattenuated opacities: a restart continues the run closely, not bit for bit."""
+    (:func:`sphtau.sim.read_snapshot`; ``external`` and ``hooks`` are added to the wind's own): the setup keys and
+    the injector's counters (shells issued, injected / accreted / removed) come from ``sim.aux["setup"]``, the
+    per-particle state (shell index, boundary mask, and the radiation's tau, kappa, T_dust, r_tau) from the
+    snapshot's aux arrays, so the run continues bit for bit. (The shell rotations are seeded by (seed, shell) and
+    need no state.) A snapshot without the radiation arrays (format version 1) is continued with a warning: the
+    first hydro evaluation then computes tau with unattenuated tracer opacities, close to but not bit for bit the
+    uninterrupted run; without shell indices they follow from the consecutive ids."""
+    from .inject import WIND_AUX
+
     setup = dict(sim.aux.get("setup", {}))
     if setup.pop("name", None) != "wind":
         raise InputError("restore_wind: the snapshot is not of a wind run (aux setup name != 'wind')")
@@ -221,11 +228,26 @@ def restore_wind(sim, external=(), hooks=()):
     for k in ("nstep", "dt_hydro", "dt_ext", "dt_last", "epot"):
         setattr(new, k, getattr(sim, k))
     new.wind.update(state)
+    n = new.gas.n
+    stored = {k: v for k, v in sim.aux.items() if isinstance(v, np.ndarray) and v.shape[:1] == (n,)}
+    for k, v in stored.items():
+        if k not in WIND_AUX:
+            new.aux[k] = v
     n_shell = new.injection.n_shell
-    new.aux["wind_shell"] = (state["shell_first"] + new.gas.ids // n_shell).astype("int64")
-    age = new.time - new.aux["wind_shell"] * new.injection.dt_shell
-    new.aux["wind_boundary"] = (new.gas.h > 0) & (age < new._release_age())
+    shell = stored.get("wind_shell")
+    new.aux["wind_shell"] = (shell if shell is not None else
+                             state["shell_first"] + new.gas.ids // n_shell).astype("int64")
+    bnd = stored.get("wind_boundary")
+    if bnd is None:
+        age = new.time - new.aux["wind_shell"] * new.injection.dt_shell
+        bnd = (new.gas.h > 0) & (age < new._release_age())
+    new.aux["wind_boundary"] = bnd.astype(np.bool_)
     if new.radiation is not None:
+        missing = [k for k in new.radiation.AUX_KEYS if k not in stored]
+        if missing and n:
+            warnings.warn(f"restore_wind: the snapshot holds no {', '.join(missing)} (written before sphtau stored "
+                          "the radiation state); they are recomputed at the first hydro evaluation, so the run "
+                          "continues closely but not bit for bit", UserWarning, stacklevel=2)
         new.radiation.ensure_arrays(new)
     new._omega2 = np.zeros(new.gas.n)
     new._sync_state()

@@ -1,0 +1,132 @@
+"""Wind restarts are bit-exact: a spherical wind with attenuation (tau matters), snapshotted mid-run and restored,
+continues bit for bit like the uninterrupted run (gas, sinks, the per-particle radiation state in sim.aux, the
+injector's counters); snapshots without the aux state (older files) restart with a warning and stay close."""
+import h5py
+import numpy as np
+import pytest
+
+from sphtau.errors import InputError
+from sphtau.sim import HydroParams, read_snapshot, write_snapshot
+from sphtau.sim.run import build_simulation, run_simulation
+from sphtau.sim.config import parse_config
+from sphtau.sim.snapshot import GAS_FIELDS, SINK_FIELDS
+from sphtau.wind.inject import WindSimulation
+from sphtau.wind.presets import PRESETS, build_wind, preset_config, restore_wind
+
+STEPS_BEFORE = 8     # dead (removed) slots in the snapshot
+STEPS_AFTER = 10     # a new shell, partial removal of a shell and a compaction of dead slots after the restart
+AUX_ARRAYS = ("tau", "kappa", "T_dust", "r_tau", "wind_shell", "wind_boundary")
+SCALAR_STATE = ("time", "nstep", "dt_hydro", "dt_ext", "dt_last", "epot")
+WIND_COUNTERS = ("n_injected", "n_removed", "n_accreted", "shell_first", "shell_last")
+
+# a few hundred particles (92 per shell, 2 boundary shells + free ones), attenuation on (tau ~ 1-2 changes kappa,
+# T_dust and the force), r_out close enough that particles are removed, a cheap ray set
+SMALL = dict(resolution=2, n_boundary=2, fill_au=5.0, r_out_au=5.0, tau_order=2, attenuation=True)
+
+
+def _new():
+    sim = build_wind(preset_config("spherical", **SMALL), HydroParams())
+    sim.initialise()
+    return sim
+
+
+def _steps(sim, n):
+    for _ in range(n):
+        sim.step()
+    return sim
+
+
+def assert_same(a: WindSimulation, b: WindSimulation):
+    for k in GAS_FIELDS:
+        assert np.array_equal(getattr(a.gas, k), getattr(b.gas, k)), f"gas.{k} differs"
+    for k in SINK_FIELDS:
+        assert np.array_equal(getattr(a.sinks, k), getattr(b.sinks, k)), f"sinks.{k} differs"
+    for k in AUX_ARRAYS:
+        assert np.array_equal(a.aux[k], b.aux[k], equal_nan=True), f"aux[{k!r}] differs"
+    for k in SCALAR_STATE:
+        assert getattr(a, k) == getattr(b, k), k
+    for k in WIND_COUNTERS:
+        assert a.wind[k] == b.wind[k], k
+
+
+def test_wind_restart_is_bit_identical(tmp_path):
+    full = _steps(_new(), STEPS_BEFORE + STEPS_AFTER)
+    first = _steps(_new(), STEPS_BEFORE)
+    tau = first.aux["tau"][first.gas.h > 0]
+    assert np.nanmax(tau) > 0.05                    # attenuation matters: a restart that drops tau would differ
+    path = write_snapshot(first, tmp_path / "mid.h5")
+    with h5py.File(path) as f:                      # per-particle radiation state is stored, wall-clock timings not
+        assert {"tau", "kappa", "T_dust", "r_tau"} <= set(f["aux"])
+        assert not any(k.startswith("t_") for k in f["aux"]) and "t_tau" not in f.attrs
+    resumed = restore_wind(read_snapshot(path))
+    assert isinstance(resumed, WindSimulation)
+    assert_same(first, resumed)                     # the restored state is the snapshotted one ...
+    assert (first.gas.h < 0).any() and first.free_mask().any()
+    n_before = first.gas.n
+    _steps(resumed, STEPS_AFTER)
+    assert_same(full, resumed)                      # ... and it continues bit for bit
+    b, b0 = resumed.bookkeeping(), first.bookkeeping()
+    assert b["exact"] and b["n_injected"] > b0["n_injected"] and b["n_removed"] > b0["n_removed"]
+    assert resumed.gas.n < n_before                 # dead slots were compacted after the restart
+
+
+def test_wind_restart_through_run_simulation(tmp_path):
+    """The `sphtau sim run` path (build_simulation / run_simulation with kind = "snapshot") is bit-exact too."""
+    def cfg(out, tmax, setup):
+        return parse_config({"run": {"tmax": tmax, "dt_output": dt_out, "output_dir": str(out), "name": "w"},
+                             "setup": setup})
+
+    probe = _new()
+    dt_out = 5.5 * probe.next_dt()
+    setup = {"kind": "wind", **PRESETS["spherical"], **SMALL}
+    a = build_simulation(cfg(tmp_path / "a", 2 * dt_out, setup))
+    run_simulation(a, cfg(tmp_path / "a", 2 * dt_out, setup), progress=False)
+    b = build_simulation(cfg(tmp_path / "b", dt_out, setup))
+    run_simulation(b, cfg(tmp_path / "b", dt_out, setup), progress=False)
+    snap = {"kind": "snapshot", "file": str(tmp_path / "b" / "w_00001.h5")}
+    c = build_simulation(cfg(tmp_path / "b", 2 * dt_out, snap))
+    assert isinstance(c, WindSimulation)
+    res = run_simulation(c, cfg(tmp_path / "b", 2 * dt_out, snap), progress=False)
+    assert res["steps"] >= 2
+    assert_same(a, c)
+
+
+def test_old_snapshot_without_aux_state_restarts_with_a_warning(tmp_path):
+    first = _steps(_new(), STEPS_BEFORE)
+    path = write_snapshot(first, tmp_path / "old.h5")
+    with h5py.File(path, "a") as f:                 # what a version-1 file looks like
+        del f["aux"]
+        f.attrs["version"] = 1
+    sim = read_snapshot(path)
+    assert "tau" not in sim.aux
+    with pytest.warns(UserWarning, match="not bit for bit"):
+        resumed = restore_wind(sim)
+    assert np.all(np.isnan(resumed.aux["tau"]))    # recomputed at the first hydro evaluation
+    _steps(resumed, 1)
+    ref = _steps(first, 1)
+    live = ref.gas.h > 0
+    assert np.all(np.isfinite(resumed.aux["tau"][live]))
+    np.testing.assert_allclose(resumed.gas.x, ref.gas.x, rtol=1e-2)      # close ...
+    assert not np.array_equal(resumed.gas.x, ref.gas.x)                # ... but the lost state shows
+    assert resumed.bookkeeping()["exact"]
+
+
+def test_snapshot_stores_per_particle_aux_only(tmp_path):
+    """Engine level: per-particle aux arrays round-trip bit for bit; scalars (wall-clock timings) and arrays of
+    another length are not state and are not written; a stored array of the wrong length is refused."""
+    sim = _new()
+    n = sim.gas.n
+    sim.aux["my_field"] = np.linspace(0.0, 1.0, n)
+    sim.aux["t_hook"] = 1.25
+    sim.aux["not_per_particle"] = np.ones(n + 1)
+    path = write_snapshot(sim, tmp_path / "s.h5")
+    back = read_snapshot(path)
+    assert np.array_equal(back.aux["my_field"], sim.aux["my_field"])
+    assert np.array_equal(back.aux["tau"], sim.aux["tau"], equal_nan=True)
+    assert back.aux["wind_boundary"].dtype == np.bool_
+    assert "t_hook" not in back.aux and "not_per_particle" not in back.aux and "t_tau" not in back.aux
+    with h5py.File(path, "a") as f:
+        del f["aux/my_field"]
+        f["aux/my_field"] = np.ones(n - 1)
+    with pytest.raises(InputError, match="aux/my_field"):
+        read_snapshot(path)
