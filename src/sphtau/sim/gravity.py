@@ -11,6 +11,8 @@ and the acceleration is -M mu(q) / r^2 r_hat with the enclosed-mass fraction
 eps = 0 gives Newtonian gravity. Sink-sink pairs use eps = max(eps_a, eps_b); gas feels each sink with the
 sink's eps. The sums over gas that give the sinks' accelerations are done in fixed blocks and then added in
 block order, so results do not depend on the thread count.
+Accretion onto sinks (:func:`accrete`): one implementation for the engine (criterion "bound") and the wind
+(the four criteria of thesis §2.4.2, "four").
 Units: code units with G = 1 (accelerations udist/utime^2, potentials udist^2/utime^2).
 """
 from __future__ import annotations
@@ -18,9 +20,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from ..errors import InputError
 from ..kernel import RADKERN
 
 BLOCK = 2048      # gas particles per block of the deterministic sink-from-gas reduction
+ACCRETION_CRITERIA = ("bound", "four")   # see accrete()
+F_ACC = 0.8       # unconditional accretion inside F_ACC * racc with the four criteria (PHANTOM's default f_acc)
 
 
 @njit(cache=True)
@@ -154,35 +159,61 @@ def gas_ext_timestep(acc, h, c_force, out):
 
 
 @njit(cache=True)
-def accrete(xg, vg, mg, hg, xs, vs, ms, racc, macc, spin):
-    """Accrete gas onto sinks (serial, in index order, so deterministic): a live particle inside a sink's accretion
-    radius and bound to it (v_rel^2 / 2 + phi < 0, Newtonian) is given to the nearest such sink, conserving mass
-    and momentum (the sink moves to the centre of mass); the orbital angular momentum lost in the merger goes into
-    the sink's spin (S, 3), so total angular momentum is conserved; the particle is marked dead (h -> -|h|).
-    Returns the number accreted."""
+def _accrete(xg, vg, mg, hg, eligible, xs, vs, ms, racc, f_acc, four, macc, spin):
+    """Kernel of :func:`accrete` (serial, in particle index order: deterministic). ``four``: apply criteria (i)
+    and (iii); f_acc: unconditional-accretion fraction of racc (0: none)."""
     ng = xg.shape[0]
     ns = xs.shape[0]
+    x0 = xs.copy()          # the tests use the sinks' state before this pass (PHANTOM's ptmass_accrete)
+    v0 = vs.copy()
+    m0 = ms.copy()
     nacc = 0
     for i in range(ng):
-        if not hg[i] > 0.0:
+        if not (hg[i] > 0.0 and eligible[i]):
             continue
         best = -1
         bestr2 = np.inf
         for s in range(ns):
             if racc[s] <= 0.0:
                 continue
-            dx = xg[i, 0] - xs[s, 0]
-            dy = xg[i, 1] - xs[s, 1]
-            dz = xg[i, 2] - xs[s, 2]
+            dx = xg[i, 0] - x0[s, 0]
+            dy = xg[i, 1] - x0[s, 1]
+            dz = xg[i, 2] - x0[s, 2]
             r2 = dx * dx + dy * dy + dz * dz
-            if r2 < racc[s] * racc[s] and r2 < bestr2:
-                dvx = vg[i, 0] - vs[s, 0]
-                dvy = vg[i, 1] - vs[s, 1]
-                dvz = vg[i, 2] - vs[s, 2]
-                e = 0.5 * (dvx * dvx + dvy * dvy + dvz * dvz) - ms[s] / np.sqrt(r2) if r2 > 0.0 else -1.0
-                if e < 0.0:
-                    best = s
-                    bestr2 = r2
+            if r2 >= racc[s] * racc[s] or r2 >= bestr2:
+                continue
+            if not (r2 < (f_acc * racc[s]) ** 2 or r2 == 0.0):
+                dvx = vg[i, 0] - v0[s, 0]
+                dvy = vg[i, 1] - v0[s, 1]
+                dvz = vg[i, 2] - v0[s, 2]
+                v2 = dvx * dvx + dvy * dvy + dvz * dvz
+                if four:                                             # (i) less angular momentum than at racc
+                    drdv = dx * dvx + dy * dvy + dz * dvz
+                    if r2 * v2 - drdv * drdv >= m0[s] * racc[s]:
+                        continue
+                e = 0.5 * v2 - m0[s] / np.sqrt(r2)
+                if e >= 0.0:                                         # (ii) bound
+                    continue
+                if four:                                             # (iii) most bound to s
+                    most = True
+                    for t in range(ns):
+                        if t == s:
+                            continue
+                        ex = xg[i, 0] - x0[t, 0]
+                        ey = xg[i, 1] - x0[t, 1]
+                        ez = xg[i, 2] - x0[t, 2]
+                        rt2 = ex * ex + ey * ey + ez * ez
+                        wx = vg[i, 0] - v0[t, 0]
+                        wy = vg[i, 1] - v0[t, 1]
+                        wz = vg[i, 2] - v0[t, 2]
+                        et = 0.5 * (wx * wx + wy * wy + wz * wz) - (m0[t] / np.sqrt(rt2) if rt2 > 0.0 else np.inf)
+                        if et < e:
+                            most = False
+                            break
+                    if not most:
+                        continue
+            best = s
+            bestr2 = r2
         if best >= 0:
             s = best
             mt = ms[s] + mg[i]
@@ -200,6 +231,41 @@ def accrete(xg, vg, mg, hg, xs, vs, ms, racc, macc, spin):
             hg[i] = -abs(hg[i])
             nacc += 1
     return nacc
+
+
+def accrete(xg, vg, mg, hg, xs, vs, ms, racc, macc, spin, *, criteria: str = "bound", f_acc: float = F_ACC,
+            eligible=None) -> int:
+    """Accrete live gas onto sinks (racc > 0), in place; returns the number of particles accreted.
+
+    Candidates of particle i are the sinks with r < racc (r, v relative to the sink; the sinks' state before this
+    call is used for all tests, as PHANTOM's ``ptmass_accrete``). ``criteria``:
+
+    * ``"bound"`` (the engine's default): the particle must be bound, e = v^2/2 - M/r < 0 (r = 0 always is);
+    * ``"four"`` (thesis §2.4.2, PHANTOM): r < f_acc racc accretes unconditionally (f_acc = 0.8 by default);
+      for f_acc racc <= r < racc the particle must (i) have specific angular momentum |r x v|^2 < M racc (less
+      than a Keplerian orbit at racc), (ii) be bound, e < 0, and (iii) be most bound to this sink
+      (e_t >= e for every other sink t).
+
+    Of the sinks that pass, the nearest takes the particle. Particles are taken one by one in index order (serial,
+    deterministic); each merge conserves mass and momentum exactly (the sink moves to the centre of mass with the
+    mass-weighted velocity) and puts the orbital angular momentum lost in the merger into the sink's spin (S, 3),
+    so total angular momentum is conserved; macc (S,) grows by the particle mass; the particle is marked dead
+    (h -> -|h|). ``eligible`` (N,) bool: only these particles may be accreted (None: all).
+    Units: code units with G = 1 (lengths udist, velocities udist/utime, masses umass)."""
+    if criteria not in ACCRETION_CRITERIA:
+        raise InputError(f"accretion criteria: expected one of {ACCRETION_CRITERIA}, got {criteria!r}")
+    f = float(f_acc)
+    if not 0.0 <= f <= 1.0:
+        raise InputError(f"f_acc: must lie in [0, 1], got {f_acc!r}")
+    ng = xg.shape[0]
+    if eligible is None:
+        eligible = np.ones(ng, dtype=np.bool_)
+    else:
+        eligible = np.ascontiguousarray(eligible, dtype=np.bool_)
+        if eligible.shape != (ng,):
+            raise InputError(f"eligible: expected shape ({ng},), got {eligible.shape}")
+    four = criteria == "four"
+    return int(_accrete(xg, vg, mg, hg, eligible, xs, vs, ms, racc, f if four else 0.0, four, macc, spin))
 
 
 @njit(parallel=True, cache=True)

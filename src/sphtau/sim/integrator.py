@@ -5,7 +5,7 @@ One hydro step of length dt (thesis eqs. 2.37 and 2.40):
     v += dt/2 a_sph ;  u += dt/2 du_sph
     n_sub = ceil(dt / dt_ext) substeps of dt_e = dt / n_sub:
         v += dt_e/2 a_ext ;  x += dt_e v ;  a_ext = a_ext(x) ;  v += dt_e/2 a_ext     (gas and sinks)
-    accretion onto sinks
+    accretion onto sinks (sphtau.sim.gravity.accrete with ``accretion_criteria``, ``f_acc``)
     v* = v + dt/2 a_sph ;  u* = u + dt/2 du_sph                                          (predictor)
     tree, density and h, step hooks, then a_sph, du_sph at (x, v*, u*)
     v = v* + dt/2 (a_sph_new - a_sph_old) ;  u = u* + dt/2 (du_new - du_old)             (corrector)
@@ -36,7 +36,7 @@ from ..units import UnitSystem
 from .density import HSAFE, density_tree_order
 from .external import as_external_force
 from .forces import forces_tree_order
-from .gravity import accrete, gas_ext_timestep, sink_gas, sink_sink
+from .gravity import F_ACC, accrete, gas_ext_timestep, sink_gas, sink_sink
 from .neighbours import check_box, refit_h
 from .params import HydroParams
 from .state import DEFAULT_UNITS, Box, GasState, SinkState
@@ -56,7 +56,14 @@ class Simulation:
 
     After construction call :meth:`initialise` (computes the derivatives at the start time) unless the state
     already holds them (restart). ``aux`` is a dict where hooks can leave per-step data (e.g. tau).
+
+    Accretion onto sinks with racc > 0 after the substeps of every step: ``accretion_criteria`` "bound" (default)
+    or "four" (thesis §2.4.2 with ``f_acc``), see :func:`sphtau.sim.gravity.accrete`; :meth:`accretion_eligible`
+    says which particles may be accreted (all, unless a subclass restricts it). Both are stored in snapshots.
     """
+
+    accretion_criteria: str = "bound"
+    f_acc: float = F_ACC
 
     def __init__(self, gas: GasState, sinks: SinkState | None = None, params: HydroParams | None = None,
                  box: Box | None = None, units: UnitSystem = DEFAULT_UNITS, external=(), hooks=(),
@@ -226,7 +233,9 @@ class Simulation:
             s.v += (0.5 * dte) * s.a
         self.n_accreted_last = 0
         if s.n and (s.racc > 0).any() and g.n:
-            self.n_accreted_last = int(accrete(g.x, g.v, g.m, g.h, s.x, s.v, s.m, s.racc, s.macc, s.spin))
+            self.n_accreted_last = accrete(g.x, g.v, g.m, g.h, s.x, s.v, s.m, s.racc, s.macc, s.spin,
+                                           criteria=self.accretion_criteria, f_acc=self.f_acc,
+                                           eligible=self.accretion_eligible())
             if self.n_accreted_last:
                 dead = g.h < 0
                 g.v[dead] = 0.0
@@ -260,6 +269,10 @@ class Simulation:
                 self.time = float(tmax)
             if callback is not None:
                 callback(self)
+
+    def accretion_eligible(self):
+        """(N,) bool mask of the gas particles that may be accreted this step, or None for all (live ones)."""
+        return None
 
     # ----------------------------------------------------------------------------------- diagnostics
     def conserved(self) -> dict:
