@@ -1,5 +1,6 @@
 """Specifications of the wind injection (sphtau.wind.inject): shell sizes, cadence and masses, boundary shells on the
-1D trajectory, the outer boundary, four-criteria accretion, and exact mass bookkeeping."""
+1D trajectory, the outer boundary, and exact mass bookkeeping with the engine's four-criteria accretion (the
+criteria themselves: tests/test_sim_gravity.py)."""
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ from sphtau.models.wind import geodesic_points, neighbour_distance
 from sphtau.sim import HydroParams
 from sphtau.units import AU_MSUN, KM_S, MSUN, PHANTOM_AU
 from sphtau.wind import solve_wind
-from sphtau.wind.inject import (InjectionParams, Trajectory, WindSimulation, accrete_four_criteria)
+from sphtau.wind.inject import InjectionParams, Trajectory, WindSimulation
 from sphtau.wind.presets import WindConfig, build_wind
 
 
@@ -141,81 +142,6 @@ def test_mass_bookkeeping_is_exact_with_removal_accretion_and_compaction():
     assert b["n_removed"] > 0 and b["n_accreted"] > 0
     assert min(n_seen[1:]) < max(n_seen)              # dead slots were compacted away at least once
     assert np.all(sim.gas.h > 0) or (sim.gas.h < 0).sum() <= sim.injection.compact_fraction * sim.gas.n
-
-
-def _accrete(xg, vg, xs, vs, ms, racc, eligible=None, f_acc=0.8):
-    xg = np.array(xg, float)
-    vg = np.array(vg, float)
-    n = len(xg)
-    mg = np.full(n, 1e-6)
-    hg = np.full(n, 0.1)
-    xs = np.array(xs, float)
-    vs = np.array(vs, float)
-    ms = np.array(ms, float)
-    macc = np.zeros(len(ms))
-    spin = np.zeros((len(ms), 3))
-    el = np.ones(n, bool) if eligible is None else np.array(eligible)
-    nacc = accrete_four_criteria(xg, vg, mg, hg, el, xs, vs, ms, np.array(racc, float), f_acc, macc, spin)
-    return nacc, hg < 0, xs, vs, ms, macc, spin
-
-
-def test_four_accretion_criteria():
-    M, R = 1.0, 1.0
-    sink = dict(xs=[[0, 0, 0]], vs=[[0, 0, 0]], ms=[M], racc=[R])
-    v_esc = lambda r: math.sqrt(2 * M / r)   # noqa: E731
-    # 1) inside f_acc racc: accreted even when unbound and fast
-    assert _accrete([[0.5, 0, 0]], [[3 * v_esc(0.5), 0, 0]], **sink)[0] == 1
-    # ... but not when ineligible (a boundary particle)
-    assert _accrete([[0.5, 0, 0]], [[0, 0, 0]], eligible=[False], **sink)[0] == 0
-    # outside racc: never
-    assert _accrete([[1.2, 0, 0]], [[0, 0, 0]], **sink)[0] == 0
-    r = 0.9                                    # in the annulus f_acc racc < r < racc
-    # 2) bound, radial infall (no angular momentum): accreted
-    assert _accrete([[r, 0, 0]], [[-0.5 * v_esc(r), 0, 0]], **sink)[0] == 1
-    # 3) unbound radial: not accreted
-    assert _accrete([[r, 0, 0]], [[-1.1 * v_esc(r), 0, 0]], **sink)[0] == 0
-    # 4) bound but with more specific angular momentum than a circular orbit at racc: j^2 = r^2 v_t^2 > M racc
-    v_t = math.sqrt(M * R) / r * 1.05
-    assert v_t < v_esc(r)
-    assert _accrete([[r, 0, 0]], [[0, v_t, 0]], **sink)[0] == 0
-    assert _accrete([[r, 0, 0]], [[0, 0.9 * math.sqrt(M * R) / r, 0]], **sink)[0] == 1
-    # 5) bound to this sink but more bound to another one: not accreted by this one
-    two = dict(xs=[[0, 0, 0], [1.6, 0, 0]], vs=[[0, 0, 0], [0, 0, 0]], ms=[M, 10 * M], racc=[R, 0.0])
-    assert _accrete([[r, 0, 0]], [[0, 0, 0]], **two)[0] == 0
-    two["ms"] = [M, 0.1 * M]
-    assert _accrete([[r, 0, 0]], [[0, 0, 0]], **two)[0] == 1
-
-
-def test_accretion_conserves_mass_momentum_angular_momentum():
-    rng = np.random.default_rng(1)
-    xg = rng.uniform(-0.7, 0.7, size=(30, 3))
-    vg = rng.normal(scale=0.3, size=(30, 3))
-    xs = [[0.05, 0.0, 0.0], [3.0, 0.0, 0.0]]
-    vs = [[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]]
-    ms = [1.0, 0.5]
-    mg = 1e-3
-    m_tot0 = sum(ms) + 30 * mg
-    p0 = np.array(ms) @ np.array(vs) + mg * vg.sum(axis=0)
-    l0 = sum(m * np.cross(x, v) for m, x, v in zip(ms, xs, vs)) + mg * np.cross(xg, vg).sum(axis=0)
-    xg_ = xg.copy()
-    vg_ = vg.copy()
-    hg = np.full(30, 0.1)
-    xs_ = np.array(xs)
-    vs_ = np.array(vs)
-    ms_ = np.array(ms)
-    macc = np.zeros(2)
-    spin = np.zeros((2, 3))
-    n = accrete_four_criteria(xg_, vg_, np.full(30, mg), hg, np.ones(30, bool), xs_, vs_, ms_,
-                              np.array([1.0, 0.0]), 0.8, macc, spin)
-    assert n > 5
-    live = hg > 0
-    assert ms_.sum() + mg * live.sum() == pytest.approx(m_tot0, rel=1e-15)
-    assert macc[0] == pytest.approx(n * mg, rel=1e-13)
-    p1 = ms_ @ vs_ + mg * vg_[live].sum(axis=0)
-    l1 = sum(m * np.cross(x, v) for m, x, v in zip(ms_, xs_, vs_)) + spin.sum(axis=0) + \
-        mg * np.cross(xg_[live], vg_[live]).sum(axis=0)
-    np.testing.assert_allclose(p1, p0, atol=1e-15)
-    np.testing.assert_allclose(l1, l0, atol=1e-15)
 
 
 def test_wind_simulation_input_checks():

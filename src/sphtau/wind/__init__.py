@@ -6,7 +6,7 @@ from .wind1d import (TABLE_4_1, WindSolution, WindSolveError, parker_sonic_point
 from .cooling import HICooling, cool_implicit, electron_fraction, hi_cooling_rate
 from .radiation import (RadiationForce, RadiationParams, WindRadiation, dilution_factor, dust_temperature,
                         eddington_factor)
-from .inject import InjectionParams, Trajectory, WindSimulation, accrete_four_criteria
+from .inject import InjectionParams, Trajectory, WindSimulation
 from .presets import WindConfig, build_wind, preset_config, preset_toml, restore_wind, wind_setup, write_preset
 
 __all__ = ["TABLE_4_1", "WindSolution", "WindSolveError", "parker_sonic_point", "parker_wind", "solve_table_4_1",
@@ -14,5 +14,5 @@ __all__ = ["TABLE_4_1", "WindSolution", "WindSolveError", "parker_sonic_point", 
            "HICooling", "cool_implicit", "electron_fraction", "hi_cooling_rate",
            "RadiationForce", "RadiationParams", "WindRadiation", "dilution_factor", "dust_temperature",
            "eddington_factor",
-           "InjectionParams", "Trajectory", "WindSimulation", "accrete_four_criteria",
+           "InjectionParams", "Trajectory", "WindSimulation",
            "WindConfig", "build_wind", "preset_config", "preset_toml", "restore_wind", "wind_setup", "write_preset"]

@@ -26,14 +26,14 @@ on the sinks (a deviation of order the boundary mass over the stellar mass). The
 ``dt_fraction`` dt_shell (PHANTOM: 0.2).
 
 Outer boundary: free particles farther than ``r_out`` from the source are removed (marked dead, h < 0).
-Accretion (sinks with racc > 0; boundary particles are never accreted), in particle index order, the first sink
-(in sink order) passing the tests takes the particle, tests made with the sinks' state before this pass (as
-PHANTOM's ``ptmass_accrete``): r < f_acc racc (f_acc = 0.8) accretes unconditionally; for f_acc racc <= r < racc
-the particle must (i) have specific angular momentum |r x v|^2 < G M racc (less than a Keplerian orbit at racc),
-(ii) be bound, e = v^2/2 - G M / r < 0, and (iii) be most bound to this sink (e_j >= e for every other sink j).
-The merge conserves mass, momentum and angular momentum exactly like :func:`sphtau.sim.gravity.accrete`
-(mass-weighted position and velocity, the lost orbital angular momentum into the sink spin). The engine's own
-accretion is switched off during a WindSimulation step (the sinks' racc is zeroed around the base step).
+Accretion (sinks with racc > 0; boundary particles are never accreted) is the engine's, done after the substeps
+of every step: :func:`sphtau.sim.gravity.accrete` with the four criteria of thesis §2.4.2 (criteria "four",
+f_acc = ``injection.f_acc``, PHANTOM's ``ptmass_accrete``, tests made with the sinks' state before the pass):
+r < f_acc racc (f_acc = 0.8) accretes unconditionally; for f_acc racc <= r < racc the particle must (i) have
+specific angular momentum |r x v|^2 < G M racc (less than a Keplerian orbit at racc), (ii) be bound,
+e = v^2/2 - G M / r < 0, and (iii) be most bound to this sink (e_j >= e for every other sink j); the nearest sink
+passing them takes the particle. The merge conserves mass, momentum and angular momentum exactly (mass-weighted
+position and velocity, the lost orbital angular momentum into the sink spin).
 
 Mass bookkeeping (exact, in particle counts; all wind particles have the same mass m):
 ``n_injected = n_present + n_accreted + n_removed`` at all times (:meth:`WindSimulation.bookkeeping`).
@@ -48,11 +48,11 @@ import time as _time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from numba import njit
 
 from ..errors import InputError
 from ..models.wind import geodesic_points, neighbour_distance, random_rotations, shell_size
 from ..sim.external import ExternalForce
+from ..sim.gravity import F_ACC
 from ..sim.integrator import Simulation
 from ..sim.params import HydroParams
 from ..sim.state import GasState, SinkState
@@ -60,7 +60,6 @@ from ..units import K_BOLTZMANN, M_HYDROGEN, UnitSystem
 
 N_BOUNDARY = 5              # boundary shells (PHANTOM iboundary_spheres)
 DT_FRACTION = 0.2           # hydro step <= DT_FRACTION * dt_shell (PHANTOM inject_particles)
-F_ACC = 0.8                 # unconditional accretion inside F_ACC * racc (PHANTOM default)
 COMPACT_FRACTION = 0.25     # drop dead slots when they exceed this fraction of the particle arrays
 RELEASE_TOL = 1e-9          # ages within RELEASE_TOL * dt_shell of a birth/release time count as reached
 TRAJECTORY_POINTS = 4000    # samples of the 1D solution used for the trajectory t(r)
@@ -190,79 +189,6 @@ class Trajectory:
         return r, v, np.interp(age, self.age, self.u), self.mdot / (4.0 * math.pi * r * r * v)
 
 
-@njit(cache=True)
-def accrete_four_criteria(xg, vg, mg, hg, eligible, xs, vs, ms, racc, f_acc, macc, spin):
-    """Accrete eligible live gas onto sinks by the four criteria (module docstring); serial, deterministic.
-    Returns the number of particles accreted (marked dead, h -> -|h|)."""
-    ng = xg.shape[0]
-    ns = xs.shape[0]
-    x0 = xs.copy()
-    v0 = vs.copy()
-    m0 = ms.copy()
-    nacc = 0
-    for i in range(ng):
-        if not (hg[i] > 0.0 and eligible[i]):
-            continue
-        target = -1
-        for s in range(ns):
-            if racc[s] <= 0.0:
-                continue
-            dx = xg[i, 0] - x0[s, 0]
-            dy = xg[i, 1] - x0[s, 1]
-            dz = xg[i, 2] - x0[s, 2]
-            r2 = dx * dx + dy * dy + dz * dz
-            if r2 >= racc[s] * racc[s]:
-                continue
-            if r2 < (f_acc * racc[s]) ** 2 or r2 == 0.0:
-                target = s
-                break
-            dvx = vg[i, 0] - v0[s, 0]
-            dvy = vg[i, 1] - v0[s, 1]
-            dvz = vg[i, 2] - v0[s, 2]
-            v2 = dvx * dvx + dvy * dvy + dvz * dvz
-            drdv = dx * dvx + dy * dvy + dz * dvz
-            if r2 * v2 - drdv * drdv >= m0[s] * racc[s]:       # (i) angular momentum
-                continue
-            e = 0.5 * v2 - m0[s] / math.sqrt(r2)
-            if e >= 0.0:                                         # (ii) bound
-                continue
-            most = True                                          # (iii) most bound to s
-            for t in range(ns):
-                if t == s:
-                    continue
-                ex = xg[i, 0] - x0[t, 0]
-                ey = xg[i, 1] - x0[t, 1]
-                ez = xg[i, 2] - x0[t, 2]
-                rt2 = ex * ex + ey * ey + ez * ez
-                wx = vg[i, 0] - v0[t, 0]
-                wy = vg[i, 1] - v0[t, 1]
-                wz = vg[i, 2] - v0[t, 2]
-                et = 0.5 * (wx * wx + wy * wy + wz * wz) - (m0[t] / math.sqrt(rt2) if rt2 > 0.0 else math.inf)
-                if et < e:
-                    most = False
-                    break
-            if most:
-                target = s
-                break
-        if target >= 0:
-            s = target
-            mt = ms[s] + mg[i]
-            lx = ms[s] * (xs[s, 1] * vs[s, 2] - xs[s, 2] * vs[s, 1]) + mg[i] * (xg[i, 1] * vg[i, 2] - xg[i, 2] * vg[i, 1])
-            ly = ms[s] * (xs[s, 2] * vs[s, 0] - xs[s, 0] * vs[s, 2]) + mg[i] * (xg[i, 2] * vg[i, 0] - xg[i, 0] * vg[i, 2])
-            lz = ms[s] * (xs[s, 0] * vs[s, 1] - xs[s, 1] * vs[s, 0]) + mg[i] * (xg[i, 0] * vg[i, 1] - xg[i, 1] * vg[i, 0])
-            for d in range(3):
-                xs[s, d] = (ms[s] * xs[s, d] + mg[i] * xg[i, d]) / mt
-                vs[s, d] = (ms[s] * vs[s, d] + mg[i] * vg[i, d]) / mt
-            spin[s, 0] += lx - mt * (xs[s, 1] * vs[s, 2] - xs[s, 2] * vs[s, 1])
-            spin[s, 1] += ly - mt * (xs[s, 2] * vs[s, 0] - xs[s, 0] * vs[s, 2])
-            spin[s, 2] += lz - mt * (xs[s, 0] * vs[s, 1] - xs[s, 1] * vs[s, 0])
-            ms[s] = mt
-            macc[s] += mg[i]
-            hg[i] = -abs(hg[i])
-            nacc += 1
-    return nacc
-
-
 class BoundaryHold(ExternalForce):
     """Zeroes the external acceleration of boundary particles (must be the last external force) and limits the
     hydro step to dt_fraction * dt_shell."""
@@ -307,6 +233,8 @@ class WindSimulation(Simulation):
             ext.append(radiation.force)
         ext.append(self.boundary_force)
         super().__init__(gas, sinks, params, None, units, external=ext, hooks=hk, time=time)
+        self.accretion_criteria = "four"            # the engine's accretion with thesis §2.4.2's criteria
+        self.f_acc = injection.f_acc
         self.aux["wind_shell"] = np.zeros(0, dtype=np.int64)
         self.aux["wind_boundary"] = np.zeros(0, dtype=np.bool_)
         if radiation is not None:
@@ -470,8 +398,13 @@ class WindSimulation(Simulation):
         if not self.external or self.external[-1] is not self.boundary_force:
             self.external = [f for f in self.external if f is not self.boundary_force] + [self.boundary_force]
 
+    def accretion_eligible(self) -> np.ndarray:
+        """Free particles only: boundary particles are never accreted."""
+        return ~self.aux["wind_boundary"]
+
     def step(self, dt: float | None = None) -> float:
-        """One hydro step with injection before it and accretion, the outer boundary, cooling after it."""
+        """One hydro step (with the engine's accretion, four criteria) with injection before it and the outer
+        boundary, cooling and the bookkeeping after it."""
         if dt is None:
             dt = self.next_dt()
         if not (math.isfinite(dt) and dt > 0):
@@ -482,13 +415,7 @@ class WindSimulation(Simulation):
         self._update_boundary(dt)
         self._external_accelerations()
         t1 = _time.perf_counter()
-        s = self.sinks
-        racc = s.racc.copy()
-        s.racc[:] = 0.0
-        try:
-            super().step(dt)
-        finally:
-            s.racc[:] = racc
+        super().step(dt)
         t2 = _time.perf_counter()
         self._post_step(dt)
         t3 = _time.perf_counter()
@@ -496,17 +423,10 @@ class WindSimulation(Simulation):
         return dt
 
     def _post_step(self, dt: float) -> None:
-        g, s, inj = self.gas, self.sinks, self.injection
+        g, inj = self.gas, self.injection
         bnd = self.aux["wind_boundary"]
-        free = (g.h > 0) & ~bnd
         changed = False
-        n_acc = 0
-        if s.n and (s.racc > 0).any() and free.any():
-            n_acc = int(accrete_four_criteria(g.x, g.v, g.m, g.h, free, s.x, s.v, s.m, s.racc, inj.f_acc, s.macc,
-                                              s.spin))
-        self.n_accreted_last = n_acc
-        self.wind["n_accreted"] += n_acc
-        changed |= n_acc > 0
+        self.wind["n_accreted"] += self.n_accreted_last       # accreted in the engine's step
         if math.isfinite(inj.r_out):
             xs, _ = self._source_state()
             d = g.x - xs
