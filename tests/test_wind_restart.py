@@ -24,8 +24,12 @@ WIND_COUNTERS = ("n_injected", "n_removed", "n_accreted", "shell_first", "shell_
 SMALL = dict(resolution=2, n_boundary=2, fill_au=5.0, r_out_au=5.0, tau_order=2, attenuation=True)
 
 
-def _new():
-    sim = build_wind(preset_config("spherical", **SMALL), HydroParams())
+# the binary preset with a companion close enough to accrete (and an opaque sphere for the shadow in tau)
+BINARY = dict(SMALL, companion_mass_msun=0.5, separation_au=2.6, companion_racc_au=0.6, companion_radius_au=0.2)
+
+
+def _new(preset="spherical", keys=SMALL):
+    sim = build_wind(preset_config(preset, **keys), HydroParams())
     sim.initialise()
     return sim
 
@@ -68,6 +72,18 @@ def test_wind_restart_is_bit_identical(tmp_path):
     b, b0 = resumed.bookkeeping(), first.bookkeeping()
     assert b["exact"] and b["n_injected"] > b0["n_injected"] and b["n_removed"] > b0["n_removed"]
     assert resumed.gas.n < n_before                 # dead slots were compacted after the restart
+
+
+def test_binary_wind_restart_with_accretion_is_bit_identical(tmp_path):
+    full = _steps(_new("binary", BINARY), 20)
+    first = _steps(_new("binary", BINARY), 10)
+    resumed = restore_wind(read_snapshot(write_snapshot(first, tmp_path / "mid.h5")))
+    _steps(resumed, 10)
+    assert_same(full, resumed)
+    assert resumed.wind["n_accreted"] > first.wind["n_accreted"] > 0     # accretion before and after the restart
+    assert np.array_equal(full.sinks.spin, resumed.sinks.spin) and np.abs(full.sinks.spin).max() > 0
+    assert resumed.radiation.params.companion == 1                      # its shadow is part of tau
+    assert resumed.bookkeeping()["exact"]
 
 
 def test_wind_restart_through_run_simulation(tmp_path):
