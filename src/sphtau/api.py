@@ -32,6 +32,7 @@ class RayTrace:
     tau: RayTau
     method: str
     adaptive: object = None  # method "adaptive": the sphtau.rays.adaptive.AdaptiveTrace (passes, rays traced, times)
+    sparse: bool = False  # tau only at the radii its read_by particles read (trace_rays(read_by=...))
 
 
 def _check_particles(particles):
@@ -57,7 +58,8 @@ def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry) -
 
 def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, companion=None,
                r_start=None, companion_radius=None, tau_max: float = np.inf, rayset: RaySet | None = None,
-               tree=None, min_order=None, max_order=None, criterion=None, tolerance=None) -> RayTrace:
+               tree=None, min_order=None, max_order=None, criterion=None, tolerance=None, read_by=None,
+               read_rays: int = 4) -> RayTrace:
     """Cast rays from the source and compute tau along each (stages 2-3).
 
     method : "outward" (the thesis walk), "exact" (exact kernel line integrals) or "adaptive" (exact integrals on
@@ -69,6 +71,12 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     r_start : where rays start, code length units (default: the source Sink's radius).
     tau_max : stop a ray once tau reaches this value (default inf: full rays).
     tree : a prebuilt sphtau.tree.KDTree of these particles (built when needed otherwise).
+    read_by : method "exact", full rays (tau_max = inf), uniform rays only: the Particles whose interpolation with
+        ``read_rays`` rays (``tau_at_particles``) this trace will serve. Each ray then holds the exact column sum
+        at the radii of the live, unshadowed particles that read it (and at r_start and its companion end), not
+        samples along its length: ``tau_at_particles(read_by, trace, rays=read_rays)`` is then exact on every
+        ray it reads (no sampling error) and ~2-3x cheaper in dense winds, but the trace is no use for tau
+        between those radii (``RayTrace.sparse``).
     """
     _check_particles(particles)
     if method not in OUTWARD_METHODS:
@@ -90,6 +98,18 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
 
         tree = _build_tree(particles) if tree is None else tree
         raytau = trace_walk(particles, tree, geometry.position, geometry.r_start, rays, ends, tau_max)
+    elif read_by is not None:
+        from .integrate.exact import trace_exact_at
+        from .interpolate import query_radii
+
+        if method != "exact" or np.isfinite(tau_max) or not rays.is_uniform:
+            raise InputError("read_by: needs method 'exact' on uniform rays with tau_max = inf")
+        _check_particles(read_by)
+        evaluate = read_by.alive & ~in_shadow(read_by.positions, geometry)
+        q_off, q_r = query_radii(read_by.positions, geometry.position, rays, ends, geometry.r_start,
+                                 rays=read_rays, evaluate=evaluate)
+        raytau = trace_exact_at(particles, geometry.position, geometry.r_start, rays, ends, q_off, q_r)
+        return RayTrace(geometry, rays, raytau, method, sparse=True)
     else:
         from .integrate.exact import trace_exact
 
@@ -182,7 +202,9 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
             raise InputError("delaunay_max_particles: only used with method 'inward-delaunay'")
         trace = trace_rays(particles, source, method=method, order=order, companion=companion, r_start=r_start,
                            companion_radius=companion_radius, tau_max=tau_max, tree=tree, min_order=min_order,
-                           max_order=max_order, criterion=criterion, tolerance=tolerance)
+                           max_order=max_order, criterion=criterion, tolerance=tolerance,
+                           read_by=particles if method == "exact" and not np.isfinite(tau_max) else None,
+                           read_rays=rays)
         return tau_at_particles(particles, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)
     given = [k for k, v in dict(min_order=min_order, max_order=max_order, criterion=criterion,
                                 tolerance=tolerance).items() if v is not None]

@@ -101,17 +101,24 @@ def column_setup(q):
     """
     if not q < RADKERN:
         return 0.0, 0.0, 0.0, 0.0, 0.0
+    # the antiderivatives at the region edges, where r = 1 and r = 2 exactly (one log per edge)
     q2 = q * q
     zb = np.sqrt(RADKERN2 - q2)
+    ash_b = np.log((zb + 2.0) / q) if q > 0.0 else 0.0
+    outer_b = 2.0 * zb - 1.5 * (2.0 * zb + q2 * ash_b) + 1.5 * (q2 * zb + zb * zb * zb / 3.0) - 0.25 * (
+        2.0 * zb + 0.75 * q2 * zb + 0.375 * q2 * q2 * ash_b)
     if q < 1.0:
         za = np.sqrt(1.0 - q2)
-        pin = _inner_antiderivative(q, za)
-        pout = _outer_antiderivative(q, za)
+        ash_a = np.log((za + 1.0) / q) if q > 0.0 else 0.0
+        i2 = q2 * za + za * za * za / 3.0
+        i3 = 0.25 * za + 0.375 * q2 * za + 0.375 * q2 * q2 * ash_a
+        pin = za - 1.5 * i2 + 0.75 * i3
+        pout = 2.0 * za - 1.5 * (za + q2 * ash_a) + 1.5 * i2 - 0.25 * i3
     else:
         za = 0.0
         pin = 0.0
         pout = 0.0
-    half = pin + _outer_antiderivative(q, zb) - pout
+    half = pin + outer_b - pout
     if half < 0.0:  # rounding near q -> 2, where the exact value is ~(2 - q)^3.5
         half = 0.0
     return za, zb, pin, pout, half

@@ -237,8 +237,10 @@ def compute_tau(snap, geom: Geometry, args, tree=None):
         timings["tree_s"] = time.perf_counter() - t0
     if args.method in ("outward", "exact", "adaptive"):
         t0 = time.perf_counter()
+        sparse = args.method == "exact" and not math.isfinite(args.tau_max)  # exact values at the particles only
         trace = api.trace_rays(p, geom.source, method=args.method, order=args.order, tau_max=args.tau_max,
-                               tree=tree, **common, **adaptive_kwargs(args))
+                               tree=tree, read_by=p if sparse else None, read_rays=args.rays, **common,
+                               **adaptive_kwargs(args))
         timings["trace_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         tau = api.tau_at_particles(p, trace, rays=args.rays, weight_power=args.weight_power,

@@ -503,18 +503,11 @@ def _hermite_error(p0, p1, m0, m1, c0, c1):
 
 
 @njit(cache=True)
-def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, weight, out_d, out_t):
-    """tau along one ray from s0 to s1 (inf: until the last kernel ends) through the particles ``plist``.
-
-    weight[j] = m_j kappa_j column_to_cgs / h_j^2. Nodes: exact tau, kappa*rho and its derivative; a step is
-    accepted when the quintic and cubic Hermite interpolants between nodes differ by less than
-    rtol * tau + atol, and never spans more than MAX_STEP_H smoothing lengths of any kernel it crosses.
-    Between nodes the samples follow the quintic Hermite interpolant (clamped to the node values: tau is
-    monotonic), spaced so that linear interpolation stays within the same tolerance.
-    Writes up to ``out_d.size`` samples (distance, cumulative tau) and returns (number of samples, end_kind,
-    end, trial nodes, kernel evaluations); a count above the buffer size means "call again with a buffer
-    this long".
-    """
+def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
+    """The kernels of ``plist`` whose support meets the ray segment [s0, s1] along unit u, sorted by entry point:
+    (m, t, h, 1/h, q, A, entry, exit, za, zb, pin, pout, half, g0, full, s_last) with t the projection, q = b/h,
+    A = weight, (za .. half) the constants of ``column_setup(q)``, g0 = G(q, (s0 - t)/h) for kernels entered before
+    s0 (else 0), full = G(q, inf), s_last the last exit (code lengths)."""
     n = plist.size
     t0 = np.empty(n)
     h0 = np.empty(n)
@@ -578,6 +571,24 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
             g0[k] = column_eval(q[k], (s0 - t[k]) * ih[k], za[k], zb[k], pin[k], pout[k], half[k])
         if ext[k] > s_last:
             s_last = ext[k]
+    return m, t, hh, ih, q, A, ent, ext, za, zb, pin, pout, half, g0, full, s_last
+
+
+@njit(cache=True)
+def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, weight, out_d, out_t):
+    """tau along one ray from s0 to s1 (inf: until the last kernel ends) through the particles ``plist``.
+
+    weight[j] = m_j kappa_j column_to_cgs / h_j^2. Nodes: exact tau, kappa*rho and its derivative; a step is
+    accepted when the quintic and cubic Hermite interpolants between nodes differ by less than
+    rtol * tau + atol, and never spans more than MAX_STEP_H smoothing lengths of any kernel it crosses.
+    Between nodes the samples follow the quintic Hermite interpolant (clamped to the node values: tau is
+    monotonic), spaced so that linear interpolation stays within the same tolerance.
+    Writes up to ``out_d.size`` samples (distance, cumulative tau) and returns (number of samples, end_kind,
+    end, trial nodes, kernel evaluations); a count above the buffer size means "call again with a buffer
+    this long".
+    """
+    m, t, hh, ih, q, A, ent, ext, za, zb, pin, pout, half, g0, full, s_last = _ray_kernels(
+        ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
     s_end = s1 if s1 < np.inf else s_last
     cap = out_d.size
     win = np.empty(m, np.int64)
@@ -751,6 +762,68 @@ def _trace_block(rays, nchunk, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, 
             n_out[k] = ns
             kinds[k] = kind
             ends[k] = end
+
+
+@njit(cache=True)
+def tau_at_radii(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, radii, out):
+    """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray through the particles
+    ``plist``: the sum of the kernels' partial columns there, no nodes, no sampling (``integrate_ray``'s inputs).
+    Kernels are swept in entry order: those the ray has left add their whole column once, those around a radius
+    are evaluated there. Writes out[k] = tau(radii[k])."""
+    m, t, hh, ih, q, A, ent, ext, za, zb, pin, pout, half, g0, full, s_last = _ray_kernels(
+        ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
+    win = np.empty(m, np.int64)
+    nw = 0
+    nxt = 0
+    done = 0.0
+    for k in range(radii.size):
+        s = radii[k]
+        while nxt < m and ent[nxt] < s:
+            win[nw] = nxt
+            nw += 1
+            nxt += 1
+        tau = 0.0
+        nw2 = 0
+        for w in range(nw):
+            j = win[w]
+            if ext[j] <= s:
+                done += A[j] * (full[j] - g0[j])
+                continue
+            win[nw2] = j
+            nw2 += 1
+            tau += A[j] * (column_eval(q[j], (s - t[j]) * ih[j], za[j], zb[j], pin[j], pout[j], half[j]) - g0[j])
+        nw = nw2
+        out[k] = done + tau
+    return s_last
+
+
+@njit(parallel=True, cache=True)
+def _trace_radii(nchunk, dirs, s0, ray_end, ray_off, parts, rel, r2, h, weight, q_off, q_r, offsets, dist, tau,
+                 ends):
+    """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end."""
+    nray = dirs.shape[0]
+    for c in prange(nchunk):
+        for i in range(c, nray, nchunk):
+            a = offsets[i]
+            qa = q_off[i]
+            qb = q_off[i + 1]
+            nq = qb - qa
+            dist[a] = s0
+            tau[a] = 0.0
+            s1 = ray_end[i]
+            shadowed = s1 < np.inf
+            end_sample = shadowed and s1 > s0
+            for k in range(nq):
+                dist[a + 1 + k] = q_r[qa + k]
+            if end_sample:
+                dist[a + 1 + nq] = s1
+            nr = nq + 1 if end_sample else nq
+            s_last = tau_at_radii(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, parts[ray_off[i]:ray_off[i + 1]], rel,
+                                  r2, h, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr])
+            if shadowed:
+                ends[i] = s1
+            else:
+                ends[i] = max(s_last, dist[a + nr]) if nr else max(s_last, s0)
 
 
 @njit(parallel=True, cache=True)
@@ -963,6 +1036,59 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     distance = np.concatenate(pieces_d) if pieces_d else np.zeros(0)
     tau = np.concatenate(pieces_t) if pieces_t else np.zeros(0)
     return RayTau(offsets, distance, tau, ends, kinds, r_start)
+
+
+def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySet, ray_end, query_offsets,
+                   query_radii) -> RayTau:
+    """Exact tau along the rays of ``rayset`` at given distances only (what an interpolation will read).
+
+    query_offsets (nray + 1,) int64 and query_radii: the distances [code length] ray i must provide are
+    ``query_radii[query_offsets[i]:query_offsets[i+1]]``, strictly increasing, in (r_start, ray_end[i]]
+    (``sphtau.interpolate.query_radii`` gives them for the particles' 1/4/9-ray interpolation). Other arguments as
+    ``trace_exact`` (full rays: no tau_max). The RayTau holds, per ray, a sample at r_start (tau 0), one at every
+    query radius and, for rays stopped at the companion (finite ray_end, END_SHADOW), one at ray_end; each value is
+    the exact column sum, so reading tau at a query radius is exact, while linear interpolation between these
+    sparse samples is not (use ``trace_exact`` for tau anywhere along the rays). Free rays end at
+    max(last kernel exit, last query) (END_FREE).
+    """
+    src, r_start, rel, h, weight = _check_common(particles, source_position, r_start)
+    if not isinstance(rayset, RaySet):
+        raise InputError(f"rayset: expected a sphtau RaySet, got {type(rayset).__name__}")
+    dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
+    nray = dirs.shape[0]
+    ray_end = as_float_array("ray_end", ray_end, (nray,))
+    bad = np.isnan(ray_end) | (ray_end < r_start)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"ray_end: must be >= r_start = {r_start:g} or inf; bad value {ray_end[i]!r} at index {i}")
+    q_off = np.ascontiguousarray(query_offsets, dtype=np.int64)
+    q_r = as_float_array("query_radii", query_radii, (None,))
+    if q_off.shape != (nray + 1,) or q_off[0] != 0 or q_off[-1] != q_r.size or np.any(np.diff(q_off) < 0):
+        raise InputError(f"query_offsets: expected nondecreasing CSR offsets of {nray} rays into {q_r.size} radii")
+    if q_r.size:
+        ray_of = np.repeat(np.arange(nray), np.diff(q_off))
+        first = np.zeros(q_r.size, dtype=bool)
+        first[q_off[:-1][np.diff(q_off) > 0]] = True
+        bad = ~(q_r > r_start) | (q_r > ray_end[ray_of]) | (~first & ~(q_r > np.roll(q_r, 1)))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise InputError(f"query_radii: each ray's radii must increase strictly within (r_start, ray_end]; "
+                             f"bad value {q_r[k]!r} at index {k} (ray {ray_of[k]})")
+    frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
+    ray_off, parts, members, (rel, r2, h, weight) = _find_overlaps(rel, h, weight, dirs, frame,
+                                                                   int(rayset.lookup_order), r_start, ray_end)
+    shadowed = ray_end < np.inf
+    counts = 1 + np.diff(q_off) + (shadowed & (ray_end > r_start))  # shadowed rays: a sample at the end
+    offsets = np.zeros(nray + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    dist = np.empty(offsets[-1])
+    tau = np.empty(offsets[-1])
+    ends = np.empty(nray)
+    nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
+    _trace_radii(nchunk, dirs, r_start, ray_end, ray_off, parts, rel, r2, h, weight, q_off, q_r, offsets, dist, tau,
+                 ends)
+    kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
+    return RayTau(offsets, dist, tau, ends, kinds, r_start)
 
 
 def numba_threads() -> int:

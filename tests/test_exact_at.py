@@ -1,0 +1,135 @@
+"""Exact tau at the radii the interpolation reads (the fast path of optical_depth(method="exact")).
+
+Oracles: exact_tau_points (kd-tree exact line integrals, tested against brute-force quadrature in test_exact.py)
+at the points where the rays pass the particles' radii, and the sampled trace (trace_exact with a tight rtol) read
+by the same interpolation: both paths read the same rays with the same weights, so they agree to the sampling
+tolerance, including the shadow rules (rays stopped at the companion, the fallbacks when every selected ray is
+shadowed).
+"""
+import numba
+import numpy as np
+import pytest
+
+from sphtau import InputError, Particles, Sink
+from sphtau.api import optical_depth, tau_at_particles, trace_rays
+from sphtau.geometry import make_geometry, ray_ends
+from sphtau.integrate import END_FREE, END_SHADOW
+from sphtau.integrate.exact import exact_tau_points, trace_exact_at
+from sphtau.interpolate import query_radii
+from sphtau.rays import uniform_rays
+
+from test_exact import random_cloud
+
+
+def test_samples_are_the_exact_column_at_the_query_radii():
+    p = random_cloud(400, 3, spread=(0.1, 1.0), box=3.0)
+    src = np.zeros(3)
+    rays = uniform_rays(2)
+    r_start = 0.3
+    rng = np.random.default_rng(5)
+    ends = np.full(rays.nray, np.inf)
+    ends[::5] = rng.uniform(1.0, 3.0, ends[::5].size)
+    counts = rng.integers(0, 6, rays.nray)
+    radii = [np.unique(rng.uniform(r_start, min(e, 6.0), c)) for e, c in zip(ends, counts)]
+    radii = [r[r > r_start] for r in radii]
+    q_off = np.zeros(rays.nray + 1, dtype=np.int64)
+    np.cumsum([r.size for r in radii], out=q_off[1:])
+    rt = trace_exact_at(p, src, r_start, rays, ends, q_off, np.concatenate(radii))
+    assert np.all(rt.distance[rt.offsets[:-1]] == r_start) and np.all(rt.tau[rt.offsets[:-1]] == 0.0)
+    assert np.all(rt.end_kind[ends < np.inf] == END_SHADOW) and np.all(rt.end_kind[ends == np.inf] == END_FREE)
+    scale = rt.tau.max()  # rounding: absolute, relative to the largest column of the cloud
+    for i in range(rays.nray):
+        d, tau = rt.ray(i)
+        want_d = np.r_[r_start, radii[i], [ends[i]] if ends[i] < np.inf else []]
+        assert np.array_equal(d, want_d), i
+        ref = exact_tau_points(p, src, r_start, d[:, None] * rays.directions[i][None, :])
+        np.testing.assert_allclose(tau, ref, rtol=1e-12, atol=1e-13 * scale)
+
+
+@pytest.mark.parametrize("n_rays", [1, 4, 9])
+def test_optical_depth_exact_equals_the_sampled_trace_read_the_same_way(n_rays):
+    p = random_cloud(1500, 11, spread=(0.1, 0.6), box=3.0)
+    star = Sink([0.1, -0.2, 0.05], 1.0, 0.3, 1.0)
+    comp = Sink([1.2, 0.4, -0.3], 1.0, 0.35, 0.0)
+    fast = optical_depth(p, star, method="exact", order=3, rays=n_rays, companion=comp)
+    tr = trace_rays(p, star, method="exact", order=3, companion=comp)
+    # a tight sampling tolerance makes the sampled trace a near-exact oracle of the same interpolation
+    from sphtau.integrate.exact import trace_exact
+
+    tight = trace_exact(p, tr.geometry.position, tr.geometry.r_start, tr.rays, tr.tau.end * 0 + ray_ends(
+        tr.rays.directions, tr.geometry), rtol=1e-9, atol=1e-14)
+    ref = tau_at_particles(p, type(tr)(tr.geometry, tr.rays, tight, "exact"), rays=n_rays)
+    shadow = np.isinf(ref)
+    assert shadow.any() and np.array_equal(np.isinf(fast), shadow)
+    ok = np.isfinite(ref)
+    np.testing.assert_allclose(fast[ok], ref[ok], rtol=5e-9, atol=1e-13)
+
+
+def test_particles_on_rays_and_inside_the_start_sphere():
+    rays = uniform_rays(3)
+    base = random_cloud(300, 31, spread=(0.15, 0.8), box=3.0)
+    rng = np.random.default_rng(4)
+    on = rng.choice(rays.nray, 40, replace=False)
+    dist = rng.uniform(0.5, 3.5, on.size)
+    pos = np.concatenate([base.positions, dist[:, None] * rays.directions[on], [[0.05, 0.0, 0.1]]])
+    k = on.size + 1
+    p = Particles(pos, np.r_[base.h, rng.uniform(0.1, 0.5, k)], np.r_[base.masses, np.ones(k)],
+                  np.r_[base.kappa, np.ones(k)])
+    tau = optical_depth(p, [0.0, 0.0, 0.0], r_start=0.25, method="exact", order=3)
+    ref = exact_tau_points(p, np.zeros(3), 0.25, p.positions[base.n:base.n + on.size])
+    np.testing.assert_allclose(tau[base.n:base.n + on.size], ref, rtol=1e-12, atol=1e-14)
+    assert tau[-1] == 0.0  # inside r_start
+
+
+def test_query_radii_cover_every_read():
+    p = random_cloud(800, 7, spread=(0.1, 0.6), box=3.0)
+    geo = make_geometry(Sink(np.zeros(3), 1.0, 0.3, 1.0), None, [1.0, 0.5, 0.0], 0.3)
+    rays = uniform_rays(2, geo.frame())
+    ends = ray_ends(rays.directions, geo)
+    off, radii = query_radii(p.positions, geo.position, rays, ends, geo.r_start, rays=4)
+    assert off.shape == (rays.nray + 1,) and off[-1] == radii.size
+    r = np.linalg.norm(p.positions - geo.position, axis=1)
+    for i in range(rays.nray):
+        row = radii[off[i]:off[i + 1]]
+        assert np.all(np.diff(row) > 0) and np.all(row > geo.r_start) and np.all(row <= ends[i])
+        assert np.isin(row, r).all()
+    # every particle outside r_start is read by at least one ray at its own radius
+    reads = np.isin(r, radii)
+    assert reads[r > geo.r_start].mean() > 0.99
+    from sphtau.rays.adaptive import mixed_rays
+
+    mixed = mixed_rays(np.r_[[2] * 4, [1] * 47], np.r_[0:4, 1:48])
+    with pytest.raises(InputError, match="uniform"):
+        query_radii(p.positions, geo.position, mixed, np.full(mixed.nray, np.inf), geo.r_start)
+
+
+def test_results_independent_of_thread_count():
+    p = random_cloud(2000, 41, spread=(0.05, 0.6), box=3.0)
+    star = Sink(np.zeros(3), 1.0, 0.2, 1.0)
+    comp = Sink([1.0, 0.3, 0.0], 1.0, 0.25, 0.0)
+    old = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        a = optical_depth(p, star, method="exact", order=3, companion=comp)
+    finally:
+        numba.set_num_threads(old)
+    b = optical_depth(p, star, method="exact", order=3, companion=comp)
+    assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_bad_query_radii():
+    p = random_cloud(50, 1)
+    rays = uniform_rays(0)
+    ends = np.full(rays.nray, np.inf)
+    ends[3] = 1.0
+    off = np.zeros(rays.nray + 1, dtype=np.int64)
+    off[1:] = 2
+    off[4:] = 4
+    with pytest.raises(InputError, match="query_radii"):
+        trace_exact_at(p, np.zeros(3), 0.5, rays, ends, off, [0.7, 0.6, 0.8, 0.9])  # decreasing on ray 0
+    with pytest.raises(InputError, match="query_radii"):
+        trace_exact_at(p, np.zeros(3), 0.5, rays, ends, off, [0.7, 0.8, 0.8, 1.5])  # beyond ray 3's end
+    with pytest.raises(InputError, match="query_radii"):
+        trace_exact_at(p, np.zeros(3), 0.5, rays, ends, off, [0.4, 0.8, 0.8, 0.9])  # inside r_start
+    with pytest.raises(InputError, match="query_offsets"):
+        trace_exact_at(p, np.zeros(3), 0.5, rays, ends, off[:-1], [0.7, 0.8, 0.8, 0.9])
