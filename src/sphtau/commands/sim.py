@@ -41,6 +41,26 @@ def register(sub) -> None:
     b.add_argument("--no-tau-scan", action="store_true",
                    help="skip the scan of the tau cost fraction vs particle number (full benchmark only)")
     b.set_defaults(func=benchmark)
+    st = s.add_parser("study", help="run a science study (binary: the AGB binary wind of thesis chapter 4)",
+                      description="binary: the three thesis models (reference, + ray tracer, + HI cooling), an alpha "
+                                  "sweep with and without attenuation, and the companion's low-tau beam/shadow; "
+                                  "figures, tables (study.json, study_tables.md), configurations and run times in "
+                                  "--out. Running it again continues every run from its latest snapshot.")
+    st.add_argument("case", choices=["binary"], help="study to run")
+    st.add_argument("--level", choices=["quick", "medium", "default"], default="default",
+                    help="quick: CI (q = 2, 0.2 orbits); medium: q = 3, 0.5 orbits; default: q = 4, tau order 5, "
+                         "0.6 orbits, about an hour per attenuated run on 2 cores (default: %(default)s)")
+    st.add_argument("--resolution", type=int, default=None, help="shell resolution q (10 (2q-1)^2 + 2 particles "
+                                                                 "per shell), overriding the level's")
+    st.add_argument("--orbits", type=float, default=None, help="run length in orbital periods (overrides the level)")
+    st.add_argument("--tau-method", choices=["outward", "exact"], default=None,
+                    help="tau method of the attenuated runs (default: the binary preset's)")
+    st.add_argument("--alphas", default=None, help="comma-separated alpha values of the sweep (default: 1,0.5,0.2,0)")
+    st.add_argument("--no-edge", action="store_true", help="do not add the lowest launching alpha to the sweep")
+    st.add_argument("--out", default="binary_study", help="output folder (default: %(default)s)")
+    st.add_argument("--threads", type=int, default=None, help="numba threads (default: all)")
+    st.add_argument("--no-progress", action="store_true", help="no progress bars")
+    st.set_defaults(func=study)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -101,16 +121,22 @@ def init(args) -> int:
     return 0
 
 
-def benchmark(args) -> int:
+def _set_threads(threads) -> None:
+    """numba threads from --threads (None: leave the default)."""
     from ..errors import InputError
-    from ..wind.benchmark import format_summary, run_benchmark
 
-    if args.threads is not None:
-        if args.threads < 1:
-            raise InputError(f"--threads: expected an integer >= 1, got {args.threads}")
+    if threads is not None:
+        if threads < 1:
+            raise InputError(f"--threads: expected an integer >= 1, got {threads}")
         import numba
 
-        numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+
+
+def benchmark(args) -> int:
+    from ..wind.benchmark import format_summary, run_benchmark
+
+    _set_threads(args.threads)
     factory = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -133,3 +159,25 @@ def benchmark(args) -> int:
                         scan=not (args.quick or args.no_tau_scan))
     print(format_summary(res))
     return 0 if res.passed else 1
+
+
+def study(args) -> int:
+    from ..errors import InputError
+    from ..wind.study import SWEEP_ALPHAS, StudyInterrupted, format_summary, run_study
+
+    _set_threads(args.threads)
+    alphas = SWEEP_ALPHAS
+    if args.alphas is not None:
+        try:
+            alphas = tuple(float(a) for a in args.alphas.split(",") if a.strip())
+        except ValueError:
+            raise InputError(f"--alphas: expected comma-separated numbers, got {args.alphas!r}") from None
+    try:
+        res = run_study(args.level, args.out, alphas=alphas, edge=not args.no_edge, progress=not args.no_progress,
+                        resolution=args.resolution, orbits=args.orbits, tau_method=args.tau_method,
+                        log=lambda line: print(line, file=sys.stderr, flush=True))
+    except StudyInterrupted as exc:
+        print(f"sphtau sim study: {exc}", file=sys.stderr)
+        return 130
+    print(format_summary(res))
+    return 0

@@ -1,0 +1,542 @@
+"""The binary AGB wind study of thesis chapter 4 (``sphtau sim study binary``): the three thesis models, an alpha
+sweep with and without attenuation, and the companion's low-tau beam or shadow.
+
+Models (thesis §4.1-4.3; the ``binary`` preset = Table 4.1, companion 1 Msun at 4 au):
+
+* ``reference``: Bowen opacity, alpha = 1, no attenuation (optically thin Gamma and T_dust);
+* ``attenuated``: the same with the ray tracer (Gamma and T_dust attenuated by exp(-tau), companion shadow);
+* ``cooling``: the attenuated model with HI cooling.
+
+Alpha sweep: alpha in ``SWEEP_ALPHAS`` (1, 0.5, 0.2, 0), each without and with attenuation. A wind that cannot
+launch is reported as "no wind" instead of run: the stationary 1D solution of the launch state (v_ini = 7 km/s at
+R_eff, from which the injection's boundary shells are built) must reach r_out; below the launch threshold it
+decelerates to the sound speed within a fraction of an au. The threshold is found by bisection
+(:func:`launch_threshold`), and the lowest alpha on an ``EDGE_STEP`` grid above it is added to the sweep
+("edge" alpha), the most radiation-dominated wind of this setup. An SPH run that launches in 1D is also checked
+for carrying mass out (:func:`sphtau.wind.study_measure.wind_launched`). A twin of the reference run with another
+shell-rotation seed (``reference_seed1``) measures the run-to-run noise of the morphology measure.
+
+Levels (all runs of a level end at the same time, so the models are compared at equal time):
+
+* ``quick`` (CI): q = 2 (92 particles per shell) at half the shell spacing, r_out = 6 au, tau order 3, 0.2 orbits
+  (~2 min for everything);
+* ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit (~5 min per attenuated run on 2 cores);
+* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 0.6 orbits (estimated ~1 hour per
+  attenuated run on 2 cores; the step is limited by the gas near the companion, dt ~ 0.01-0.04 of the 32-unit
+  orbit).
+
+The number of boundary shells is chosen per level so that the boundary zone (the shells held on the 1D solution,
+which do not feel the companion) ends near 2 au, where PHANTOM's default (q = 5, 5 boundary shells) ends it: with
+5 shells at q = 2-3 the zone would reach 3-6 au, up to and beyond the companion at 4 au.
+
+``resolution`` (q), ``orbits`` and ``tau_method`` override a level. Each run lives in
+``<out>/runs/<name>/`` (its TOML configuration, HDF5 snapshots, step log, timing.json); running the study again
+continues every run from its latest snapshot (a restart recomputes tau at the first step: continuation is close,
+not bit for bit) and re-measures. Outputs in ``<out>``: figures (:mod:`sphtau.wind.study_figures`),
+``study.json`` (configuration, run times, every measurement), ``study_tables.md``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time as _time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..sim.params import HydroParams
+from ..units import AU_MSUN, KM_S
+from . import study_measure as sm
+from .presets import WindConfig, preset_config, wind_solution
+
+SWEEP_ALPHAS = (1.0, 0.5, 0.2, 0.0)
+EDGE_STEP = 0.01             # the "edge" alpha: lowest multiple of this that launches (with a margin)
+EDGE_MARGIN = 0.005          # ... at least this above the bisected launch threshold
+THRESHOLD_TOL = 1e-3         # bisection tolerance of the launch threshold in alpha
+LAUNCH_CHECK_AGE = 0.6       # SPH launch checked where the 1D flow is at this fraction of the run time
+MORPH_NOISE_FACTOR = 2.0     # attenuation "changes the morphology" if the rms log-density difference exceeds
+MORPH_MIN_DEX = 0.05         # max(MORPH_NOISE_FACTOR x seed noise, MORPH_MIN_DEX) dex ...
+CONTRAST_CHANGE = 0.2        # ... or the spiral contrast changes by more than this fraction
+ZOOM_FRACTION = 0.3          # companion zoom: half-width in units of the separation
+TIME_RTOL = 1e-9
+
+LEVELS = {
+    "quick": {"config": {"resolution": 2, "shell_spacing": 0.5, "n_boundary": 3, "r_out_au": 6.0, "tau_order": 3},
+              "orbits": 0.2, "snapshots_per_orbit": 20, "pixels": 60},
+    "medium": {"config": {"resolution": 3, "n_boundary": 3, "r_out_au": 12.0, "tau_order": 4}, "orbits": 1.0,
+               "snapshots_per_orbit": 16, "pixels": 150},
+    "default": {"config": {"resolution": 4, "n_boundary": 4, "r_out_au": 12.0, "tau_order": 5}, "orbits": 0.6,
+                "snapshots_per_orbit": 16, "pixels": 200},
+}
+
+
+class StudyInterrupted(RuntimeError):
+    """A run was interrupted (Ctrl-C); its state is in the snapshot ``<name>_interrupted.h5``."""
+
+
+@dataclass(frozen=True)
+class Case:
+    """One SPH run of the study."""
+
+    alpha: float
+    attenuation: bool
+    cooling: bool = False
+    seed: int = 0
+
+    @property
+    def name(self) -> str:
+        s = f"a{self.alpha:.2f}_{'att' if self.attenuation else 'thin'}"
+        if self.cooling:
+            s += "_cool"
+        if self.seed:
+            s += f"_seed{self.seed}"
+        return s
+
+
+MODELS = {"reference": Case(1.0, False), "attenuated": Case(1.0, True), "cooling": Case(1.0, True, True)}
+MODEL_TITLES = {"reference": "reference (Bowen, alpha = 1)", "attenuated": "+ ray tracer",
+                "cooling": "+ ray tracer + HI cooling"}
+NOISE_CASE = Case(1.0, False, seed=1)
+
+
+@dataclass
+class Plan:
+    """Level, resolved configuration and timing of a study."""
+
+    level: str
+    base: WindConfig
+    orbits: float
+    period: float           # orbital period [code time]
+    dt_output: float        # snapshot interval [code time]
+    pixels: int
+
+    @property
+    def t_end(self) -> float:
+        return self.orbits * self.period
+
+    def config(self, case: Case) -> WindConfig:
+        return replace(self.base, alpha=float(case.alpha), attenuation=bool(case.attenuation),
+                       cooling=bool(case.cooling), seed=int(case.seed))
+
+    @property
+    def r_out(self) -> float:
+        return self.base.r_out_au
+
+
+def orbital_period(cfg: WindConfig) -> float:
+    """Period of the circular binary orbit [code time, au/Msun/G = 1]."""
+    return 2.0 * math.pi * math.sqrt(cfg.separation_au ** 3 / (cfg.mass_msun + cfg.companion_mass_msun))
+
+
+def make_plan(level: str = "quick", *, resolution: int | None = None, orbits: float | None = None,
+              tau_method: str | None = None, **overrides) -> Plan:
+    """The Plan of ``level`` with overrides (resolution q, orbits, tau_method, further WindConfig keys)."""
+    if level not in LEVELS:
+        raise InputError(f"level: unknown study level {level!r} (known: {', '.join(LEVELS)})")
+    lv = LEVELS[level]
+    keys = dict(lv["config"], **overrides)
+    if resolution is not None:
+        if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 1:
+            raise InputError(f"resolution: expected an integer q >= 1, got {resolution!r}")
+        keys["resolution"] = resolution
+    if tau_method is not None:
+        keys["tau_method"] = tau_method
+    base = preset_config("binary", **keys)
+    if not base.has_companion:
+        raise InputError("the binary study needs a companion (companion_mass_msun > 0)")
+    if not base.r_out_au > base.separation_au:
+        raise InputError(f"r_out_au: the study needs r_out beyond the companion ({base.separation_au} au), "
+                         f"got {base.r_out_au}")
+    orb = lv["orbits"] if orbits is None else orbits
+    if isinstance(orb, bool) or not isinstance(orb, (int, float)) or not (math.isfinite(orb) and orb > 0):
+        raise InputError(f"orbits: expected a number > 0, got {orb!r}")
+    period = orbital_period(base)
+    return Plan(level, base, float(orb), period, period / lv["snapshots_per_orbit"], lv["pixels"])
+
+
+# ---------------------------------------------------------------------------------------------- launching
+def launches_1d(cfg: WindConfig, params: HydroParams | None = None) -> dict:
+    """The 1D stationary wind of ``cfg``'s launch state: {'ok', 'status', 'r_end_au', 'v_term_km_s'}."""
+    sol = wind_solution(cfg, params or HydroParams())
+    ok = sol.status == "ok"
+    return {"ok": ok, "status": sol.status, "r_end_au": float(sol.r[-1] / AU_MSUN.udist),
+            "v_term_km_s": float(sol.v[-1] / KM_S) if ok else math.nan, "solution": sol}
+
+
+def launch_threshold(cfg: WindConfig, tol: float = THRESHOLD_TOL) -> float:
+    """Lowest alpha in [0, 1] at which the 1D wind of ``cfg`` (its attenuation setting) reaches r_out (bisection;
+    assumes launching is monotonic in alpha). NaN if even alpha = 1 does not launch."""
+    if not launches_1d(replace(cfg, alpha=1.0))["ok"]:
+        return math.nan
+    if launches_1d(replace(cfg, alpha=0.0))["ok"]:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        if launches_1d(replace(cfg, alpha=mid))["ok"]:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def edge_alpha(threshold: float) -> float | None:
+    """Lowest multiple of EDGE_STEP at least EDGE_MARGIN above the threshold (None if it would reach 1)."""
+    if not math.isfinite(threshold):
+        return None
+    a = math.ceil((threshold + EDGE_MARGIN) / EDGE_STEP - 1e-9) * EDGE_STEP
+    return round(a, 6) if a < 1.0 else None
+
+
+def check_radius(plan: Plan, solution) -> float:
+    """Radius [au] where the SPH launch is checked: where the 1D flow is at LAUNCH_CHECK_AGE of the run time, at
+    least the release radius of the boundary shells (the check counts free particles), at most the inner edge of
+    the terminal band."""
+    from ..models.wind import neighbour_distance
+    from .inject import Trajectory
+
+    params = HydroParams()
+    traj = Trajectory(solution, AU_MSUN, params.gamma, params.mu)
+    r = float(traj.state(np.array([min(LAUNCH_CHECK_AGE * plan.t_end, traj.age_max)]))[0][0])
+    inj_dt = plan.base.shell_spacing * neighbour_distance(plan.base.resolution) * plan.base.r_eff_au \
+        / (plan.base.v_ini_km_s * KM_S / AU_MSUN.velocity)
+    release = float(traj.state(np.array([min(plan.base.n_boundary * inj_dt, traj.age_max)]))[0][0])
+    return min(max(r, release), sm.TERMINAL_BAND[0] * plan.r_out)
+
+
+# ---------------------------------------------------------------------------------------------- running
+def _toml(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    return repr(v)
+
+
+def run_config_dict(plan: Plan, case: Case) -> dict:
+    """The ``sphtau sim run`` configuration (as a TOML dict) of a case."""
+    return {"run": {"tmax": plan.t_end, "dt_output": plan.dt_output, "output_dir": ".", "name": case.name},
+            "setup": {"kind": "wind", **plan.config(case).to_dict()}, "hydro": HydroParams().to_dict()}
+
+
+def write_toml(d: dict, path: Path) -> Path:
+    lines = [f"# sphtau sim study binary: one run (continue it with `sphtau sim study binary` or run it alone with "
+             f"`sphtau sim run {path.name}`)"]
+    for section, keys in d.items():
+        lines += ["", f"[{section}]"]
+        lines += [f"{k} = {_toml(v)}" for k, v in keys.items() if v is not None]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def snapshots(run_dir: Path, name: str) -> list[tuple[float, Path]]:
+    """(time, path) of the run's snapshots, by time."""
+    out = []
+    for p in sorted(run_dir.glob(f"{name}_*.h5")):
+        try:
+            out.append((sm.snapshot_counters(p)["time"], p))
+        except (OSError, KeyError):
+            continue             # a file being written or not a snapshot
+    return sorted(out, key=lambda tp: tp[0])
+
+
+def _check_same_setup(path: Path, cfg: WindConfig) -> None:
+    from ..sim.snapshot import read_snapshot
+
+    setup = read_snapshot(path).aux.get("setup", {})
+    want = cfg.to_dict()
+    for k, v in want.items():
+        if k in setup and setup[k] != v:
+            raise InputError(f"{path}: the run was made with {k} = {setup[k]!r}, this study asks {v!r}; use "
+                             "another output folder (--out) or remove that run's folder")
+
+
+def run_case(plan: Plan, case: Case, out_dir: Path, *, progress: bool = True) -> dict:
+    """Run (or continue from its latest snapshot) one case to plan.t_end. Returns the run record (paths, times)."""
+    from ..sim.config import parse_config
+    from ..sim.run import build_simulation, run_simulation
+    from ..sim.snapshot import read_snapshot
+    from .presets import restore_wind
+
+    run_dir = out_dir / "runs" / case.name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    raw = run_config_dict(plan, case)
+    write_toml(raw, run_dir / "config.toml")
+    rc = parse_config(raw, run_dir)
+    snaps = snapshots(run_dir, case.name)
+    t_end = plan.t_end
+    timing_path = run_dir / "timing.json"
+    timing = json.loads(timing_path.read_text()) if timing_path.exists() else []
+    done_before = [tp for tp in snaps if tp[0] >= t_end * (1 - TIME_RTOL)]
+    if not done_before:
+        wall0 = _time.perf_counter()
+        if snaps:
+            _check_same_setup(snaps[-1][1], plan.config(case))
+            sim = restore_wind(read_snapshot(snaps[-1][1]))
+            t_from = sim.time
+        else:
+            sim = build_simulation(rc)
+            t_from = 0.0
+        res = run_simulation(sim, rc, progress=progress)
+        timing.append({"t_from": t_from, "t_to": res["time"], "steps": res["steps"],
+                       "wall_s": _time.perf_counter() - wall0, "n_live_end": int(sim.gas.n_live)})
+        timing_path.write_text(json.dumps(timing, indent=1))
+        if res["interrupted"]:
+            raise StudyInterrupted(f"run {case.name} interrupted at t = {res['time']:.4g}; run the study again to "
+                                   "continue it")
+        snaps = snapshots(run_dir, case.name)
+    final = [tp for tp in snaps if abs(tp[0] - t_end) <= 1e-6 * t_end]
+    if not final:
+        raise InputError(f"{run_dir}: no snapshot at t_end = {t_end:.6g} (found times "
+                         f"{[round(t, 4) for t, _ in snaps[-3:]]}); remove the folder or use another --out")
+    usable = [p for t, p in snaps if t <= t_end * (1 + TIME_RTOL) and "interrupted" not in p.name]
+    return {"name": case.name, "dir": str(run_dir), "final": str(final[-1][1]), "snapshots": [str(p) for p in usable],
+            "wall_s": float(sum(s["wall_s"] for s in timing)), "steps": int(sum(s["steps"] for s in timing)),
+            "segments": len(timing), "time": float(final[-1][0])}
+
+
+# ---------------------------------------------------------------------------------------------- the study
+@dataclass
+class StudyResult:
+    plan: Plan
+    out_dir: Path
+    summary: dict
+    figures: dict = field(default_factory=dict)
+
+
+def _measure(plan: Plan, case: Case, record: dict, state: sm.State, launch: dict) -> dict:
+    r_out = plan.r_out
+    cfg = plan.config(case)
+    rates = sm.rates(record["snapshots"], state.units, window=0.25)
+    r_check = check_radius(plan, launch["solution"])
+    launched, flux = sm.wind_launched(state, r_check, cfg.mdot_msun_yr)
+    launched = launched or bool(rates["mdot_out"] > sm.LAUNCH_FRACTION * cfg.mdot_msun_yr)
+    out = {"case": case.name, "alpha": case.alpha, "attenuation": case.attenuation, "cooling": case.cooling,
+           "seed": case.seed, "time": state.time, "n_particles": int(state.x.shape[0]),
+           "launched_1d": True, "launched_sph": launched, "launch_check_radius_au": r_check,
+           "launch_check_flux_msun_yr": flux, "v_term_1d_km_s": launch["v_term_km_s"],
+           "v_term_km_s": sm.terminal_velocity(state, r_out),
+           "mdot_in_msun_yr": cfg.mdot_msun_yr, "mdot_out_msun_yr": rates["mdot_out"],
+           "mdot_band_msun_yr": sm.band_mass_flux(state, sm.TERMINAL_BAND[0] * r_out, sm.TERMINAL_BAND[1] * r_out),
+           "mdot_acc_companion_msun_yr": rates["mdot_acc_companion"],
+           "mdot_acc_primary_msun_yr": rates["mdot_acc_primary"], "rate_window": rates["window"],
+           "tau_max": float(np.max(state.tau[np.isfinite(state.tau)])) if state.attenuated else 0.0,
+           "shadowed_fraction": float(np.mean(np.isinf(state.tau))),
+           "wall_s": record["wall_s"], "steps": record["steps"]}
+    out.update({f"spiral_{k}": v for k, v in sm.spiral_contrast(state, r_out).items()})
+    if state.attenuated:
+        out["beam"] = sm.beam_measure(state, r_out)
+    return out
+
+
+def _changed(pair_diff: float, c_thin: float, c_att: float, noise: float) -> bool:
+    lim = max(MORPH_NOISE_FACTOR * noise, MORPH_MIN_DEX) if math.isfinite(noise) else MORPH_MIN_DEX
+    dc = abs(c_att / c_thin - 1.0) if (math.isfinite(c_thin) and c_thin > 0 and math.isfinite(c_att)) else 0.0
+    return bool((math.isfinite(pair_diff) and pair_diff > lim) or dc > CONTRAST_CHANGE)
+
+
+def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPHAS, edge: bool = True,
+              noise: bool = True, figures: bool = True, progress: bool = True, log=None, **plan_kw) -> StudyResult:
+    """Run the whole study (models, sweep, beam), write figures, ``study.json`` and ``study_tables.md`` into
+    out_dir; continue existing runs there. ``log``: callable taking a line of text (progress messages)."""
+    say = log or (lambda s: None)
+    t_study = _time.perf_counter()
+    plan = make_plan(level, **plan_kw)
+    alphas = tuple(float(a) for a in alphas)
+    for a in alphas:
+        if not 0.0 <= a <= 1.0:
+            raise InputError(f"alphas: each alpha must lie in [0, 1], got {a}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    thresholds = {att: launch_threshold(replace(plan.base, attenuation=att)) for att in (False, True)}
+    a_edge = edge_alpha(max(thresholds.values())) if edge else None
+    sweep_alphas = list(alphas) + ([a_edge] if a_edge is not None and a_edge not in alphas else [])
+    cases: dict[str, Case] = {}
+    for c in MODELS.values():
+        cases[c.name] = c
+    for a in sweep_alphas:
+        for att in (False, True):
+            c = Case(a, att)
+            cases.setdefault(c.name, c)
+    if noise:
+        cases[NOISE_CASE.name] = NOISE_CASE
+    say(f"binary study ({level}): q = {plan.base.resolution}, r_out = {plan.r_out} au, tau {plan.base.tau_method} "
+        f"order {plan.base.tau_order}, t_end = {plan.t_end:.4g} ({plan.orbits:g} orbits of {plan.period:.4g}); "
+        f"launch threshold alpha = {thresholds[False]:.3f} (thin), {thresholds[True]:.3f} (attenuated)")
+    records, launch, states, meas = {}, {}, {}, {}
+    for name, case in cases.items():
+        launch[name] = launches_1d(plan.config(case))
+        if not launch[name]["ok"]:
+            say(f"  {name}: no wind (1D launch: {launch[name]['status']} at r = {launch[name]['r_end_au']:.3f} au)")
+            continue
+        say(f"  {name}: running to t = {plan.t_end:.4g}")
+        records[name] = run_case(plan, case, out, progress=progress)
+        states[name] = sm.load_state(records[name]["final"], name)
+        meas[name] = _measure(plan, case, records[name], states[name], launch[name])
+        say(f"  {name}: done ({records[name]['steps']} steps, {records[name]['wall_s']:.0f} s), v_term = "
+            f"{meas[name]['v_term_km_s']:.2f} km/s, contrast = {meas[name]['spiral_contrast']:.3g}")
+    # morphology differences
+    noise_dex = math.nan
+    ref = MODELS["reference"].name
+    if noise and ref in states and NOISE_CASE.name in states:
+        noise_dex = sm.morphology_difference(states[ref], states[NOISE_CASE.name], plan.r_out)
+    sweep = []
+    for a in sweep_alphas:
+        thin, att = Case(a, False).name, Case(a, True).name
+        row = {"alpha": a, "edge": a == a_edge}
+        for key, nm in (("thin", thin), ("att", att)):
+            if nm in meas:
+                row[key] = meas[nm]
+            else:
+                row[key] = {"case": nm, "launched_1d": False, "launched_sph": False,
+                            "status_1d": launch[nm]["status"], "r_end_1d_au": launch[nm]["r_end_au"]}
+        both = thin in meas and att in meas and meas[thin]["launched_sph"] and meas[att]["launched_sph"]
+        if both:
+            diff = sm.morphology_difference(states[thin], states[att], plan.r_out)
+            row["morph_diff_dex"] = diff
+            row["contrast_ratio"] = meas[att]["spiral_contrast"] / meas[thin]["spiral_contrast"]
+            row["v_term_ratio"] = meas[att]["v_term_km_s"] / meas[thin]["v_term_km_s"]
+            row["changed"] = _changed(diff, meas[thin]["spiral_contrast"], meas[att]["spiral_contrast"], noise_dex)
+        else:
+            row["changed"] = None
+        sweep.append(row)
+    model_diffs = {}
+    for a_name, b_name in (("reference", "attenuated"), ("attenuated", "cooling")):
+        a_c, b_c = MODELS[a_name].name, MODELS[b_name].name
+        if a_c in states and b_c in states:
+            model_diffs[f"{a_name}_vs_{b_name}"] = sm.morphology_difference(states[a_c], states[b_c], plan.r_out)
+    summary = {
+        "level": level, "plan": {"resolution": plan.base.resolution, "r_out_au": plan.r_out,
+                                 "tau_method": plan.base.tau_method, "tau_order": plan.base.tau_order,
+                                 "orbits": plan.orbits, "period_code": plan.period, "t_end_code": plan.t_end,
+                                 "dt_output_code": plan.dt_output, "pixels": plan.pixels},
+        "config": plan.base.to_dict(),
+        "launch_threshold_alpha": {"thin": thresholds[False], "attenuated": thresholds[True]},
+        "edge_alpha": a_edge, "models": {k: meas.get(c.name) for k, c in MODELS.items()},
+        "model_morph_diff_dex": model_diffs, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
+        "runs": records, "answer": answer(sweep, a_edge, noise_dex),
+    }
+    res = StudyResult(plan, out, summary)
+    if figures:
+        from . import study_figures as sf
+
+        res.figures = sf.all_figures(plan, states, meas, out, MODELS, sweep)
+        summary["figures"] = res.figures
+    summary["study_wall_s"] = _time.perf_counter() - t_study
+    (out / "study.json").write_text(json.dumps(_jsonable(summary), indent=1))
+    (out / "study_tables.md").write_text(format_tables(summary))
+    return res
+
+
+def answer(sweep, a_edge, noise_dex) -> str:
+    """The sentence answering "at which alpha does attenuation change the morphology?"."""
+    no_wind = [r["alpha"] for r in sweep if not (r["thin"].get("launched_sph") or r["att"].get("launched_sph"))]
+    changed = [r["alpha"] for r in sweep if r.get("changed")]
+    tested = [r["alpha"] for r in sweep if r.get("changed") is not None]
+    parts = []
+    if changed:
+        parts.append(f"attenuation changes the morphology at alpha = {', '.join(f'{a:g}' for a in sorted(changed))}")
+    elif tested:
+        parts.append(f"attenuation does not change the morphology at any alpha where the wind launches "
+                     f"(tested alpha = {', '.join(f'{a:g}' for a in sorted(tested))})")
+    if no_wind:
+        parts.append(f"no wind at alpha = {', '.join(f'{a:g}' for a in sorted(no_wind))}")
+    if a_edge is not None:
+        parts.append(f"lowest launching alpha tested: {a_edge:g}")
+    if math.isfinite(noise_dex):
+        parts.append(f"seed noise {noise_dex:.3f} dex")
+    return "; ".join(parts)
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {k: _jsonable(v) for k, v in o.items() if not str(k).startswith("_")}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        return float(o) if math.isfinite(o) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, Path):
+        return str(o)
+    return o
+
+
+def _f(v, fmt=".3g"):
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, float)) and not math.isfinite(v):
+        return "nan"
+    return format(v, fmt)
+
+
+def format_tables(summary: dict) -> str:
+    """Markdown tables of a study summary (models, alpha sweep, beam/shadow) and the answer."""
+    p = summary["plan"]
+    lines = [f"# Binary wind study ({summary['level']})", "",
+             f"q = {p['resolution']}, r_out = {p['r_out_au']} au, tau {p['tau_method']} order {p['tau_order']}, "
+             f"t_end = {p['t_end_code']:.4g} code units = {p['orbits']:g} orbits; launch threshold alpha = "
+             f"{_f(summary['launch_threshold_alpha']['thin'], '.3f')} (thin), "
+             f"{_f(summary['launch_threshold_alpha']['attenuated'], '.3f')} (attenuated)", "",
+             "## Models (thesis §4.1-4.3)", "",
+             "| model | v_term [km/s] | Mdot(R_out) [Msun/yr] | Mdot band [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
+             "spiral contrast | tau_max | wall [s] | steps |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for k, m in summary["models"].items():
+        if m is None:
+            continue
+        lines.append(f"| {k} | {_f(m['v_term_km_s'], '.2f')} | {_f(m['mdot_out_msun_yr'])} | "
+                     f"{_f(m['mdot_band_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
+                     f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {_f(m['wall_s'], '.0f')} | {m['steps']} |")
+    if summary["model_morph_diff_dex"]:
+        lines += ["", "Morphology difference (rms log10 density ratio, orbital plane, r < R_out): " + ", ".join(
+            f"{k.replace('_', ' ')} {_f(v)} dex" for k, v in summary["model_morph_diff_dex"].items())
+            + f"; seed noise {_f(summary['noise_morph_diff_dex'])} dex"]
+    lines += ["", "## Alpha sweep", "",
+              "| alpha | attenuation | wind | v_term [km/s] (1D) | Mdot(R_out) [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
+              "spiral contrast | morph. diff [dex] | changed |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in summary["sweep"]:
+        for key in ("thin", "att"):
+            m = r[key]
+            if not m.get("launched_1d"):
+                lines.append(f"| {r['alpha']:g} | {'yes' if key == 'att' else 'no'} | no wind (1D: {m['status_1d']} at "
+                             f"{m['r_end_1d_au']:.2f} au) | - | - | - | - | - | - |")
+                continue
+            wind = "yes" if m["launched_sph"] else "no (SPH)"
+            extra = (f"{_f(r.get('morph_diff_dex'))} | {_f(r.get('changed'))}" if key == "att" else " | ")
+            lines.append(f"| {r['alpha']:g}{' (edge)' if r['edge'] else ''} | {'yes' if key == 'att' else 'no'} | "
+                         f"{wind} | {_f(m['v_term_km_s'], '.2f')} ({_f(m['v_term_1d_km_s'], '.2f')}) | "
+                         f"{_f(m['mdot_out_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
+                         f"{_f(m['spiral_contrast'])} | {extra} |")
+    lines += ["", "## Companion beam / shadow (attenuated runs)", "",
+              "| run | r [au] | tau core | tau ref | contrast | kind | width [deg] | theta_0 [deg] | min at (az, el) |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    seen = set()
+    rows = [m for m in summary["models"].values() if m] + [r[k] for r in summary["sweep"] for k in ("thin", "att")]
+    for m in rows:
+        if not m or "beam" not in m or m["case"] in seen:
+            continue
+        seen.add(m["case"])
+        b = m["beam"]
+        lines.append(f"| {m['case']} | {b['radius_au']:.2f} | {_f(b['tau_core'])} | {_f(b['tau_ref'])} | "
+                     f"{_f(b['contrast'])} | {b['kind']} | {_f(b['width_deg'], '.1f')} | {b['theta0_deg']:.2f} | "
+                     f"({b['min_at_deg'][0]:.0f}, {b['min_at_deg'][1]:.0f}) |")
+    lines += ["", f"**Answer:** {summary['answer']}", ""]
+    return "\n".join(lines)
+
+
+def format_summary(res: StudyResult) -> str:
+    """Text report printed by the CLI (the markdown tables plus where the outputs are)."""
+    s = res.summary
+    text = format_tables(s)
+    text += f"\noutputs in {res.out_dir} (study.json, study_tables.md, {len(res.figures)} figures); study wall time " \
+            f"{s['study_wall_s']:.0f} s\n"
+    return text

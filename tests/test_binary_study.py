@@ -1,0 +1,182 @@
+"""The binary AGB wind study (sphtau.wind.study, ``sphtau sim study binary``): a reduced quick level end to end
+(every figure and table written with finite values, "no wind" reported for alpha = 0, resuming continues from the
+latest snapshot instead of restarting), and the measurements on synthetic states (beam vs shadow, spiral contrast).
+
+Reduced pipeline: the quick level (q = 2, r_out = 6 au, tau order 3) for 0.2 orbits, alphas (1, 0) without the
+edge alpha: four SPH runs (reference, attenuated, cooling, seed twin), well under a minute once compiled.
+"""
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sphtau.errors import InputError
+from sphtau.units import AU_MSUN
+from sphtau.wind import study as bs
+from sphtau.wind import study_measure as sm
+
+ORBITS = 0.2
+FIGURES = ["slices_reference", "slices_attenuated", "slices_cooling", "zoom_reference", "zoom_attenuated",
+           "zoom_cooling", "profiles_reference", "profiles_attenuated", "profiles_cooling", "profiles_models",
+           "models_side_by_side", "sweep_density", "beam"]
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("binary_study")
+    res = bs.run_study("quick", out, orbits=ORBITS, alphas=(1.0, 0.0), edge=False, progress=False)
+    return res, out
+
+
+def test_every_figure_and_table_exists(study):
+    res, out = study
+    for name in FIGURES:
+        path = out / f"{name}.png"
+        assert path.exists() and path.stat().st_size > 5_000, name
+        assert res.figures[name] == str(path)
+    d = json.loads((out / "study.json").read_text())
+    assert d["level"] == "quick" and d["plan"]["orbits"] == ORBITS
+    tables = (out / "study_tables.md").read_text()
+    assert "## Alpha sweep" in tables and "no wind" in tables and "**Answer:**" in tables
+    for case in ("a1.00_thin", "a1.00_att", "a1.00_att_cool", "a1.00_thin_seed1"):
+        run_dir = out / "runs" / case
+        assert (run_dir / "config.toml").exists() and (run_dir / "timing.json").exists()
+        assert d["runs"][case]["wall_s"] > 0 and d["runs"][case]["steps"] > 0
+
+
+def test_measurements_are_finite(study):
+    res, _ = study
+    s = res.summary
+    for key in ("reference", "attenuated", "cooling"):
+        m = s["models"][key]
+        for q in ("v_term_km_s", "v_term_1d_km_s", "mdot_band_msun_yr", "mdot_out_msun_yr",
+                  "mdot_acc_companion_msun_yr", "spiral_contrast", "tau_max"):
+            assert m[q] is not None and math.isfinite(m[q]), (key, q, m[q])
+        assert m["launched_sph"] and 5.0 < m["v_term_km_s"] < 60.0
+        assert m["spiral_contrast"] >= 1.0
+    for key in ("attenuated", "cooling"):
+        b = s["models"][key]["beam"]
+        for q in ("tau_core", "tau_ref", "contrast", "width_deg", "theta0_deg"):
+            assert math.isfinite(b[q]), (key, q)
+        assert b["kind"] in ("beam", "shadow", "none")
+    assert s["models"]["attenuated"]["tau_max"] > 0 and s["models"]["reference"]["tau_max"] == 0
+    assert math.isfinite(s["noise_morph_diff_dex"]) and s["noise_morph_diff_dex"] > 0   # another seed differs
+    assert all(math.isfinite(v) for v in s["model_morph_diff_dex"].values())
+
+
+def test_sweep_reports_no_wind_below_the_launch_threshold(study):
+    res, _ = study
+    s = res.summary
+    rows = {r["alpha"]: r for r in s["sweep"]}
+    assert rows[0.0]["thin"]["launched_1d"] is False and rows[0.0]["att"]["launched_1d"] is False
+    assert rows[0.0]["changed"] is None
+    assert rows[1.0]["changed"] in (True, False) and math.isfinite(rows[1.0]["morph_diff_dex"])
+    assert "no wind at alpha = 0" in s["answer"]
+    assert 0.9 < s["launch_threshold_alpha"]["thin"] < 1.0
+
+
+def test_rerun_continues_instead_of_restarting(study):
+    res, out = study
+    before = {k: r["steps"] for k, r in res.summary["runs"].items()}
+    longer = bs.make_plan("quick", orbits=ORBITS * 1.1)
+    rec = bs.run_case(longer, bs.MODELS["reference"], out, progress=False)
+    timing = json.loads((out / "runs" / "a1.00_thin" / "timing.json").read_text())
+    assert len(timing) == 2
+    assert timing[1]["t_from"] == pytest.approx(res.plan.t_end, rel=1e-9)     # from the latest snapshot
+    assert rec["steps"] > before["a1.00_thin"] and rec["time"] == pytest.approx(longer.t_end, rel=1e-6)
+    again = bs.run_case(longer, bs.MODELS["reference"], out, progress=False)   # done: nothing to run
+    assert again["steps"] == rec["steps"] and again["segments"] == 2
+
+
+def test_launch_threshold_and_edge_alpha():
+    cfg = bs.make_plan("quick").base
+    thr = bs.launch_threshold(cfg)
+    assert 0.9 < thr < 0.97
+    assert not bs.launches_1d(replace(cfg, alpha=thr - 0.01))["ok"]
+    assert bs.launches_1d(replace(cfg, alpha=thr + 0.002))["ok"]
+    assert bs.edge_alpha(0.943) == pytest.approx(0.95)
+    assert bs.edge_alpha(0.999) is None and bs.edge_alpha(math.nan) is None
+
+
+def test_bad_input():
+    with pytest.raises(InputError, match="level"):
+        bs.make_plan("huge")
+    with pytest.raises(InputError, match="r_out"):
+        bs.make_plan("quick", r_out_au=3.0)
+    with pytest.raises(InputError, match="resolution"):
+        bs.make_plan("quick", resolution=0)
+    with pytest.raises(InputError, match="orbits"):
+        bs.make_plan("quick", orbits=-1.0)
+    with pytest.raises(InputError, match="alpha"):
+        bs.run_study("quick", "/nonexistent/never", alphas=(1.5,), figures=False)
+
+
+# ------------------------------------------------------------------------------------ synthetic states
+def synthetic_state(seed=0, kappa_blob=None, arm=0.0):
+    """A smooth r^-2 cloud about the primary (kappa = 1 cm^2/g) in the binary frame: randomly turned geodesic shells
+    (q = 6) at geometrically spaced radii 1.3-12 au, shell masses ~ r. Optionally a sphere of radius 0.8 au about the
+    point between the stars 3 au from the primary with opacity kappa_blob (0: a dust-free region -> a beam; 10:
+    opaque dust -> a shadow), and a density arm (particles along a spiral, ``arm`` times the cloud's number)."""
+    from sphtau.models.wind import geodesic_points, random_rotations
+
+    rng = np.random.default_rng(seed)
+    primary = np.array([-1.6, 0.0, 0.0])
+    companion = np.array([2.4, 0.0, 0.0])
+    radii = np.geomspace(1.3, 12.0, 24)
+    unit = geodesic_points(6)
+    rots = random_rotations(radii.size, rng)
+    x = np.concatenate([primary + r * unit @ rot.T for r, rot in zip(radii, rots)])
+    m = np.repeat(radii * 1e-12, unit.shape[0])
+    if arm > 0:
+        k = int(arm * x.shape[0])
+        t = rng.uniform(0.0, 2.0 * np.pi, k)
+        rr = 2.0 + 1.6 * t
+        xa = np.stack([rr * np.cos(t), rr * np.sin(t), rng.normal(0.0, 0.2, k)], axis=-1)
+        x = np.concatenate([x, xa])
+        m = np.concatenate([m, np.full(k, m.mean())])
+    n = x.shape[0]
+    rc = np.linalg.norm(x - primary, axis=1)
+    h = 0.15 * rc
+    kappa = np.ones(n)
+    if kappa_blob is not None:
+        blob = np.linalg.norm(x - (primary + [3.0, 0.0, 0.0]), axis=1) < 0.8
+        kappa[blob] = kappa_blob
+    z = np.zeros(n)
+    return sm.State(name="synthetic", time=0.0, x=x, v=np.zeros((n, 3)), m=m, h=h, rho=np.full(n, 1e-12),
+                    T=np.full(n, 1000.0), kappa=kappa, tau=z.copy(), T_dust=z.copy(),
+                    sink_x=np.array([primary, companion]), sink_v=np.zeros((2, 3)), sink_m=np.array([1.5, 1.0]),
+                    sink_macc=np.zeros(2), units=AU_MSUN,
+                    config={"r_eff_au": 1.27, "companion_radius_au": 0.1}, attenuated=True)
+
+
+def test_beam_measure_tells_a_beam_from_a_shadow():
+    plain = sm.beam_measure(synthetic_state(), 12.0)
+    beam = sm.beam_measure(synthetic_state(kappa_blob=0.0), 12.0)
+    shadow = sm.beam_measure(synthetic_state(kappa_blob=10.0), 12.0)
+    assert plain["kind"] == "none" and abs(plain["contrast"] - 1.0) < 0.03
+    assert beam["kind"] == "beam" and beam["contrast"] < 0.8
+    assert shadow["kind"] == "shadow" and shadow["contrast"] > 2.0
+    # the blob of radius 0.8 au at 3 au from the primary subtends 2 x 15.5 degrees
+    for res in (beam, shadow):
+        assert 20.0 < res["width_deg"] < 34.0, res["width_deg"]
+    assert shadow["theta0_deg"] == pytest.approx(math.degrees(math.asin(0.1 / 4.0)))
+
+
+def test_spiral_contrast_sees_an_arm():
+    smooth = sm.spiral_contrast(synthetic_state(), 12.0)["contrast"]
+    armed = sm.spiral_contrast(synthetic_state(arm=0.3), 12.0)["contrast"]
+    assert 1.0 <= smooth < 1.3                 # spherical about the primary
+    assert armed > 5.0 * smooth
+    same = sm.morphology_difference(synthetic_state(), synthetic_state(), 12.0)
+    other = sm.morphology_difference(synthetic_state(), synthetic_state(arm=0.3), 12.0)
+    assert same == 0.0 and other > 0.1
+
+
+def test_cli_rejects_bad_alphas(tmp_path, capsys):
+    from sphtau.cli import main
+
+    assert main(["sim", "study", "binary", "--level", "quick", "--alphas", "2", "--out", str(tmp_path / "x")]) == 2
+    assert "alpha" in capsys.readouterr().err
+    assert main(["sim", "study", "binary", "--alphas", "a,b", "--out", str(tmp_path / "y")]) == 2
