@@ -103,9 +103,10 @@ def _wind_sim(n=6000, companion=False, **rad_kw):
 
 
 def test_hook_tau_matches_the_api_with_and_without_the_engine_tree():
-    """The hook's tau is optical_depth of the particles with the previous opacities, computed on the engine's own
-    kd-tree (same arrays and order: identical result to a fresh tree); T_d and kappa follow from the new tau."""
-    sim, rad, m = _wind_sim()
+    """The hook's tau (walk) is optical_depth of the particles with the previous opacities, computed on the
+    engine's own kd-tree (same arrays and order: identical result to a fresh tree); T_d and kappa follow from the
+    new tau."""
+    sim, rad, m = _wind_sim(tau_method="outward")
     rad.ensure_arrays(sim)
     g = sim.gas
     k_prev = np.full(g.n, 2.0)
@@ -122,7 +123,7 @@ def test_hook_tau_matches_the_api_with_and_without_the_engine_tree():
     np.testing.assert_allclose(sim.aux["kappa"], bowen_kappa(td, kappa_max=6.0), rtol=1e-14)
     assert sim.aux["t_tau"] > 0
     # inside a Simulation: the hook gets the engine's tree (built over gas.x, gas.h) after the density solve
-    sim2, rad2, _ = _wind_sim()
+    sim2, rad2, _ = _wind_sim(tau_method="outward")
     rad2.ensure_arrays(sim2)
     sim2.aux["kappa"][:] = k_prev
     sim2.initialise()

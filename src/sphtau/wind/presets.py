@@ -74,7 +74,7 @@ class WindConfig:
     delta: float = TABLE_4_1["delta"]
     kappa_gas: float = TABLE_4_1["kappa_gas"]
     kappa_constant: float = 0.0
-    tau_method: str = "outward"
+    tau_method: str = "exact"
     tau_order: int = 5
     tau_rays: int = 4
     tau_weight_power: int = 2
@@ -292,7 +292,7 @@ COMMENTS = {
     "delta": "Bowen transition width [K]",
     "kappa_gas": "gas opacity [cm^2/g]",
     "kappa_constant": "opacity when opacity = \"constant\" [cm^2/g]",
-    "tau_method": "\"outward\" (thesis ray walk, reuses the hydro kd-tree) or \"exact\" (exact kernel integrals)",
+    "tau_method": "\"exact\" (exact kernel integrals at the particles, default) or \"outward\" (thesis ray walk)",
     "tau_order": "HEALPix order of the rays (12 x 4^order rays)",
     "tau_rays": "rays used in the interpolation to a particle (1, 4 or 9)",
     "tau_weight_power": "k of the 1/d^k interpolation weights",

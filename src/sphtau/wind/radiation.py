@@ -4,9 +4,10 @@ attenuated radiation force (thesis §2.5.3 eq. 2.44 and §3.5).
 Per hydro evaluation (the step hook, called after the tree, h and rho, before the forces):
 
 1. tau from the primary's surface to every gas particle with :func:`sphtau.api.optical_depth` (method
-   ``"outward"``, the thesis walk, by default, reusing the engine's kd-tree of that evaluation, which is built over
-   the same particle arrays and order (``build_tree(gas.x, gas.h)``, dead particles excluded, open boundaries);
-   or ``"exact"``); the opacities given to it are Bowen(T_d) at the particles' current positions with tau
+   ``"exact"`` by default: exact kernel columns at the radii the 4-ray interpolation reads, 2.5x cheaper than the
+   walk in the spherical benchmark wind and free of its sampling error; or ``"outward"``, the thesis walk,
+   reusing the engine's kd-tree of that evaluation, which is built over the same particle arrays and order
+   (``build_tree(gas.x, gas.h)``, dead particles excluded, open boundaries)); the opacities given to it are Bowen(T_d) at the particles' current positions with tau
    predicted to first order from the previous evaluation (``predict_opacity``; PHANTOM uses the previous step's
    opacities, which lags the condensation front by one step's motion); the companion (if any) is an opaque
    sphere that shadows the particles behind it (tau = inf there);
@@ -80,7 +81,7 @@ class RadiationParams:
     kappa_constant: float = 0.0
     star_radius: float = 1.0
     t_eff: float = 3000.0
-    tau_method: str = "outward"
+    tau_method: str = "exact"
     tau_order: int = TAU_ORDER
     tau_rays: int = TAU_RAYS
     tau_weight_power: int = TAU_WEIGHT_POWER
