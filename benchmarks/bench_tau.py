@@ -3,7 +3,9 @@
 For N in --sizes and HEALPix orders in --orders, prints: rays, trace time, interpolation time, points per ray
 (mean/max), memory of the ray data, process peak RSS, and the error against the IRS and the exact line-integral
 reference on a random subsample. Times are after JIT warm-up; compare ratios across rows, not seconds across
-machines. Run:  python benchmarks/bench_tau.py [--sizes 1e4,1e5,1e6] [--orders 3,4,5,6,7] [--methods outward,exact]
+machines. Methods: outward (the thesis walk), exact (exact columns sampled along the whole rays), exact-pts (exact
+columns only at the radii the interpolation reads: what optical_depth(method="exact") does).
+Run:  python benchmarks/bench_tau.py [--sizes 1e4,1e5,1e6] [--orders 3,4,5,6,7] [--methods outward,exact,exact-pts]
 """
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1e4,1e5,1e6")
     ap.add_argument("--orders", default="3,4,5,6,7")
-    ap.add_argument("--methods", default="outward,exact")
+    ap.add_argument("--methods", default="outward,exact,exact-pts")
     ap.add_argument("--sample", type=int, default=1000)
     ap.add_argument("--repeat", type=int, default=1, help="best of this many timings")
     args = ap.parse_args(argv)
@@ -37,11 +39,13 @@ def main(argv=None):
     orders = [int(o) for o in args.orders.split(",")]
     methods = args.methods.split(",")
     warm = binary_wind(10_000)  # JIT warm-up of every kernel used below
-    for m in methods:
+    for m in ("outward", "exact"):
         api.optical_depth(warm.particles, warm.star, method=m, order=1, companion=warm.companion)
+    api.tau_at_particles(warm.particles, api.trace_rays(warm.particles, warm.star, method="exact", order=1,
+                                                        companion=warm.companion))
     api.optical_depth(warm.particles, warm.star, method="inward", sample=10, companion=warm.companion)
     api.optical_depth(warm.particles, warm.star, method="exact-inward", sample=10, companion=warm.companion)
-    hdr = (f"{'N':>9} {'method':>8} {'order':>5} {'rays':>8} {'tree s':>7} {'trace s':>8} {'interp s':>8} "
+    hdr = (f"{'N':>9} {'method':>9} {'order':>5} {'rays':>8} {'tree s':>7} {'trace s':>8} {'interp s':>8} "
            f"{'pts/ray':>8} {'max':>6} {'ray MB':>7} {'RSS MB':>7} {'err IRS':>8} {'err exact':>9} {'max dE':>8} "
            f"{'IRS/all s':>9} {'speed-up':>8}")
     print(hdr)
@@ -58,8 +62,9 @@ def main(argv=None):
             for order in orders:
                 best = None
                 for _ in range(args.repeat):
-                    trace, t_trace = timed(api.trace_rays, p, model.star, method=method, order=order,
-                                           companion=model.companion, tree=tree)
+                    trace, t_trace = timed(api.trace_rays, p, model.star, method=method.removesuffix("-pts"),
+                                           order=order, companion=model.companion, tree=tree,
+                                           read_by=p if method == "exact-pts" else None)
                     tau, t_int = timed(api.tau_at_particles, p, trace)
                     if best is None or t_trace + t_int < best[0] + best[1]:
                         best = (t_trace, t_int)
@@ -72,7 +77,7 @@ def main(argv=None):
                 e_irs = relative_error(tau[sample], irs[sample])
                 e_ex = relative_error(tau[sample], exact_ref[sample])
                 _, dmax = attenuation_error(tau[sample], exact_ref[sample])
-                print(f"{p.n:>9,} {method:>8} {order:>5} {trace.rays.nray:>8,} {t_tree:>7.3f} {t_trace:>8.3f} "
+                print(f"{p.n:>9,} {method:>9} {order:>5} {trace.rays.nray:>8,} {t_tree:>7.3f} {t_trace:>8.3f} "
                       f"{t_int:>8.3f} {ppr.mean():>8.1f} {ppr.max():>6} {mb:>7.1f} {rss:>7.0f} {e_irs:>8.2%} "
                       f"{e_ex:>9.3%} {dmax:>8.1e} {t_irs_all:>9.1f} {t_irs_all / (t_trace + t_int):>8.0f}",
                       flush=True)
