@@ -22,6 +22,15 @@ DENSITY_RANGE = 1e-4           # log colour range of density images (max / min)
 DPI = 90
 
 
+def _save(fig, path, left: float = 0.06) -> None:
+    """Fixed margins (constrained layout costs more than the SPH interpolation here)."""
+    fig.subplots_adjust(left=left, right=0.97, bottom=0.07, top=0.92, wspace=0.45, hspace=0.3)
+    fig.savefig(path, dpi=DPI)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
 def _plt():
     import matplotlib
 
@@ -37,16 +46,21 @@ def slice_fields(state: sm.State, plane: str, extent: float, npix: int, centre=(
     pts, _, edges = slice_points(plane, extent, npix, centre)
     tau = np.minimum(np.where(np.isinf(state.tau), TAU_DISPLAY_MAX, state.tau), TAU_DISPLAY_MAX)
     imgs = {"rho": sph_density(p, tree, pts).reshape(npix, npix) * state.units.density}
+    den = _shepard(state, p, tree, pts)
     for key, vals in (("T", state.T), ("kappa", state.kappa), ("tau", tau)):
-        imgs[key] = normalised_interpolate(state, p, tree, vals, pts).reshape(npix, npix)
+        imgs[key] = normalised_interpolate(state, p, tree, vals, pts, den).reshape(npix, npix)
     return imgs, edges
 
 
-def normalised_interpolate(state: sm.State, particles, tree, values, points) -> np.ndarray:
+def _shepard(state, particles, tree, points) -> np.ndarray:
+    return sph_interpolate(particles, tree, np.ones(state.x.shape[0]), points, density=state.rho)
+
+
+def normalised_interpolate(state: sm.State, particles, tree, values, points, den=None) -> np.ndarray:
     """Shepard-normalised SPH interpolant sum(m/rho A W) / sum(m/rho W) (no deficit where the kernel support is
-    partly empty, e.g. at the wind front; 0 where no particle reaches)."""
+    partly empty, e.g. at the wind front; 0 where no particle reaches). ``den``: the denominator, if known."""
     num = sph_interpolate(particles, tree, values, points, density=state.rho)
-    den = sph_interpolate(particles, tree, np.ones(state.x.shape[0]), points, density=state.rho)
+    den = _shepard(state, particles, tree, points) if den is None else den
     return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
 
 
@@ -86,7 +100,7 @@ def slices_figure(state: sm.State, path, extent: float, npix: int, title: str, c
     """2 rows (xy, xz) x columns rho, T, kappa (+ tau when attenuated)."""
     plt = _plt()
     keys = ["rho", "T", "kappa"] + (["tau"] if state.attenuated else [])
-    fig, axes = plt.subplots(2, len(keys), figsize=(4.2 * len(keys), 7.6), constrained_layout=True)
+    fig, axes = plt.subplots(2, len(keys), figsize=(4.2 * len(keys), 7.6))
     for row, plane in enumerate(("xy", "xz")):
         imgs, edges = slice_fields(state, plane, extent, npix, centre)
         names = ("x", "y") if plane == "xy" else ("x", "z")
@@ -100,8 +114,7 @@ def slices_figure(state: sm.State, path, extent: float, npix: int, title: str, c
             ax.set_xlim(a0 - extent, a0 + extent)
             ax.set_ylim(b0 - extent, b0 + extent)
     fig.suptitle(f"{title}, t = {state.time:.3g}", fontsize=11)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
     return str(path)
 
 
@@ -115,15 +128,16 @@ def axis_profiles(state: sm.State, r_max: float) -> dict:
     pts[:, 0] = x
     rho = sph_density(p, tree, pts) * state.units.density
     _, vr = state.from_primary()
-    v_r = normalised_interpolate(state, p, tree, vr, pts) * state.units.velocity / KM_S
-    T = normalised_interpolate(state, p, tree, state.T, pts)
+    den = _shepard(state, p, tree, pts)
+    v_r = normalised_interpolate(state, p, tree, vr, pts, den) * state.units.velocity / KM_S
+    T = normalised_interpolate(state, p, tree, state.T, pts, den)
     return {"x": x, "rho": rho, "v_r": v_r, "T": T}
 
 
 def profiles_figure(states: dict, path, r_max: float, title: str) -> str:
     """Density, radial velocity and temperature along the x axis of each state (one line per state)."""
     plt = _plt()
-    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
     for label, st in states.items():
         pr = axis_profiles(st, r_max)
         axes[0].plot(pr["x"], np.where(pr["rho"] > 0, pr["rho"], np.nan), lw=1, label=label)
@@ -141,8 +155,7 @@ def profiles_figure(states: dict, path, r_max: float, title: str) -> str:
     axes[2].set_xlabel("x [au] (through both stars; dotted: primary, companion)")
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{title}, t = {st.time:.3g}", fontsize=11)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path, left=0.12)
     return str(path)
 
 
@@ -152,7 +165,7 @@ def side_by_side_figure(states: dict, path, extent: float, npix: int) -> str:
 
     plt = _plt()
     n = len(states)
-    fig, axes = plt.subplots(2, n, figsize=(4.3 * n, 7.8), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(2, n, figsize=(4.3 * n, 7.8), squeeze=False)
     imgs = {}
     for label, st in states.items():
         for plane in ("xy", "xz"):
@@ -170,8 +183,7 @@ def side_by_side_figure(states: dict, path, extent: float, npix: int) -> str:
             _image(ax, imgs[label, plane], edges, "rho", ("x", "y") if plane == "xy" else ("x", "z"), norm=norm)
             _mark_stars(ax, st, plane)
             ax.set_title(f"{label} ({plane}), t = {st.time:.3g}", fontsize=9)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
     return str(path)
 
 
@@ -182,7 +194,7 @@ def sweep_figure(states: dict, sweep: list, path, extent: float, npix: int) -> s
     plt = _plt()
     cols = [r for r in sweep if r["thin"].get("case") in states or r["att"].get("case") in states]
     n = max(len(cols), 1)
-    fig, axes = plt.subplots(2, n, figsize=(4.3 * n, 7.8), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(2, n, figsize=(4.3 * n, 7.8), squeeze=False)
     pts, _, edges = slice_points("xy", extent, npix)
     for col, r in enumerate(cols):
         for row, key in enumerate(("thin", "att")):
@@ -202,8 +214,7 @@ def sweep_figure(states: dict, sweep: list, path, extent: float, npix: int) -> s
             ax.set_title(f"alpha = {r['alpha']:g}, {'attenuated' if key == 'att' else 'optically thin'}", fontsize=9)
     if not cols:
         axes[0, 0].text(0.5, 0.5, "no launching alpha", ha="center", va="center")
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
     return str(path)
 
 
@@ -212,7 +223,7 @@ def beam_figure(states: dict, meas: dict, path, r_out: float) -> str:
     plt = _plt()
     names = [n for n, m in meas.items() if "beam" in m]
     n = max(len(names), 1)
-    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 7.5), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 7.5), squeeze=False)
     for col, name in enumerate(names):
         az, el, tau = sm.beam_map(states[name], r_out)
         b = meas[name]["beam"]
@@ -234,8 +245,7 @@ def beam_figure(states: dict, meas: dict, path, r_out: float) -> str:
         ax.legend(fontsize=7)
     if not names:
         axes[0, 0].text(0.5, 0.5, "no attenuated run", ha="center", va="center")
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
     return str(path)
 
 

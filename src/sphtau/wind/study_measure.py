@@ -81,14 +81,16 @@ class State:
     def separation(self) -> float:
         return float(np.linalg.norm(self.companion - self.primary))
 
-    def particles(self, values=None):
-        """sphtau.Particles of the state (kappa, or ``values`` as the per-particle opacity) and its kd-tree."""
+    def particles(self):
+        """sphtau.Particles of the state (opacity kappa) and its kd-tree (built once, cached)."""
         from ..particles import Particles
         from ..tree import build_tree
 
-        kap = self.kappa if values is None else values
-        p = Particles(self.x, self.h, self.m, np.where(np.isfinite(kap), kap, 0.0), self.units)
-        return p, build_tree(p.positions, p.h)
+        cached = self.__dict__.get("_particles")
+        if cached is None:
+            p = Particles(self.x, self.h, self.m, np.where(np.isfinite(self.kappa), self.kappa, 0.0), self.units)
+            cached = self.__dict__["_particles"] = (p, build_tree(p.positions, p.h))
+        return cached
 
     def from_primary(self):
         """(r, v_r) of every particle relative to the primary [code]."""
@@ -260,8 +262,12 @@ def beam_map(state: State, r_out: float):
     """tau on the sphere of radius beam_radius about the primary, over +-BEAM_HALF_ANGLE degrees of azimuth (in the
     orbital plane) and elevation around the companion direction (+x). Exact kernel line integrals of the gas
     (no geometric shadow: the companion's own opaque sphere is reported separately as theta_0).
-    Returns (azimuths [deg], elevations [deg], tau (n_el, n_az))."""
+    Returns (azimuths [deg], elevations [deg], tau (n_el, n_az)); cached on the state."""
     from ..integrate.exact import exact_tau_points
+
+    key = ("_beam_map", float(r_out))
+    if key in state.__dict__:
+        return state.__dict__[key]
 
     ang = np.linspace(-BEAM_HALF_ANGLE, BEAM_HALF_ANGLE, BEAM_PIXELS)
     A, E = np.meshgrid(np.radians(ang), np.radians(ang))
@@ -270,7 +276,8 @@ def beam_map(state: State, r_out: float):
     p, tree = state.particles()
     r_star = state.config["r_eff_au"]
     tau = exact_tau_points(p, state.primary, r_star, pts, tree=tree)
-    return ang, ang, tau.reshape(A.shape)
+    state.__dict__[key] = (ang, ang, tau.reshape(A.shape))
+    return state.__dict__[key]
 
 
 def beam_measure(state: State, r_out: float) -> dict:
