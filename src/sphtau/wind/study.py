@@ -20,10 +20,11 @@ Levels (all runs of a level end at the same time, so the models are compared at 
 
 * ``quick`` (CI): q = 2 (92 particles per shell) at half the shell spacing, r_out = 6 au, tau order 3, 0.2 orbits
   (~2 min for everything);
-* ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit (~5 min per attenuated run on 2 cores);
-* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 0.6 orbits (estimated ~1 hour per
-  attenuated run on 2 cores; the step is limited by the gas near the companion, dt ~ 0.01-0.04 of the 32-unit
-  orbit).
+* ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit (measured: ~15 min per attenuated run, ~5 min per
+  optically thin one, on the 2 shared cores at load 5; the whole level ~1 hour);
+* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 1 orbit (estimated 0.5-1 hour per
+  attenuated run on 2 cores, from the medium level's measured step costs scaled by the particle number and the
+  rays; the step is limited by the gas near the companion, dt ~ 0.01-0.04 of the 32-unit orbit).
 
 The number of boundary shells is chosen per level so that the boundary zone (the shells held on the 1D solution,
 which do not feel the companion) ends near 2 au, where PHANTOM's default (q = 5, 5 boundary shells) ends it: with
@@ -67,7 +68,7 @@ LEVELS = {
               "orbits": 0.2, "snapshots_per_orbit": 20, "pixels": 60},
     "medium": {"config": {"resolution": 3, "n_boundary": 3, "r_out_au": 12.0, "tau_order": 4}, "orbits": 1.0,
                "snapshots_per_orbit": 16, "pixels": 150},
-    "default": {"config": {"resolution": 4, "n_boundary": 4, "r_out_au": 12.0, "tau_order": 5}, "orbits": 0.6,
+    "default": {"config": {"resolution": 4, "n_boundary": 4, "r_out_au": 12.0, "tau_order": 5}, "orbits": 1.0,
                 "snapshots_per_orbit": 16, "pixels": 200},
 }
 
