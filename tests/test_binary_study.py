@@ -64,6 +64,10 @@ def test_measurements_are_finite(study):
     assert s["models"]["attenuated"]["tau_max"] > 0 and s["models"]["reference"]["tau_max"] == 0
     assert math.isfinite(s["noise_morph_diff_dex"]) and s["noise_morph_diff_dex"] > 0   # another seed differs
     assert all(math.isfinite(v) for v in s["model_morph_diff_dex"].values())
+    scan = s["mdot_scan_1d"]                   # 1D: attenuation matters more at higher Mdot (larger tau)
+    assert [r["mdot_msun_yr"] for r in scan] == [5e-7, 5e-6]
+    assert 0.0 < scan[0]["v_term_drop"] < 0.1 < scan[1]["v_term_drop"]
+    assert scan[1]["tau_r_out"] > 5.0 * scan[0]["tau_r_out"]
 
 
 def test_sweep_reports_no_wind_below_the_launch_threshold(study):

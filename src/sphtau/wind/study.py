@@ -62,14 +62,15 @@ MORPH_MIN_DEX = 0.05         # max(MORPH_NOISE_FACTOR x seed noise, MORPH_MIN_DE
 CONTRAST_CHANGE = 0.2        # ... or the spiral contrast changes by more than this fraction
 ZOOM_FRACTION = 0.3          # companion zoom: half-width in units of the separation
 TIME_RTOL = 1e-9
+MDOT_SCAN = (5e-7, 1e-6, 2e-6, 5e-6, 1e-5)   # Msun/yr: 1D scan of the attenuation effect and launch threshold
 
 LEVELS = {
     "quick": {"config": {"resolution": 2, "shell_spacing": 0.5, "n_boundary": 3, "r_out_au": 6.0, "tau_order": 3},
-              "orbits": 0.2, "snapshots_per_orbit": 20, "pixels": 60},
+              "orbits": 0.2, "snapshots_per_orbit": 20, "pixels": 60, "mdot_scan": (5e-7, 5e-6)},
     "medium": {"config": {"resolution": 3, "n_boundary": 3, "r_out_au": 12.0, "tau_order": 4}, "orbits": 1.0,
-               "snapshots_per_orbit": 16, "pixels": 150},
+               "snapshots_per_orbit": 16, "pixels": 150, "mdot_scan": MDOT_SCAN},
     "default": {"config": {"resolution": 4, "n_boundary": 4, "r_out_au": 12.0, "tau_order": 5}, "orbits": 1.0,
-                "snapshots_per_orbit": 16, "pixels": 200},
+                "snapshots_per_orbit": 16, "pixels": 200, "mdot_scan": MDOT_SCAN},
 }
 
 
@@ -112,6 +113,7 @@ class Plan:
     period: float           # orbital period [code time]
     dt_output: float        # snapshot interval [code time]
     pixels: int
+    mdot_scan: tuple = ()   # mass-loss rates of the 1D scan [Msun/yr]
 
     @property
     def t_end(self) -> float:
@@ -154,7 +156,8 @@ def make_plan(level: str = "quick", *, resolution: int | None = None, orbits: fl
     if isinstance(orb, bool) or not isinstance(orb, (int, float)) or not (math.isfinite(orb) and orb > 0):
         raise InputError(f"orbits: expected a number > 0, got {orb!r}")
     period = orbital_period(base)
-    return Plan(level, base, float(orb), period, period / lv["snapshots_per_orbit"], lv["pixels"])
+    return Plan(level, base, float(orb), period, period / lv["snapshots_per_orbit"], lv["pixels"],
+                tuple(lv["mdot_scan"]))
 
 
 # ---------------------------------------------------------------------------------------------- launching
@@ -189,6 +192,23 @@ def edge_alpha(threshold: float) -> float | None:
         return None
     a = math.ceil((threshold + EDGE_MARGIN) / EDGE_STEP - 1e-9) * EDGE_STEP
     return round(a, 6) if a < 1.0 else None
+
+
+def mdot_scan(plan: Plan, mdots) -> list[dict]:
+    """1D stationary winds of the plan's star at alpha = 1 for each mass-loss rate [Msun/yr]: terminal velocities
+    without and with attenuation, their relative drop, tau at r_out, and the launch threshold in alpha (with
+    attenuation). Shows what sets the attenuation effect (tau, i.e. Mdot) and what sets the threshold."""
+    rows = []
+    for mdot in mdots:
+        cfg = replace(plan.base, mdot_msun_yr=float(mdot), alpha=1.0)
+        thin = launches_1d(replace(cfg, attenuation=False))
+        att = launches_1d(replace(cfg, attenuation=True))
+        rows.append({"mdot_msun_yr": float(mdot), "v_term_thin_km_s": thin["v_term_km_s"],
+                     "v_term_att_km_s": att["v_term_km_s"],
+                     "v_term_drop": 1.0 - att["v_term_km_s"] / thin["v_term_km_s"],
+                     "tau_r_out": float(att["solution"].tau[-1]) if att["ok"] else math.nan,
+                     "launch_threshold_alpha": launch_threshold(replace(cfg, attenuation=True))})
+    return rows
 
 
 def check_radius(plan: Plan, solution) -> float:
@@ -417,7 +437,7 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
         "launch_threshold_alpha": {"thin": thresholds[False], "attenuated": thresholds[True]},
         "edge_alpha": a_edge, "models": {k: meas.get(c.name) for k, c in MODELS.items()},
         "model_morph_diff_dex": model_diffs, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
-        "runs": records, "answer": answer(sweep, a_edge, noise_dex),
+        "runs": records, "answer": answer(sweep, a_edge, noise_dex), "mdot_scan_1d": mdot_scan(plan, plan.mdot_scan),
     }
     res = StudyResult(plan, out, summary)
     if figures:
@@ -530,6 +550,13 @@ def format_tables(summary: dict) -> str:
         lines.append(f"| {m['case']} | {b['radius_au']:.2f} | {_f(b['tau_core'])} | {_f(b['tau_ref'])} | "
                      f"{_f(b['contrast'])} | {b['kind']} | {_f(b['width_deg'], '.1f')} | {b['theta0_deg']:.2f} | "
                      f"({b['min_at_deg'][0]:.0f}, {b['min_at_deg'][1]:.0f}) |")
+    lines += ["", "## 1D: attenuation effect and launch threshold vs mass-loss rate (alpha = 1)", "",
+              "| Mdot [Msun/yr] | v_term thin [km/s] | v_term attenuated [km/s] | drop | tau(R_out) | "
+              "launch threshold alpha |", "|---|---|---|---|---|---|"]
+    for r in summary.get("mdot_scan_1d", []):
+        lines.append(f"| {r['mdot_msun_yr']:.2g} | {_f(r['v_term_thin_km_s'], '.2f')} | {_f(r['v_term_att_km_s'], '.2f')}"
+                     f" | {_f(r['v_term_drop'], '.1%')} | {_f(r['tau_r_out'], '.3f')} | "
+                     f"{_f(r['launch_threshold_alpha'], '.3f')} |")
     lines += ["", f"**Answer:** {summary['answer']}", ""]
     return "\n".join(lines)
 
