@@ -57,10 +57,11 @@ def test_measurements_are_finite(study):
         assert m["launched_sph"] and 5.0 < m["v_term_km_s"] < 60.0
         assert m["spiral_contrast"] >= 1.0
     for key in ("attenuated", "cooling"):
-        b = s["models"][key]["beam"]
-        for q in ("tau_core", "tau_ref", "contrast", "width_deg", "theta0_deg"):
-            assert math.isfinite(b[q]), (key, q)
-        assert b["kind"] in ("beam", "shadow", "none")
+        for beam in ("beam", "beam_gas_T"):
+            b = s["models"][key][beam]
+            for q in ("tau_core", "tau_ref", "contrast", "width_deg", "theta0_deg"):
+                assert math.isfinite(b[q]), (key, beam, q)
+            assert b["kind"] in ("beam", "shadow", "none")
     assert s["models"]["attenuated"]["tau_max"] > 0 and s["models"]["reference"]["tau_max"] == 0
     assert math.isfinite(s["noise_morph_diff_dex"]) and s["noise_morph_diff_dex"] > 0   # another seed differs
     assert all(math.isfinite(v) for v in s["model_morph_diff_dex"].values())

@@ -349,6 +349,7 @@ def _measure(plan: Plan, case: Case, record: dict, state: sm.State, launch: dict
     out.update({f"spiral_{k}": v for k, v in sm.spiral_contrast(state, r_out).items()})
     if state.attenuated:
         out["beam"] = sm.beam_measure(state, r_out)
+        out["beam_gas_T"] = sm.beam_measure(sm.gas_temperature_opacity(state), r_out)
     return out
 
 
@@ -546,10 +547,11 @@ def format_tables(summary: dict) -> str:
         if not m or "beam" not in m or m["case"] in seen:
             continue
         seen.add(m["case"])
-        b = m["beam"]
-        lines.append(f"| {m['case']} | {b['radius_au']:.2f} | {_f(b['tau_core'])} | {_f(b['tau_ref'])} | "
-                     f"{_f(b['contrast'])} | {b['kind']} | {_f(b['width_deg'], '.1f')} | {b['theta0_deg']:.2f} | "
-                     f"({b['min_at_deg'][0]:.0f}, {b['min_at_deg'][1]:.0f}) |")
+        for key, label in (("beam", m["case"]), ("beam_gas_T", m["case"] + ", kappa(T_gas) diagnostic")):
+            b = m[key]
+            lines.append(f"| {label} | {b['radius_au']:.2f} | {_f(b['tau_core'])} | {_f(b['tau_ref'])} | "
+                         f"{_f(b['contrast'])} | {b['kind']} | {_f(b['width_deg'], '.1f')} | {b['theta0_deg']:.2f} | "
+                         f"({b['min_at_deg'][0]:.0f}, {b['min_at_deg'][1]:.0f}) |")
     lines += ["", "## 1D: attenuation effect and launch threshold vs mass-loss rate (alpha = 1)", "",
               "| Mdot [Msun/yr] | v_term thin [km/s] | v_term attenuated [km/s] | drop | tau(R_out) | "
               "launch threshold alpha |", "|---|---|---|---|---|---|"]

@@ -322,6 +322,21 @@ def beam_measure(state: State, r_out: float) -> dict:
             "profile_theta_deg": mid.tolist(), "profile_tau": prof.tolist()}
 
 
+def gas_temperature_opacity(state: State) -> State:
+    """The state with Bowen opacities from the *gas* temperature, kappa = Bowen(T_gas) (PHANTOM's default
+    ``iget_tdust = 0``, Tdust = Tgas), instead of the radiative dust temperature the runs use: a diagnostic of the
+    thesis' explanation of the low-tau beam (hot gas near the companion holds no dust). Not dynamically consistent
+    (the run evolved with the radiative T_dust); tau is not recomputed on the particles."""
+    from dataclasses import replace as _replace
+
+    from ..opacity import bowen_kappa
+
+    c = state.config
+    kap = bowen_kappa(state.T, kappa_max=c["kappa_max"], t_cond=c["t_cond"], delta=c["delta"],
+                      kappa_gas=c["kappa_gas"])
+    return _replace(state, name=state.name + "_gasT", kappa=np.asarray(kap, dtype=np.float64))
+
+
 def wind_launched(state: State, r_check: float, mdot_in: float) -> tuple[bool, float]:
     """Whether the SPH wind carries mass out: the mass flux [Msun/yr] through the shell [r_check, LAUNCH_SHELL
     r_check] exceeds LAUNCH_FRACTION x the injected Mdot. Returns (launched, flux)."""
