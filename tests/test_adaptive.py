@@ -401,3 +401,56 @@ def test_adaptive_results_do_not_depend_on_the_thread_count(small_binary):
         numba.set_num_threads(before)
     b = optical_depth(m.particles, m.star, **kw)
     assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_refinement_depth_predicts_the_orders_a_leaf_needs():
+    from sphtau.rays.adaptive import refinement_depth
+
+    g = 2.5
+    e = np.array([1e-3, 1e-3 / (4 * g) ** 2 * 1.01, 1e-7, 0.0])
+    lam = 1e-3 / (4 * g) ** 2.5  # E / lam = (4g)^2.5 -> 3 refinements; (4g)^0.5 * 1.01 -> 1; below lam -> 0
+    assert list(refinement_depth(e, lam, np.full(4, 5), g)) == [3, 1, 0, 0]
+    assert list(refinement_depth(e, lam, np.full(4, 2), g)) == [2, 1, 0, 0]  # capped by the orders left
+    assert list(refinement_depth(e, 0.0, np.array([3, 3, 0, 3]), g)) == [1, 1, 0, 0]  # unreachable: one at a time
+    assert not refinement_depth(e, math.inf, np.full(4, 5), g).any()
+
+
+def test_error_driven_jumps_orders_without_tracing_the_intermediate_ones(error_runs):
+    from sphtau.rays.adaptive import _rim_angle, _rim_refined
+
+    m, g, _, runs = error_runs
+    n0 = _rim_refined(1, 5, _rim_angle(g))[0].size  # leaves before the first pass (rim refined, traced once)
+    for a in runs.values():
+        refined = a.n_traced - a.n_leaves  # traced leaves that were refined later
+        # one order at a time, every refinement of a traced leaf would add exactly 3 leaves
+        assert refined * 3 <= a.n_leaves - n0
+    a = runs[1e-3]
+    assert refined * 3 < a.n_leaves - n0  # some leaves jumped two or more orders at once
+
+
+@pytest.mark.parametrize("criterion", ["halving", "overdense", "error"])
+def test_adaptive_sets_give_every_direction_the_ray_of_its_leaf(small_binary, criterion):
+    m, g = small_binary
+    a = adaptive_trace(m.particles, g, min_order=1, max_order=4, criterion=criterion, tolerance=3e-3)
+    rs = a.rays
+    assert rs.lookup.size == npix(4) and (rs.lookup >= 0).all() and (rs.lookup < rs.nray).all()
+    assert np.unique(rs.lookup).size == rs.nray  # every leaf owns pixels
+    u = unit(np.random.default_rng(7).normal(size=(5000, 3)))
+    loc = u @ rs.frame.T
+    ray = rs.lookup[vec2pix(4, loc)]
+    for o in np.unique(rs.ray_order[ray]):
+        sel = rs.ray_order[ray] == o
+        assert np.array_equal(vec2pix(int(o), loc[sel]), rs.ray_pixel[ray[sel]])  # the leaf contains the direction
+    # a particle placed on any leaf ray (off the companion's shadow) gets exactly that ray's tau
+    r = 0.5 * (g.r_start + a.tau.end.min())
+    pts = g.position + rs.directions * r
+    from sphtau.geometry import in_shadow
+    from sphtau.integrate.base import END_SHADOW
+    from sphtau.interpolate import tau_on_ray
+
+    tau = interpolate_to_points(pts, g.position, rs, a.tau, rays=4, weight_power=2)
+    ok = ~in_shadow(pts, g) & (a.tau.end_kind != END_SHADOW)
+    want = np.array([tau_on_ray(a.tau.offsets, a.tau.distance, a.tau.tau, a.tau.end, a.tau.end_kind, i, r)[0]
+                     for i in range(rs.nray)])
+    assert ok.sum() > 0.9 * rs.nray
+    assert np.allclose(tau[ok], want[ok], rtol=1e-10, atol=0)  # (on the ray to rounding: d ~ 1e-16, not 0)
