@@ -5,7 +5,9 @@ Models (thesis §4.1-4.3; the ``binary`` preset = Table 4.1, companion 1 Msun at
 
 * ``reference``: Bowen opacity, alpha = 1, no attenuation (optically thin Gamma and T_dust);
 * ``attenuated``: the same with the ray tracer (Gamma and T_dust attenuated by exp(-tau), companion shadow);
-* ``cooling``: the attenuated model with HI cooling.
+* ``cooling``: the attenuated model with HI cooling, without the preset's upper cut-off of the cooling window
+  (``cooling_t_max`` = inf, as PHANTOM's ``excitation_HI`` that the thesis used: the gas heated to 1e4-1e5 K near
+  the companion is cooled; with the preset's 1.2e4 K cut-off it is not).
 
 Alpha sweep: alpha in ``SWEEP_ALPHAS`` (1, 0.5, 0.2, 0), each without and with attenuation. A wind that cannot
 launch is reported as "no wind" instead of run: the stationary 1D solution of the launch state (v_ini = 7 km/s at
@@ -62,6 +64,7 @@ MORPH_MIN_DEX = 0.05         # max(MORPH_NOISE_FACTOR x seed noise, MORPH_MIN_DE
 CONTRAST_CHANGE = 0.2        # ... or the spiral contrast changes by more than this fraction
 ZOOM_FRACTION = 0.3          # companion zoom: half-width in units of the separation
 TIME_RTOL = 1e-9
+TAU_KEYS = ("tau_method", "tau_order", "tau_rays", "tau_weight_power", "predict_opacity")  # unused without attenuation
 MDOT_SCAN = (5e-7, 1e-6, 2e-6, 5e-6, 1e-5)   # Msun/yr: 1D scan of the attenuation effect and launch threshold
 
 LEVELS = {
@@ -86,12 +89,15 @@ class Case:
     attenuation: bool
     cooling: bool = False
     seed: int = 0
+    cooling_t_max: float = math.inf     # K: upper end of the HI cooling window (inf: none, as PHANTOM)
 
     @property
     def name(self) -> str:
         s = f"a{self.alpha:.2f}_{'att' if self.attenuation else 'thin'}"
         if self.cooling:
             s += "_cool"
+            if math.isfinite(self.cooling_t_max):
+                s += f"_tmax{self.cooling_t_max:.0f}"
         if self.seed:
             s += f"_seed{self.seed}"
         return s
@@ -120,8 +126,9 @@ class Plan:
         return self.orbits * self.period
 
     def config(self, case: Case) -> WindConfig:
+        extra = {"cooling_t_max": float(case.cooling_t_max)} if case.cooling else {}
         return replace(self.base, alpha=float(case.alpha), attenuation=bool(case.attenuation),
-                       cooling=bool(case.cooling), seed=int(case.seed))
+                       cooling=bool(case.cooling), seed=int(case.seed), **extra)
 
     @property
     def r_out(self) -> float:
@@ -268,8 +275,11 @@ def _check_same_setup(path: Path, cfg: WindConfig) -> None:
 
     setup = read_snapshot(path).aux.get("setup", {})
     want = cfg.to_dict()
+    ignore = set() if cfg.attenuation else set(TAU_KEYS)          # keys that do not change this run
+    if not cfg.cooling:
+        ignore.add("cooling_t_max")
     for k, v in want.items():
-        if k in setup and setup[k] != v:
+        if k in setup and k not in ignore and setup[k] != v:
             raise InputError(f"{path}: the run was made with {k} = {setup[k]!r}, this study asks {v!r}; use "
                              "another output folder (--out) or remove that run's folder")
 
@@ -290,11 +300,12 @@ def run_case(plan: Plan, case: Case, out_dir: Path, *, progress: bool = True) ->
     t_end = plan.t_end
     timing_path = run_dir / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.exists() else []
+    if snaps:                    # a folder holding another configuration's run is never continued or reused
+        _check_same_setup(snaps[-1][1], plan.config(case))
     done_before = [tp for tp in snaps if tp[0] >= t_end * (1 - TIME_RTOL)]
     if not done_before:
         wall0 = _time.perf_counter()
         if snaps:
-            _check_same_setup(snaps[-1][1], plan.config(case))
             sim = restore_wind(read_snapshot(snaps[-1][1]))
             t_from = sim.time
         else:
@@ -347,6 +358,7 @@ def _measure(plan: Plan, case: Case, record: dict, state: sm.State, launch: dict
            "shadowed_fraction": float(np.mean(np.isinf(state.tau))),
            "wall_s": record["wall_s"], "steps": record["steps"]}
     out.update({f"spiral_{k}": v for k, v in sm.spiral_contrast(state, r_out).items()})
+    out["companion_region"] = sm.companion_region(state, ZOOM_FRACTION * state.separation)
     if state.attenuated:
         out["beam"] = sm.beam_measure(state, r_out)
         out["beam_gas_T"] = sm.beam_measure(sm.gas_temperature_opacity(state), r_out)
@@ -500,6 +512,13 @@ def _f(v, fmt=".3g"):
     return format(v, fmt)
 
 
+def _region(m: dict) -> str:
+    c = m.get("companion_region")
+    if not c:
+        return "-"
+    return f"{c['n']}, {_f(c['T_median'], '.3g')}, {_f(c['kappa_median'], '.2g')}"
+
+
 def format_tables(summary: dict) -> str:
     """Markdown tables of a study summary (models, alpha sweep, beam/shadow) and the answer."""
     p = summary["plan"]
@@ -510,14 +529,15 @@ def format_tables(summary: dict) -> str:
              f"{_f(summary['launch_threshold_alpha']['attenuated'], '.3f')} (attenuated)", "",
              "## Models (thesis §4.1-4.3)", "",
              "| model | v_term [km/s] | Mdot(R_out) [Msun/yr] | Mdot band [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
-             "spiral contrast | tau_max | wall [s] | steps |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "spiral contrast | tau_max | near companion: N, T [K], kappa | wall [s] | steps |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for k, m in summary["models"].items():
         if m is None:
             continue
         lines.append(f"| {k} | {_f(m['v_term_km_s'], '.2f')} | {_f(m['mdot_out_msun_yr'])} | "
                      f"{_f(m['mdot_band_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
-                     f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {_f(m['wall_s'], '.0f')} | {m['steps']} |")
+                     f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {_region(m)} | {_f(m['wall_s'], '.0f')} | "
+                     f"{m['steps']} |")
     if summary["model_morph_diff_dex"]:
         lines += ["", "Morphology difference (rms log10 density ratio, orbital plane, r < R_out): " + ", ".join(
             f"{k.replace('_', ' ')} {_f(v)} dex" for k, v in summary["model_morph_diff_dex"].items())

@@ -322,6 +322,18 @@ def beam_measure(state: State, r_out: float) -> dict:
             "profile_theta_deg": mid.tolist(), "profile_tau": prof.tolist()}
 
 
+def companion_region(state: State, radius: float) -> dict:
+    """Gas within ``radius`` [au] of the companion: particle count and median gas temperature [K], density
+    [g/cm^3] and opacity [cm^2/g] (NaN if empty) - the hot, dust-free or dusty region of thesis §4.2-4.3."""
+    d = np.linalg.norm(state.x - state.companion, axis=1)
+    sel = d < radius
+    if not sel.any():
+        return {"radius_au": radius, "n": 0, "T_median": math.nan, "rho_median": math.nan, "kappa_median": math.nan}
+    return {"radius_au": radius, "n": int(sel.sum()), "T_median": float(np.median(state.T[sel])),
+            "rho_median": float(np.median(state.rho[sel]) * state.units.density),
+            "kappa_median": float(np.median(state.kappa[sel]))}
+
+
 def gas_temperature_opacity(state: State) -> State:
     """The state with Bowen opacities from the *gas* temperature, kappa = Bowen(T_gas) (PHANTOM's default
     ``iget_tdust = 0``, Tdust = Tgas), instead of the radiative dust temperature the runs use: a diagnostic of the
