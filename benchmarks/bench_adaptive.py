@@ -13,7 +13,8 @@ acceptance ratios (>= 2x fewer rays, >= 1.5x less time).
 (among the uniform runs) that minimises rays for the total error, using the measured per-particle errors of the
 uniform runs (a Lagrangian allocation with perfect knowledge of the error, leaves only).
 
-Run:  python benchmarks/bench_adaptive.py [--data model,dump] [--particles 100000] [--repeat 3] [--threads 1] [--oracle]
+Run:  python benchmarks/bench_adaptive.py [--data model,dump] [--particles 100000] [--repeat 3] [--threads 1]
+      [--oracle [--oracle-base 3,4,5]]
 Times are wall clock on a shared machine: compare ratios within one run, not seconds across runs.
 """
 from __future__ import annotations
@@ -60,6 +61,14 @@ def uniform_case(p, star, comp, order):
         tr = api.trace_rays(p, star, method="exact", order=order, companion=comp)
         return tr.rays.nray, tr.rays.nray, api.tau_at_particles(p, tr)
     return f"uniform o={order}", run
+
+
+def uniform_read_case(p, star, comp, order):
+    """Uniform rays by the path of optical_depth(method="exact"): exact tau only at the radii the particles read."""
+    def run():
+        tr = api.trace_rays(p, star, method="exact", order=order, companion=comp, read_by=p)
+        return tr.rays.nray, tr.rays.nray, api.tau_at_particles(p, tr)
+    return f"uniform-read o={order}", run
 
 
 def adaptive_case(p, star, comp, label, **kw):
@@ -141,8 +150,11 @@ def main(argv=None):
     ap.add_argument("--max-order", type=int, default=adaptive.DEFAULT_MAX_ORDER)
     ap.add_argument("--repeat", type=int, default=3, help="timing rounds over all schemes (best time kept)")
     ap.add_argument("--threads", type=int, default=None, help="numba threads (default: numba's)")
+    ap.add_argument("--read-by", action="store_true",
+                    help="add uniform --match-order traced by optical_depth's exact path (tau only at the radii the "
+                         "particles read: trace_rays(read_by=...), no sampling error), for comparison")
     ap.add_argument("--oracle", action="store_true", help="add the perfect-knowledge allocation bound")
-    ap.add_argument("--oracle-base", type=int, default=3, help="pixel order of the oracle allocation")
+    ap.add_argument("--oracle-base", default="3", help="pixel order(s) of the oracle allocation (comma list)")
     args = ap.parse_args(argv)
     auto_oracle = {"model": [3, 4, 5, 6, 7], "dump": [3, 4, 5, 6, 7, 8]}
     if args.threads is not None:
@@ -170,6 +182,8 @@ def main(argv=None):
         print(f"\n== {what}: reference exact-inward on all live particles ({t_ref:.1f} s); "
               f"{numba_threads()} threads, best of {args.repeat} rounds", flush=True)
         cases = [uniform_case(p, star, comp, o) for o in orders]
+        if args.read_by:
+            cases.append(uniform_read_case(p, star, comp, args.match_order))
         for crit in ("halving", "overdense"):
             for omin, oref in thesis:
                 cases.append(adaptive_case(p, star, comp, f"{crit} o={omin}..{omin + oref}", criterion=crit,
@@ -210,13 +224,14 @@ def main(argv=None):
             for o in o_orders:
                 if o not in uniform:
                     uniform[o] = {"tau": uniform_case(p, star, comp, o)[1]()[2]}
-            bound = oracle_bound(p, geometry, ref, uniform, args.oracle_base, e_match)
-            if bound is None:
-                print("oracle: target not reachable with the uniform orders run")
-            else:
-                print(f"oracle bound (perfect per-pixel error knowledge, one uniform order per order-"
-                      f"{args.oracle_base} pixel, leaves only): {bound:,.0f} rays ({base['traced'] / bound:.2f}x "
-                      f"fewer than uniform o={args.match_order})")
+            for ob in (int(b) for b in args.oracle_base.split(",") if b):
+                bound = oracle_bound(p, geometry, ref, uniform, ob, e_match)
+                if bound is None:
+                    print(f"oracle (order-{ob} pixels): target not reachable with the uniform orders run")
+                else:
+                    print(f"oracle bound (perfect per-pixel error knowledge, one uniform order per order-{ob} pixel, "
+                          f"leaves only): {bound:,.0f} rays ({base['traced'] / bound:.2f}x fewer than uniform "
+                          f"o={args.match_order})")
         print("uniform error vs rays:", ", ".join(f"{n:,}: {e:.4%}" for n, e in zip(u_rays, u_errs)), flush=True)
 
 
