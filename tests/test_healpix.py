@@ -242,3 +242,12 @@ def test_validation():
         H.children(np.iinfo(np.int64).max // 2)
     assert H.vec2pix(3, np.empty((0, 3))).shape == (0,)
     assert H.pix2vec(3, np.empty(0, dtype=np.int64)).shape == (0, 3)
+
+
+def test_pixel_centres_is_a_cached_read_only_pix2vec():
+    from sphtau.healpix import pixel_centres
+
+    a = pixel_centres(3)
+    assert np.array_equal(a, H.pix2vec(3)) and pixel_centres(3) is a
+    with pytest.raises(ValueError):
+        a[0, 0] = 1.0

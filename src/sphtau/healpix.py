@@ -16,6 +16,7 @@ Python level (vectorised, validated): ``npix``, ``nside_of``, ``pix2vec``, ``vec
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -384,6 +385,23 @@ def pix2vec(order: int, ipix=None) -> np.ndarray:
     out = np.empty((arr.shape[0], 3), dtype=np.float64)
     _pix2vec_kernel(nside, arr, out)
     return out
+
+
+CENTRES_CACHE_MAX_ORDER = 8  # pixel_centres keeps the tables up to this order (12 * 4^8 * 24 B = 19 MB)
+
+
+@functools.lru_cache(maxsize=None)
+def _cached_centres(order: int) -> np.ndarray:
+    out = pix2vec(order)
+    out.flags.writeable = False
+    return out
+
+
+def pixel_centres(order: int) -> np.ndarray:
+    """pix2vec(order) for all pixels, read-only and computed once per order (up to CENTRES_CACHE_MAX_ORDER):
+    for callers that need the same table at every hydro step."""
+    order = _check_order(order)
+    return _cached_centres(order) if order <= CENTRES_CACHE_MAX_ORDER else pix2vec(order)
 
 
 def vec2pix(order: int, vectors) -> np.ndarray:

@@ -126,16 +126,22 @@ def column_setup(q):
 
 @njit(cache=True)
 def column_eval(q, z, za, zb, pin, pout, half):
-    """G(q, z) from the constants of ``column_setup(q)`` (cheap when many z share one q)."""
+    """G(q, z) from the constants of ``column_setup(q)`` (cheap when many z share one q): one sqrt and one log."""
     az = abs(z)
     if az >= zb:
         f = half
-    elif az <= za:
-        f = _inner_antiderivative(q, az)
     else:
-        f = pin + _outer_antiderivative(q, az) - pout
-        if f > half:
-            f = half
+        q2 = q * q
+        r = np.sqrt(q2 + az * az)
+        ash = np.log((az + r) / q) if q > 0.0 else 0.0
+        i2 = q2 * az + az * az * az / 3.0
+        i3 = 0.25 * az * r * r * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
+        if az <= za:
+            f = az - 1.5 * i2 + 0.75 * i3
+        else:
+            f = pin + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3) - pout
+            if f > half:
+                f = half
     if z >= 0.0:
         return C_NORM * (half + f)
     g = C_NORM * (half - f)

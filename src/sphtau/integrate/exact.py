@@ -41,7 +41,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import InputError
-from ..healpix import max_pixel_radius, pix2vec, vec2pix, vec2pix_nest
+from ..healpix import max_pixel_radius, pixel_centres, vec2pix, vec2pix_nest
 from ..kernel import C_NORM, RADKERN, RADKERN2, column_eval, column_eval_derivs, column_setup
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
@@ -265,7 +265,7 @@ def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
         lev_off[o + 1] = lev_off[o] + 12 * 4 ** o
     cen = np.empty((lev_off[-1], 3))
     for o in range(order + 1):
-        cen[lev_off[o]:lev_off[o + 1]] = pix2vec(o)
+        cen[lev_off[o]:lev_off[o + 1]] = pixel_centres(o)
     rad = np.array([max_pixel_radius(o) for o in range(order + 1)])
     local = dirs @ frame.T  # rows: frame @ d
     home = vec2pix(order, local)

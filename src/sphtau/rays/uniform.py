@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from ..healpix import npix, pix2vec
+from ..healpix import npix, pixel_centres
 from .base import RaySet
 
 MAX_ORDER = 13  # 12 * 4**13 = 8e8 rays: beyond any sensible use, and int64-safe
@@ -17,7 +17,7 @@ def uniform_rays(order: int, frame: np.ndarray | None = None) -> RaySet:
     order = int(order)
     frame = np.eye(3) if frame is None else np.ascontiguousarray(frame, dtype=np.float64)
     n = npix(order)
-    local = pix2vec(order)
+    local = pixel_centres(order)
     directions = np.ascontiguousarray(local @ frame)  # rows: frame.T @ v_local
     return RaySet(
         directions=directions,
