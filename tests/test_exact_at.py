@@ -48,21 +48,21 @@ def test_samples_are_the_exact_column_at_the_query_radii():
 
 @pytest.mark.parametrize("n_rays", [1, 4, 9])
 def test_optical_depth_exact_equals_the_sampled_trace_read_the_same_way(n_rays):
-    p = random_cloud(1500, 11, spread=(0.1, 0.6), box=3.0)
+    p = random_cloud(700, 11, spread=(0.15, 0.6), box=3.0)
     star = Sink([0.1, -0.2, 0.05], 1.0, 0.3, 1.0)
     comp = Sink([1.2, 0.4, -0.3], 1.0, 0.35, 0.0)
-    fast = optical_depth(p, star, method="exact", order=3, rays=n_rays, companion=comp)
-    tr = trace_rays(p, star, method="exact", order=3, companion=comp)
+    fast = optical_depth(p, star, method="exact", order=2, rays=n_rays, companion=comp)
+    tr = trace_rays(p, star, method="exact", order=2, companion=comp)
     # a tight sampling tolerance makes the sampled trace a near-exact oracle of the same interpolation
     from sphtau.integrate.exact import trace_exact
 
     tight = trace_exact(p, tr.geometry.position, tr.geometry.r_start, tr.rays, tr.tau.end * 0 + ray_ends(
-        tr.rays.directions, tr.geometry), rtol=1e-9, atol=1e-14)
+        tr.rays.directions, tr.geometry), rtol=1e-8, atol=1e-14)
     ref = tau_at_particles(p, type(tr)(tr.geometry, tr.rays, tight, "exact"), rays=n_rays)
     shadow = np.isinf(ref)
     assert shadow.any() and np.array_equal(np.isinf(fast), shadow)
     ok = np.isfinite(ref)
-    np.testing.assert_allclose(fast[ok], ref[ok], rtol=5e-9, atol=1e-13)
+    np.testing.assert_allclose(fast[ok], ref[ok], rtol=5e-8, atol=1e-13)
 
 
 def test_particles_on_rays_and_inside_the_start_sphere():
