@@ -185,3 +185,15 @@ def test_cli_rejects_bad_alphas(tmp_path, capsys):
     assert main(["sim", "study", "binary", "--level", "quick", "--alphas", "2", "--out", str(tmp_path / "x")]) == 2
     assert "alpha" in capsys.readouterr().err
     assert main(["sim", "study", "binary", "--alphas", "a,b", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_case_names_and_configs():
+    plan = bs.make_plan("medium")
+    assert plan.mdot_pairs == bs.MDOT_PAIRS and bs.make_plan("quick").mdot_pairs == ()
+    hi = bs.Case(1.0, True, mdot_msun_yr=5e-6)
+    assert hi.name == "a1.00_att_mdot5e-06" and plan.config(hi).mdot_msun_yr == 5e-6
+    cool = bs.MODELS["cooling"]
+    assert cool.name == "a1.00_att_cool" and math.isinf(plan.config(cool).cooling_t_max)
+    assert bs.Case(1.0, True, True, cooling_t_max=1.2e4).name == "a1.00_att_cool_tmax12000"
+    assert plan.config(bs.MODELS["reference"]).cooling is False
+    assert plan.t_end == pytest.approx(2.0 * math.pi * math.sqrt(4.0 ** 3 / 2.5))

@@ -66,14 +66,15 @@ ZOOM_FRACTION = 0.3          # companion zoom: half-width in units of the separa
 TIME_RTOL = 1e-9
 TAU_KEYS = ("tau_method", "tau_order", "tau_rays", "tau_weight_power", "predict_opacity")  # unused without attenuation
 MDOT_SCAN = (5e-7, 1e-6, 2e-6, 5e-6, 1e-5)   # Msun/yr: 1D scan of the attenuation effect and launch threshold
+MDOT_PAIRS = (5e-6,)         # Msun/yr: alpha = 1 SPH pairs at a mass-loss rate where tau(R_out) ~ 1.7
 
 LEVELS = {
     "quick": {"config": {"resolution": 2, "shell_spacing": 0.5, "n_boundary": 3, "r_out_au": 6.0, "tau_order": 3},
               "orbits": 0.2, "snapshots_per_orbit": 20, "pixels": 60, "mdot_scan": (5e-7, 5e-6)},
     "medium": {"config": {"resolution": 3, "n_boundary": 3, "r_out_au": 12.0, "tau_order": 4}, "orbits": 1.0,
-               "snapshots_per_orbit": 16, "pixels": 150, "mdot_scan": MDOT_SCAN},
+               "snapshots_per_orbit": 16, "pixels": 150, "mdot_scan": MDOT_SCAN, "mdot_pairs": MDOT_PAIRS},
     "default": {"config": {"resolution": 4, "n_boundary": 4, "r_out_au": 12.0, "tau_order": 5}, "orbits": 1.0,
-                "snapshots_per_orbit": 16, "pixels": 200, "mdot_scan": MDOT_SCAN},
+                "snapshots_per_orbit": 16, "pixels": 200, "mdot_scan": MDOT_SCAN, "mdot_pairs": MDOT_PAIRS},
 }
 
 
@@ -90,6 +91,7 @@ class Case:
     cooling: bool = False
     seed: int = 0
     cooling_t_max: float = math.inf     # K: upper end of the HI cooling window (inf: none, as PHANTOM)
+    mdot_msun_yr: float = 0.0           # Msun/yr: mass-loss rate (0: the plan's, Table 4.1)
 
     @property
     def name(self) -> str:
@@ -100,6 +102,8 @@ class Case:
                 s += f"_tmax{self.cooling_t_max:.0f}"
         if self.seed:
             s += f"_seed{self.seed}"
+        if self.mdot_msun_yr > 0:
+            s += f"_mdot{self.mdot_msun_yr:.0e}"
         return s
 
 
@@ -120,6 +124,7 @@ class Plan:
     dt_output: float        # snapshot interval [code time]
     pixels: int
     mdot_scan: tuple = ()   # mass-loss rates of the 1D scan [Msun/yr]
+    mdot_pairs: tuple = ()  # mass-loss rates [Msun/yr] of extra alpha = 1 pairs without / with attenuation
 
     @property
     def t_end(self) -> float:
@@ -127,6 +132,8 @@ class Plan:
 
     def config(self, case: Case) -> WindConfig:
         extra = {"cooling_t_max": float(case.cooling_t_max)} if case.cooling else {}
+        if case.mdot_msun_yr > 0:
+            extra["mdot_msun_yr"] = float(case.mdot_msun_yr)
         return replace(self.base, alpha=float(case.alpha), attenuation=bool(case.attenuation),
                        cooling=bool(case.cooling), seed=int(case.seed), **extra)
 
@@ -164,7 +171,7 @@ def make_plan(level: str = "quick", *, resolution: int | None = None, orbits: fl
         raise InputError(f"orbits: expected a number > 0, got {orb!r}")
     period = orbital_period(base)
     return Plan(level, base, float(orb), period, period / lv["snapshots_per_orbit"], lv["pixels"],
-                tuple(lv["mdot_scan"]))
+                tuple(lv["mdot_scan"]), tuple(lv.get("mdot_pairs", ())))
 
 
 # ---------------------------------------------------------------------------------------------- launching
@@ -394,6 +401,10 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
         for att in (False, True):
             c = Case(a, att)
             cases.setdefault(c.name, c)
+    for mdot in plan.mdot_pairs:
+        for att in (False, True):
+            c = Case(1.0, att, mdot_msun_yr=float(mdot))
+            cases[c.name] = c
     if noise:
         cases[NOISE_CASE.name] = NOISE_CASE
     say(f"binary study ({level}): q = {plan.base.resolution}, r_out = {plan.r_out} au, tau {plan.base.tau_method} "
@@ -416,10 +427,7 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
     ref = MODELS["reference"].name
     if noise and ref in states and NOISE_CASE.name in states:
         noise_dex = sm.morphology_difference(states[ref], states[NOISE_CASE.name], plan.r_out)
-    sweep = []
-    for a in sweep_alphas:
-        thin, att = Case(a, False).name, Case(a, True).name
-        row = {"alpha": a, "edge": a == a_edge}
+    def pair_row(thin: str, att: str, row: dict) -> dict:
         for key, nm in (("thin", thin), ("att", att)):
             if nm in meas:
                 row[key] = meas[nm]
@@ -435,7 +443,13 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
             row["changed"] = _changed(diff, meas[thin]["spiral_contrast"], meas[att]["spiral_contrast"], noise_dex)
         else:
             row["changed"] = None
-        sweep.append(row)
+        return row
+
+    sweep = [pair_row(Case(a, False).name, Case(a, True).name, {"alpha": a, "edge": a == a_edge})
+             for a in sweep_alphas]
+    pairs = [pair_row(Case(1.0, False, mdot_msun_yr=m).name, Case(1.0, True, mdot_msun_yr=m).name,
+                      {"alpha": 1.0, "mdot_msun_yr": m, "edge": False, "label": f"Mdot = {m:.0e} Msun/yr"})
+             for m in plan.mdot_pairs]
     model_diffs = {}
     for a_name, b_name in (("reference", "attenuated"), ("attenuated", "cooling")):
         a_c, b_c = MODELS[a_name].name, MODELS[b_name].name
@@ -450,13 +464,14 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
         "launch_threshold_alpha": {"thin": thresholds[False], "attenuated": thresholds[True]},
         "edge_alpha": a_edge, "models": {k: meas.get(c.name) for k, c in MODELS.items()},
         "model_morph_diff_dex": model_diffs, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
-        "runs": records, "answer": answer(sweep, a_edge, noise_dex), "mdot_scan_1d": mdot_scan(plan, plan.mdot_scan),
+        "mdot_pairs": pairs,
+        "runs": records, "answer": answer(sweep, a_edge, noise_dex, pairs), "mdot_scan_1d": mdot_scan(plan, plan.mdot_scan),
     }
     res = StudyResult(plan, out, summary)
     if figures:
         from . import study_figures as sf
 
-        res.figures = sf.all_figures(plan, states, meas, out, MODELS, sweep)
+        res.figures = sf.all_figures(plan, states, meas, out, MODELS, sweep, pairs)
         summary["figures"] = res.figures
     summary["study_wall_s"] = _time.perf_counter() - t_study
     (out / "study.json").write_text(json.dumps(_jsonable(summary), indent=1))
@@ -464,7 +479,7 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
     return res
 
 
-def answer(sweep, a_edge, noise_dex) -> str:
+def answer(sweep, a_edge, noise_dex, pairs=()) -> str:
     """The sentence answering "at which alpha does attenuation change the morphology?"."""
     no_wind = [r["alpha"] for r in sweep if not (r["thin"].get("launched_sph") or r["att"].get("launched_sph"))]
     changed = [r["alpha"] for r in sweep if r.get("changed")]
@@ -479,6 +494,11 @@ def answer(sweep, a_edge, noise_dex) -> str:
         parts.append(f"no wind at alpha = {', '.join(f'{a:g}' for a in sorted(no_wind))}")
     if a_edge is not None:
         parts.append(f"lowest launching alpha tested: {a_edge:g}")
+    for r in pairs:
+        if r.get("changed") is not None:
+            parts.append(f"at alpha = 1 and Mdot = {r['mdot_msun_yr']:.0e} Msun/yr attenuation "
+                         f"{'changes' if r['changed'] else 'does not change'} the morphology "
+                         f"({r['morph_diff_dex']:.3f} dex, v_term x {r['v_term_ratio']:.3f})")
     if math.isfinite(noise_dex):
         parts.append(f"seed noise {noise_dex:.3f} dex")
     return "; ".join(parts)
@@ -558,11 +578,27 @@ def format_tables(summary: dict) -> str:
                          f"{wind} | {_f(m['v_term_km_s'], '.2f')} ({_f(m['v_term_1d_km_s'], '.2f')}) | "
                          f"{_f(m['mdot_out_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
                          f"{_f(m['spiral_contrast'])} | {extra} |")
+    if summary.get("mdot_pairs"):
+        lines += ["", "## Attenuation at a higher mass-loss rate (alpha = 1)", "",
+                  "| Mdot [Msun/yr] | attenuation | v_term [km/s] (1D) | Mdot(R_out) [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
+                  "spiral contrast | tau_max | morph. diff [dex] | changed |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in summary["mdot_pairs"]:
+            for key in ("thin", "att"):
+                m = r[key]
+                if not m.get("launched_1d"):
+                    lines.append(f"| {r['mdot_msun_yr']:.0e} | {key} | no wind | - | - | - | - | - | - |")
+                    continue
+                extra = (f"{_f(r.get('morph_diff_dex'))} | {_f(r.get('changed'))}" if key == "att" else " | ")
+                lines.append(f"| {r['mdot_msun_yr']:.0e} | {'yes' if key == 'att' else 'no'} | "
+                             f"{_f(m['v_term_km_s'], '.2f')} ({_f(m['v_term_1d_km_s'], '.2f')}) | "
+                             f"{_f(m['mdot_out_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
+                             f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {extra} |")
     lines += ["", "## Companion beam / shadow (attenuated runs)", "",
               "| run | r [au] | tau core | tau ref | contrast | kind | width [deg] | theta_0 [deg] | min at (az, el) |",
               "|---|---|---|---|---|---|---|---|---|"]
     seen = set()
-    rows = [m for m in summary["models"].values() if m] + [r[k] for r in summary["sweep"] for k in ("thin", "att")]
+    rows = [m for m in summary["models"].values() if m] + [r[k] for r in summary["sweep"] + summary.get("mdot_pairs", [])
+                                                           for k in ("thin", "att")]
     for m in rows:
         if not m or "beam" not in m or m["case"] in seen:
             continue

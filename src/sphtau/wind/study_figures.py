@@ -211,7 +211,8 @@ def sweep_figure(states: dict, sweep: list, path, extent: float, npix: int) -> s
             norm = mcolors.LogNorm(vmin=max(good.min(), good.max() * DENSITY_RANGE), vmax=good.max()) if good.size else None
             _image(ax, img, edges, "rho", ("x", "y"), norm=norm)
             _mark_stars(ax, st, "xy")
-            ax.set_title(f"alpha = {r['alpha']:g}, {'attenuated' if key == 'att' else 'optically thin'}", fontsize=9)
+            label = r.get("label", f"alpha = {r['alpha']:g}")
+            ax.set_title(f"{label}, {'attenuated' if key == 'att' else 'optically thin'}", fontsize=9)
     if not cols:
         axes[0, 0].text(0.5, 0.5, "no launching alpha", ha="center", va="center")
     _save(fig, path)
@@ -249,7 +250,7 @@ def beam_figure(states: dict, meas: dict, path, r_out: float) -> str:
     return str(path)
 
 
-def all_figures(plan, states: dict, meas: dict, out: Path, models: dict, sweep: list) -> dict:
+def all_figures(plan, states: dict, meas: dict, out: Path, models: dict, sweep: list, pairs: list = ()) -> dict:
     """Every figure of the study into ``out``; returns {figure name: path}."""
     from .study import MODEL_TITLES, ZOOM_FRACTION
 
@@ -269,5 +270,7 @@ def all_figures(plan, states: dict, meas: dict, out: Path, models: dict, sweep: 
                                                   "the three models along the x axis")
         figs["models_side_by_side"] = side_by_side_figure(present, out / "models_side_by_side.png", r_out, npix)
     figs["sweep_density"] = sweep_figure(states, sweep, out / "sweep_density.png", r_out, npix)
+    if pairs:
+        figs["mdot_density"] = sweep_figure(states, list(pairs), out / "mdot_density.png", r_out, npix)
     figs["beam"] = beam_figure(states, meas, out / "beam.png", r_out)
     return figs
