@@ -133,3 +133,23 @@ def test_bad_query_radii():
         trace_exact_at(p, np.zeros(3), 0.5, rays, ends, off, [0.4, 0.8, 0.8, 0.9])  # inside r_start
     with pytest.raises(InputError, match="query_offsets"):
         trace_exact_at(p, np.zeros(3), 0.5, rays, ends, off[:-1], [0.7, 0.8, 0.8, 0.9])
+
+
+def test_optical_depth_reads_radii_only_while_reads_per_ray_are_few(monkeypatch):
+    from sphtau import api
+
+    p = random_cloud(600, 13, spread=(0.15, 0.6), box=3.0)
+    assert api.reads_pay_off(p, 2, 4) and not api.reads_pay_off(p, 0, 4)
+    assert not api.reads_pay_off(p, -1, 4) and not api.reads_pay_off(p, "5", 4)
+    seen = []
+    real = api.trace_rays
+
+    def spy(*a, **k):
+        seen.append(k.get("read_by") is not None)
+        return real(*a, **k)
+
+    monkeypatch.setattr(api, "trace_rays", spy)
+    star = Sink(np.zeros(3), 1.0, 0.3, 1.0)
+    api.optical_depth(p, star, method="exact", order=2)   # 2400 reads over 192 rays
+    api.optical_depth(p, star, method="exact", order=0)   # 2400 reads over 12 rays: sampled rays
+    assert seen == [True, False]

@@ -21,6 +21,18 @@ INWARD_METHODS = ("inward", "exact-inward", "inward-delaunay")  # one ray per pa
 METHODS = OUTWARD_METHODS + INWARD_METHODS
 DEFAULT_METHOD = "exact"  # exact kernel columns: ~5x more accurate than the walk at equal cost (bench_tau.py)
 SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
+# method "exact" evaluates tau only at the radii the interpolation reads while the reads per ray stay below this;
+# above it sampling whole rays is cheaper (a read costs ~57 kernel columns, a sampled ray ~35 nodes x ~70 kernels;
+# bench_tau.py: reads win 1.8x at 33 reads/ray (1e5 particles, order 5), lose 1.8x at 325 (1e6, order 5))
+MAX_READS_PER_RAY = 100
+
+
+def reads_pay_off(particles: Particles, order: int, rays: int = 4) -> bool:
+    """Whether method "exact" should evaluate tau at the read radii (``trace_rays(read_by=...)``) rather than
+    sample whole rays, for these particles, HEALPix order and interpolation rays: reads per ray <= MAX_READS_PER_RAY."""
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
+        return False  # trace_rays reports the bad order
+    return rays * particles.n_alive <= MAX_READS_PER_RAY * 12 * 4 ** int(order)
 
 
 @dataclass(frozen=True)
@@ -203,7 +215,8 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
         trace = trace_rays(particles, source, method=method, order=order, companion=companion, r_start=r_start,
                            companion_radius=companion_radius, tau_max=tau_max, tree=tree, min_order=min_order,
                            max_order=max_order, criterion=criterion, tolerance=tolerance,
-                           read_by=particles if method == "exact" and not np.isfinite(tau_max) else None,
+                           read_by=particles if (method == "exact" and not np.isfinite(tau_max)
+                                                 and reads_pay_off(particles, order, rays)) else None,
                            read_rays=rays)
         return tau_at_particles(particles, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)
     given = [k for k, v in dict(min_order=min_order, max_order=max_order, criterion=criterion,

@@ -237,7 +237,8 @@ def compute_tau(snap, geom: Geometry, args, tree=None):
         timings["tree_s"] = time.perf_counter() - t0
     if args.method in ("outward", "exact", "adaptive"):
         t0 = time.perf_counter()
-        sparse = args.method == "exact" and not math.isfinite(args.tau_max)  # exact values at the particles only
+        sparse = (args.method == "exact" and not math.isfinite(args.tau_max)  # exact values at the read radii
+                  and api.reads_pay_off(p, args.order, args.rays))
         trace = api.trace_rays(p, geom.source, method=args.method, order=args.order, tau_max=args.tau_max,
                                tree=tree, read_by=p if sparse else None, read_rays=args.rays, **common,
                                **adaptive_kwargs(args))
