@@ -22,11 +22,11 @@ Levels (all runs of a level end at the same time, so the models are compared at 
 
 * ``quick`` (CI): q = 2 (92 particles per shell) at half the shell spacing, r_out = 6 au, tau order 3, 0.2 orbits
   (~2 min for everything);
-* ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit (measured: ~15 min per attenuated run, ~5 min per
-  optically thin one, on the 2 shared cores at load 5; the whole level ~1 hour);
-* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 1 orbit (estimated 0.5-1 hour per
-  attenuated run on 2 cores, from the medium level's measured step costs scaled by the particle number and the
-  rays; the step is limited by the gas near the companion, dt ~ 0.01-0.04 of the 32-unit orbit).
+* ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit (~1,000 steps per run; measured 0.5-8 min per run
+  depending on the load of the shared 2 cores, 24 min for the whole level);
+* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 1 orbit (~3,500 steps: the step is
+  limited by the gas near the companion, dt ~ 0.009; measured 0.3 s per step for the thin run at ~6,000
+  particles, i.e. ~15-20 min per thin run and an estimated ~1 hour per attenuated run on 2 quiet cores).
 
 The number of boundary shells is chosen per level so that the boundary zone (the shells held on the 1D solution,
 which do not feel the companion) ends near 2 au, where PHANTOM's default (q = 5, 5 boundary shells) ends it: with
