@@ -80,6 +80,8 @@ def test_split_run_is_bit_identical_to_uninterrupted(tmp_path):
     rows = (tmp_path / "b" / "run_log.tsv").read_text().splitlines()
     assert rows[0].split("\t") == list(LOG_COLUMNS)
     assert len(rows) - 1 == full.nstep
+    for row in rows[1:]:  # plain numbers, whatever numpy's scalar repr
+        [float(v) for v in row.split("\t")]
 
 
 def test_periodic_sod_restart_is_bit_identical(tmp_path):

@@ -158,7 +158,8 @@ def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, strea
                 if land:
                     sim.time = target
                 nsteps += 1
-                log.write("\t".join(repr(v) if isinstance(v, float) else str(v) for v in _log_row(sim)) + "\n")
+                log.write("\t".join(repr(float(v)) if isinstance(v, float) else str(v) for v in _log_row(sim))
+                          + "\n")  # float(): numpy 2 reprs np.float64 as "np.float64(...)"
                 if dto > 0 and land and target == next_k * dto:
                     snap(f"{next_k:05d}")
                     next_k += 1
