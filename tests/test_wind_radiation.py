@@ -149,6 +149,30 @@ def test_exact_method_and_unattenuated_mode():
     np.testing.assert_allclose(sim.aux["T_dust"], 3000.0 * dilution_factor(r, m.star.radius) ** 0.25, rtol=1e-14)
 
 
+def test_gas_dust_temperature_takes_kappa_from_the_gas_and_tau_only_attenuates():
+    """dust_temperature = "gas" (PHANTOM iget_tdust = 0): T_d = T_gas and kappa = Bowen(T_gas), given to the tracer
+    as they are; tau still attenuates Gamma (the force uses exp(-tau))."""
+    from sphtau.sim.eos import temperature, u_from_temperature
+
+    sim, rad, m = _wind_sim(n=3000, dust_temperature="gas", tau_method="exact")
+    g = sim.gas
+    r = np.linalg.norm(g.x - m.star.position, axis=1)
+    t_gas = np.where(r < np.median(r), 2500.0, 900.0)   # hot inside (no dust), cool outside
+    g.u[:] = u_from_temperature(t_gas, sim.units, sim.params.gamma, sim.params.mu)
+    rad.ensure_arrays(sim)
+    rad(sim, None)
+    tg = temperature(g.u, sim.units, sim.params.gamma, sim.params.mu)
+    np.testing.assert_allclose(sim.aux["T_dust"], tg, rtol=1e-14)
+    kap = bowen_kappa(tg, kappa_max=6.0)
+    np.testing.assert_allclose(sim.aux["kappa"], kap, rtol=1e-14)
+    src = Sink(m.star.position, m.star.mass, m.star.radius, m.star.luminosity)
+    expected = optical_depth(Particles(g.x, g.h, g.m, kap, sim.units), src, method="exact", order=3)
+    np.testing.assert_array_equal(sim.aux["tau"], expected)
+    assert sim.aux["tau"].max() > 0
+    with pytest.raises(InputError, match="dust_temperature"):
+        RadiationParams(dust_temperature="dust")
+
+
 def test_companion_shadow_removes_the_push():
     """Particles behind the companion get tau = inf, hence T_d = 0, kappa = kappa_max + kappa_gas, and only the
     alpha term of the force."""

@@ -69,6 +69,7 @@ class WindConfig:
     eddington: bool = True
     attenuation: bool = True
     opacity: str = "bowen"
+    dust_temperature: str = "radiative"
     kappa_max: float = TABLE_4_1["kappa_max"]
     t_cond: float = TABLE_4_1["t_cond"]
     delta: float = TABLE_4_1["delta"]
@@ -190,6 +191,7 @@ def build_wind(cfg: WindConfig, params: HydroParams | None = None, units: UnitSy
     if cfg.alpha != 0.0 or cfg.eddington:
         rad = WindRadiation(RadiationParams(
             alpha=cfg.alpha, eddington=cfg.eddington, attenuation=cfg.attenuation, opacity=cfg.opacity,
+            dust_temperature=cfg.dust_temperature,
             kappa_max=cfg.kappa_max, t_cond=cfg.t_cond, delta=cfg.delta, kappa_gas=cfg.kappa_gas,
             kappa_constant=cfg.kappa_constant, star_radius=cfg.r_eff_au * au, t_eff=cfg.t_eff,
             tau_method=cfg.tau_method, tau_order=cfg.tau_order, tau_rays=cfg.tau_rays,
@@ -287,6 +289,7 @@ COMMENTS = {
     "eddington": "include the dust Eddington factor Gamma = kappa L / (4 pi c G M)",
     "attenuation": "attenuate Gamma and T_d by exp(-tau) (tau from the ray tracer once per hydro step)",
     "opacity": "\"bowen\" (kappa from T_d) or \"constant\" (kappa_constant)",
+    "dust_temperature": "\"radiative\" (T_eff (W exp(-tau))^1/4) or \"gas\" (T_dust = T_gas, PHANTOM iget_tdust = 0)",
     "kappa_max": "Bowen maximum dust opacity [cm^2/g]",
     "t_cond": "Bowen condensation temperature [K]",
     "delta": "Bowen transition width [K]",
@@ -370,7 +373,7 @@ def preset_toml(name: str, *, tmax: float | None = None, dt_output: float | None
               ("wind injection (PHANTOM geodesic shells)", ("mdot_msun_yr", "v_ini_km_s", "t_wind", "resolution",
                                                            "shell_spacing", "n_boundary", "r_out_au", "fill_au",
                                                            "seed", "dt_fraction", "f_acc")),
-              ("radiation and dust", ("alpha", "eddington", "attenuation", "opacity", "kappa_max", "t_cond", "delta",
+              ("radiation and dust", ("alpha", "eddington", "attenuation", "opacity", "dust_temperature", "kappa_max", "t_cond", "delta",
                                       "kappa_gas", "kappa_constant", "tau_method", "tau_order", "tau_rays",
                                       "tau_weight_power", "predict_opacity")),
               ("the companion (sink 1)", ("companion_mass_msun", "separation_au", "companion_racc_au",

@@ -13,7 +13,9 @@ Per hydro evaluation (the step hook, called after the tree, h and rho, before th
    sphere that shadows the particles behind it (tau = inf there);
 2. the dust temperature T_d = T_eff (W exp(-tau))^(1/4) with the geometric dilution factor of a uniformly bright
    disc of radius R_star, W(r) = (1 - sqrt(1 - (R_star/r)^2)) / 2 (W = 1/2 for r <= R_star) — or, without
-   attenuation, T_d = T_eff W^(1/4) (optically thin, no tau needed at all);
+   attenuation, T_d = T_eff W^(1/4) (optically thin, no tau needed at all); or, with ``dust_temperature = "gas"``,
+   the gas temperature (PHANTOM's default ``iget_tdust = 0``, used by the thesis's runs: hot gas near the companion
+   then holds no dust, the origin of the thesis's low-tau beam);
 3. the opacity kappa = Bowen(T_d) (:func:`sphtau.opacity.bowen_kappa`) or a constant.
 
 tau, T_d and kappa are stored per particle in ``sim.aux["tau"]``, ``["T_dust"]``, ``["kappa"]`` and held fixed
@@ -40,12 +42,14 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..opacity import BOWEN_DELTA, BOWEN_KAPPA_MAX, BOWEN_T_COND, KAPPA_GAS, bowen_kappa
+from ..sim.eos import temperature
 from ..sim.external import ExternalForce
 from ..sim.gravity import soft_force
 from ..units import C_CGS, G_CGS, UnitSystem
 
 TAU_METHODS = ("outward", "exact")
 OPACITIES = ("bowen", "constant")
+DUST_TEMPERATURES = ("radiative", "gas")  # T_d from the attenuated diluted stellar flux, or T_d = T_gas (PHANTOM)
 TAU_ORDER = 5              # HEALPix order of the default ray set (12 * 4^5 rays)
 TAU_RAYS = 4               # rays in the interpolation
 TAU_WEIGHT_POWER = 2       # k of the 1/d^k interpolation weights
@@ -60,6 +64,8 @@ class RadiationParams:
     eddington : include the dust Eddington factor Gamma at all (False: only the alpha term).
     attenuation : multiply Gamma by exp(-tau) and use the attenuated dust temperature (needs tau each step).
     opacity : "bowen" (kappa = Bowen(T_d) with kappa_max, t_cond, delta, kappa_gas) or "constant" (kappa_constant).
+    dust_temperature : "radiative" (T_d = T_eff (W exp(-tau))^(1/4)) or "gas" (T_d = the gas temperature, PHANTOM's
+        iget_tdust = 0; tau then only attenuates Gamma).
     star_radius : R_star [code length] of the dilution factor and where the rays start (the primary's surface).
     t_eff : stellar effective temperature [K].
     tau_method, tau_order, tau_rays, tau_weight_power : optical-depth options (see sphtau.api.optical_depth).
@@ -74,6 +80,7 @@ class RadiationParams:
     eddington: bool = True
     attenuation: bool = True
     opacity: str = "bowen"
+    dust_temperature: str = "radiative"
     kappa_max: float = BOWEN_KAPPA_MAX
     t_cond: float = BOWEN_T_COND
     delta: float = BOWEN_DELTA
@@ -105,6 +112,9 @@ class RadiationParams:
                 raise InputError(f"radiation.{name}: must be > 0, got {getattr(self, name)!r}")
         if self.opacity not in OPACITIES:
             raise InputError(f"radiation.opacity: must be one of {OPACITIES}, got {self.opacity!r}")
+        if self.dust_temperature not in DUST_TEMPERATURES:
+            raise InputError(f"radiation.dust_temperature: must be one of {DUST_TEMPERATURES}, "
+                             f"got {self.dust_temperature!r}")
         if self.tau_method not in TAU_METHODS:
             raise InputError(f"radiation.tau_method: must be one of {TAU_METHODS}, got {self.tau_method!r}")
         for name in ("tau_order", "tau_rays", "tau_weight_power", "source"):
@@ -218,14 +228,23 @@ class WindRadiation:
             raise InputError(f"radiation.source: sink {p.source} does not exist ({s.n} sinks)")
         return s.x[p.source], float(s.m[p.source]), float(s.hsoft[p.source]), float(s.luminosity[p.source])
 
-    def opacity(self, r, tau) -> np.ndarray:
-        """(T_d [K], kappa [cm^2/g]) at distances r [code] from the primary and optical depths tau."""
+    def opacity(self, r, tau, t_gas=None) -> np.ndarray:
+        """(T_d [K], kappa [cm^2/g]) at distances r [code] from the primary and optical depths tau; with
+        ``dust_temperature = "gas"`` T_d is the gas temperature ``t_gas`` [K] (same shape as r)."""
         p = self.params
-        td = dust_temperature(r, tau if p.attenuation else 0.0, p.star_radius, p.t_eff)
+        if p.dust_temperature == "gas":
+            td = np.asarray(t_gas, dtype=np.float64)
+        else:
+            td = dust_temperature(r, tau if p.attenuation else 0.0, p.star_radius, p.t_eff)
         td = np.broadcast_to(td, np.shape(r)).astype(np.float64)
         if p.opacity == "constant":
             return td, np.full(np.shape(r), p.kappa_constant)
         return td, np.asarray(bowen_kappa(td, **p.bowen), dtype=np.float64) * np.ones(np.shape(r))
+
+    @staticmethod
+    def gas_temperature(sim, which=slice(None)) -> np.ndarray:
+        """Gas temperature [K] of the particles ``which`` (ideal gas, the engine's gamma and mu)."""
+        return temperature(sim.gas.u[which], sim.units, sim.params.gamma, sim.params.mu)
 
     def _fill_fresh(self, sim, r=None) -> None:
         """New particles (kappa NaN): opacity of the unattenuated field until the next hook computes theirs."""
@@ -238,7 +257,8 @@ class WindRadiation:
                 rf = np.sqrt(np.einsum("ij,ij->i", d, d))
             else:
                 rf = r[fresh]
-            td, kap = self.opacity(rf, np.zeros(rf.size))
+            tg = self.gas_temperature(sim, fresh) if self.params.dust_temperature == "gas" else None
+            td, kap = self.opacity(rf, np.zeros(rf.size), tg)
             kappa[fresh] = kap
             sim.aux["T_dust"][fresh] = td
 
@@ -247,6 +267,8 @@ class WindRadiation:
         with tau predicted to first order from the previous evaluation, tau_prev + kappa_prev rho (r - r_prev) (the
         radial optical-depth gradient is kappa rho); otherwise the previous step's kappa (PHANTOM)."""
         kappa = sim.aux["kappa"]
+        if self.params.dust_temperature == "gas":  # kappa(T_gas) at the current state: nothing to predict
+            return self.opacity(r, np.zeros(r.size), self.gas_temperature(sim))[1]
         if not self.params.predict_opacity:
             return kappa
         r_old = sim.aux["r_tau"]
@@ -297,7 +319,8 @@ class WindRadiation:
             tau[:] = new_tau
         elif live.any():
             tau[:] = np.where(live, 0.0, np.nan)
-        td, kap = self.opacity(r, np.where(np.isfinite(tau) | np.isinf(tau), tau, 0.0))
+        tg = self.gas_temperature(sim) if p.dust_temperature == "gas" else None
+        td, kap = self.opacity(r, np.where(np.isfinite(tau) | np.isinf(tau), tau, 0.0), tg)
         sim.aux["T_dust"][:] = np.where(live, td, np.nan)
         kappa[:] = np.where(live, kap, np.nan)
         sim.aux["r_tau"][:] = np.where(live, r, np.nan)
