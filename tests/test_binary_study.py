@@ -40,7 +40,7 @@ def test_every_figure_and_table_exists(study):
     assert d["level"] == "quick" and d["plan"]["orbits"] == ORBITS
     tables = (out / "study_tables.md").read_text()
     assert "## Alpha sweep" in tables and "no wind" in tables and "**Answer:**" in tables
-    for case in ("a1.00_thin", "a1.00_att", "a1.00_att_cool", "a1.00_thin_seed1"):
+    for case in ("a1.00_thin", "a1.00_att", "a1.00_att_cool", "a1.00_thin_seed1", "a1.00_att_tgas"):
         run_dir = out / "runs" / case
         assert (run_dir / "config.toml").exists() and (run_dir / "timing.json").exists()
         assert d["runs"][case]["wall_s"] > 0 and d["runs"][case]["steps"] > 0
@@ -63,6 +63,9 @@ def test_measurements_are_finite(study):
                 assert math.isfinite(b[q]), (key, beam, q)
             assert b["kind"] in ("beam", "shadow", "none")
     assert s["models"]["attenuated"]["tau_max"] > 0 and s["models"]["reference"]["tau_max"] == 0
+    g = s["gas_tdust"]                         # the attenuated model with PHANTOM's T_dust = T_gas
+    assert g["launched_sph"] and math.isfinite(g["v_term_km_s"]) and g["beam"]["kind"] in ("beam", "shadow", "none")
+    assert 'dust_temperature = "gas"' in (res.out_dir / "runs" / "a1.00_att_tgas" / "config.toml").read_text()
     assert math.isfinite(s["noise_morph_diff_dex"]) and s["noise_morph_diff_dex"] > 0   # another seed differs
     assert all(math.isfinite(v) for v in s["model_morph_diff_dex"].values())
     scan = s["mdot_scan_1d"]                   # 1D: attenuation matters more at higher Mdot (larger tau)

@@ -92,6 +92,7 @@ class Case:
     seed: int = 0
     cooling_t_max: float = math.inf     # K: upper end of the HI cooling window (inf: none, as PHANTOM)
     mdot_msun_yr: float = 0.0           # Msun/yr: mass-loss rate (0: the plan's, Table 4.1)
+    dust_temperature: str = "radiative"  # "gas": T_dust = T_gas (PHANTOM's iget_tdust = 0, the thesis's runs)
 
     @property
     def name(self) -> str:
@@ -104,6 +105,8 @@ class Case:
             s += f"_seed{self.seed}"
         if self.mdot_msun_yr > 0:
             s += f"_mdot{self.mdot_msun_yr:.0e}"
+        if self.dust_temperature == "gas":
+            s += "_tgas"
         return s
 
 
@@ -111,6 +114,8 @@ MODELS = {"reference": Case(1.0, False), "attenuated": Case(1.0, True), "cooling
 MODEL_TITLES = {"reference": "reference (Bowen, alpha = 1)", "attenuated": "+ ray tracer",
                 "cooling": "+ ray tracer + HI cooling"}
 NOISE_CASE = Case(1.0, False, seed=1)
+# the attenuated model with PHANTOM's dust temperature (T_dust = T_gas): does the thesis's low-tau beam appear?
+GAS_TDUST_CASE = Case(1.0, True, dust_temperature="gas")
 
 
 @dataclass
@@ -134,6 +139,8 @@ class Plan:
         extra = {"cooling_t_max": float(case.cooling_t_max)} if case.cooling else {}
         if case.mdot_msun_yr > 0:
             extra["mdot_msun_yr"] = float(case.mdot_msun_yr)
+        if case.dust_temperature != "radiative":
+            extra["dust_temperature"] = case.dust_temperature
         return replace(self.base, alpha=float(case.alpha), attenuation=bool(case.attenuation),
                        cooling=bool(case.cooling), seed=int(case.seed), **extra)
 
@@ -379,9 +386,11 @@ def _changed(pair_diff: float, c_thin: float, c_att: float, noise: float) -> boo
 
 
 def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPHAS, edge: bool = True,
-              noise: bool = True, figures: bool = True, progress: bool = True, log=None, **plan_kw) -> StudyResult:
+              noise: bool = True, gas_tdust: bool = True, figures: bool = True, progress: bool = True, log=None,
+              **plan_kw) -> StudyResult:
     """Run the whole study (models, sweep, beam), write figures, ``study.json`` and ``study_tables.md`` into
-    out_dir; continue existing runs there. ``log``: callable taking a line of text (progress messages)."""
+    out_dir; continue existing runs there. ``gas_tdust``: also the attenuated model with T_dust = T_gas (PHANTOM's
+    default). ``log``: callable taking a line of text (progress messages)."""
     say = log or (lambda s: None)
     t_study = _time.perf_counter()
     plan = make_plan(level, **plan_kw)
@@ -407,6 +416,8 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
             cases[c.name] = c
     if noise:
         cases[NOISE_CASE.name] = NOISE_CASE
+    if gas_tdust:
+        cases[GAS_TDUST_CASE.name] = GAS_TDUST_CASE
     say(f"binary study ({level}): q = {plan.base.resolution}, r_out = {plan.r_out} au, tau {plan.base.tau_method} "
         f"order {plan.base.tau_order}, t_end = {plan.t_end:.4g} ({plan.orbits:g} orbits of {plan.period:.4g}); "
         f"launch threshold alpha = {thresholds[False]:.3f} (thin), {thresholds[True]:.3f} (attenuated)")
@@ -455,6 +466,9 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
         a_c, b_c = MODELS[a_name].name, MODELS[b_name].name
         if a_c in states and b_c in states:
             model_diffs[f"{a_name}_vs_{b_name}"] = sm.morphology_difference(states[a_c], states[b_c], plan.r_out)
+    if MODELS["attenuated"].name in states and GAS_TDUST_CASE.name in states:
+        model_diffs["attenuated_vs_T_dust_=_T_gas"] = sm.morphology_difference(
+            states[MODELS["attenuated"].name], states[GAS_TDUST_CASE.name], plan.r_out)
     summary = {
         "level": level, "plan": {"resolution": plan.base.resolution, "r_out_au": plan.r_out,
                                  "tau_method": plan.base.tau_method, "tau_order": plan.base.tau_order,
@@ -463,6 +477,7 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
         "config": plan.base.to_dict(),
         "launch_threshold_alpha": {"thin": thresholds[False], "attenuated": thresholds[True]},
         "edge_alpha": a_edge, "models": {k: meas.get(c.name) for k, c in MODELS.items()},
+        "gas_tdust": meas.get(GAS_TDUST_CASE.name),
         "model_morph_diff_dex": model_diffs, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
         "mdot_pairs": pairs,
         "runs": records, "answer": answer(sweep, a_edge, noise_dex, pairs), "mdot_scan_1d": mdot_scan(plan, plan.mdot_scan),
@@ -551,7 +566,10 @@ def format_tables(summary: dict) -> str:
              "| model | v_term [km/s] | Mdot(R_out) [Msun/yr] | Mdot band [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
              "spiral contrast | tau_max | near companion: N, T [K], kappa | wall [s] | steps |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for k, m in summary["models"].items():
+    models = dict(summary["models"])
+    if summary.get("gas_tdust"):
+        models["+ ray tracer, T_dust = T_gas (PHANTOM)"] = summary["gas_tdust"]
+    for k, m in models.items():
         if m is None:
             continue
         lines.append(f"| {k} | {_f(m['v_term_km_s'], '.2f')} | {_f(m['mdot_out_msun_yr'])} | "
@@ -597,8 +615,8 @@ def format_tables(summary: dict) -> str:
               "| run | r [au] | tau core | tau ref | contrast | kind | width [deg] | theta_0 [deg] | min at (az, el) |",
               "|---|---|---|---|---|---|---|---|---|"]
     seen = set()
-    rows = [m for m in summary["models"].values() if m] + [r[k] for r in summary["sweep"] + summary.get("mdot_pairs", [])
-                                                           for k in ("thin", "att")]
+    rows = ([m for m in summary["models"].values() if m] + [summary.get("gas_tdust")]
+            + [r[k] for r in summary["sweep"] + summary.get("mdot_pairs", []) for k in ("thin", "att")])
     for m in rows:
         if not m or "beam" not in m or m["case"] in seen:
             continue
