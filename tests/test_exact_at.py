@@ -153,3 +153,20 @@ def test_optical_depth_reads_radii_only_while_reads_per_ray_are_few(monkeypatch)
     api.optical_depth(p, star, method="exact", order=2)   # 2400 reads over 192 rays
     api.optical_depth(p, star, method="exact", order=0)   # 2400 reads over 12 rays: sampled rays
     assert seen == [True, False]
+
+
+def test_a_sparse_trace_serves_only_its_own_interpolation():
+    p = random_cloud(300, 17, spread=(0.15, 0.6), box=3.0)
+    star = Sink(np.zeros(3), 1.0, 0.3, 1.0)
+    tr = trace_rays(p, star, method="exact", order=2, read_by=p, read_rays=4)
+    assert tr.sparse and tau_at_particles(p, tr, rays=4).shape == (p.n,)
+    with pytest.raises(InputError, match="read_by"):
+        tau_at_particles(p, tr, rays=9)
+    other = Particles(p.positions.copy(), p.h, p.masses, p.kappa)
+    with pytest.raises(InputError, match="read_by"):
+        tau_at_particles(other, tr, rays=4)
+    for kw in (dict(method="outward"), dict(method="exact", tau_max=1.0)):
+        with pytest.raises(InputError, match="read_by"):
+            trace_rays(p, star, order=2, read_by=p, **kw)
+    with pytest.raises(InputError, match="rays"):
+        trace_rays(p, star, method="exact", order=2, read_by=p, read_rays=3)

@@ -44,7 +44,13 @@ class RayTrace:
     tau: RayTau
     method: str
     adaptive: object = None  # method "adaptive": the sphtau.rays.adaptive.AdaptiveTrace (passes, rays traced, times)
-    sparse: bool = False  # tau only at the radii its read_by particles read (trace_rays(read_by=...))
+    read_by: object = None  # trace_rays(read_by=...): tau only at the radii these Particles read ...
+    read_rays: int = 0      # ... in an interpolation with this many rays
+
+    @property
+    def sparse(self) -> bool:
+        """True for a trace holding tau only where its ``read_by`` particles read it (not along whole rays)."""
+        return self.read_by is not None
 
 
 def _check_particles(particles):
@@ -95,6 +101,8 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         raise InputError(f"method: ray tracing needs one of {OUTWARD_METHODS}, got {method!r}")
     if not (tau_max > 0):
         raise InputError(f"tau_max: must be > 0 (inf for full rays), got {tau_max!r}")
+    if read_by is not None and (method != "exact" or np.isfinite(tau_max) or rayset is not None):
+        raise InputError("read_by: needs method 'exact' on its own uniform rays with tau_max = inf")
     geometry = make_geometry(source, r_start, companion, companion_radius)
     check_source_outside_cloud(particles, geometry)
     adaptive_opts = dict(min_order=min_order, max_order=max_order, criterion=criterion, tolerance=tolerance)
@@ -114,14 +122,13 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         from .integrate.exact import trace_exact_at
         from .interpolate import query_radii
 
-        if method != "exact" or np.isfinite(tau_max) or not rays.is_uniform:
-            raise InputError("read_by: needs method 'exact' on uniform rays with tau_max = inf")
         _check_particles(read_by)
+        check_interpolation(read_rays, 2)
         evaluate = read_by.alive & ~in_shadow(read_by.positions, geometry)
         q_off, q_r = query_radii(read_by.positions, geometry.position, rays, ends, geometry.r_start,
                                  rays=read_rays, evaluate=evaluate)
         raytau = trace_exact_at(particles, geometry.position, geometry.r_start, rays, ends, q_off, q_r)
-        return RayTrace(geometry, rays, raytau, method, sparse=True)
+        return RayTrace(geometry, rays, raytau, method, read_by=read_by, read_rays=int(read_rays))
     else:
         from .integrate.exact import trace_exact
 
@@ -147,6 +154,9 @@ def tau_at_particles(particles: Particles, trace: RayTrace, *, rays: int = 4, we
                      shadow_value: float = SHADOW_TAU) -> np.ndarray:
     """Interpolate tau from the rays of ``trace`` to every particle (stage 4); dead particles get DEAD_TAU."""
     check_interpolation(rays, weight_power)
+    if trace.sparse and (particles is not trace.read_by or rays != trace.read_rays):
+        raise InputError(f"trace: made with read_by for other particles or rays={trace.read_rays}; a sparse trace "
+                         "serves only the interpolation it was made for (trace_rays without read_by samples whole rays)")
     shadow = in_shadow(particles.positions, trace.geometry)
     return interpolate_to_points(particles.positions, trace.geometry.position, trace.rays, trace.tau, rays=rays,
                                  weight_power=weight_power, alive=particles.alive, shadow=shadow,
