@@ -34,8 +34,8 @@ which do not feel the companion) ends near 2 au, where PHANTOM's default (q = 5,
 
 ``resolution`` (q), ``orbits`` and ``tau_method`` override a level. Each run lives in
 ``<out>/runs/<name>/`` (its TOML configuration, HDF5 snapshots, step log, timing.json); running the study again
-continues every run from its latest snapshot (a restart recomputes tau at the first step: continuation is close,
-not bit for bit) and re-measures. Outputs in ``<out>``: figures (:mod:`sphtau.wind.study_figures`),
+continues every run from its latest snapshot (bit for bit: snapshots hold tau, kappa, T_dust and the injector's
+state) and re-measures. Outputs in ``<out>``: figures (:mod:`sphtau.wind.study_figures`),
 ``study.json`` (configuration, run times, every measurement), ``study_tables.md``.
 """
 from __future__ import annotations
