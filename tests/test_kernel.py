@@ -103,3 +103,14 @@ def test_column_eval_derivs_matches_finite_differences():
             assert d1 == pytest.approx(_line_integrand(z, q), abs=1e-15)
             num = (_line_integrand(z + eps, q) - _line_integrand(z - eps, q)) / (2 * eps)
             assert d2 == pytest.approx(num, abs=1e-8)
+
+
+def test_full_column_lookup_matches_the_closed_form():
+    from sphtau.kernel import full_column_lookup, full_column_table
+
+    table = full_column_table()
+    rng = np.random.default_rng(3)
+    q = np.r_[0.0, 1.0, 2.0, 2.5, rng.uniform(0.0, 2.0, 20000), np.linspace(0.999, 1.001, 2001), np.linspace(1.99, 2.0, 2001)]
+    got = np.array([full_column_lookup(x, table) for x in q])
+    want = np.array([column_kernel(x) for x in q])
+    assert np.abs(got - want).max() < 1e-14 * COLUMN_KERNEL_0

@@ -159,6 +159,48 @@ def column_kernel(q):
     return 2.0 * C_NORM * half
 
 
+FULL_COLUMN_TABLE_INTERVALS = 1 << 14  # G(q) tabulated on [0, RADKERN]: 4-point Lagrange error < 3e-15 (tests)
+
+
+@njit(cache=True)
+def _fill_full_column_table(out):
+    n = out.size - 1
+    for i in range(n + 1):
+        out[i] = column_kernel(RADKERN * i / n)
+
+
+_FULL_COLUMN_TABLE = []
+
+
+def full_column_table() -> np.ndarray:
+    """The full column kernel G(q) at FULL_COLUMN_TABLE_INTERVALS + 1 equidistant q in [0, RADKERN] (read-only,
+    computed once), for ``full_column_lookup``."""
+    if not _FULL_COLUMN_TABLE:
+        t = np.empty(FULL_COLUMN_TABLE_INTERVALS + 1)
+        _fill_full_column_table(t)
+        t.flags.writeable = False
+        _FULL_COLUMN_TABLE.append(t)
+    return _FULL_COLUMN_TABLE[0]
+
+
+@njit(cache=True)
+def full_column_lookup(q, table):
+    """G(q) from ``full_column_table()`` by 4-point Lagrange interpolation (absolute error < 3e-15, no log):
+    for kernels a ray passes whole, where only the full column is needed."""
+    n = table.size - 1
+    x = q * (n / RADKERN)
+    if not x < n:
+        return 0.0
+    i0 = int(x) - 1
+    if i0 < 0:
+        i0 = 0
+    elif i0 > n - 3:
+        i0 = n - 3
+    t = x - i0
+    return (-(t - 1.0) * (t - 2.0) * (t - 3.0) / 6.0 * table[i0] + t * (t - 2.0) * (t - 3.0) / 2.0 * table[i0 + 1]
+            - t * (t - 1.0) * (t - 3.0) / 2.0 * table[i0 + 2] + t * (t - 1.0) * (t - 2.0) / 6.0 * table[i0 + 3])
+
+
 @njit(cache=True)
 def partial_column_kernel(q, z):
     """Partial column kernel G(q, z) = C_NORM int_{-inf}^{z} f(sqrt(q^2 + z'^2)) dz' [dimensionless].

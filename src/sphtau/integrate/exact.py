@@ -42,7 +42,8 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..healpix import max_pixel_radius, pixel_centres, vec2pix, vec2pix_nest
-from ..kernel import C_NORM, RADKERN, RADKERN2, column_eval, column_eval_derivs, column_setup
+from ..kernel import (C_NORM, RADKERN, RADKERN2, column_eval, column_eval_derivs, column_setup, full_column_lookup,
+                      full_column_table)
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
@@ -503,11 +504,10 @@ def _hermite_error(p0, p1, m0, m1, c0, c1):
 
 
 @njit(cache=True)
-def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
+def _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
     """The kernels of ``plist`` whose support meets the ray segment [s0, s1] along unit u, sorted by entry point:
-    (m, t, h, 1/h, q, A, entry, exit, za, zb, pin, pout, half, g0, full, s_last) with t the projection, q = b/h,
-    A = weight, (za .. half) the constants of ``column_setup(q)``, g0 = G(q, (s0 - t)/h) for kernels entered before
-    s0 (else 0), full = G(q, inf), s_last the last exit (code lengths)."""
+    (m, t, h, 1/h, q, A, entry, exit, s_last) with t the projection, q = b/h, A = weight, s_last the last exit
+    (code lengths)."""
     n = plist.size
     t0 = np.empty(n)
     h0 = np.empty(n)
@@ -548,13 +548,6 @@ def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
     A = np.empty(m)
     ent = np.empty(m)
     ext = np.empty(m)
-    za = np.empty(m)
-    zb = np.empty(m)
-    pin = np.empty(m)
-    pout = np.empty(m)
-    half = np.empty(m)
-    g0 = np.zeros(m)
-    full = np.empty(m)
     s_last = s0
     for k in range(m):
         o = order[k]
@@ -565,12 +558,29 @@ def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
         A[k] = A0[o]
         ent[k] = ent0[o]
         ext[k] = ext0[o]
+        if ext[k] > s_last:
+            s_last = ext[k]
+    return m, t, hh, ih, q, A, ent, ext, s_last
+
+
+@njit(cache=True)
+def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
+    """``_ray_overlaps`` plus, per kernel, the constants (za, zb, pin, pout, half) of ``column_setup(q)``,
+    g0 = G(q, (s0 - t)/h) for kernels entered before s0 (else 0) and full = G(q, inf):
+    (m, t, h, 1/h, q, A, entry, exit, za, zb, pin, pout, half, g0, full, s_last)."""
+    m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
+    za = np.empty(m)
+    zb = np.empty(m)
+    pin = np.empty(m)
+    pout = np.empty(m)
+    half = np.empty(m)
+    g0 = np.zeros(m)
+    full = np.empty(m)
+    for k in range(m):
         za[k], zb[k], pin[k], pout[k], half[k] = column_setup(q[k])
         full[k] = 2.0 * C_NORM * half[k]
         if ent[k] < s0:
             g0[k] = column_eval(q[k], (s0 - t[k]) * ih[k], za[k], zb[k], pin[k], pout[k], half[k])
-        if ext[k] > s_last:
-            s_last = ext[k]
     return m, t, hh, ih, q, A, ent, ext, za, zb, pin, pout, half, g0, full, s_last
 
 
@@ -765,13 +775,19 @@ def _trace_block(rays, nchunk, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, 
 
 
 @njit(cache=True)
-def tau_at_radii(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, radii, out):
+def tau_at_radii(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, radii, out, full_table):
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray through the particles
-    ``plist``: the sum of the kernels' partial columns there, no nodes, no sampling (``integrate_ray``'s inputs).
-    Kernels are swept in entry order: those the ray has left add their whole column once, those around a radius
-    are evaluated there. Writes out[k] = tau(radii[k])."""
-    m, t, hh, ih, q, A, ent, ext, za, zb, pin, pout, half, g0, full, s_last = _ray_kernels(
-        ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
+    ``plist``: the sum of the kernels' partial columns there, no nodes, no sampling (``integrate_ray``'s inputs;
+    ``full_table`` = ``sphtau.kernel.full_column_table()``). Kernels are swept in entry order: one the ray leaves
+    before the next radius adds its whole column (tabulated, error < 3e-15 of a central column), one around a
+    radius is evaluated there in closed form. Writes out[k] = tau(radii[k]); returns the last kernel exit."""
+    m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
+    za = np.empty(m)
+    zb = np.empty(m)
+    pin = np.empty(m)
+    pout = np.empty(m)
+    half = np.empty(m)
+    g0 = np.empty(m)
     win = np.empty(m, np.int64)
     nw = 0
     nxt = 0
@@ -779,15 +795,22 @@ def tau_at_radii(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, radii, out):
     for k in range(radii.size):
         s = radii[k]
         while nxt < m and ent[nxt] < s:
-            win[nw] = nxt
-            nw += 1
+            j = nxt
             nxt += 1
+            if ext[j] <= s and ent[j] >= s0:  # passed whole before this radius: only its full column counts
+                done += A[j] * full_column_lookup(q[j], full_table)
+                continue
+            za[j], zb[j], pin[j], pout[j], half[j] = column_setup(q[j])
+            g0[j] = column_eval(q[j], (s0 - t[j]) * ih[j], za[j], zb[j], pin[j], pout[j], half[j]) if ent[j] < s0 \
+                else 0.0
+            win[nw] = j
+            nw += 1
         tau = 0.0
         nw2 = 0
         for w in range(nw):
             j = win[w]
             if ext[j] <= s:
-                done += A[j] * (full[j] - g0[j])
+                done += A[j] * (2.0 * C_NORM * half[j] - g0[j])
                 continue
             win[nw2] = j
             nw2 += 1
@@ -799,7 +822,7 @@ def tau_at_radii(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, radii, out):
 
 @njit(parallel=True, cache=True)
 def _trace_radii(nchunk, dirs, s0, ray_end, ray_off, parts, rel, r2, h, weight, q_off, q_r, offsets, dist, tau,
-                 ends):
+                 ends, full_table):
     """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end."""
     nray = dirs.shape[0]
     for c in prange(nchunk):
@@ -819,7 +842,7 @@ def _trace_radii(nchunk, dirs, s0, ray_end, ray_off, parts, rel, r2, h, weight, 
                 dist[a + 1 + nq] = s1
             nr = nq + 1 if end_sample else nq
             s_last = tau_at_radii(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, parts[ray_off[i]:ray_off[i + 1]], rel,
-                                  r2, h, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr])
+                                  r2, h, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table)
             if shadowed:
                 ends[i] = s1
             else:
@@ -1086,7 +1109,7 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     ends = np.empty(nray)
     nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
     _trace_radii(nchunk, dirs, r_start, ray_end, ray_off, parts, rel, r2, h, weight, q_off, q_r, offsets, dist, tau,
-                 ends)
+                 ends, full_column_table())
     kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
     return RayTau(offsets, dist, tau, ends, kinds, r_start)
 
