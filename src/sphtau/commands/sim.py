@@ -49,7 +49,7 @@ def register(sub) -> None:
     st.add_argument("case", choices=["binary"], help="study to run")
     st.add_argument("--level", choices=["quick", "medium", "default"], default="default",
                     help="quick: CI (q = 2, 0.2 orbits, ~2 min); medium: q = 3, tau order 4, 1 orbit (~0.5 hour "
-                         "in all on 2 cores); default: q = 4, tau order 5, 1 orbit, ~1 hour per attenuated run "
+                         "in all on 2 cores); default: q = 4, tau order 5, 1 orbit, ~10 min per attenuated run "
                          "(default: %(default)s)")
     st.add_argument("--resolution", type=int, default=None, help="shell resolution q (10 (2q-1)^2 + 2 particles "
                                                                  "per shell), overriding the level's")

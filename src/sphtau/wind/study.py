@@ -24,9 +24,10 @@ Levels (all runs of a level end at the same time, so the models are compared at 
   (~2 min for everything);
 * ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit (~1,000 steps per run; measured 0.5-8 min per run
   depending on the load of the shared 2 cores, 24 min for the whole level);
-* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 1 orbit (~3,500 steps: the step is
-  limited by the gas near the companion, dt ~ 0.009; measured 0.3 s per step for the thin run at ~6,000
-  particles, i.e. ~15-20 min per thin run and an estimated ~1 hour per attenuated run on 2 quiet cores).
+* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 1 orbit (~1,600-2,000 steps, ~10,000
+  particles; measured 1.5 min per thin run and 6-10 min per attenuated run on 2 cores at load ~2, 32 min for the
+  level with alphas 1 and 0); ``--resolution 8`` (2,252 particles per shell) is the ~1 hour per attenuated run
+  of a 2-core machine (scaled by particles x steps).
 
 The number of boundary shells is chosen per level so that the boundary zone (the shells held on the 1D solution,
 which do not feel the companion) ends near 2 au, where PHANTOM's default (q = 5, 5 boundary shells) ends it: with
