@@ -564,17 +564,18 @@ def _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
 
 
 @njit(cache=True)
+def _column_arrays(m):
+    """Per-kernel slots for column_setup's (za, zb, pin, pout, half) and g0 (zeros) of m kernels."""
+    return np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.zeros(m)
+
+
+@njit(cache=True)
 def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
     """``_ray_overlaps`` plus, per kernel, the constants (za, zb, pin, pout, half) of ``column_setup(q)``,
     g0 = G(q, (s0 - t)/h) for kernels entered before s0 (else 0) and full = G(q, inf):
     (m, t, h, 1/h, q, A, entry, exit, za, zb, pin, pout, half, g0, full, s_last)."""
     m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
-    za = np.empty(m)
-    zb = np.empty(m)
-    pin = np.empty(m)
-    pout = np.empty(m)
-    half = np.empty(m)
-    g0 = np.zeros(m)
+    za, zb, pin, pout, half, g0 = _column_arrays(m)
     full = np.empty(m)
     for k in range(m):
         za[k], zb[k], pin[k], pout[k], half[k] = column_setup(q[k])
@@ -782,12 +783,7 @@ def tau_at_radii(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, radii, out, full
     before the next radius adds its whole column (tabulated, error < 3e-15 of a central column), one around a
     radius is evaluated there in closed form. Writes out[k] = tau(radii[k]); returns the last kernel exit."""
     m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
-    za = np.empty(m)
-    zb = np.empty(m)
-    pin = np.empty(m)
-    pout = np.empty(m)
-    half = np.empty(m)
-    g0 = np.empty(m)
+    za, zb, pin, pout, half, g0 = _column_arrays(m)
     win = np.empty(m, np.int64)
     nw = 0
     nxt = 0
@@ -982,6 +978,20 @@ def _check_tolerances(rtol, atol, tau_max):
         raise InputError(f"tau_max: must be > 0 (inf for full rays), got {tau_max!r}")
 
 
+def _check_rays(rayset, ray_end, r_start):
+    """(directions, ray_end) of a RaySet, ray_end defaulting to inf and checked to lie in [r_start, inf]."""
+    if not isinstance(rayset, RaySet):
+        raise InputError(f"rayset: expected a sphtau RaySet, got {type(rayset).__name__}")
+    dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
+    nray = dirs.shape[0]
+    ray_end = np.full(nray, np.inf) if ray_end is None else as_float_array("ray_end", ray_end, (nray,))
+    bad = np.isnan(ray_end) | (ray_end < r_start)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"ray_end: must be >= r_start = {r_start:g} or inf; bad value {ray_end[i]!r} at index {i}")
+    return dirs, ray_end
+
+
 def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, ray_end=None, *,
                 tau_max: float = np.inf, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> RayTau:
     """Exact tau along every ray of ``rayset`` (method "exact"), as RayTau samples.
@@ -996,17 +1006,8 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     """
     src, r_start, rel, h, weight = _check_common(particles, source_position, r_start)
     _check_tolerances(rtol, atol, tau_max)
-    if not isinstance(rayset, RaySet):
-        raise InputError(f"rayset: expected a sphtau RaySet, got {type(rayset).__name__}")
-    dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
+    dirs, ray_end = _check_rays(rayset, ray_end, r_start)
     nray = dirs.shape[0]
-    if ray_end is None:
-        ray_end = np.full(nray, np.inf)
-    ray_end = as_float_array("ray_end", ray_end, (nray,))
-    bad = np.isnan(ray_end) | (ray_end < r_start)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise InputError(f"ray_end: must be >= r_start = {r_start:g} or inf; bad value {ray_end[i]!r} at index {i}")
     frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
     ray_off, parts, members, (rel, r2, h, weight) = _find_overlaps(rel, h, weight, dirs, frame,
                                                                    int(rayset.lookup_order), r_start, ray_end)
@@ -1075,15 +1076,8 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     max(last kernel exit, last query) (END_FREE).
     """
     src, r_start, rel, h, weight = _check_common(particles, source_position, r_start)
-    if not isinstance(rayset, RaySet):
-        raise InputError(f"rayset: expected a sphtau RaySet, got {type(rayset).__name__}")
-    dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
+    dirs, ray_end = _check_rays(rayset, ray_end, r_start)
     nray = dirs.shape[0]
-    ray_end = as_float_array("ray_end", ray_end, (nray,))
-    bad = np.isnan(ray_end) | (ray_end < r_start)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise InputError(f"ray_end: must be >= r_start = {r_start:g} or inf; bad value {ray_end[i]!r} at index {i}")
     q_off = np.ascontiguousarray(query_offsets, dtype=np.int64)
     q_r = as_float_array("query_radii", query_radii, (None,))
     if q_off.shape != (nray + 1,) or q_off[0] != 0 or q_off[-1] != q_r.size or np.any(np.diff(q_off) < 0):
