@@ -96,6 +96,7 @@ def test_periodic_sod_restart_is_bit_identical(tmp_path):
 
 
 def test_sigint_stops_after_the_step_and_writes_a_restartable_snapshot(tmp_path):
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN when pytest runs in the background
     calls = []
 
     def interrupt(sim, tree):
@@ -115,7 +116,7 @@ def test_sigint_stops_after_the_step_and_writes_a_restartable_snapshot(tmp_path)
     ref.initialise()
     run_simulation(ref, cfg_for(tmp_path / "d", 0.3, 0.0), progress=False)
     same_state(tmp_path / "c" / "run_final.h5", tmp_path / "d" / "run_final.h5")
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before  # the run restores the handler it found
 
 
 def test_phantom_dump_reads_back_with_sarracen(tmp_path):
