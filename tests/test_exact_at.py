@@ -21,10 +21,19 @@ from sphtau.rays import uniform_rays
 from test_exact import random_cloud
 
 
-def test_samples_are_the_exact_column_at_the_query_radii():
-    p = random_cloud(400, 3, spread=(0.1, 1.0), box=3.0)
+@pytest.mark.parametrize("order, spread, n, rotated, rtol", [(2, (0.1, 1.0), 400, False, 1e-12),
+                                                            (0, (0.1, 1.0), 300, False, 1e-12),
+                                                            (4, (0.005, 0.05), 3000, True, 1e-9),
+                                                            (3, (0.02, 0.4), 1500, True, 1e-10)])
+def test_samples_are_the_exact_column_at_the_query_radii(order, spread, n, rotated, rtol):
+    """Every stored value against the kd-tree oracle, for ray orders 0-4 (candidates listed per group of four rays
+    from order 1 up), large and tiny kernels (the groups' widened supports must not drop a pair), rotated frames.
+    Tolerance: rounding of sums of ~1e3 columns up to ~1e4 (the oracle itself is monotonic along a ray only to
+    ~1e-10 there)."""
+    p = random_cloud(n, 3, spread=spread, box=3.0)
     src = np.zeros(3)
-    rays = uniform_rays(2)
+    frame = np.linalg.qr(np.random.default_rng(8).normal(size=(3, 3)))[0] if rotated else None
+    rays = uniform_rays(order, frame)
     r_start = 0.3
     rng = np.random.default_rng(5)
     ends = np.full(rays.nray, np.inf)
@@ -38,12 +47,13 @@ def test_samples_are_the_exact_column_at_the_query_radii():
     assert np.all(rt.distance[rt.offsets[:-1]] == r_start) and np.all(rt.tau[rt.offsets[:-1]] == 0.0)
     assert np.all(rt.end_kind[ends < np.inf] == END_SHADOW) and np.all(rt.end_kind[ends == np.inf] == END_FREE)
     scale = rt.tau.max()  # rounding: absolute, relative to the largest column of the cloud
-    for i in range(rays.nray):
+    check = np.arange(rays.nray) if rays.nray <= 800 else rng.choice(rays.nray, 800, replace=False)
+    for i in check:
         d, tau = rt.ray(i)
         want_d = np.r_[r_start, radii[i], [ends[i]] if ends[i] < np.inf else []]
         assert np.array_equal(d, want_d), i
         ref = exact_tau_points(p, src, r_start, d[:, None] * rays.directions[i][None, :])
-        np.testing.assert_allclose(tau, ref, rtol=1e-12, atol=1e-13 * scale)
+        np.testing.assert_allclose(tau, ref, rtol=rtol, atol=1e-13 * scale)
 
 
 @pytest.mark.parametrize("n_rays", [1, 4, 9])

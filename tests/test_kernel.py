@@ -106,11 +106,30 @@ def test_column_eval_derivs_matches_finite_differences():
 
 
 def test_full_column_lookup_matches_the_closed_form():
-    from sphtau.kernel import full_column_lookup, full_column_table
+    from sphtau.kernel import full_column_table, q_lookup
 
     table = full_column_table()
     rng = np.random.default_rng(3)
     q = np.r_[0.0, 1.0, 2.0, 2.5, rng.uniform(0.0, 2.0, 20000), np.linspace(0.999, 1.001, 2001), np.linspace(1.99, 2.0, 2001)]
-    got = np.array([full_column_lookup(x, table) for x in q])
+    got = np.array([q_lookup(x, table) for x in q])
     want = np.array([column_kernel(x) for x in q])
+    assert np.abs(got - want).max() < 1e-14 * COLUMN_KERNEL_0
+
+
+def test_column_at_matches_column_setup_and_eval():
+    """The tabulated-constant partial column (one log) equals the closed form with column_setup (three logs), on
+    random points, near the r = 1 and r = 2 edges, at q -> 0, q -> 1, q -> 2 and outside the chord."""
+    from sphtau.kernel import column_at, full_column_table, q_lookup, split_column_table
+
+    full_t, split_t = full_column_table(), split_column_table()
+    rng = np.random.default_rng(4)
+    q = np.r_[rng.uniform(0.0, 2.0, 20000), rng.uniform(0.999, 1.001, 2000), rng.uniform(1.99, 2.0, 2000),
+              rng.uniform(0.0, 1e-3, 2000), rng.uniform(0.1, 0.105, 2000), [0.0, 1.0, 0.5]]
+    z = rng.uniform(-2.2, 2.2, q.size)
+    za = np.sqrt(np.clip(1.0 - q * q, 0.0, None))
+    zb = np.sqrt(4.0 - q * q)
+    z[:3000] = (za[:3000] + rng.uniform(-1e-6, 1e-6, 3000)) * rng.choice([-1, 1], 3000)  # at r = 1
+    z[3000:6000] = (zb[3000:6000] - rng.uniform(0.0, 1e-6, 3000)) * rng.choice([-1, 1], 3000)  # at the edge
+    got = np.array([column_at(a, b, q_lookup(a, full_t), q_lookup(a, split_t)) for a, b in zip(q, z)])
+    want = np.array([partial_column_kernel(a, b) for a, b in zip(q, z)])
     assert np.abs(got - want).max() < 1e-14 * COLUMN_KERNEL_0

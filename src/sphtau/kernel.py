@@ -159,7 +159,9 @@ def column_kernel(q):
     return 2.0 * C_NORM * half
 
 
-FULL_COLUMN_TABLE_INTERVALS = 1 << 14  # G(q) tabulated on [0, RADKERN]: 4-point Lagrange error < 3e-15 (tests)
+_SIXTH = 1.0 / 6.0
+FULL_COLUMN_TABLE_INTERVALS = 1 << 14  # functions of q tabulated on [0, RADKERN]: 4-point Lagrange error < 3e-15
+SPLIT_TABLE_MIN_Q = 0.1  # column_at uses the split table from here up (error < 1e-14 of G(0) there, tests)
 
 
 @njit(cache=True)
@@ -169,24 +171,43 @@ def _fill_full_column_table(out):
         out[i] = column_kernel(RADKERN * i / n)
 
 
-_FULL_COLUMN_TABLE = []
+@njit(cache=True)
+def _fill_split_column_table(out):
+    n = out.size - 1
+    for i in range(n + 1):
+        za, zb, pin, pout, half = column_setup(RADKERN * i / n)
+        out[i] = pin - pout
+
+
+_TABLES = {}
+
+
+def _table(name, fill):
+    if name not in _TABLES:
+        t = np.empty(FULL_COLUMN_TABLE_INTERVALS + 1)
+        fill(t)
+        t.flags.writeable = False
+        _TABLES[name] = t
+    return _TABLES[name]
 
 
 def full_column_table() -> np.ndarray:
     """The full column kernel G(q) at FULL_COLUMN_TABLE_INTERVALS + 1 equidistant q in [0, RADKERN] (read-only,
-    computed once), for ``full_column_lookup``."""
-    if not _FULL_COLUMN_TABLE:
-        t = np.empty(FULL_COLUMN_TABLE_INTERVALS + 1)
-        _fill_full_column_table(t)
-        t.flags.writeable = False
-        _FULL_COLUMN_TABLE.append(t)
-    return _FULL_COLUMN_TABLE[0]
+    computed once), for ``q_lookup``: for kernels a ray passes whole, where only the full column is needed."""
+    return _table("full", _fill_full_column_table)
+
+
+def split_column_table() -> np.ndarray:
+    """D(q) = int_0^za (f_inner - f_outer)(sqrt(q^2 + z^2)) dz = int_0^za (r - 1)^3 dz (0 for q >= 1), on the grid
+    of ``full_column_table``: the constant joining the inner and outer antiderivatives at r = 1, for
+    ``column_at``. Smooth enough to tabulate: ~(1 - q^2)^3.5 at q -> 1, q^4 log q terms at q -> 0."""
+    return _table("split", _fill_split_column_table)
 
 
 @njit(cache=True)
-def full_column_lookup(q, table):
-    """G(q) from ``full_column_table()`` by 4-point Lagrange interpolation (absolute error < 3e-15, no log):
-    for kernels a ray passes whole, where only the full column is needed."""
+def q_lookup(q, table):
+    """A function of q tabulated by ``full_column_table()`` or ``split_column_table()``, by 4-point Lagrange
+    interpolation (absolute error < 3e-15, no log); 0 for q >= RADKERN."""
     n = table.size - 1
     x = q * (n / RADKERN)
     if not x < n:
@@ -197,8 +218,44 @@ def full_column_lookup(q, table):
     elif i0 > n - 3:
         i0 = n - 3
     t = x - i0
-    return (-(t - 1.0) * (t - 2.0) * (t - 3.0) / 6.0 * table[i0] + t * (t - 2.0) * (t - 3.0) / 2.0 * table[i0 + 1]
-            - t * (t - 1.0) * (t - 3.0) / 2.0 * table[i0 + 2] + t * (t - 1.0) * (t - 2.0) / 6.0 * table[i0 + 3])
+    t1 = t - 1.0
+    t2 = t - 2.0
+    t3 = t - 3.0
+    # the four Lagrange weights, factored, with multiplications only (a division costs ~10x)
+    return (t2 * t3 * (table[i0 + 1] * (0.5 * t) - table[i0] * (_SIXTH * t1))
+            + t * t1 * (table[i0 + 3] * (_SIXTH * t2) - table[i0 + 2] * (0.5 * t3)))
+
+
+@njit(cache=True)
+def column_at(q, z, full, split):
+    """G(q, z) from full = G(q) and split = D(q) (``q_lookup`` of the two tables) instead of ``column_setup``:
+    one sqrt and one log, for a kernel evaluated at one or two points only. Agrees with ``column_eval`` to
+    ~1e-15 of G(0) (tests). Below q = SPLIT_TABLE_MIN_Q (b < h/10), where D(q) has a q^2 log q term the table
+    cannot follow to that accuracy, it falls back to ``column_setup`` (a fraction ~(q/2)^2 of the kernels)."""
+    if q < SPLIT_TABLE_MIN_Q:
+        za, zb, pin, pout, half = column_setup(q)
+        return column_eval(q, z, za, zb, pin, pout, half)
+    half = full * (0.5 / C_NORM)
+    q2 = q * q
+    az = abs(z)
+    r2 = q2 + az * az
+    if r2 >= RADKERN2:
+        f = half
+    else:
+        r = np.sqrt(r2)
+        ash = np.log((az + r) / q) if q > 0.0 else 0.0
+        i2 = q2 * az + az * az * az * (1.0 / 3.0)
+        i3 = 0.25 * az * r2 * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
+        if r2 <= 1.0:
+            f = az - 1.5 * i2 + 0.75 * i3
+        else:
+            f = split + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
+            if f > half:
+                f = half
+    if z >= 0.0:
+        return C_NORM * (half + f)
+    g = C_NORM * (half - f)
+    return g if g > 0.0 else 0.0
 
 
 @njit(cache=True)

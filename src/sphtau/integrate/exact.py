@@ -6,7 +6,7 @@ straight line is a sum of kernel columns: particle j, at projection ``t_j`` on t
 depth from ``s0`` to ``s`` (``sphtau.kernel.partial_column_kernel``, closed form). Nothing is sampled or
 interpolated except where the caller asks for tau at points between the stored samples of a ray.
 
-Two entry points:
+Three entry points:
 
 ``trace_exact``  (method "exact")  tau along every ray of a RaySet, stored as RayTau samples.
     1. Ray-particle overlaps without a neighbour walk: for each particle the set of ray directions whose ray
@@ -26,6 +26,13 @@ Two entry points:
        interpolant, spaced so that linear interpolation between them stays within ``rtol * tau + atol``
        pointwise. Gaps between kernels get one sample at each end (tau is constant there). No cap on samples.
 
+``trace_exact_at``  (method "exact" in ``optical_depth`` while reads per ray are few)  tau only at the radii an
+    interpolation will read (``sphtau.interpolate.query_radii``), uniform rays. Candidates are listed per group of
+    4**READ_GROUP_LEVELS rays (``read_groups``: the overlap search above on the groups' centre rays with supports
+    widened by the group's angular radius, 4x fewer pairs), then each ray takes its group's candidates in one pass,
+    no sorting: a kernel with no read radius inside its chord adds its tabulated full column to the radii beyond
+    its exit (difference array), one around a radius is evaluated there in closed form (one log).
+
 ``exact_tau_at``  (method "exact-inward")  tau from ``r_start`` to each target particle along the line from the
     source, as the exact sum over every particle whose support meets that segment (kd-tree traversal of the
     segment's capsule). This is the accuracy reference.
@@ -42,8 +49,8 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..healpix import max_pixel_radius, pixel_centres, vec2pix, vec2pix_nest
-from ..kernel import (C_NORM, RADKERN, RADKERN2, column_eval, column_eval_derivs, column_setup, full_column_lookup,
-                      full_column_table)
+from ..kernel import (C_NORM, RADKERN, RADKERN2, column_at, column_eval, column_eval_derivs, column_setup,
+                      full_column_table, q_lookup, split_column_table)
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
@@ -75,6 +82,9 @@ BUFFER_EXTRA = 8
 SORT_ORDER = 8                # particles are ordered by their HEALPix pixel at min(lookup_order, this)
 DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, this) (tables: 25 MB at order 8)
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
+READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
+READ_LUT_BINS_PER_READ = 64   # and located among a ray's radii by a table of this many bins per radius ...
+READ_LUT_MAX_BINS = 1 << 16   # ... at most this many
 
 # --- output buffers ---------------------------------------------------------------------------------------
 BLOCK_SAMPLES = 1 << 22    # sample slots reserved per block of rays (bounds the scratch memory, 64 MB)
@@ -564,19 +574,13 @@ def _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
 
 
 @njit(cache=True)
-def _column_arrays(m):
-    """Per-kernel slots for column_setup's (za, zb, pin, pout, half) and g0 (zeros) of m kernels."""
-    return np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.zeros(m)
-
-
-@njit(cache=True)
 def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
     """``_ray_overlaps`` plus, per kernel, the constants (za, zb, pin, pout, half) of ``column_setup(q)``,
     g0 = G(q, (s0 - t)/h) for kernels entered before s0 (else 0) and full = G(q, inf):
     (m, t, h, 1/h, q, A, entry, exit, za, zb, pin, pout, half, g0, full, s_last)."""
     m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
-    za, zb, pin, pout, half, g0 = _column_arrays(m)
-    full = np.empty(m)
+    za, zb, pin, pout, half, full = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    g0 = np.zeros(m)
     for k in range(m):
         za[k], zb[k], pin[k], pout[k], half[k] = column_setup(q[k])
         full[k] = 2.0 * C_NORM * half[k]
@@ -776,57 +780,110 @@ def _trace_block(rays, nchunk, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, 
 
 
 @njit(cache=True)
-def tau_at_radii(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, radii, out, full_table):
-    """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray through the particles
-    ``plist``: the sum of the kernels' partial columns there, no nodes, no sampling (``integrate_ray``'s inputs;
-    ``full_table`` = ``sphtau.kernel.full_column_table()``). Kernels are swept in entry order: one the ray leaves
-    before the next radius adds its whole column (tabulated, error < 3e-15 of a central column), one around a
-    radius is evaluated there in closed form. Writes out[k] = tau(radii[k]); returns the last kernel exit."""
-    m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
-    za, zb, pin, pout, half, g0 = _column_arrays(m)
-    win = np.empty(m, np.int64)
-    nw = 0
-    nxt = 0
-    done = 0.0
-    for k in range(radii.size):
-        s = radii[k]
-        while nxt < m and ent[nxt] < s:
-            j = nxt
-            nxt += 1
-            if ext[j] <= s and ent[j] >= s0:  # passed whole before this radius: only its full column counts
-                done += A[j] * full_column_lookup(q[j], full_table)
-                continue
-            za[j], zb[j], pin[j], pout[j], half[j] = column_setup(q[j])
-            g0[j] = column_eval(q[j], (s0 - t[j]) * ih[j], za[j], zb[j], pin[j], pout[j], half[j]) if ent[j] < s0 \
-                else 0.0
-            win[nw] = j
-            nw += 1
-        tau = 0.0
-        nw2 = 0
-        for w in range(nw):
-            j = win[w]
-            if ext[j] <= s:
-                done += A[j] * (2.0 * C_NORM * half[j] - g0[j])
-                continue
-            win[nw2] = j
-            nw2 += 1
-            tau += A[j] * (column_eval(q[j], (s - t[j]) * ih[j], za[j], zb[j], pin[j], pout[j], half[j]) - g0[j])
-        nw = nw2
-        out[k] = done + tau
+def _read_lut(s0, radii, lut):
+    """lut[b] = number of radii <= s0 + b * width on nb equal bins of [s0, radii[-1]]; returns (nb, 1 / width).
+    Lookups start one bin low (``_first_read_beyond``), so rounding in the bin index never skips a radius."""
+    nr = radii.size
+    nb = min(READ_LUT_BINS_PER_READ * nr, lut.size - 1)
+    span = radii[nr - 1] - s0
+    scale = nb / span if span > 0.0 else 0.0
+    width = span / nb if nb > 0 else 0.0
+    k = 0
+    for b in range(nb + 1):
+        edge = s0 + b * width
+        while k < nr and radii[k] <= edge:
+            k += 1
+        lut[b] = k
+    return nb, scale
+
+
+@njit(cache=True)
+def _first_read_beyond(x, s0, radii, lut, nb, scale):
+    """Index of the first of the increasing ``radii`` >= x, for x in (s0, radii[-1]] (``_read_lut``'s table)."""
+    nr = radii.size
+    b = int((x - s0) * scale) - 1  # a lut edge below x
+    k = lut[min(max(b, 0), nb)]
+    while k < nr and radii[k] < x:
+        k += 1
+    return k
+
+
+@njit(cache=True)
+def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, full_table, split_table, diff,
+                 lut):
+    """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
+    the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
+    sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated,
+    ``full_table``; error < 3e-15 of a central column) to every radius beyond its exit, through the difference
+    array ``diff``; one around a radius is evaluated there in closed form (``sphtau.kernel.column_at``, its
+    constants from ``full_table`` and ``split_table``). ``lut`` (scratch) locates a distance
+    among the radii in O(1). ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]);
+    returns the last kernel exit (code lengths)."""
+    nr = radii.size
+    for k in range(nr + 1):
+        diff[k] = 0.0
+    for k in range(nr):
+        out[k] = 0.0
+    rmax = radii[nr - 1] if nr else s0
+    nb, scale = _read_lut(s0, radii, lut) if nr else (0, 0.0)
+    s_last = s0
+    for kk in range(cand.size):
+        j = cand[kk]
+        t = rel[j, 0] * ux + rel[j, 1] * uy + rel[j, 2] * uz
+        hj = h[j]
+        R2 = RADKERN2 * hj * hj
+        b2 = r2[j] - t * t
+        if b2 >= R2:
+            continue
+        if b2 < 0.0:
+            b2 = 0.0
+        c = math.sqrt(R2 - b2)
+        ent = t - c
+        ext = t + c
+        if ext <= s0 or ent >= s1:
+            continue
+        if ext > s_last:
+            s_last = ext
+        if not ent < rmax:
+            continue
+        kb = nr if ext > rmax else _first_read_beyond(ext, s0, radii, lut, nb, scale)  # first radius >= exit
+        ihj = ih[j]
+        qj = math.sqrt(b2) * ihj
+        A = weight[j]
+        full = q_lookup(qj, full_table)
+        if ent >= s0 and (kb == 0 or radii[kb - 1] <= ent):  # passed whole between two radii
+            if kb < nr:
+                diff[kb] += A * full
+            continue
+        ka = kb  # first radius > entry: the radii inside the chord lie just below kb
+        while ka > 0 and radii[ka - 1] > ent:
+            ka -= 1
+        split = q_lookup(qj, split_table)
+        g0 = column_at(qj, (s0 - t) * ihj, full, split) if ent < s0 else 0.0
+        for k in range(ka, kb):
+            out[k] += A * (column_at(qj, (radii[k] - t) * ihj, full, split) - g0)
+        if kb < nr:
+            diff[kb] += A * (full - g0)
+    acc = 0.0
+    for k in range(nr):
+        acc += diff[k]
+        out[k] += acc
     return s_last
 
 
 @njit(parallel=True, cache=True)
-def _trace_radii(nchunk, dirs, s0, ray_end, ray_off, parts, rel, r2, h, weight, q_off, q_r, offsets, dist, tau,
-                 ends, full_table):
-    """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end."""
+def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
+                 dist, tau, ends, full_table, split_table, max_radii):
+    """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
+    candidates of ray i are the particles listed for its group ``group_of[i]``."""
     nray = dirs.shape[0]
     for c in prange(nchunk):
+        diff = np.empty(max_radii + 1)
+        lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
         for i in range(c, nray, nchunk):
             a = offsets[i]
             qa = q_off[i]
-            qb = q_off[i + 1]
-            nq = qb - qa
+            nq = q_off[i + 1] - qa
             dist[a] = s0
             tau[a] = 0.0
             s1 = ray_end[i]
@@ -837,12 +894,41 @@ def _trace_radii(nchunk, dirs, s0, ray_end, ray_off, parts, rel, r2, h, weight, 
             if end_sample:
                 dist[a + 1 + nq] = s1
             nr = nq + 1 if end_sample else nq
-            s_last = tau_at_radii(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, parts[ray_off[i]:ray_off[i + 1]], rel,
-                                  r2, h, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table)
+            g = group_of[i]
+            s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel, r2,
+                                  h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
+                                  split_table, diff, lut)
             if shadowed:
                 ends[i] = s1
             else:
                 ends[i] = max(s_last, dist[a + nr]) if nr else max(s_last, s0)
+
+
+def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GROUP_LEVELS):
+    """Candidate particles per group of rays (the rays of one nested HEALPix pixel ``levels`` orders above the
+    uniform ``rayset``'s): every particle whose support may meet the segment [r_start, ray_end] of any ray of the
+    group. The group's centre ray meets the support inflated by (r + 2h) * rho (rho: the largest angle between a
+    group centre and its rays) whenever one of its rays meets the support, so ``_find_overlaps`` on the centre
+    rays with h -> h + (r + 2h) rho / 2 lists them all, at 4**levels fewer pairs than the rays themselves.
+    Returns (group_of (nray,), g_off, gparts, members, (rel, r2, h, 1/h, weight) of the members); code lengths."""
+    order = int(rayset.lookup_order)
+    go = max(0, order - int(levels))
+    group_of = (np.asarray(rayset.ray_pixel, dtype=np.int64) >> (2 * (order - go))).astype(np.int64)
+    ngroup = 12 * 4 ** go
+    frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
+    gdir = np.ascontiguousarray(pixel_centres(go) @ frame)
+    dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
+    cos_off = np.einsum("ij,ij->i", dirs, gdir[group_of]) if dirs.shape[0] else np.ones(1)
+    rho = float(np.arccos(np.clip(cos_off.min(), -1.0, 1.0))) + ANGLE_MARGIN
+    g_end = np.full(ngroup, -np.inf)
+    np.maximum.at(g_end, group_of, ray_end)
+    g_end = np.maximum(g_end, r_start)  # groups without rays: an empty segment
+    r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    h_wide = np.where(h > 0.0, h + 0.5 * (r + RADKERN * h) * rho, h)
+    g_off, gparts, members, (m_rel, m_r2, _, m_w) = _find_overlaps(rel, h_wide, weight, gdir, frame, go, r_start,
+                                                                     g_end)
+    m_h = np.ascontiguousarray(h[members])
+    return group_of, g_off, gparts, members, (m_rel, m_r2, m_h, 1.0 / m_h, m_w)
 
 
 @njit(parallel=True, cache=True)
@@ -1091,9 +1177,9 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
             k = int(np.flatnonzero(bad)[0])
             raise InputError(f"query_radii: each ray's radii must increase strictly within (r_start, ray_end]; "
                              f"bad value {q_r[k]!r} at index {k} (ray {ray_of[k]})")
-    frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
-    ray_off, parts, members, (rel, r2, h, weight) = _find_overlaps(rel, h, weight, dirs, frame,
-                                                                   int(rayset.lookup_order), r_start, ray_end)
+    if not rayset.is_uniform:
+        raise InputError("rayset: tau at query radii needs a uniform ray set (one ray per pixel at lookup_order)")
+    group_of, g_off, gparts, _, (rel, r2, h, ih, weight) = read_groups(rel, h, weight, rayset, r_start, ray_end)
     shadowed = ray_end < np.inf
     counts = 1 + np.diff(q_off) + (shadowed & (ray_end > r_start))  # shadowed rays: a sample at the end
     offsets = np.zeros(nray + 1, dtype=np.int64)
@@ -1102,8 +1188,8 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     tau = np.empty(offsets[-1])
     ends = np.empty(nray)
     nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
-    _trace_radii(nchunk, dirs, r_start, ray_end, ray_off, parts, rel, r2, h, weight, q_off, q_r, offsets, dist, tau,
-                 ends, full_column_table())
+    _trace_reads(nchunk, dirs, r_start, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
+                 dist, tau, ends, full_column_table(), split_column_table(), int(counts.max()) if nray else 0)
     kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
     return RayTau(offsets, dist, tau, ends, kinds, r_start)
 
