@@ -83,7 +83,7 @@ SORT_ORDER = 8                # particles are ordered by their HEALPix pixel at 
 DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, this) (tables: 25 MB at order 8)
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
 READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
-READ_LUT_BINS_PER_READ = 64   # and located among a ray's radii by a table of this many bins per radius ...
+READ_LUT_BINS_PER_READ = 16  # and located among a ray's radii by a table of this many bins per radius ...
 READ_LUT_MAX_BINS = 1 << 16   # ... at most this many
 
 # --- output buffers ---------------------------------------------------------------------------------------
