@@ -23,8 +23,9 @@ DEFAULT_METHOD = "exact"  # exact kernel columns: ~5x more accurate than the wal
 SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
 # method "exact" evaluates tau only at the radii the interpolation reads while the reads per ray stay below this;
 # above it sampling whole rays is cheaper (a read costs ~57 kernel columns, a sampled ray ~35 nodes x ~70 kernels;
-# bench_tau.py: reads win 1.8x at 33 reads/ray (1e5 particles, order 5), lose 1.8x at 325 (1e6, order 5))
-MAX_READS_PER_RAY = 100
+# bench_tau.py, built-in model, order 5, 2 threads: reads win 1.1-1.4x at 34 reads/ray (1e5 particles), tie at 66
+# (2e5), lose 2.1x at 325 (1e6); reads win 2.7x at 9 reads/ray (1e5, order 6))
+MAX_READS_PER_RAY = 64
 
 
 def reads_pay_off(particles: Particles, order: int, rays: int = 4) -> bool:
