@@ -125,27 +125,35 @@ def column_setup(q):
 
 
 @njit(cache=True)
-def column_eval(q, z, za, zb, pin, pout, half):
-    """G(q, z) from the constants of ``column_setup(q)`` (cheap when many z share one q): one sqrt and one log."""
+def _column_from(q, z, half, split):
+    """G(q, z) from the half-line total ``half`` = F(q, inf) and ``split`` = pin - pout of ``column_setup(q)``:
+    one sqrt and one log (the shared body of ``column_eval`` and ``column_at``)."""
+    q2 = q * q
     az = abs(z)
-    if az >= zb:
+    r2 = q2 + az * az
+    if r2 >= RADKERN2:
         f = half
     else:
-        q2 = q * q
-        r = np.sqrt(q2 + az * az)
+        r = np.sqrt(r2)
         ash = np.log((az + r) / q) if q > 0.0 else 0.0
         i2 = q2 * az + az * az * az / 3.0
         i3 = 0.25 * az * r * r * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
-        if az <= za:
+        if r2 <= 1.0:
             f = az - 1.5 * i2 + 0.75 * i3
         else:
-            f = pin + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3) - pout
+            f = split + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
             if f > half:
                 f = half
     if z >= 0.0:
         return C_NORM * (half + f)
     g = C_NORM * (half - f)
     return g if g > 0.0 else 0.0
+
+
+@njit(cache=True)
+def column_eval(q, z, za, zb, pin, pout, half):
+    """G(q, z) from the constants of ``column_setup(q)`` (cheap when many z share one q): one sqrt and one log."""
+    return _column_from(q, z, half, pin - pout)
 
 
 @njit(cache=True)
@@ -235,27 +243,7 @@ def column_at(q, z, full, split):
     if q < SPLIT_TABLE_MIN_Q:
         za, zb, pin, pout, half = column_setup(q)
         return column_eval(q, z, za, zb, pin, pout, half)
-    half = full * (0.5 / C_NORM)
-    q2 = q * q
-    az = abs(z)
-    r2 = q2 + az * az
-    if r2 >= RADKERN2:
-        f = half
-    else:
-        r = np.sqrt(r2)
-        ash = np.log((az + r) / q) if q > 0.0 else 0.0
-        i2 = q2 * az + az * az * az * (1.0 / 3.0)
-        i3 = 0.25 * az * r2 * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
-        if r2 <= 1.0:
-            f = az - 1.5 * i2 + 0.75 * i3
-        else:
-            f = split + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
-            if f > half:
-                f = half
-    if z >= 0.0:
-        return C_NORM * (half + f)
-    g = C_NORM * (half - f)
-    return g if g > 0.0 else 0.0
+    return _column_from(q, z, full * (0.5 / C_NORM), split)
 
 
 @njit(cache=True)
