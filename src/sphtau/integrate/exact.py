@@ -29,7 +29,7 @@ Three entry points:
 ``trace_exact_at``  (method "exact" in ``optical_depth`` while reads per ray are few)  tau only at the radii an
     interpolation will read (``sphtau.interpolate.query_radii``), uniform rays. Candidates are listed per group of
     4**READ_GROUP_LEVELS rays (``read_groups``: the overlap search above on the groups' centre rays with supports
-    widened by the group's angular radius, 4x fewer pairs), then each ray takes its group's candidates in one pass,
+    widened by the group's angular radius, ~3x fewer pairs), then each ray takes its group's candidates in one pass,
     no sorting: a kernel with no read radius inside its chord adds its tabulated full column to the radii beyond
     its exit (difference array), one around a radius is evaluated there in closed form (one log).
 
@@ -909,7 +909,8 @@ def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GR
     uniform ``rayset``'s): every particle whose support may meet the segment [r_start, ray_end] of any ray of the
     group. The group's centre ray meets the support inflated by (r + 2h) * rho (rho: the largest angle between a
     group centre and its rays) whenever one of its rays meets the support, so ``_find_overlaps`` on the centre
-    rays with h -> h + (r + 2h) rho / 2 lists them all, at 4**levels fewer pairs than the rays themselves.
+    rays with h -> h + (r + 2h) rho / 2 lists them all: ~3x fewer pairs than the rays' own at levels = 1
+    (4x fewer groups, ~1.4x more candidates per ray than overlaps in the benchmark wind).
     Returns (group_of (nray,), g_off, gparts, members, (rel, r2, h, 1/h, weight) of the members); code lengths."""
     order = int(rayset.lookup_order)
     go = max(0, order - int(levels))
