@@ -125,29 +125,39 @@ def column_setup(q):
 
 
 @njit(cache=True)
-def _column_from(q, z, half, split):
-    """G(q, z) from the half-line total ``half`` = F(q, inf) and ``split`` = pin - pout of ``column_setup(q)``:
-    one sqrt and one log (the shared body of ``column_eval`` and ``column_at``)."""
+def _half_line(q, az, half, split):
+    """(F(q, az), r): the half-line integral int_0^az f(sqrt(q^2 + z^2)) dz for az >= 0 from ``half`` = F(q, inf)
+    and ``split`` = pin - pout of ``column_setup(q)``, and r = sqrt(q^2 + az^2) (RADKERN beyond the support):
+    one sqrt and one log. The one body behind ``column_eval``, ``column_at`` and ``column_eval_derivs``, so that
+    all three give bitwise the same G (a ray's tau at its start is exactly 0)."""
     q2 = q * q
-    az = abs(z)
     r2 = q2 + az * az
     if r2 >= RADKERN2:
-        f = half
-    else:
-        r = np.sqrt(r2)
-        ash = np.log((az + r) / q) if q > 0.0 else 0.0
-        i2 = q2 * az + az * az * az / 3.0
-        i3 = 0.25 * az * r * r * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
-        if r2 <= 1.0:
-            f = az - 1.5 * i2 + 0.75 * i3
-        else:
-            f = split + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
-            if f > half:
-                f = half
+        return half, RADKERN
+    r = np.sqrt(r2)
+    ash = np.log((az + r) / q) if q > 0.0 else 0.0
+    i2 = q2 * az + az * az * az / 3.0
+    i3 = 0.25 * az * r * r * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
+    if r2 <= 1.0:
+        return az - 1.5 * i2 + 0.75 * i3, r
+    f = split + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
+    return (half if f > half else f), r
+
+
+@njit(cache=True)
+def _signed(z, half, f):
+    """G = C_NORM (half + F) for z >= 0, C_NORM (half - F) (clipped at 0) for z < 0."""
     if z >= 0.0:
         return C_NORM * (half + f)
     g = C_NORM * (half - f)
     return g if g > 0.0 else 0.0
+
+
+@njit(cache=True)
+def _column_from(q, z, half, split):
+    """G(q, z) from ``half`` and ``split`` (see ``_half_line``)."""
+    f, _ = _half_line(q, abs(z), half, split)
+    return _signed(z, half, f)
 
 
 @njit(cache=True)
@@ -262,36 +272,15 @@ def partial_column_kernel(q, z):
 def column_eval_derivs(q, z, za, zb, pin, pout, half):
     """(G(q, z), dG/dz, d2G/dz2) from the constants of ``column_setup(q)``: the partial column, the
     normalised kernel C_NORM f(r) on the line and its z-derivative C_NORM f'(r) z / r, r = sqrt(q^2 + z^2)."""
-    az = abs(z)
-    if az >= zb:
-        if z >= 0.0:
-            return 2.0 * C_NORM * half, 0.0, 0.0
-        return 0.0, 0.0, 0.0
-    q2 = q * q
-    z2 = az * az
-    r = np.sqrt(q2 + z2)
-    ash = 0.0
-    if q > 0.0:
-        ash = np.log((az + r) / q)
-    i2 = q2 * az + z2 * az / 3.0
-    i3 = 0.25 * az * r * r * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
-    if az <= za and q < 1.0:
-        f = az - 1.5 * i2 + 0.75 * i3
+    f, r = _half_line(q, abs(z), half, pin - pout)
+    g = _signed(z, half, f)
+    if r >= RADKERN:
+        return g, 0.0, 0.0
+    if r <= 1.0:
         rate = 1.0 - 1.5 * r * r + 0.75 * r * r * r
         curv = z * (-3.0 + 2.25 * r)            # f'(r) z / r with f'(r)/r = -3 + 9/4 r
     else:
-        i1 = 0.5 * (az * r + q2 * ash)
-        f = pin + (2.0 * az - 3.0 * i1 + 1.5 * i2 - 0.25 * i3) - pout
-        if f > half:
-            f = half
         t = 2.0 - r
-        if t > 0.0:
-            rate = 0.25 * t * t * t
-            curv = -0.75 * t * t * z / r         # r >= 1 here
-        else:
-            rate = 0.0
-            curv = 0.0
-    if z >= 0.0:
-        return C_NORM * (half + f), C_NORM * rate, C_NORM * curv
-    g = C_NORM * (half - f)
-    return (g if g > 0.0 else 0.0), C_NORM * rate, C_NORM * curv
+        rate = 0.25 * t * t * t
+        curv = -0.75 * t * t * z / r             # r >= 1 here
+    return g, C_NORM * rate, C_NORM * curv
