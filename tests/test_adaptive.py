@@ -118,7 +118,7 @@ def test_mixed_kernel_equals_the_uniform_kernel_on_a_uniform_set():
         got = _interpolate_mixed_all(pts, 0.0, 0.0, 0.0, 1.0, np.ones(n, bool), np.zeros(n, bool), np.inf, np.nan,
                                      rs.frame, omin, 3, rs.lookup, rs.ray_order.astype(np.int64), off, nodes,
                                      rs.directions, rt.offsets, rt.distance, rt.tau, rt.end, rt.end_kind, rays, 2.0,
-                                     mixed_candidate_capacity(omin, 3))
+                                     mixed_candidate_capacity(omin, 3), 7)
         assert np.array_equal(got, ref)
 
 

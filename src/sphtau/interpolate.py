@@ -25,6 +25,7 @@ Defined values (documented in ``optical_depth``):
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -138,30 +139,41 @@ def _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_
     return val
 
 
+@njit(cache=True)
+def _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, out):
+    """Point i relative to the source: (rx, ry, rz, r) and whether it still needs the rays; dead, shadowed and
+    points inside r_start get their value in out[i] here."""
+    rx = positions[i, 0] - sx
+    ry = positions[i, 1] - sy
+    rz = positions[i, 2] - sz
+    r = np.sqrt(rx * rx + ry * ry + rz * rz)
+    if not alive[i]:
+        out[i] = dead_value
+        return rx, ry, rz, r, False
+    if shadow[i]:
+        out[i] = shadow_value
+        return rx, ry, rz, r, False
+    if r <= r_start:
+        out[i] = 0.0
+        return rx, ry, rz, r, False
+    return rx, ry, rz, r, True
+
+
 @njit(parallel=True, cache=True)
 def _interpolate_all(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value,
-                     frame, nside, lookup, directions, offsets, distance, tau, end, end_kind, n_use, power):
+                     frame, nside, lookup, directions, offsets, distance, tau, end, end_kind, n_use, power, nchunk):
     n = positions.shape[0]
     out = np.empty(n)
-    for i in prange(n):
-        if not alive[i]:
-            out[i] = dead_value
-            continue
-        if shadow[i]:
-            out[i] = shadow_value
-            continue
-        rx = positions[i, 0] - sx
-        ry = positions[i, 1] - sy
-        rz = positions[i, 2] - sz
-        r = np.sqrt(rx * rx + ry * ry + rz * rz)
-        if r <= r_start:
-            out[i] = 0.0
-            continue
+    for c in prange(nchunk):
         cand = np.empty(9, dtype=np.int64)
         cdist = np.empty(9)
         nb = np.empty(8, dtype=np.int64)
-        out[i] = _interpolate_one(rx, ry, rz, frame, nside, lookup, directions, offsets, distance, tau, end,
-                                  end_kind, n_use, power, cand, cdist, nb)
+        for i in range(c * n // nchunk, (c + 1) * n // nchunk):
+            rx, ry, rz, r, todo = _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
+                                               dead_value, out)
+            if todo:
+                out[i] = _interpolate_one(rx, ry, rz, frame, nside, lookup, directions, offsets, distance, tau,
+                                          end, end_kind, n_use, power, cand, cdist, nb)
     return out
 
 
@@ -336,32 +348,24 @@ def mixed_candidate_capacity(omin: int, omax: int) -> int:
 @njit(parallel=True, cache=True)
 def _interpolate_mixed_all(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, omin,
                            omax, lookup, ray_order, node_off, node_rays, directions, offsets, distance, tau, end,
-                           end_kind, n_use, power, ncap):
+                           end_kind, n_use, power, ncap, nchunk):
     n = positions.shape[0]
     out = np.empty(n)
-    for i in prange(n):
-        if not alive[i]:
-            out[i] = dead_value
-            continue
-        if shadow[i]:
-            out[i] = shadow_value
-            continue
-        rx = positions[i, 0] - sx
-        ry = positions[i, 1] - sy
-        rz = positions[i, 2] - sz
-        r = np.sqrt(rx * rx + ry * ry + rz * rz)
-        if r <= r_start:
-            out[i] = 0.0
-            continue
+    for c in prange(nchunk):
         cand = np.empty(ncap, dtype=np.int64)
         cdist = np.empty(ncap)
         nb = np.empty(8, dtype=np.int64)
-        vx = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
-        vy = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
-        vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
-        nc = mixed_candidates(rx, ry, rz, r, vx, vy, vz, omin, omax, lookup, ray_order, node_off, node_rays,
-                              directions, cand, cdist, nb)
-        out[i] = _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+        for i in range(c * n // nchunk, (c + 1) * n // nchunk):
+            rx, ry, rz, r, todo = _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
+                                               dead_value, out)
+            if not todo:
+                continue
+            vx = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
+            vy = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
+            vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
+            nc = mixed_candidates(rx, ry, rz, r, vx, vy, vz, omin, omax, lookup, ray_order, node_off, node_rays,
+                                  directions, cand, cdist, nb)
+            out[i] = _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
     return out
 
 
@@ -395,6 +399,14 @@ def check_interpolation(rays: int, weight_power) -> None:
         raise InputError(f"weight_power: k in the 1/d^k weights must be one of {ALLOWED_WEIGHT_POWERS}, got {weight_power!r}")
 
 
+POINT_CHUNKS_PER_THREAD = 16  # points are interpolated in contiguous chunks (scratch allocated once per chunk)
+
+
+def point_chunks(n: int) -> int:
+    """Number of contiguous point chunks for n points (scheduling only: results do not depend on it)."""
+    return max(1, min(int(n), POINT_CHUNKS_PER_THREAD * numba.get_num_threads()))
+
+
 def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, rayset: RaySet, raytau: RayTau, *,
                           rays: int = 4, weight_power: int = 2, alive: np.ndarray | None = None,
                           shadow: np.ndarray | None = None, shadow_value: float = np.inf,
@@ -418,9 +430,9 @@ def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, ra
                                       np.asarray(rayset.ray_order, dtype=np.int64), node_off, node_rays,
                                       rayset.directions, raytau.offsets, raytau.distance, raytau.tau, raytau.end,
                                       raytau.end_kind, int(rays), float(weight_power),
-                                      mixed_candidate_capacity(omin, omax))
+                                      mixed_candidate_capacity(omin, omax), point_chunks(n))
     return _interpolate_all(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], raytau.r_start,
                             alive, shadow, float(shadow_value), float(dead_value),
                             rayset.frame, np.int64(1) << rayset.lookup_order, rayset.lookup, rayset.directions,
                             raytau.offsets, raytau.distance, raytau.tau, raytau.end, raytau.end_kind,
-                            int(rays), float(weight_power))
+                            int(rays), float(weight_power), point_chunks(n))

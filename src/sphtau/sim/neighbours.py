@@ -21,6 +21,27 @@ NEIGH_CAP0 = 512      # initial size of the per-thread neighbour buffers (grown 
 
 
 @njit(cache=True)
+def _axis_shift(x, lo, length, reach, periodic):
+    """Periodic shift (0 or +-length) bringing the image of coordinate x within ``reach`` of the far face."""
+    if periodic:
+        if x - lo < reach:
+            return length
+        if lo + length - x < reach:
+            return -length
+    return 0.0
+
+
+@njit(cache=True)
+def _image_shifts(px, py, pz, reach, box_lo, box_len, periodic):
+    """Per axis the shift of ``_axis_shift`` and how many positions to query along it (1, or 2 with the shifted
+    image): (s0, s1, s2, n0, n1, n2)."""
+    s0 = _axis_shift(px, box_lo[0], box_len[0], reach, periodic[0])
+    s1 = _axis_shift(py, box_lo[1], box_len[1], reach, periodic[1])
+    s2 = _axis_shift(pz, box_lo[2], box_len[2], reach, periodic[2])
+    return s0, s1, s2, 2 if s0 != 0.0 else 1, 2 if s1 != 0.0 else 1, 2 if s2 != 0.0 else 1
+
+
+@njit(cache=True)
 def gather(data, px, py, pz, radius, hfac, reach, box_lo, box_len, periodic, idx, rx, ry, rz):
     """Tree slots of the particles b with |x_b - p'| < max(radius, hfac h_b) for p' = p and its periodic images
     within ``reach`` of a face; writes slots into ``idx`` and the separations p' - x_b into rx, ry, rz.
@@ -30,28 +51,7 @@ def gather(data, px, py, pz, radius, hfac, reach, box_lo, box_len, periodic, idx
     """
     pos = data[0]
     cap = idx.size
-    # shift options per axis: 0 and possibly one of +-1 box lengths
-    s0 = 0.0
-    s1 = 0.0
-    s2 = 0.0
-    if periodic[0]:
-        if px - box_lo[0] < reach:
-            s0 = box_len[0]
-        elif box_lo[0] + box_len[0] - px < reach:
-            s0 = -box_len[0]
-    if periodic[1]:
-        if py - box_lo[1] < reach:
-            s1 = box_len[1]
-        elif box_lo[1] + box_len[1] - py < reach:
-            s1 = -box_len[1]
-    if periodic[2]:
-        if pz - box_lo[2] < reach:
-            s2 = box_len[2]
-        elif box_lo[2] + box_len[2] - pz < reach:
-            s2 = -box_len[2]
-    n0 = 2 if s0 != 0.0 else 1
-    n1 = 2 if s1 != 0.0 else 1
-    n2 = 2 if s2 != 0.0 else 1
+    s0, s1, s2, n0, n1, n2 = _image_shifts(px, py, pz, reach, box_lo, box_len, periodic)
     count = 0
     for a in range(n0):
         qx = px + (s0 if a == 1 else 0.0)
@@ -181,27 +181,7 @@ def gather_cell(data, cx, cy, cz, radius, hfac, pad, reach, box_lo, box_len, per
     written are c' - x_b (c' = c or its periodic image), so that r_ab = (x_a - c) + (c' - x_b)."""
     pos = data[0]
     cap = idx.size
-    s0 = 0.0
-    s1 = 0.0
-    s2 = 0.0
-    if periodic[0]:
-        if cx - box_lo[0] < reach:
-            s0 = box_len[0]
-        elif box_lo[0] + box_len[0] - cx < reach:
-            s0 = -box_len[0]
-    if periodic[1]:
-        if cy - box_lo[1] < reach:
-            s1 = box_len[1]
-        elif box_lo[1] + box_len[1] - cy < reach:
-            s1 = -box_len[1]
-    if periodic[2]:
-        if cz - box_lo[2] < reach:
-            s2 = box_len[2]
-        elif box_lo[2] + box_len[2] - cz < reach:
-            s2 = -box_len[2]
-    n0 = 2 if s0 != 0.0 else 1
-    n1 = 2 if s1 != 0.0 else 1
-    n2 = 2 if s2 != 0.0 else 1
+    s0, s1, s2, n0, n1, n2 = _image_shifts(cx, cy, cz, reach, box_lo, box_len, periodic)
     count = 0
     for a in range(n0):
         qx = cx + (s0 if a == 1 else 0.0)
