@@ -36,6 +36,12 @@ from .rays.base import RaySet
 
 ALLOWED_RAYS = (1, 4, 9)
 ALLOWED_WEIGHT_POWERS = (1, 2, 3, 4)
+POINT_CHUNKS_PER_THREAD = 16  # points are interpolated in contiguous chunks (scratch allocated once per chunk)
+
+
+def point_chunks(n: int) -> int:
+    """Number of contiguous point chunks for n points (scheduling only: results do not depend on it)."""
+    return max(1, min(int(n), POINT_CHUNKS_PER_THREAD * numba.get_num_threads()))
 
 
 @njit(cache=True)
@@ -201,24 +207,26 @@ def _reads(cand, cdist, nc, n_use, r, ray_end, out):
 
 @njit(parallel=True, cache=True)
 def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup, directions, ray_end, n_use,
-                 pair_ray, pair_r):
-    for i in prange(positions.shape[0]):
-        for k in range(n_use):
-            pair_ray[i, k] = -1
-        if not evaluate[i]:
-            continue
-        rx = positions[i, 0] - sx
-        ry = positions[i, 1] - sy
-        rz = positions[i, 2] - sz
-        r = np.sqrt(rx * rx + ry * ry + rz * rz)  # as _interpolate_all computes it: the reads hit the samples
-        if r <= r_start:
-            continue
+                 pair_ray, pair_r, nchunk):
+    n = positions.shape[0]
+    for c in prange(nchunk):
         cand = np.empty(9, dtype=np.int64)
         cdist = np.empty(9)
         nb = np.empty(8, dtype=np.int64)
-        nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb)
-        _reads(cand, cdist, nc, n_use, r, ray_end, pair_ray[i])
-        pair_r[i] = r
+        for i in range(c * n // nchunk, (c + 1) * n // nchunk):
+            for k in range(n_use):
+                pair_ray[i, k] = -1
+            if not evaluate[i]:
+                continue
+            rx = positions[i, 0] - sx
+            ry = positions[i, 1] - sy
+            rz = positions[i, 2] - sz
+            r = np.sqrt(rx * rx + ry * ry + rz * rz)  # as _point_state computes it: the reads hit the samples
+            if r <= r_start:
+                continue
+            nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb)
+            _reads(cand, cdist, nc, n_use, r, ray_end, pair_ray[i])
+            pair_r[i] = r
 
 
 @njit(parallel=True, cache=True)
@@ -257,7 +265,7 @@ def query_radii(positions: np.ndarray, source_position: np.ndarray, rayset: RayS
     pair_r = np.zeros(n)
     _query_pairs(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], float(r_start), evaluate,
                  rayset.frame, np.int64(1) << rayset.lookup_order, rayset.lookup, rayset.directions,
-                 np.ascontiguousarray(ray_end, dtype=np.float64), int(rays), pair_ray, pair_r)
+                 np.ascontiguousarray(ray_end, dtype=np.float64), int(rays), pair_ray, pair_r, point_chunks(n))
     flat = pair_ray.ravel()
     used = flat >= 0
     ray_of = flat[used]
@@ -397,14 +405,6 @@ def check_interpolation(rays: int, weight_power) -> None:
         raise InputError(f"rays: number of rays used in the interpolation must be one of {ALLOWED_RAYS}, got {rays!r}")
     if weight_power not in ALLOWED_WEIGHT_POWERS:
         raise InputError(f"weight_power: k in the 1/d^k weights must be one of {ALLOWED_WEIGHT_POWERS}, got {weight_power!r}")
-
-
-POINT_CHUNKS_PER_THREAD = 16  # points are interpolated in contiguous chunks (scratch allocated once per chunk)
-
-
-def point_chunks(n: int) -> int:
-    """Number of contiguous point chunks for n points (scheduling only: results do not depend on it)."""
-    return max(1, min(int(n), POINT_CHUNKS_PER_THREAD * numba.get_num_threads()))
 
 
 def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, rayset: RaySet, raytau: RayTau, *,

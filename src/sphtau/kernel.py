@@ -218,7 +218,8 @@ def full_column_table() -> np.ndarray:
 def split_column_table() -> np.ndarray:
     """D(q) = int_0^za (f_inner - f_outer)(sqrt(q^2 + z^2)) dz = int_0^za (r - 1)^3 dz (0 for q >= 1), on the grid
     of ``full_column_table``: the constant joining the inner and outer antiderivatives at r = 1, for
-    ``column_at``. Smooth enough to tabulate: ~(1 - q^2)^3.5 at q -> 1, q^4 log q terms at q -> 0."""
+    ``column_at``. ~(1 - q^2)^3.5 at q -> 1 (tabulates to < 1e-14); a q^2 log q term at q -> 0, which the table
+    does not follow to that accuracy, so ``column_at`` uses the closed form below SPLIT_TABLE_MIN_Q."""
     return _table("split", _fill_split_column_table)
 
 
@@ -239,7 +240,7 @@ def q_lookup(q, table):
     t1 = t - 1.0
     t2 = t - 2.0
     t3 = t - 3.0
-    # the four Lagrange weights, factored, with multiplications only (a division costs ~10x)
+    # the four Lagrange weights, factored, with multiplications only
     return (t2 * t3 * (table[i0 + 1] * (0.5 * t) - table[i0] * (_SIXTH * t1))
             + t * t1 * (table[i0 + 3] * (_SIXTH * t2) - table[i0 + 2] * (0.5 * t3)))
 
