@@ -20,8 +20,8 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import InputError
-from .integrate.walk import STEP_EPS, _first_kernel_ahead, _query
-from .kernel import C_NORM, RADKERN, kernel_f
+from .integrate.walk import STEP_EPS, _first_kernel_ahead, _kappa_rho_and_next
+from .kernel import RADKERN
 
 DEFAULT_MAX_PARTICLES = 300_000  # live particles at most: the 3D triangulation of 3e5 points takes ~1 min, ~0.3 GB
 QUERY_BUFFER = 256                # initial scatter-query buffer per ray (grows on demand)
@@ -57,19 +57,10 @@ def delaunay_neighbours(positions: np.ndarray, *, max_particles: int = DEFAULT_M
 
 @njit(cache=True)
 def _kappa_rho(tree, pos, h, mass, kappa, px, py, pz, buf):
-    """kappa*rho at p: every particle whose support reaches p (scatter), as in the tree walk."""
-    count, buf = _query(tree, px, py, pz, 0.0, RADKERN, buf)
-    kr = 0.0
-    for k in range(count):
-        j = buf[k]
-        dx = pos[j, 0] - px
-        dy = pos[j, 1] - py
-        dz = pos[j, 2] - pz
-        d2 = dx * dx + dy * dy + dz * dz
-        hj = h[j]
-        if d2 < (RADKERN * hj) ** 2:
-            kr += mass[j] * kappa[j] * kernel_f(np.sqrt(d2) / hj) / (hj * hj * hj)
-    return kr * C_NORM, buf
+    """kappa*rho at p: every particle whose support reaches p (scatter), as in the tree walk (its
+    ``_kappa_rho_and_next`` with no search radius for the next particle)."""
+    kr, _, _, buf = _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, 0.0, 0.0, 0.0, 0.0, -1, 0.0, buf)
+    return kr, buf
 
 
 @njit(cache=True)
