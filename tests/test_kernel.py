@@ -99,7 +99,7 @@ def test_column_eval_derivs_matches_finite_differences():
         consts = column_setup(q)
         for z in np.linspace(-2.2, 2.2, 89):
             g, d1, d2 = column_eval_derivs(q, z, *consts)
-            assert g == pytest.approx(partial_column_kernel(q, z), abs=1e-15)  # same closed form, other sum order
+            assert g == partial_column_kernel(q, z)  # one body (kernel._half_line): bitwise equal
             assert d1 == pytest.approx(_line_integrand(z, q), abs=1e-15)
             num = (_line_integrand(z + eps, q) - _line_integrand(z - eps, q)) / (2 * eps)
             assert d2 == pytest.approx(num, abs=1e-8)
