@@ -207,7 +207,46 @@ def test_opacity_predictor_uses_current_positions():
                                rtol=1e-13)
 
 
+def test_tau_every_traces_on_multiples_and_advances_tau_between():
+    """tau_every = 3: the ray tracer runs on steps 0, 3, 6 only (and at initialise); on the steps between, tau is
+    the last value advanced by kappa rho (r - r_last) with the previous step's kappa, clipped at 0."""
+    import sphtau.api as api
+
+    sim, rad, m = _wind_sim(n=3000, tau_every=3)
+    for k in range(len(sim.gas.x)):
+        sim.gas.v[k] = 0.02 * (sim.gas.x[k] - m.star.position)  # radial outflow, so r changes between steps
+    calls = []
+    real = api.optical_depth
+
+    def spy(*a, **kw):
+        calls.append(sim.nstep)
+        return real(*a, **kw)
+
+    api.optical_depth = spy
+    try:
+        sim.initialise()
+        for _ in range(7):
+            live = sim.gas.h > 0
+            tau_prev, r_prev, kappa_prev = (sim.aux["tau"].copy(), sim.aux["r_tau"].copy(),
+                                            sim.aux["kappa"].copy())
+            n_before = len(calls)
+            sim.step(1e-3)
+            if len(calls) == n_before:  # a step between traced ones: the advanced value
+                g = sim.gas
+                r = np.linalg.norm(g.x - sim.sinks.x[0], axis=1)
+                want = np.maximum(tau_prev + kappa_prev * g.rho * sim.units.column_to_cgs * (r - r_prev), 0.0)
+                np.testing.assert_allclose(sim.aux["tau"][live], want[live], rtol=1e-12, atol=0.0)
+                np.testing.assert_allclose(sim.aux["r_tau"][live], r[live], rtol=1e-15)
+    finally:
+        api.optical_depth = real
+    assert calls == [0, 0, 3, 6]
+    assert np.isnan(sim.aux["tau"][sim.gas.h < 0]).all() and (sim.aux["tau"][sim.gas.h > 0] >= 0).all()
+
+
 def test_parameter_validation():
+    for bad in (0, -1, True, 2.0):
+        with pytest.raises(InputError, match="tau_every"):
+            RadiationParams(tau_every=bad)
     with pytest.raises(InputError, match="tau_method"):
         RadiationParams(tau_method="inward")
     with pytest.raises(InputError, match="star_radius"):

@@ -86,6 +86,20 @@ def test_binary_wind_restart_with_accretion_is_bit_identical(tmp_path):
     assert resumed.bookkeeping()["exact"]
 
 
+def test_restart_between_traced_steps_is_bit_identical(tmp_path):
+    """tau_every = 3, snapshot after step 7 (one step past a traced one): the held tau, its radius and kappa are
+    in the snapshot and the step number decides when the tracer runs again."""
+    keys = dict(SMALL, tau_every=3)
+    full = _steps(_new(keys=keys), 13)
+    first = _steps(_new(keys=keys), 7)
+    resumed = restore_wind(read_snapshot(write_snapshot(first, tmp_path / "mid.h5")))
+    assert resumed.radiation.params.tau_every == 3
+    _steps(resumed, 6)
+    assert_same(full, resumed)
+    every = _steps(_new(), 13)                       # and it is a different run from tracing every step
+    assert not np.array_equal(every.aux["tau"], full.aux["tau"], equal_nan=True)
+
+
 def test_wind_restart_through_run_simulation(tmp_path):
     """The `sphtau sim run` path (build_simulation / run_simulation with kind = "snapshot") is bit-exact too."""
     def cfg(out, tmax, setup):

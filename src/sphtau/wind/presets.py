@@ -80,6 +80,7 @@ class WindConfig:
     tau_rays: int = 4
     tau_weight_power: int = 2
     predict_opacity: bool = True
+    tau_every: int = 1
     # the companion (sink 1)
     companion_mass_msun: float = 0.0
     separation_au: float = DUMP_SEPARATION_AU
@@ -195,7 +196,8 @@ def build_wind(cfg: WindConfig, params: HydroParams | None = None, units: UnitSy
             kappa_max=cfg.kappa_max, t_cond=cfg.t_cond, delta=cfg.delta, kappa_gas=cfg.kappa_gas,
             kappa_constant=cfg.kappa_constant, star_radius=cfg.r_eff_au * au, t_eff=cfg.t_eff,
             tau_method=cfg.tau_method, tau_order=cfg.tau_order, tau_rays=cfg.tau_rays,
-            tau_weight_power=cfg.tau_weight_power, predict_opacity=cfg.predict_opacity, source=0,
+            tau_weight_power=cfg.tau_weight_power, predict_opacity=cfg.predict_opacity,
+            tau_every=cfg.tau_every, source=0,
             companion=1 if (cfg.has_companion and cfg.shadow and cfg.companion_radius_au > 0) else None,
             companion_radius=cfg.companion_radius_au * au))
     cool = HICooling(t_max=cfg.cooling_t_max) if cfg.cooling else None
@@ -300,6 +302,7 @@ COMMENTS = {
     "tau_rays": "rays used in the interpolation to a particle (1, 4 or 9)",
     "tau_weight_power": "k of the 1/d^k interpolation weights",
     "predict_opacity": "tracer opacities at the current positions with predicted tau (false: last step's, PHANTOM)",
+    "tau_every": "trace tau every this many hydro steps (1: every step; between: tau advanced by kappa rho dr)",
     "companion_mass_msun": "companion mass [Msun] (0: single star)",
     "separation_au": "circular-orbit separation [au] (centre-of-mass frame, stars on the x axis)",
     "companion_racc_au": "companion accretion radius [au]",
@@ -375,7 +378,7 @@ def preset_toml(name: str, *, tmax: float | None = None, dt_output: float | None
                                                            "seed", "dt_fraction", "f_acc")),
               ("radiation and dust", ("alpha", "eddington", "attenuation", "opacity", "dust_temperature", "kappa_max", "t_cond", "delta",
                                       "kappa_gas", "kappa_constant", "tau_method", "tau_order", "tau_rays",
-                                      "tau_weight_power", "predict_opacity")),
+                                      "tau_weight_power", "predict_opacity", "tau_every")),
               ("the companion (sink 1)", ("companion_mass_msun", "separation_au", "companion_racc_au",
                                           "companion_radius_au", "shadow")),
               ("cooling", ("cooling", "cooling_t_max"))]

@@ -72,6 +72,10 @@ class RadiationParams:
     predict_opacity : give the ray tracer the opacity at the particles' current positions with tau predicted from
         the previous evaluation (True), instead of the previous step's opacity (False, PHANTOM); the latter shifts
         the condensation front outwards by the distance the gas moves in one step and lowers tau by ~kappa rho v dt.
+    tau_every : trace tau on the hydro steps whose step number is a multiple of this (1, the default: every step,
+        as thesis §3.5 and PHANTOM); on the steps between, tau is advanced from the last value along the radial
+        motion, tau + kappa rho dr (particles new since then start at 0, shadowed ones stay shadowed): a trade of
+        accuracy for speed (measured in docs/benchmarks.md).
     source : index of the primary (the light source) among the sinks.
     companion : index of the companion sink (None: no shadow); companion_radius [code length]: its opaque sphere.
     """
@@ -93,6 +97,7 @@ class RadiationParams:
     tau_rays: int = TAU_RAYS
     tau_weight_power: int = TAU_WEIGHT_POWER
     predict_opacity: bool = True
+    tau_every: int = 1
     source: int = 0
     companion: int | None = None
     companion_radius: float = 0.0
@@ -121,6 +126,9 @@ class RadiationParams:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise InputError(f"radiation.{name}: expected an integer >= 0, got {v!r}")
+        v = self.tau_every
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise InputError(f"radiation.tau_every: expected an integer >= 1 (hydro steps), got {v!r}")
         if self.companion is not None and (isinstance(self.companion, bool) or not isinstance(self.companion, int)
                                            or self.companion < 0 or self.companion == self.source):
             raise InputError(f"radiation.companion: expected a sink index other than source, got {self.companion!r}")
@@ -281,6 +289,19 @@ class WindRadiation:
             out[ok] = self.opacity(r[ok], tau_pred)[1]
         return out
 
+    def _advanced_tau(self, sim, r) -> np.ndarray:
+        """tau on a step between traced ones (``tau_every`` > 1): the last value advanced along the radial motion,
+        tau + kappa rho (r - r_last) (>= 0); particles without a last value (new) get 0, dead ones NaN."""
+        g = sim.gas
+        live = g.h > 0
+        tau_old = sim.aux["tau"]
+        r_old = sim.aux["r_tau"]
+        out = np.where(live, 0.0, np.nan)
+        ok = live & np.isfinite(r_old) & ~np.isnan(tau_old)
+        dtau = sim.aux["kappa"][ok] * g.rho[ok] * sim.units.column_to_cgs * (r[ok] - r_old[ok])
+        out[ok] = np.maximum(tau_old[ok] + dtau, 0.0)
+        return out
+
     # the hook -------------------------------------------------------------------------------------------------
     def __call__(self, sim, tree) -> None:
         """Step hook: tau (if attenuated), T_d and kappa for every live particle, into sim.aux."""
@@ -299,7 +320,9 @@ class WindRadiation:
         kappa = sim.aux["kappa"]
         self._fill_fresh(sim, r)
         t_tau = 0.0
-        if p.needs_tau and live.any():
+        if p.needs_tau and live.any() and sim.nstep % p.tau_every != 0:
+            tau[:] = self._advanced_tau(sim, r)
+        elif p.needs_tau and live.any():
             inside = np.count_nonzero(live & (r <= p.star_radius))
             if inside > MAX_INSIDE_FRACTION * np.count_nonzero(live):
                 new_tau = np.where(live, 0.0, np.nan)      # a wind still inside its star: nothing to attenuate
