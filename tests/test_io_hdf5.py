@@ -149,3 +149,23 @@ def test_file_sha256(tmp_path):
     e = tmp_path / "empty"
     e.write_bytes(b"")
     assert file_sha256(e) == hashlib.sha256(b"").hexdigest()
+
+
+def test_atomic_write_renames_on_success_and_removes_on_failure(tmp_path):
+    """The one temporary-file helper behind every writer (results, snapshots, PHANTOM dumps): the target appears
+    only complete, an existing target survives a failed write, and no temporary file is left either way."""
+    from sphtau.io.atomic import atomic_write
+
+    target = tmp_path / "out.bin"
+    with atomic_write(target) as tmp:
+        assert tmp.parent == tmp_path and tmp != target
+        tmp.write_bytes(b"new")
+        assert not target.exists()
+    assert target.read_bytes() == b"new"
+    for exc in (RuntimeError, KeyboardInterrupt):
+        with pytest.raises(exc):
+            with atomic_write(target) as tmp:
+                tmp.write_bytes(b"half")
+                raise exc("interrupted")
+        assert target.read_bytes() == b"new"
+        assert [q.name for q in tmp_path.iterdir()] == ["out.bin"]

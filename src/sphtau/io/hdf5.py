@@ -16,12 +16,12 @@ lists and tuples come back as lists.
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
+from .atomic import atomic_write
 
 FORMAT_NAME = "sphtau-result"   # value of the /tau dataset's 'format' attribute, identifying our files
 FORMAT_VERSION = 1
@@ -143,8 +143,7 @@ def write_result(path, *, tau, kappa, ids, attrs: dict, extra: dict | None = Non
                 raise InputError(f"extra[{name!r}]: object arrays cannot be stored")
         extras[name] = a
 
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_write(path) as tmp:
         with h5py.File(tmp, "w") as f:
             d = f.create_dataset("tau", data=t)
             d.attrs["format"] = FORMAT_NAME
@@ -158,11 +157,6 @@ def write_result(path, *, tau, kappa, ids, attrs: dict, extra: dict | None = Non
                     g.create_dataset(name, data=a)
             for key, v in encoded.items():
                 f.attrs[key] = v
-        os.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
     return path
 
 

@@ -16,13 +16,13 @@ Conventions
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
+from .atomic import atomic_write
 from ..opacity import BOWEN_DELTA, BOWEN_KAPPA_MAX, BOWEN_T_COND, KAPPA_GAS, bowen_kappa
 from ..particles import Particles, Sink
 from ..units import K_BOLTZMANN, M_HYDROGEN, UnitSystem
@@ -317,13 +317,6 @@ def write_phantom_with_tau(src_path, out_path, tau, *, column: str = "tau", over
         gas = gas.drop(columns="mass")  # made by sarracen from massoftype; not a dump array
     gas[column] = t
     sarracen = _sarracen()
-    out_dir = out_path.parent if str(out_path.parent) else Path(".")
-    tmp = str(out_dir / f".{out_path.name}.{os.getpid()}.tmp")
-    try:
-        sarracen.write_phantom(tmp, gas, sf if sf is not None and len(sf) else None)
-        os.replace(tmp, out_path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(out_path) as tmp:
+        sarracen.write_phantom(str(tmp), gas, sf if sf is not None and len(sf) else None)
     return out_path

@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
+from ..io.atomic import atomic_write
 from ..units import UnitSystem
 from .eos import temperature
 from .integrator import Simulation
@@ -51,10 +51,6 @@ def per_particle_aux(sim: Simulation) -> dict:
             if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == n and v.dtype.kind in "biuf"}
 
 
-def _atomic_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
 def write_snapshot(sim: Simulation, path, *, config: dict | None = None, overwrite: bool = True) -> Path:
     """Write the complete state of ``sim`` to the HDF5 file ``path`` (written to a temporary name, then renamed)."""
     import h5py
@@ -64,9 +60,8 @@ def write_snapshot(sim: Simulation, path, *, config: dict | None = None, overwri
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; refusing to overwrite it")
-    tmp = _atomic_path(path)
     g, s, p = sim.gas, sim.sinks, sim.params
-    try:
+    with atomic_write(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = FORMAT_NAME
             f.attrs["version"] = FORMAT_VERSION
@@ -92,11 +87,6 @@ def write_snapshot(sim: Simulation, path, *, config: dict | None = None, overwri
             ag = f.create_group(AUX_GROUP)
             for k, v in per_particle_aux(sim).items():
                 ag.create_dataset(k, data=v)
-        os.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
     return path
 
 
@@ -181,12 +171,6 @@ def write_phantom_dump(sim: Simulation, path, *, overwrite: bool = True) -> Path
         sinks = sarracen.SarracenDataFrame(pd.DataFrame({
             "x": s.x[:, 0], "y": s.x[:, 1], "z": s.x[:, 2], "m": s.m, "h": s.racc, "hsoft": s.hsoft,
             "maccreted": s.macc, "spinx": s.spin[:, 0], "spiny": s.spin[:, 1], "spinz": s.spin[:, 2], "lum": lum_code, "vx": s.v[:, 0], "vy": s.v[:, 1], "vz": s.v[:, 2]}))
-    tmp = _atomic_path(path)
-    try:
+    with atomic_write(path) as tmp:
         sarracen.write_phantom(str(tmp), sdf, sinks)
-        os.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
     return path
