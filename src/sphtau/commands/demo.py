@@ -11,7 +11,7 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="compute tau on the built-in synthetic binary AGB wind and draw it",
                        description="Build the built-in binary AGB wind model, compute tau for every particle, compare "
                                    "with the references on a subsample, print a table and write a figure.")
-    p.add_argument("--particles", type=int, default=100_000, help="number of SPH particles (1e4 to 1e6; default 1e5)")
+    p.add_argument("--particles", type=int, default=100_000, help="number of SPH particles (1e3 to 1e7; default 1e5)")
     p.add_argument("--order", type=int, default=5, help="HEALPix order: 12*4**order rays (default 5)")
     p.add_argument("--rays", type=int, default=4, choices=(1, 4, 9), help="rays in the interpolation (default 4)")
     p.add_argument("--weight-power", type=int, default=2, choices=(1, 2, 3, 4), help="k of the 1/d^k weights (default 2)")
@@ -82,13 +82,10 @@ def run(args) -> int:
     refs["IRS (thesis walk inwards)"] = api.optical_depth(p, model.star, method="inward", companion=model.companion,
                                                           sample=sample, tree=tree)[sample]
     t_irs = status.done()
-    try:
-        status(f"exact line-integral reference on {sample.size} particles")
-        refs["exact line integral"] = api.optical_depth(p, model.star, method="exact-inward",
-                                                        companion=model.companion, sample=sample)[sample]
-        status.done()
-    except ImportError:
-        status.done("(exact integrator not available)")
+    status(f"exact line-integral reference on {sample.size} particles")
+    refs["exact line integral"] = api.optical_depth(p, model.star, method="exact-inward", companion=model.companion,
+                                                    sample=sample)[sample]
+    status.done()
     pts = trace.tau.points_per_ray
     live_tau = tau[p.alive]
     finite = live_tau[np.isfinite(live_tau)]
