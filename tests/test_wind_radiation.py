@@ -243,6 +243,39 @@ def test_tau_every_traces_on_multiples_and_advances_tau_between():
     assert np.isnan(sim.aux["tau"][sim.gas.h < 0]).all() and (sim.aux["tau"][sim.gas.h > 0] >= 0).all()
 
 
+def test_held_steps_follow_the_companion_shadow():
+    """Between traced steps with a companion: particles now in its shadow get inf, particles it has left (held
+    inf) get their exact line integral, the others the advanced value."""
+    from sphtau.geometry import in_shadow, make_geometry
+    from sphtau.integrate.exact import exact_tau_points
+
+    sim, rad, m = _wind_sim(n=4000, companion=True, tau_every=2, companion_radius=0.6)  # a wide shadow
+    sim.initialise()                                   # nstep 0: traced
+    g = sim.gas
+    live = g.h > 0
+    src, comp = rad._light_sinks(sim)
+    geo = make_geometry(src, None, comp, None)
+    shade = live & in_shadow(g.x, geo)
+    assert shade.sum() > 10 and np.isinf(sim.aux["tau"][shade]).all()
+    # pretend the shadow was elsewhere at the last trace: some lit particles held inf, some shadowed ones finite
+    lit = np.flatnonzero(live & ~shade)[:25]
+    dark = np.flatnonzero(shade)[:10]
+    sim.aux["tau"][lit] = np.inf
+    sim.aux["tau"][dark] = 0.3
+    sim.nstep = 1                                      # a held step
+    r = np.linalg.norm(g.x - m.star.position, axis=1)
+    kap = np.where(live, rad._tracer_opacity(sim, r), 0.0)
+    want_lit = exact_tau_points(Particles(g.x, g.h, g.m, kap, sim.units), m.star.position, m.star.radius, g.x[lit])
+    before = sim.aux["tau"].copy()
+    rad(sim, None)
+    tau = sim.aux["tau"]
+    assert np.isinf(tau[shade]).all()
+    np.testing.assert_allclose(tau[lit], want_lit, rtol=1e-13)
+    rest = live & ~shade
+    rest[lit] = False
+    assert np.array_equal(tau[rest], np.maximum(before[rest], 0.0))   # positions unchanged: dr = 0
+
+
 def test_parameter_validation():
     for bad in (0, -1, True, 2.0):
         with pytest.raises(InputError, match="tau_every"):

@@ -74,8 +74,9 @@ class RadiationParams:
         the condensation front outwards by the distance the gas moves in one step and lowers tau by ~kappa rho v dt.
     tau_every : trace tau on the hydro steps whose step number is a multiple of this (1, the default: every step,
         as thesis §3.5 and PHANTOM); on the steps between, tau is advanced from the last value along the radial
-        motion, tau + kappa rho dr (particles new since then start at 0, shadowed ones stay shadowed): a trade of
-        accuracy for speed (measured in docs/benchmarks.md).
+        motion, tau + kappa rho dr (particles new since then start at 0; with a companion, particles now in its
+        shadow get inf and those it has left their exact line integral): a trade of accuracy for speed (measured in
+        docs/benchmarks.md).
     source : index of the primary (the light source) among the sinks.
     companion : index of the companion sink (None: no shadow); companion_radius [code length]: its opaque sphere.
     """
@@ -289,6 +290,43 @@ class WindRadiation:
             out[ok] = self.opacity(r[ok], tau_pred)[1]
         return out
 
+    def _light_sinks(self, sim):
+        """(the primary as a sphtau Sink, the companion's opaque sphere as a Sink or None) for the tracer."""
+        from ..particles import Sink
+
+        p = self.params
+        xs, ms, _, lum = self._source(sim)
+        src = Sink(xs, ms, p.star_radius, lum, name="primary")
+        comp = None
+        if p.companion is not None and p.companion < sim.sinks.n and p.companion_radius > 0:
+            comp = Sink(sim.sinks.x[p.companion], float(sim.sinks.m[p.companion]), p.companion_radius, 0.0,
+                        name="companion")
+        return src, comp
+
+    def _held_tau(self, sim, r, tree) -> np.ndarray:
+        """tau on a step between traced ones: ``_advanced_tau``, and with a companion its shadow where it is now:
+        particles inside it get inf, particles it has left get their exact line integral (method "exact-inward",
+        on the engine's tree; a few particles per step)."""
+        from ..geometry import in_shadow, make_geometry
+        from ..integrate.exact import exact_tau_points
+        from ..particles import Particles
+
+        out = self._advanced_tau(sim, r)
+        src, comp = self._light_sinks(sim)
+        if comp is None:
+            return out
+        g = sim.gas
+        live = g.h > 0
+        geo = make_geometry(src, None, comp, None)
+        shade = live & in_shadow(g.x, geo)
+        relit = live & ~shade & np.isinf(sim.aux["tau"])
+        out[shade] = np.inf
+        if relit.any():
+            kap = np.where(live, self._tracer_opacity(sim, r), 0.0)
+            out[relit] = exact_tau_points(Particles(g.x, g.h, g.m, kap, sim.units), geo.position, geo.r_start,
+                                          g.x[relit], tree=tree)
+        return out
+
     def _advanced_tau(self, sim, r) -> np.ndarray:
         """tau on a step between traced ones (``tau_every`` > 1): the last value advanced along the radial motion,
         tau + kappa rho (r - r_last) (>= 0); particles without a last value (new) get 0, dead ones NaN."""
@@ -306,14 +344,14 @@ class WindRadiation:
     def __call__(self, sim, tree) -> None:
         """Step hook: tau (if attenuated), T_d and kappa for every live particle, into sim.aux."""
         from ..api import optical_depth
-        from ..particles import Particles, Sink
+        from ..particles import Particles
 
         t0 = _time.perf_counter()
         p = self.params
         g = sim.gas
         self.ensure_arrays(sim)
         live = g.h > 0
-        xs, ms, _, lum = self._source(sim)
+        xs = self._source(sim)[0]
         d = g.x - xs
         r = np.sqrt(np.einsum("ij,ij->i", d, d))
         tau = sim.aux["tau"]
@@ -321,7 +359,9 @@ class WindRadiation:
         self._fill_fresh(sim, r)
         t_tau = 0.0
         if p.needs_tau and live.any() and sim.nstep % p.tau_every != 0:
-            tau[:] = self._advanced_tau(sim, r)
+            ta = _time.perf_counter()
+            tau[:] = self._held_tau(sim, r, tree)
+            t_tau = _time.perf_counter() - ta
         elif p.needs_tau and live.any():
             inside = np.count_nonzero(live & (r <= p.star_radius))
             if inside > MAX_INSIDE_FRACTION * np.count_nonzero(live):
@@ -329,11 +369,7 @@ class WindRadiation:
             else:
                 kap = np.where(live, self._tracer_opacity(sim, r), 0.0)
                 parts = Particles(g.x, g.h, g.m, kap, sim.units)
-                src = Sink(xs, ms, p.star_radius, lum, name="primary")
-                comp = None
-                if p.companion is not None and p.companion < sim.sinks.n and p.companion_radius > 0:
-                    comp = Sink(sim.sinks.x[p.companion], float(sim.sinks.m[p.companion]), p.companion_radius,
-                                0.0, name="companion")
+                src, comp = self._light_sinks(sim)
                 ta = _time.perf_counter()
                 new_tau = optical_depth(parts, src, method=p.tau_method, order=p.tau_order, rays=p.tau_rays,
                                         weight_power=p.tau_weight_power, companion=comp,
