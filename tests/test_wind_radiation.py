@@ -213,8 +213,7 @@ def test_tau_every_traces_on_multiples_and_advances_tau_between():
     import sphtau.api as api
 
     sim, rad, m = _wind_sim(n=3000, tau_every=3)
-    for k in range(len(sim.gas.x)):
-        sim.gas.v[k] = 0.02 * (sim.gas.x[k] - m.star.position)  # radial outflow, so r changes between steps
+    sim.gas.v[:] = 0.02 * (sim.gas.x - m.star.position)  # radial outflow, so r changes between steps
     calls = []
     real = api.optical_depth
 
