@@ -108,3 +108,17 @@ def test_cli_init_run_and_restart(tmp_path, capsys):
     assert sim.bookkeeping()["exact"] and sim.wind["n_injected"] >= n_inj
     # the CLI restart path takes the same route
     assert main(["sim", "run", str(path), "--no-progress", "--restart", str(snaps[1])]) == 0
+
+
+def test_gas_dust_temperature_reaches_the_1d_solver():
+    """dust_temperature = "gas" must reach the 1D wind that the boundary shells follow: T_dust = T_gas along it,
+    so Bowen kappa follows the gas temperature (the wind differs from the radiative-T_d one)."""
+    from sphtau.sim.params import HydroParams
+    from sphtau.wind.presets import wind_solution
+
+    params = HydroParams()
+    gas = wind_solution(preset_config("spherical", dust_temperature="gas", r_out_au=6.0), params, n_points=200)
+    rad = wind_solution(preset_config("spherical", r_out_au=6.0), params, n_points=200)
+    np.testing.assert_array_equal(gas.T_dust, gas.T)
+    assert not np.allclose(rad.T_dust, rad.T)
+    assert abs(gas.v[-1] / rad.v[-1] - 1.0) > 1e-3

@@ -141,7 +141,8 @@ def wind_solution(cfg: WindConfig, params: HydroParams, *, attenuation: bool | N
     kw = dict(mdot=cfg.mdot_msun_yr * MSUN / YEAR, r0=cfg.r_eff_au * AU_MSUN.udist, mass=cfg.mass_msun * MSUN,
               luminosity=cfg.luminosity_lsun * LSUN if cfg.eddington else 0.0, t0=cfg.t_wind or cfg.t_eff,
               t_eff=cfg.t_eff, v0=cfg.v_ini_km_s * KM_S, gamma=params.gamma, mu=params.mu, alpha=cfg.alpha,
-              attenuation=att, r_out=r_max * AU_MSUN.udist, n_points=n_points or TRAJECTORY_POINTS)
+              attenuation=att, r_out=r_max * AU_MSUN.udist, n_points=n_points or TRAJECTORY_POINTS,
+              dust_temperature="gas" if cfg.dust_temperature == "gas" else None)
     if cfg.opacity == "constant":
         kw["kappa"] = cfg.kappa_constant
     else:
