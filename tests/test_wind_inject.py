@@ -12,7 +12,8 @@ from sphtau.sim import HydroParams
 from sphtau.units import AU_MSUN, KM_S, MSUN, PHANTOM_AU
 from sphtau.wind import solve_wind
 from sphtau.wind.inject import InjectionParams, Trajectory, WindSimulation
-from sphtau.wind.presets import WindConfig, build_wind
+from sphtau.wind.config import WindConfig
+from sphtau.wind.presets import build_wind
 
 
 def test_shell_size_spacing_cadence_and_mass():

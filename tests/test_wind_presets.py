@@ -12,7 +12,8 @@ from sphtau.sim.run import build_simulation
 from sphtau.sim.snapshot import read_snapshot
 from sphtau.wind import TABLE_4_1
 from sphtau.wind.inject import WindSimulation
-from sphtau.wind.presets import PRESETS, WindConfig, preset_config, preset_toml, restore_wind, write_preset
+from sphtau.wind.config import WindConfig
+from sphtau.wind.presets import PRESETS, preset_config, preset_toml, restore_wind, write_preset
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -76,11 +77,20 @@ def test_binary_setup_builds_and_runs(tmp_path):
 
 def test_config_errors_name_the_key():
     base = {"run": {"tmax": 1.0}, "setup": {"kind": "wind", "resolution": 2}}
-    cfg = parse_config({**base, "setup": {**base["setup"], "mdot_msun_yr": "lots"}})
-    with pytest.raises(InputError, match="mdot_msun_yr"):
-        build_simulation(cfg)
+    # the [setup] keys are validated when the configuration is parsed (before any build, compile or step), and
+    # the errors name the key as written in the TOML file
+    with pytest.raises(InputError, match=r"^\[setup\] mdot_msun_yr: expected a finite number, got 'lots'$"):
+        parse_config({**base, "setup": {**base["setup"], "mdot_msun_yr": "lots"}})
+    with pytest.raises(InputError, match=r"^\[setup\] tau_rays: must be 1, 4 or 9, got 3$"):
+        parse_config({**base, "setup": {**base["setup"], "tau_rays": 3}})
+    with pytest.raises(InputError, match=r"^\[setup\] tau_method: must be one of 'exact', 'outward', got 'walk'$"):
+        parse_config({**base, "setup": {**base["setup"], "tau_method": "walk"}})
+    with pytest.raises(InputError, match=r"\[setup\] tau_every: must be >= 1, got 0"):
+        parse_config({**base, "setup": {**base["setup"], "tau_every": 0}})
+    with pytest.raises(InputError, match=r"\[setup\] opacity: must be one of 'bowen', 'constant'"):
+        parse_config({**base, "setup": {**base["setup"], "opacity": "grey"}})
     with pytest.raises(InputError, match="unknown key 'mdot'"):
-        build_simulation(parse_config({**base, "setup": {**base["setup"], "mdot": 1.0}}))
+        parse_config({**base, "setup": {**base["setup"], "mdot": 1.0}})
     with pytest.raises(InputError, match="racc_au"):
         WindConfig(racc_au=2.0)
     with pytest.raises(InputError, match="preset"):

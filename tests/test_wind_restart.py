@@ -160,3 +160,19 @@ def test_snapshot_stores_per_particle_aux_only(tmp_path):
         f["aux/my_field"] = np.ones(n - 1)
     with pytest.raises(InputError, match="aux/my_field"):
         read_snapshot(path)
+
+
+def test_a_wind_snapshot_names_its_restorer(tmp_path):
+    """The engine knows no wind: a wind snapshot continues as a WindSimulation through the setup registry, even in
+    a process that never imported sphtau.wind (the snapshot names the package that registers its restorer)."""
+    import subprocess
+    import sys
+
+    sim = build_wind(preset_config("spherical", resolution=2, fill_au=3.0, r_out_au=4.0, attenuation=False))
+    sim.initialise()
+    path = write_snapshot(sim, tmp_path / "w.h5")
+    code = ("import sys; from sphtau.sim.run import restart_simulation; "
+            "assert 'sphtau.wind' not in sys.modules; "
+            f"s = restart_simulation({str(path)!r}); print(type(s).__name__, s.gas.n)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["WindSimulation", str(sim.gas.n)]

@@ -20,6 +20,9 @@ OUTWARD_METHODS = ("outward", "exact", "adaptive")  # rays from the source + int
 INWARD_METHODS = ("inward", "exact-inward", "inward-delaunay")  # one ray per particle (references)
 METHODS = OUTWARD_METHODS + INWARD_METHODS
 DEFAULT_METHOD = "exact"  # exact kernel columns: ~5x more accurate than the walk at equal cost (bench_tau.py)
+DEFAULT_ORDER = 5  # HEALPix order of the rays (12 * 4^5 = 12,288): the thesis's and PHANTOM's choice
+DEFAULT_RAYS = 4  # rays in the interpolation to a particle (thesis §3.4.3)
+DEFAULT_WEIGHT_POWER = 2  # k of the 1/d^k interpolation weights
 SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
 # method "exact" evaluates tau only at the radii the interpolation reads while the reads per ray stay below this;
 # above it sampling whole rays is cheaper (a read costs ~57 kernel columns, a sampled ray ~35 nodes x ~70 kernels;
@@ -75,10 +78,10 @@ def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry) -
                          "source (code length units); check the source position and the units of r_start")
 
 
-def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, companion=None,
+def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER, companion=None,
                r_start=None, companion_radius=None, tau_max: float = np.inf, rayset: RaySet | None = None,
                tree=None, min_order=None, max_order=None, criterion=None, tolerance=None, read_by=None,
-               read_rays: int = 4) -> RayTrace:
+               read_rays: int = DEFAULT_RAYS) -> RayTrace:
     """Cast rays from the source and compute tau along each (stages 2-3).
 
     method : "outward" (the thesis walk), "exact" (exact kernel line integrals) or "adaptive" (exact integrals on
@@ -151,7 +154,8 @@ def _trace_adaptive(particles, geometry, rayset, tau_max, opts) -> RayTrace:
     return RayTrace(geometry, result.rays, result.tau, "adaptive", result)
 
 
-def tau_at_particles(particles: Particles, trace: RayTrace, *, rays: int = 4, weight_power: int = 2,
+def tau_at_particles(particles: Particles, trace: RayTrace, *, rays: int = DEFAULT_RAYS,
+                     weight_power: int = DEFAULT_WEIGHT_POWER,
                      shadow_value: float = SHADOW_TAU) -> np.ndarray:
     """Interpolate tau from the rays of ``trace`` to every particle (stage 4); dead particles get DEAD_TAU."""
     check_interpolation(rays, weight_power)
@@ -189,8 +193,9 @@ def sample_indices(particles: Particles, sample, seed: int = 0) -> np.ndarray:
     return np.sort(idx)
 
 
-def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, rays: int = 4,
-                  weight_power: int = 2, companion=None, r_start=None, companion_radius=None,
+def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER,
+                  rays: int = DEFAULT_RAYS, weight_power: int = DEFAULT_WEIGHT_POWER, companion=None, r_start=None,
+                  companion_radius=None,
                   shadow_value: float = SHADOW_TAU, tau_max: float = np.inf, sample=None, seed: int = 0,
                   tree=None, min_order=None, max_order=None, criterion=None, tolerance=None,
                   delaunay_max_particles=None) -> np.ndarray:

@@ -135,10 +135,16 @@ def check_value(where: str, ftype: str, s: Setting, v):
 
 def check_settings(obj, section: str) -> None:
     """Validate (and normalise in place) every declared setting of the frozen dataclass ``obj``; errors name the
-    key as the user wrote it: ``"{section} {name}: ..."`` (e.g. ``"[setup] tau_rays: must be 1, 4 or 9, got 3"``)."""
+    key as the user wrote it: ``"{section} {name}: ..."`` (no space after a section ending in "."; e.g. ``"[setup] tau_rays: must be 1, 4 or 9, got 3"``)."""
+    sep = "" if section.endswith(".") else " "
     for f, s in declared(obj):
-        v = check_value(f"{section} {f.name}", str(f.type), s, getattr(obj, f.name))
+        v = check_value(f"{section}{sep}{f.name}", type_name(f), s, getattr(obj, f.name))
         object.__setattr__(obj, f.name, v)
+
+
+def type_name(f) -> str:
+    """The type of a dataclass field as a name ("float", "int", ...), whether annotated as a string or a class."""
+    return f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
 
 
 def default_of(f):

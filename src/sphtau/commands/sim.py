@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import sys
 
+from .. import wind as _wind  # noqa: F401  (registers [setup] kind = "wind" with the engine)
+
 
 def register(sub) -> None:
     p = sub.add_parser("sim", help="run the SPH hydrodynamics engine",
@@ -68,8 +70,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..errors import InputError
     from ..sim.config import load_config
-    from ..sim.run import build_simulation, run_simulation
-    from ..sim.snapshot import read_snapshot
+    from ..sim.run import build_simulation, restart_simulation, run_simulation
 
     cfg = load_config(args.config)
     if args.threads is not None:
@@ -81,11 +82,7 @@ def run(args) -> int:
 
         numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))
     if args.restart:
-        sim = read_snapshot(args.restart)
-        if sim.aux.get("setup", {}).get("name") == "wind":      # continue a wind run with its wind physics
-            from ..wind.presets import restore_wind
-
-            sim = restore_wind(sim)
+        sim = restart_simulation(args.restart)
     else:
         sim = build_simulation(cfg)
     print(f"sphtau sim: {sim.gas.n_live} gas particles, {sim.sinks.n} sinks, t = {sim.time:.6g} -> {cfg.tmax:.6g}, "

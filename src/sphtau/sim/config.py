@@ -12,7 +12,7 @@ Example (all times in code units)::
     max_steps = 1000000   # stop after this many steps
 
     [setup]
-    kind = "sod"          # sod | sedov | kepler | rotating_sphere | wind | snapshot
+    kind = "sod"          # a registered setup (sphtau.sim.registry): sod | sedov | kepler | rotating_sphere | wind | snapshot
     n_cells_left = 32     # further keys are the arguments of the setup function (sphtau.sim.setups)
     # kind = "snapshot" takes: file = "run_00004.h5"  (a sphtau snapshot: continue from it)
 
@@ -31,7 +31,9 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..units import UnitSystem
+from . import setups as _setups  # noqa: F401  (registers the validation problems)
 from .params import HydroParams
+from .registry import get_setup
 
 RUN_DEFAULTS = {"tmax": None, "dt_output": 0.0, "output_dir": ".", "name": "snap", "phantom_dumps": False,
                 "threads": None, "max_steps": 10 ** 9}
@@ -106,9 +108,13 @@ def parse_config(d: dict, base: Path = Path(".")) -> RunConfig:
         raise InputError(f"config [run] max_steps: expected an integer >= 0, got {max_steps!r}")
     setup = dict(d.get("setup", {}))
     if "kind" not in setup:
-        raise InputError("config [setup]: 'kind' is required (sod, sedov, kepler, rotating_sphere, wind, snapshot)")
-    if setup["kind"] == "snapshot" and "file" in setup:
-        setup["file"] = str((base / setup["file"]).resolve()) if not Path(setup["file"]).is_absolute() else setup["file"]
+        raise InputError("config [setup]: 'kind' is required (a registered setup, e.g. sod, sedov, wind; or snapshot)")
+    if setup["kind"] == "snapshot":
+        if "file" in setup:
+            f = setup["file"]
+            setup["file"] = str((base / f).resolve()) if isinstance(f, str) and not Path(f).is_absolute() else f
+    else:                    # the setup's keys are checked now, before anything is built or compiled
+        get_setup(setup["kind"]).check({k: v for k, v in setup.items() if k != "kind"})
     hydro_d = d.get("hydro", {})
     if not isinstance(hydro_d, dict):
         raise InputError("config [hydro]: expected a table")

@@ -101,6 +101,21 @@ class Simulation:
         if self.box.any_periodic:
             self.box.wrap(self.gas.x)
 
+    def continue_from(self, other: "Simulation") -> None:
+        """Take over the dynamical state of ``other`` (e.g. the plain Simulation read from a snapshot): gas,
+        sinks, time, step counter, timestep limits, potential energy and the per-particle aux arrays; the engine's
+        derived per-particle state is reset to match the new particle arrays."""
+        self.gas = other.gas
+        self.sinks = other.sinks
+        self.time = other.time
+        for k in ("nstep", "dt_hydro", "dt_ext", "dt_last", "epot"):
+            setattr(self, k, getattr(other, k))
+        n = self.gas.n
+        for k, v in other.aux.items():          # per-particle arrays (the snapshot's /aux)
+            if isinstance(v, np.ndarray) and v.shape[:1] == (n,):
+                self.aux[k] = v
+        self._omega2 = np.zeros(n)
+
     # ----------------------------------------------------------------------------------- derivatives
     def initialise(self) -> None:
         """Compute the external and hydro derivatives and both timestep limits at the current state."""

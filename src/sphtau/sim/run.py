@@ -9,7 +9,6 @@ timings in wall seconds).
 """
 from __future__ import annotations
 
-import inspect
 import math
 import signal
 import sys
@@ -17,17 +16,31 @@ import time as _time
 from pathlib import Path
 
 from ..errors import InputError
-from . import setups
 from .config import RunConfig
 from .external import as_external_force
 from .integrator import Simulation
+from .registry import get_setup
 from .snapshot import read_snapshot, write_phantom_dump, write_snapshot
 
-SETUPS = {"sod": setups.sod_tube, "sedov": setups.sedov_blast, "kepler": setups.kepler_binary,
-          "rotating_sphere": setups.rotating_sphere}
 TIME_RTOL = 1e-12        # a step ending this close (relative) to an output time lands on it
 LOG_COLUMNS = ("step", "time", "dt", "nsub", "n_live", "ekin", "eint", "epot", "etot", "px", "py", "pz", "lx",
                "ly", "lz", "t_tree", "t_density", "t_hook", "t_force", "t_ext", "t_step")
+
+
+def restart_simulation(path, external=(), hooks=()) -> Simulation:
+    """The simulation continuing the sphtau snapshot ``path``: read, then restored by the setup that wrote it
+    (``aux["setup"]``: its registered ``restore``, e.g. the wind's injection and radiation; setups without one
+    continue as the plain engine). ``external`` forces go before the setup's own, ``hooks`` after them."""
+    sim = read_snapshot(path)
+    setup = sim.aux.get("setup", {})
+    name = setup.get("name")
+    if name is not None:
+        entry = get_setup(name, setup.get("module", ""))
+        if entry.restore is not None:
+            sim = entry.restore(sim)
+    sim.external = [as_external_force(f) for f in external] + list(sim.external)
+    sim.hooks = list(sim.hooks) + list(hooks)
+    return sim
 
 
 def build_simulation(cfg: RunConfig, external=(), hooks=()) -> Simulation:
@@ -37,27 +50,8 @@ def build_simulation(cfg: RunConfig, external=(), hooks=()) -> Simulation:
     if kind == "snapshot":
         if set(setup) - {"file"} or "file" not in setup:
             raise InputError("config [setup]: kind = \"snapshot\" takes exactly one key, file")
-        sim = read_snapshot(setup["file"], external=external, hooks=hooks)
-        if sim.aux.get("setup", {}).get("name") == "wind":     # continue a wind run with its wind physics
-            from ..wind.presets import restore_wind
-
-            sim = restore_wind(sim, external=external, hooks=hooks)
-        return sim
-    if kind == "wind":                      # the wind physics lives in sphtau.wind (imported on demand)
-        from ..wind.presets import wind_setup as func
-    elif kind not in SETUPS:
-        raise InputError(f"config [setup] kind: unknown setup {kind!r} (known: {', '.join(SETUPS)}, wind, snapshot)")
-    else:
-        func = SETUPS[kind]
-    sig = inspect.signature(func)
-    bad = sorted(set(setup) - (set(sig.parameters) - {"params", "units"}))
-    if bad:
-        raise InputError(f"config [setup]: unknown key {bad[0]!r} for kind {kind!r} "
-                         f"(known: {', '.join(p for p in sig.parameters if p not in ('params', 'units'))})")
-    kwargs = dict(setup, params=cfg.hydro)
-    if "units" in sig.parameters and cfg.units is not None:
-        kwargs["units"] = cfg.units
-    sim = func(**kwargs)
+        return restart_simulation(setup["file"], external=external, hooks=hooks)
+    sim = get_setup(kind).build(setup, cfg.hydro, cfg.units)
     if cfg.units is not None:
         sim.units = cfg.units
     sim.external = list(sim.external) + [as_external_force(f) for f in external]

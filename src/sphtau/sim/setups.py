@@ -13,6 +13,7 @@ from ..errors import InputError
 from ..kernel import C_NORM
 from .integrator import Simulation
 from .params import HydroParams
+from .registry import function_setup
 from .state import Box, GasState, SinkState
 from ..units import CGS, UnitSystem
 
@@ -160,3 +161,8 @@ def rotating_sphere(n_cells: int = 10, radius: float = 1.0, rho0: float = 1.0, u
     sim = Simulation(gas, None, p, None, CGS)
     sim.aux["setup"] = {"name": "rotating_sphere", "n_cells": n, "omega": omega}
     return sim
+
+
+for _name, _func in (("sod", sod_tube), ("sedov", sedov_blast), ("kepler", kepler_binary),
+                     ("rotating_sphere", rotating_sphere)):
+    function_setup(_name, _func)

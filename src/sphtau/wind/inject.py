@@ -44,6 +44,7 @@ Units: code units (G = 1) of the simulation; the 1D solution is cgs and converte
 from __future__ import annotations
 
 import math
+import warnings
 import time as _time
 from dataclasses import asdict, dataclass
 
@@ -336,6 +337,36 @@ class WindSimulation(Simulation):
                 self._create_shell(j, self.time - j * dt)
         self._update_boundary(None)
         super().initialise()
+        self._sync_state()
+
+    def continue_from(self, other: Simulation) -> None:
+        """Continue the plain Simulation ``other`` read from one of this wind's snapshots, bit for bit: the
+        engine state (:meth:`Simulation.continue_from`), the injector's counters (``aux["setup"]["wind_state"]``),
+        the per-particle shell index and boundary mask and the radiation's arrays (tau, kappa, T_dust, r_tau).
+        (The shell rotations are seeded by (seed, shell) and need no state.) A snapshot without the radiation
+        arrays (format version 1) is continued with a warning: the first hydro evaluation then computes tau with
+        unattenuated tracer opacities, close to but not bit for bit the uninterrupted run; without shell indices
+        they follow from the consecutive ids."""
+        state = other.aux.get("setup", {}).get("wind_state")
+        if state is None:
+            raise InputError("the snapshot holds no wind_state (counters); cannot continue the wind")
+        stored = {k for k, v in other.aux.items() if isinstance(v, np.ndarray) and v.shape[:1] == (other.gas.n,)}
+        super().continue_from(other)
+        self.wind.update(state)
+        if "wind_shell" not in stored:
+            self.aux["wind_shell"] = state["shell_first"] + self.gas.ids // self.injection.n_shell
+        self.aux["wind_shell"] = self.aux["wind_shell"].astype("int64")
+        if "wind_boundary" not in stored:
+            age = self.time - self.aux["wind_shell"] * self.injection.dt_shell
+            self.aux["wind_boundary"] = (self.gas.h > 0) & (age < self._release_age())
+        self.aux["wind_boundary"] = self.aux["wind_boundary"].astype(np.bool_)
+        if self.radiation is not None:
+            missing = [k for k in self.radiation.AUX_KEYS if k not in stored]
+            if missing and self.gas.n:
+                warnings.warn(f"the snapshot holds no {', '.join(missing)} (written before sphtau stored the "
+                              "radiation state); they are recomputed at the first hydro evaluation, so the run "
+                              "continues closely but not bit for bit", UserWarning, stacklevel=2)
+            self.radiation.ensure_arrays(self)
         self._sync_state()
 
     def _sync_state(self) -> None:

@@ -35,107 +35,55 @@ from __future__ import annotations
 
 import math
 import time as _time
-from dataclasses import asdict, dataclass
+from dataclasses import field, fields, make_dataclass
 
 import numpy as np
 from numba import njit, prange
 
 from ..errors import InputError
-from ..opacity import BOWEN_DELTA, BOWEN_KAPPA_MAX, BOWEN_T_COND, KAPPA_GAS, bowen_kappa
+from ..opacity import get_law
 from ..sim.eos import temperature
 from ..sim.external import ExternalForce
 from ..sim.gravity import soft_force
 from ..units import C_CGS, G_CGS, UnitSystem
+from ..validate import check_settings, setting
+from .config import RADIATION_KEYS, WindConfig
+from .dust import dilution_factor, dust_temperature
 
-TAU_METHODS = ("outward", "exact")
-OPACITIES = ("bowen", "constant")
-DUST_TEMPERATURES = ("radiative", "gas")  # T_d from the attenuated diluted stellar flux, or T_d = T_gas (PHANTOM)
-TAU_ORDER = 5              # HEALPix order of the default ray set (12 * 4^5 rays)
-TAU_RAYS = 4               # rays in the interpolation
-TAU_WEIGHT_POWER = 2       # k of the 1/d^k interpolation weights
 MAX_INSIDE_FRACTION = 0.5  # optical_depth refuses a cloud with more live particles than this inside r_start
+AUX_KEYS = ("tau", "kappa", "T_dust", "r_tau")  # per-particle arrays the radiation keeps in sim.aux
 
 
-@dataclass(frozen=True)
-class RadiationParams:
+def _config_field(name: str):
+    """A RadiationParams field taken over from the WindConfig setting ``name`` (same default, doc, bounds)."""
+    f = next(f for f in fields(WindConfig) if f.name == name)
+    return name, f.type, field(default=f.default, metadata=f.metadata)
+
+
+class _RadiationMethods:
     """Radiation and dust parameters (temperatures K, opacities cm^2/g, lengths code units).
 
-    alpha : fraction of the primary's gravity cancelled (F = -GM/r^2 (1 - alpha - Gamma e^-tau)).
-    eddington : include the dust Eddington factor Gamma at all (False: only the alpha term).
-    attenuation : multiply Gamma by exp(-tau) and use the attenuated dust temperature (needs tau each step).
-    opacity : "bowen" (kappa = Bowen(T_d) with kappa_max, t_cond, delta, kappa_gas) or "constant" (kappa_constant).
-    dust_temperature : "radiative" (T_d = T_eff (W exp(-tau))^(1/4)) or "gas" (T_d = the gas temperature, PHANTOM's
-        iget_tdust = 0; tau then only attenuates Gamma).
-    star_radius : R_star [code length] of the dilution factor and where the rays start (the primary's surface).
-    t_eff : stellar effective temperature [K].
-    tau_method, tau_order, tau_rays, tau_weight_power : optical-depth options (see sphtau.api.optical_depth).
-    predict_opacity : give the ray tracer the opacity at the particles' current positions with tau predicted from
-        the previous evaluation (True), instead of the previous step's opacity (False, PHANTOM); the latter shifts
-        the condensation front outwards by the distance the gas moves in one step and lowers tau by ~kappa rho v dt.
-    tau_every : trace tau on the hydro steps whose step number is a multiple of this (1, the default: every step,
-        as thesis §3.5 and PHANTOM); on the steps between, tau is advanced from the last value along the radial
-        motion, tau + kappa rho dr (particles new since then start at 0; with a companion, particles now in its
-        shadow get inf and those it has left their exact line integral): a trade of accuracy for speed (measured in
-        docs/benchmarks.md).
-    source : index of the primary (the light source) among the sinks.
-    companion : index of the companion sink (None: no shadow); companion_radius [code length]: its opaque sphere.
+    The physics keys (alpha, eddington, attenuation, opacity and its law's parameters, dust_temperature, t_eff,
+    tau_method, tau_order, tau_rays, tau_weight_power, predict_opacity, tau_every) are the wind's ``[setup]``
+    settings (:mod:`sphtau.wind.config`: doc, unit, default and bounds declared there once). In brief:
+    ``dust_temperature`` "radiative" is T_d = T_eff (W exp(-tau))^(1/4), "gas" is T_d = T_gas (PHANTOM's
+    iget_tdust = 0; tau then only attenuates Gamma); ``predict_opacity`` gives the ray tracer the opacity at the
+    particles' current positions with tau predicted from the previous evaluation (False: the previous step's
+    opacity, PHANTOM, which shifts the condensation front outwards by the distance the gas moves in one step);
+    ``tau_every`` > 1 traces tau on the hydro steps whose number is a multiple of it and advances it by
+    kappa rho dr in between (particles new since then start at 0; with a companion, particles now in its shadow
+    get inf and those it has left their exact line integral).
+
+    In code units: star_radius (R_star of the dilution factor; the rays start there), source (index of the
+    primary among the sinks), companion (index of the companion sink, None: no shadow), companion_radius (its
+    opaque sphere).
     """
 
-    alpha: float = 0.0
-    eddington: bool = True
-    attenuation: bool = True
-    opacity: str = "bowen"
-    dust_temperature: str = "radiative"
-    kappa_max: float = BOWEN_KAPPA_MAX
-    t_cond: float = BOWEN_T_COND
-    delta: float = BOWEN_DELTA
-    kappa_gas: float = KAPPA_GAS
-    kappa_constant: float = 0.0
-    star_radius: float = 1.0
-    t_eff: float = 3000.0
-    tau_method: str = "exact"
-    tau_order: int = TAU_ORDER
-    tau_rays: int = TAU_RAYS
-    tau_weight_power: int = TAU_WEIGHT_POWER
-    predict_opacity: bool = True
-    tau_every: int = 1
-    source: int = 0
-    companion: int | None = None
-    companion_radius: float = 0.0
-
     def __post_init__(self):
-        for name in ("alpha", "kappa_max", "t_cond", "delta", "kappa_gas", "kappa_constant", "star_radius", "t_eff",
-                     "companion_radius"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise InputError(f"radiation.{name}: expected a finite number, got {v!r}")
-            object.__setattr__(self, name, float(v))
-        for name in ("kappa_max", "kappa_gas", "kappa_constant", "companion_radius"):
-            if getattr(self, name) < 0:
-                raise InputError(f"radiation.{name}: must be >= 0, got {getattr(self, name)!r}")
-        for name in ("delta", "star_radius", "t_eff"):
-            if not getattr(self, name) > 0:
-                raise InputError(f"radiation.{name}: must be > 0, got {getattr(self, name)!r}")
-        if self.opacity not in OPACITIES:
-            raise InputError(f"radiation.opacity: must be one of {OPACITIES}, got {self.opacity!r}")
-        if self.dust_temperature not in DUST_TEMPERATURES:
-            raise InputError(f"radiation.dust_temperature: must be one of {DUST_TEMPERATURES}, "
-                             f"got {self.dust_temperature!r}")
-        if self.tau_method not in TAU_METHODS:
-            raise InputError(f"radiation.tau_method: must be one of {TAU_METHODS}, got {self.tau_method!r}")
-        for name in ("tau_order", "tau_rays", "tau_weight_power", "source"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-                raise InputError(f"radiation.{name}: expected an integer >= 0, got {v!r}")
-        v = self.tau_every
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise InputError(f"radiation.tau_every: expected an integer >= 1 (hydro steps), got {v!r}")
+        check_settings(self, "radiation.")
         if self.companion is not None and (isinstance(self.companion, bool) or not isinstance(self.companion, int)
                                            or self.companion < 0 or self.companion == self.source):
             raise InputError(f"radiation.companion: expected a sink index other than source, got {self.companion!r}")
-        for name in ("eddington", "attenuation", "predict_opacity"):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(f"radiation.{name}: expected true or false, got {getattr(self, name)!r}")
 
     @property
     def needs_tau(self) -> bool:
@@ -143,34 +91,32 @@ class RadiationParams:
         return self.attenuation and self.eddington
 
     @property
-    def bowen(self) -> dict:
-        return {"kappa_max": self.kappa_max, "t_cond": self.t_cond, "delta": self.delta, "kappa_gas": self.kappa_gas}
+    def law(self):
+        """The opacity law (sphtau.opacity registry)."""
+        return get_law(self.opacity, "radiation.opacity")
+
+    @property
+    def opacity_values(self) -> tuple:
+        """The law's parameter values, in its order."""
+        return tuple(getattr(self, k) for k in self.law.parameters)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+RadiationParams = make_dataclass(
+    "RadiationParams", [_config_field(k) for k in RADIATION_KEYS] + [
+        ("star_radius", float, setting(1.0, "R_star: dilution factor radius, where the rays start", "code length",
+                                       lo=0.0, lo_open=True)),
+        ("source", int, setting(0, "index of the primary (the light source) among the sinks", lo=0)),
+        ("companion", object, field(default=None)),
+        ("companion_radius", float, setting(0.0, "radius of the companion's opaque sphere", "code length",
+                                            lo=0.0))],
+    bases=(_RadiationMethods,), frozen=True, namespace={"__doc__": _RadiationMethods.__doc__})
+RadiationParams.__module__ = __name__
 
 
 # ------------------------------------------------------------------------------------------------ dust physics
-def dilution_factor(r, r_star: float):
-    """Geometric dilution W(r) = (1 - sqrt(1 - (R_star/r)^2)) / 2 of a uniform stellar disc (1/2 for r <= R_star).
-
-    r and r_star in the same length unit; computed as x^2 / (2 (1 + sqrt(1 - x^2))), x = R_star/r, without
-    cancellation far out (W -> (R_star / 2r)^2)."""
-    r = np.asarray(r, dtype=np.float64)
-    with np.errstate(divide="ignore"):
-        x2 = np.minimum((r_star / r) ** 2, 1.0)
-    w = 0.5 * x2 / (1.0 + np.sqrt(1.0 - x2))
-    return w if w.ndim else float(w)
-
-
-def dust_temperature(r, tau, r_star: float, t_eff: float):
-    """T_d = T_eff (W(r) exp(-tau))^(1/4) [K]; tau = inf (shadow) gives 0, pass tau = 0 for the optically thin T_d."""
-    w = dilution_factor(r, r_star)
-    with np.errstate(over="ignore"):
-        td = t_eff * (w * np.exp(-np.asarray(tau, dtype=np.float64))) ** 0.25
-    return td if np.ndim(td) else float(td)
-
-
 def eddington_factor(kappa, luminosity: float, mass: float):
     """Gamma = kappa L / (4 pi c G M) (dimensionless) for kappa [cm^2/g], L [erg/s], M [g]."""
     return np.asarray(kappa, dtype=np.float64) * luminosity / (4.0 * math.pi * C_CGS * G_CGS * mass)
@@ -209,7 +155,7 @@ class WindRadiation:
     """The radiation/dust coupling of a simulation: use ``radiation`` as a step hook (``hooks=[radiation]``) and
     ``radiation.force`` as an external force (``external=[radiation.force]``). See the module docstring."""
 
-    AUX_KEYS = ("tau", "kappa", "T_dust", "r_tau")
+    AUX_KEYS = AUX_KEYS
 
     def __init__(self, params: RadiationParams):
         if not isinstance(params, RadiationParams):
@@ -246,9 +192,8 @@ class WindRadiation:
         else:
             td = dust_temperature(r, tau if p.attenuation else 0.0, p.star_radius, p.t_eff)
         td = np.broadcast_to(td, np.shape(r)).astype(np.float64)
-        if p.opacity == "constant":
-            return td, np.full(np.shape(r), p.kappa_constant)
-        return td, np.asarray(bowen_kappa(td, **p.bowen), dtype=np.float64) * np.ones(np.shape(r))
+        kap = p.law.array(td, *p.opacity_values)
+        return td, np.asarray(kap, dtype=np.float64) * np.ones(np.shape(r))
 
     @staticmethod
     def gas_temperature(sim, which=slice(None)) -> np.ndarray:

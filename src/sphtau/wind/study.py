@@ -53,7 +53,8 @@ from ..errors import InputError
 from ..sim.params import HydroParams
 from ..units import AU_MSUN, KM_S
 from . import study_measure as sm
-from .presets import WindConfig, preset_config, wind_solution
+from .config import WindConfig
+from .presets import preset_config, wind_solution
 
 SWEEP_ALPHAS = (1.0, 0.5, 0.2, 0.0)
 EDGE_STEP = 0.01             # the "edge" alpha: lowest multiple of this that launches (with a margin)

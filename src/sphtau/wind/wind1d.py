@@ -42,9 +42,10 @@ from scipy.integrate import solve_ivp
 from scipy.special import lambertw
 
 from ..errors import InputError
-from ..opacity import BOWEN_DELTA, BOWEN_KAPPA_MAX, BOWEN_T_COND, KAPPA_GAS, bowen_kappa
+from ..opacity import BOWEN, CONSTANT, get_law
 from ..units import (AU_MSUN, C_CGS, G_CGS, K_BOLTZMANN, KM_S, LSUN, M_HYDROGEN, MSUN, PHANTOM_AU, YEAR,
                      UnitSystem)
+from .dust import dilution_factor, dust_temperature, dust_temperature_scalar
 
 # ---------------------------------------------------------------------------------------------
 # Defaults and numerical parameters
@@ -73,7 +74,7 @@ JOIN_WARN = 1e-4             # warn when the subsonic branch misses the sonic br
 PARKER_BRANCH_TOL = 1e-14    # |1 + e * W-argument| below which the Parker speed is taken as exactly c_s
 
 DUST_TEMPERATURE_MODES = ("attenuated", "diluted", "gas")
-BOWEN_KEYS = ("kappa_max", "t_cond", "delta", "kappa_gas")
+BOWEN_KEYS = tuple(BOWEN.parameters)
 
 # Thesis Table 4.1 (binary AGB model after Chen et al. 2020) and the §4.1 settings, in natural units.
 TABLE_4_1 = {
@@ -136,8 +137,8 @@ class _Model:
     isothermal: bool
     attenuation: bool
     dust_mode: str
-    kappa_const: float | None
-    bowen: dict
+    law: object          # the opacity law (sphtau.opacity registry)
+    law_values: tuple    # its parameter values, in its order
 
     @property
     def kt_over_m(self) -> float:        # k T0 / (mu m_H) [cm^2/s^2]
@@ -147,29 +148,15 @@ class _Model:
     def rho0(self) -> float:
         return self.mdot / (4.0 * math.pi * self.r0**2 * self.v0)
 
-    # --- scalar versions (the ODE right-hand side; math module for speed) ---
-    def _dilution(self, r):
-        x2 = (self.r_star / r) ** 2
-        x2 = min(x2, 1.0)
-        return 0.5 * x2 / (1.0 + math.sqrt(1.0 - x2))   # = (1 - sqrt(1 - x2)) / 2 without cancellation
-
+    # --- scalar versions (the ODE right-hand side) ---
     def _kappa_scalar(self, r, T, tau):
-        if self.kappa_const is not None:
-            return self.kappa_const
-        if self.dust_mode == "gas":
+        if not self.law.uses_temperature:
+            td = 0.0
+        elif self.dust_mode == "gas":
             td = T
-        elif self.dust_mode == "attenuated":
-            td = self.t_eff * (self._dilution(r) * math.exp(-tau)) ** 0.25
         else:
-            td = self.t_eff * self._dilution(r) ** 0.25
-        b = self.bowen
-        x = (td - b["t_cond"]) / b["delta"]
-        if x > 0.0:
-            e = math.exp(-x)
-            logistic = e / (1.0 + e)
-        else:
-            logistic = 1.0 / (1.0 + math.exp(x))
-        return b["kappa_max"] * logistic + b["kappa_gas"]
+            td = dust_temperature_scalar(r, tau if self.dust_mode == "attenuated" else 0.0, self.r_star, self.t_eff)
+        return self.law.scalar(td, *self.law_values)
 
     def local(self, r, v, tau):
         """Scalar (rho, T, c^2, kappa, N, D) at (r [cm], v [cm/s], tau)."""
@@ -202,18 +189,13 @@ class _Model:
             ratio = (rho / self.rho0) ** (self.gamma - 1.0)
             T = self.t0 * ratio
             c2 = self.gamma * self.kt_over_m * ratio
-        x2 = np.minimum((self.r_star / r) ** 2, 1.0)
-        W = 0.5 * x2 / (1.0 + np.sqrt(1.0 - x2))
+        W = dilution_factor(r, self.r_star) * np.ones_like(r)
         if self.dust_mode == "gas":
             td = T.copy()
-        elif self.dust_mode == "attenuated":
-            td = self.t_eff * (W * np.exp(-tau)) ** 0.25
         else:
-            td = self.t_eff * W**0.25
-        if self.kappa_const is not None:
-            kappa = np.full_like(r, self.kappa_const)
-        else:
-            kappa = np.asarray(bowen_kappa(td, **self.bowen), float) * np.ones_like(r)
+            td = dust_temperature(r, tau if self.dust_mode == "attenuated" else 0.0, self.r_star, self.t_eff)
+            td = td * np.ones_like(r)
+        kappa = np.asarray(self.law.array(td, *self.law_values), float) * np.ones_like(r)
         Gamma = kappa * self.gamma_edd_per_kappa
         return {"r": r, "v": v, "rho": rho, "T": T, "T_dust": td, "tau": tau, "kappa": kappa,
                 "Gamma": Gamma, "c_s": np.sqrt(c2), "dilution": W}
@@ -470,8 +452,9 @@ def _linear_segment(ra, va, ta, rb, vb, tb):
 # Public API
 # ---------------------------------------------------------------------------------------------
 def solve_wind(*, mdot, r0, mass, luminosity, t0, v0=None, t_eff=None, r_star=None, gamma=GAMMA_DEFAULT,
-               mu=MU_DEFAULT, alpha=0.0, kappa=None, bowen=None, attenuation=True, isothermal=False,
-               dust_temperature=None, r_out=None, transonic=False, n_points=N_POINTS_DEFAULT) -> WindSolution:
+               mu=MU_DEFAULT, alpha=0.0, kappa=None, bowen=None, opacity=None, opacity_params=None,
+               attenuation=True, isothermal=False, dust_temperature=None, r_out=None, transonic=False,
+               n_points=N_POINTS_DEFAULT) -> WindSolution:
     """Solve the stationary spherical dusty wind from r0 outwards (all arguments cgs).
 
     mdot [g/s], r0 [cm] (inner radius, tau = 0 there), mass [g], luminosity [erg/s], t0 [K] (gas
@@ -481,7 +464,8 @@ def solve_wind(*, mdot, r0, mass, luminosity, t0, v0=None, t_eff=None, r_star=No
     <= r0), gamma (polytropic index > 1; ignored if ``isothermal``), mu (mean molecular weight), alpha
     (fraction of the gravity cancelled, F = -GM(1 - alpha - Gamma e^-tau)/r^2), kappa [cm^2/g]
     (constant opacity) or bowen (dict of ``bowen_kappa`` keywords kappa_max, t_cond, delta, kappa_gas;
-    the Bowen law is used when kappa is None), attenuation (exp(-tau) on Gamma), dust_temperature
+    the Bowen law is used by default) or opacity (the name of any law of the :mod:`sphtau.opacity` registry) with
+    opacity_params (its parameters; missing: the law's defaults), attenuation (exp(-tau) on Gamma), dust_temperature
     (``"attenuated"``, ``"diluted"`` or ``"gas"``, see the module docstring), r_out [cm] (default
     ``R_OUT_FACTOR * r0``), n_points (output samples, geometric in r).
     """
@@ -525,26 +509,30 @@ def solve_wind(*, mdot, r0, mass, luminosity, t0, v0=None, t_eff=None, r_star=No
         dust_temperature = "attenuated" if attenuation else "diluted"
     if dust_temperature not in DUST_TEMPERATURE_MODES:
         raise InputError(f"dust_temperature must be one of {DUST_TEMPERATURE_MODES}, got {dust_temperature!r}")
-    if kappa is not None and bowen is not None:
-        raise InputError("give either kappa (constant opacity) or bowen (Bowen parameters), not both")
-    kappa_const = None
-    bowen_par = {"kappa_max": BOWEN_KAPPA_MAX, "t_cond": BOWEN_T_COND, "delta": BOWEN_DELTA, "kappa_gas": KAPPA_GAS}
-    if kappa is not None:
-        kappa_const = _num("kappa", kappa, nonneg=True)
+    if sum(x is not None for x in (kappa, bowen, opacity)) > 1:
+        raise InputError("give one of kappa (constant opacity), bowen (Bowen parameters) or opacity (a law's name "
+                         "with opacity_params), not several")
+    if opacity is not None:
+        law = get_law(opacity)
+        given, where = ({} if opacity_params is None else opacity_params), "opacity_params"
+    elif kappa is not None:
+        law, given, where = CONSTANT, {"kappa_constant": kappa}, "kappa"
     else:
-        bowen = {} if bowen is None else bowen
-        if not isinstance(bowen, dict):
-            raise InputError(f"bowen must be a dict of bowen_kappa keywords, got {type(bowen).__name__}")
-        for k, val in bowen.items():
-            if k not in BOWEN_KEYS:
-                raise InputError(f"bowen: unknown key {k!r} (allowed: {BOWEN_KEYS})")
-            bowen_par[k] = _num(f"bowen[{k!r}]", val, positive=(k == "delta"), nonneg=(k != "delta"))
-        if dust_temperature != "gas" and t_eff <= 0.0:
-            raise InputError("t_eff must be > 0 for a radiative dust temperature with the Bowen opacity")
+        law, given, where = BOWEN, ({} if bowen is None else bowen), "bowen"
+    if opacity is None and opacity_params is not None:
+        raise InputError("opacity_params needs opacity (the name of the law)")
+    if not isinstance(given, dict):
+        raise InputError(f"{where} must be a dict of the law's parameters, got {type(given).__name__}")
+    bad = sorted(set(given) - set(law.parameters))
+    if bad:
+        raise InputError(f"{where}: unknown key {bad[0]!r} (allowed: {tuple(law.parameters)})")
+    law_values = law.values(given, where if where != "kappa" else "kappa:")
+    if law.uses_temperature and dust_temperature != "gas" and t_eff <= 0.0:
+        raise InputError(f"t_eff must be > 0 for a radiative dust temperature with the {law.name} opacity")
 
     params = dict(mdot=mdot, r0=r0, mass=mass, luminosity=luminosity, t0=t0, v0=v0, t_eff=t_eff, r_star=r_star,
-                  gamma=gamma, mu=mu, alpha=alpha, kappa=kappa_const,
-                  bowen=None if kappa_const is not None else bowen_par,
+                  gamma=gamma, mu=mu, alpha=alpha, opacity=law.name,
+                  opacity_params=dict(zip(law.parameters, law_values)),
                   attenuation=attenuation, isothermal=isothermal, dust_temperature=dust_temperature, r_out=r_out,
                   transonic=bool(transonic))
     c_edd = luminosity / (4.0 * math.pi * C_CGS * G_CGS * mass)
@@ -553,7 +541,7 @@ def solve_wind(*, mdot, r0, mass, luminosity, t0, v0=None, t_eff=None, r_star=No
     model = _Model(mdot=mdot, r0=r0, v0=v0 if v0 is not None else max(c0, 1.0), gm=G_CGS * mass, alpha=alpha,
                    gamma_edd_per_kappa=c_edd, t0=t0, t_eff=t_eff, r_star=r_star, gamma=gamma, mu=mu,
                    isothermal=isothermal, attenuation=attenuation, dust_mode=dust_temperature,
-                   kappa_const=kappa_const, bowen=bowen_par)
+                   law=law, law_values=law_values)
 
     segments = []
     r_sonic = None
