@@ -3,7 +3,7 @@ of the advanced tau against a fresh trace.
 
 Usage:  python benchmarks/bench_tau_every.py [--every 1,2,4,6,10] [--accuracy-only | --benchmark-only]
 
-Benchmark part: ``sphtau.wind.benchmark.run_benchmark("full", tau_every=k)`` for each k (both runs of the full
+Benchmark part: ``sphtau.study.spherical.run_benchmark("full", tau_every=k)`` for each k (both runs of the full
 spherical benchmark, ~1.5-3.5 min each on 2 cores): tau seconds per step (mean over all steps, traced and held),
 the tau fraction of a step, the attenuated run's median |dv/v| against the 1D solution and the terminal-velocity
 drop mismatch. Accuracy part: the attenuated full-level wind (filled domain) run with ``tau_every = k`` for 3k - 1
@@ -21,7 +21,7 @@ TAU_FLOOR = 0.01  # particles compared in the accuracy part: traced tau above th
 
 
 def benchmark_rows(ks):
-    from sphtau.wind.benchmark import run_benchmark
+    from sphtau.study.spherical import run_benchmark
 
     print(f"{'k':>4} {'tau s/step':>11} {'step s':>8} {'fraction':>9} {'median dv/v':>12} {'v_term SPH':>11} "
           f"{'1D':>7} {'drop mismatch':>14} {'passed':>7}")
@@ -37,7 +37,7 @@ def accuracy_rows(ks):
     from sphtau.api import optical_depth
     from sphtau.particles import Particles, Sink
     from sphtau.sim.params import HydroParams
-    from sphtau.wind import benchmark as wb
+    from sphtau.study import spherical as wb
     from sphtau.wind.presets import build_wind, preset_config
 
     print(f"{'k':>4} {'held steps':>10} {'n':>7} {'median rel':>11} {'90th pct |rel|':>15} {'max |d exp(-tau)|':>18}")

@@ -10,7 +10,7 @@ import pytest
 from analytic_fields import lattice_sphere
 from sphtau import InputError, Particles, Sink, optical_depth
 from sphtau.api import trace_rays
-from sphtau.study.fields import sph_density
+from sphtau.fields import sph_density
 from sphtau.tree import build_tree
 
 

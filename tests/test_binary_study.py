@@ -1,4 +1,4 @@
-"""The binary AGB wind study (sphtau.wind.study, ``sphtau sim study binary``): a reduced quick level end to end
+"""The binary AGB wind study (sphtau.study.binary, ``sphtau sim study binary``): a reduced quick level end to end
 (every figure and table written with finite values, "no wind" reported for alpha = 0, resuming continues from the
 latest snapshot instead of restarting), and the measurements on synthetic states (beam vs shadow, spiral contrast).
 
@@ -14,8 +14,8 @@ import pytest
 
 from sphtau.errors import InputError
 from sphtau.units import AU_MSUN
-from sphtau.wind import study as bs
-from sphtau.wind import study_measure as sm
+from sphtau.study.binary import run as bs
+from sphtau.study.binary import measure as sm
 
 ORBITS = 0.2
 FIGURES = ["slices_reference", "slices_attenuated", "slices_cooling", "zoom_reference", "zoom_attenuated",

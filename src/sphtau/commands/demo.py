@@ -6,6 +6,11 @@ import os
 import sys
 import time
 
+import numpy as np
+
+DEMO_EXTENT_SEPARATIONS = 2.0   # half-width of the demo figure's slices, in binary separations
+DEMO_EXTENT = 10.0              # ... without a companion [code length]
+
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="compute tau on the built-in synthetic binary AGB wind and draw it",
@@ -111,9 +116,15 @@ def run(args) -> int:
     if not args.no_figure:
         os.makedirs(args.output, exist_ok=True)
         status("drawing the figure")
-        from ..study.figures import demo_figure
+        from ..study.plots import structure_figure, tau_for_display
 
-        path = demo_figure(model, tree, tau, os.path.join(args.output, "demo_slices.png"))
+        p = model.particles
+        comp = None if model.companion is None else model.companion.position
+        extent = DEMO_EXTENT if comp is None else DEMO_EXTENT_SEPARATIONS * float(np.linalg.norm(comp - model.star.position))
+        path = structure_figure(p, tree, {"rho": None, "kappa": p.kappa, "tau": tau_for_display(tau, p.alive)},
+                                os.path.join(args.output, "demo_slices.png"), source_position=model.star.position,
+                                companion_position=comp, extent=extent, frame="world", profile=False,
+                                mask_radius=model.star.radius, title="sphtau demo: the built-in binary wind model")
         status.done()
         out.write(f"\n  figure: {path}\n")
     return 0

@@ -132,7 +132,7 @@ def _set_threads(threads) -> None:
 
 
 def benchmark(args) -> int:
-    from ..wind.benchmark import format_summary, run_benchmark
+    from ..study.spherical import format_summary, run_benchmark
 
     _set_threads(args.threads)
     factory = None
@@ -161,7 +161,7 @@ def benchmark(args) -> int:
 
 def study(args) -> int:
     from ..errors import InputError
-    from ..wind.study import SWEEP_ALPHAS, StudyInterrupted, format_summary, run_study
+    from ..study.binary.run import SWEEP_ALPHAS, StudyInterrupted, format_summary, run_study
 
     _set_threads(args.threads)
     alphas = SWEEP_ALPHAS

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..units import AU
-from .fields import sph_density, sph_interpolate
+from ..fields import sph_density, sph_interpolate
 
 # --- structure plots ---------------------------------------------------------------------------------------
 SLICE_PIXELS = 200           # default pixels per side of a slice image

@@ -1,4 +1,4 @@
-"""The reduced spherical-wind benchmark (sphtau.wind.benchmark, level "ci"): SPH dusty winds without and with the
+"""The reduced spherical-wind benchmark (sphtau.study.spherical, level "ci"): SPH dusty winds without and with the
 attenuated radiation force against the 1D stationary solutions.
 
 Reduced setup: q = 4 (492 particles per shell) at half the PHANTOM shell spacing, r_out = 6 au, tau at HEALPix order
@@ -19,7 +19,7 @@ import json
 import numpy as np
 import pytest
 
-from sphtau.wind.benchmark import LEVELS, condensation_radius, format_summary, run_benchmark
+from sphtau.study.spherical import LEVELS, condensation_radius, format_summary, run_benchmark
 
 RHO_T_TOL = 0.10
 

@@ -1,6 +1,6 @@
-"""Figures of the binary-wind study (:mod:`sphtau.wind.study`), like thesis Figs 4.1-4.8 (matplotlib, Agg).
+"""Figures of the binary-wind study (:mod:`sphtau.study.binary.run`), like thesis Figs 4.1-4.8 (matplotlib, Agg).
 
-All in the binary frame of :mod:`sphtau.wind.study_measure` (origin at the centre of mass, primary -> companion
+All in the binary frame of :mod:`sphtau.study.binary.measure` (origin at the centre of mass, primary -> companion
 along +x): slices in the orbital (xy) and meridional (xz, through both stars) planes of density, gas temperature,
 opacity and tau (Figs 4.1, 4.3, 4.6, 4.7), a zoom on the companion (Fig. 4.5), profiles of density, radial
 velocity and temperature along the x axis (Figs 4.2, 4.4, 4.8), the three models side by side at equal time, the
@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..study.fields import slice_points, sph_density, sph_interpolate
-from ..units import KM_S
-from . import study_measure as sm
+from ...fields import slice_points, sph_density, sph_interpolate
+from ...units import KM_S
+from . import measure as sm
 
 TAU_DISPLAY_MAX = 5.0          # the companion's shadow (tau = inf) is drawn at this value
 PROFILE_POINTS = 600           # points along the x axis of the profiles
@@ -250,9 +250,10 @@ def beam_figure(states: dict, meas: dict, path, r_out: float) -> str:
     return str(path)
 
 
-def all_figures(plan, states: dict, meas: dict, out: Path, models: dict, sweep: list, pairs: list = ()) -> dict:
-    """Every figure of the study into ``out``; returns {figure name: path}."""
-    from .study import MODEL_TITLES, ZOOM_FRACTION
+def all_figures(plan, states: dict, meas: dict, out: Path, models: dict, sweep: list, pairs: list = (), *,
+                titles: dict, zoom_fraction: float) -> dict:
+    """Every figure of the study into ``out``; returns {figure name: path}. ``titles``: {model key: title};
+    ``zoom_fraction``: half-width of the companion zooms in units of the separation."""
 
     out = Path(out)
     figs = {}
@@ -260,11 +261,11 @@ def all_figures(plan, states: dict, meas: dict, out: Path, models: dict, sweep: 
     npix = plan.pixels
     present = {k: states[c.name] for k, c in models.items() if c.name in states}
     for k, st in present.items():
-        figs[f"slices_{k}"] = slices_figure(st, out / f"slices_{k}.png", r_out, npix, MODEL_TITLES[k])
-        zoom = ZOOM_FRACTION * st.separation
-        figs[f"zoom_{k}"] = slices_figure(st, out / f"zoom_{k}.png", zoom, npix, MODEL_TITLES[k] + ", companion zoom",
+        figs[f"slices_{k}"] = slices_figure(st, out / f"slices_{k}.png", r_out, npix, titles[k])
+        zoom = zoom_fraction * st.separation
+        figs[f"zoom_{k}"] = slices_figure(st, out / f"zoom_{k}.png", zoom, npix, titles[k] + ", companion zoom",
                                           centre=tuple(st.companion))
-        figs[f"profiles_{k}"] = profiles_figure({k: st}, out / f"profiles_{k}.png", r_out, MODEL_TITLES[k])
+        figs[f"profiles_{k}"] = profiles_figure({k: st}, out / f"profiles_{k}.png", r_out, titles[k])
     if present:
         figs["profiles_models"] = profiles_figure(present, out / "profiles_models.png", r_out,
                                                   "the three models along the x axis")

@@ -36,7 +36,7 @@ import numpy as np
 
 from ..sim.params import HydroParams
 from ..units import AU_MSUN, KM_S
-from .presets import preset_config, build_wind, crossing_time, wind_solution
+from ..wind.presets import preset_config, build_wind, crossing_time, wind_solution
 
 TERMINAL_BAND = (0.8, 0.95)   # terminal velocity measured between these fractions of r_out
 WARMUP_STEPS = 2              # steps excluded from the timing (JIT compilation, cold caches)

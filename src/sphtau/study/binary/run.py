@@ -15,7 +15,7 @@ R_eff, from which the injection's boundary shells are built) must reach r_out; b
 decelerates to the sound speed within a fraction of an au. The threshold is found by bisection
 (:func:`launch_threshold`), and the lowest alpha on an ``EDGE_STEP`` grid above it is added to the sweep
 ("edge" alpha), the most radiation-dominated wind of this setup. An SPH run that launches in 1D is also checked
-for carrying mass out (:func:`sphtau.wind.study_measure.wind_launched`). A twin of the reference run with another
+for carrying mass out (:func:`sphtau.study.binary.measure.wind_launched`). A twin of the reference run with another
 shell-rotation seed (``reference_seed1``) measures the run-to-run noise of the morphology measure.
 
 Levels (all runs of a level end at the same time, so the models are compared at equal time):
@@ -36,7 +36,7 @@ which do not feel the companion) ends near 2 au, where PHANTOM's default (q = 5,
 ``resolution`` (q), ``orbits`` and ``tau_method`` override a level. Each run lives in
 ``<out>/runs/<name>/`` (its TOML configuration, HDF5 snapshots, step log, timing.json); running the study again
 continues every run from its latest snapshot (bit for bit: snapshots hold tau, kappa, T_dust and the injector's
-state) and re-measures. Outputs in ``<out>``: figures (:mod:`sphtau.wind.study_figures`),
+state) and re-measures. Outputs in ``<out>``: figures (:mod:`sphtau.study.binary.figures`),
 ``study.json`` (configuration, run times, every measurement), ``study_tables.md``.
 """
 from __future__ import annotations
@@ -49,12 +49,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..sim.params import HydroParams
-from ..units import AU_MSUN, KM_S
-from . import study_measure as sm
-from .config import WindConfig
-from .presets import preset_config, wind_solution
+from ...errors import InputError
+from ...sim.params import HydroParams
+from ...units import AU_MSUN, KM_S
+from . import measure as sm
+from ...wind.config import WindConfig
+from ...wind.presets import preset_config, restore_wind, wind_solution
 
 SWEEP_ALPHAS = (1.0, 0.5, 0.2, 0.0)
 EDGE_STEP = 0.01             # the "edge" alpha: lowest multiple of this that launches (with a margin)
@@ -238,8 +238,8 @@ def check_radius(plan: Plan, solution) -> float:
     """Radius [au] where the SPH launch is checked: where the 1D flow is at LAUNCH_CHECK_AGE of the run time, at
     least the release radius of the boundary shells (the check counts free particles), at most the inner edge of
     the terminal band."""
-    from ..models.wind import neighbour_distance
-    from .inject import Trajectory
+    from ...models.wind import neighbour_distance
+    from ...wind.inject import Trajectory
 
     params = HydroParams()
     traj = Trajectory(solution, AU_MSUN, params.gamma, params.mu)
@@ -287,7 +287,7 @@ def snapshots(run_dir: Path, name: str) -> list[tuple[float, Path]]:
 
 
 def _check_same_setup(path: Path, cfg: WindConfig) -> None:
-    from ..sim.snapshot import read_snapshot
+    from ...sim.snapshot import read_snapshot
 
     setup = read_snapshot(path).aux.get("setup", {})
     want = cfg.to_dict()
@@ -302,10 +302,9 @@ def _check_same_setup(path: Path, cfg: WindConfig) -> None:
 
 def run_case(plan: Plan, case: Case, out_dir: Path, *, progress: bool = True) -> dict:
     """Run (or continue from its latest snapshot) one case to plan.t_end. Returns the run record (paths, times)."""
-    from ..sim.config import parse_config
-    from ..sim.run import build_simulation, run_simulation
-    from ..sim.snapshot import read_snapshot
-    from .presets import restore_wind
+    from ...sim.config import parse_config
+    from ...sim.run import build_simulation, run_simulation
+    from ...sim.snapshot import read_snapshot
 
     run_dir = out_dir / "runs" / case.name
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -486,9 +485,10 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
     }
     res = StudyResult(plan, out, summary)
     if figures:
-        from . import study_figures as sf
+        from . import figures as sf
 
-        res.figures = sf.all_figures(plan, states, meas, out, MODELS, sweep, pairs)
+        res.figures = sf.all_figures(plan, states, meas, out, MODELS, sweep, pairs, titles=MODEL_TITLES,
+                                      zoom_fraction=ZOOM_FRACTION)
         summary["figures"] = res.figures
     summary["study_wall_s"] = _time.perf_counter() - t_study
     (out / "study.json").write_text(json.dumps(_jsonable(summary), indent=1))

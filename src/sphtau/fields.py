@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ..kernel import C_NORM, RADKERN, kernel_f
-from ..tree import query_ball
+from .kernel import C_NORM, RADKERN, kernel_f
+from .tree import query_ball
 
 
 @njit(parallel=True, cache=True)

@@ -1,4 +1,4 @@
-"""Measurements of the binary-wind study (:mod:`sphtau.wind.study`): a snapshot's state in the binary frame and
+"""Measurements of the binary-wind study (:mod:`sphtau.study.binary.run`): a snapshot's state in the binary frame and
 the quantities of the study tables — terminal velocity, mass-loss and accretion rates, the spiral-arm density
 contrast, the morphology difference between two runs, and the low-tau beam / shadow behind the companion.
 
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
-from ..units import KM_S, MSUN, YEAR
+from ...errors import InputError
+from ...units import KM_S, MSUN, YEAR
 
 TAU_ITERATIONS = 2            # radiation-hook evaluations when rebuilding tau from a snapshot
 TERMINAL_BAND = (0.8, 0.95)   # terminal velocity and band mass flux between these fractions of r_out
@@ -83,8 +83,8 @@ class State:
 
     def particles(self):
         """sphtau.Particles of the state (opacity kappa) and its kd-tree (built once, cached)."""
-        from ..particles import Particles
-        from ..tree import build_tree
+        from ...particles import Particles
+        from ...tree import build_tree
 
         cached = self.__dict__.get("_particles")
         if cached is None:
@@ -110,10 +110,10 @@ def binary_rotation(sink_x: np.ndarray) -> np.ndarray:
 
 def load_state(path, name: str = "") -> State:
     """The snapshot ``path`` of a binary wind run as a :class:`State` (tau, kappa, T_dust recomputed)."""
-    from ..sim.eos import temperature
-    from ..sim.snapshot import read_snapshot
-    from ..tree import build_tree
-    from .presets import restore_wind
+    from ...sim.eos import temperature
+    from ...sim.snapshot import read_snapshot
+    from ...tree import build_tree
+    from ...wind.presets import restore_wind
 
     sim = restore_wind(read_snapshot(path))
     if sim.sinks.n != 2:
@@ -200,7 +200,7 @@ def rates(paths, units, window: float) -> dict:
 # ---------------------------------------------------------------------------------------------- morphology
 def orbital_plane_density(state: State, points) -> np.ndarray:
     """SPH density [g/cm^3] at points (M, 3) of the binary frame."""
-    from ..study.fields import sph_density
+    from ...fields import sph_density
 
     p, tree = state.particles()
     return sph_density(p, tree, points) * state.units.density
@@ -233,7 +233,7 @@ def spiral_contrast(state: State, r_out: float) -> dict:
 
 def plane_image(state: State, extent: float, npix: int = MORPH_PIXELS) -> np.ndarray:
     """Orbital-plane density image (npix, npix) [g/cm^3] over [-extent, extent]^2 about the COM."""
-    from ..study.fields import slice_points
+    from ...fields import slice_points
 
     pts, _, _ = slice_points("xy", extent, npix)
     return orbital_plane_density(state, pts).reshape(npix, npix)
@@ -263,7 +263,7 @@ def beam_map(state: State, r_out: float):
     orbital plane) and elevation around the companion direction (+x). Exact kernel line integrals of the gas
     (no geometric shadow: the companion's own opaque sphere is reported separately as theta_0).
     Returns (azimuths [deg], elevations [deg], tau (n_el, n_az)); cached on the state."""
-    from ..integrate.exact import exact_tau_points
+    from ...integrate.exact import exact_tau_points
 
     key = ("_beam_map", float(r_out))
     if key in state.__dict__:
@@ -335,17 +335,17 @@ def companion_region(state: State, radius: float) -> dict:
 
 
 def gas_temperature_opacity(state: State) -> State:
-    """The state with Bowen opacities from the *gas* temperature, kappa = Bowen(T_gas) (PHANTOM's default
+    """The state with the run's opacity law evaluated at the *gas* temperature, e.g. kappa = Bowen(T_gas) (PHANTOM's default
     ``iget_tdust = 0``, Tdust = Tgas), instead of the radiative dust temperature the runs use: a diagnostic of the
     thesis' explanation of the low-tau beam (hot gas near the companion holds no dust). Not dynamically consistent
     (the run evolved with the radiative T_dust); tau is not recomputed on the particles."""
     from dataclasses import replace as _replace
 
-    from ..opacity import bowen_kappa
+    from ...opacity import get_law
 
     c = state.config
-    kap = bowen_kappa(state.T, kappa_max=c["kappa_max"], t_cond=c["t_cond"], delta=c["delta"],
-                      kappa_gas=c["kappa_gas"])
+    law = get_law(c.get("opacity", "bowen"))
+    kap = law.kappa(state.T, **{k: c[k] for k in law.parameters})
     return _replace(state, name=state.name + "_gasT", kappa=np.asarray(kap, dtype=np.float64))
 
 
