@@ -132,3 +132,30 @@ def test_gas_dust_temperature_reaches_the_1d_solver():
     np.testing.assert_array_equal(gas.T_dust, gas.T)
     assert not np.allclose(rad.T_dust, rad.T)
     assert abs(gas.v[-1] / rad.v[-1] - 1.0) > 1e-3
+
+
+README_TABLE_START = "<!-- wind settings: generated from sphtau.wind.config, see tests/test_wind_presets.py -->"
+README_TABLE_END = "<!-- end of wind settings -->"
+
+
+def test_readme_table_of_wind_settings_is_the_declarations():
+    """The README's table of [setup] keys is settings_table(WindConfig), so it cannot drift from the code. To
+    regenerate: python -c "from sphtau.validate import settings_table; from sphtau.wind import WindConfig;
+    print(settings_table(WindConfig))" and paste it between the two markers."""
+    from pathlib import Path
+
+    from sphtau.validate import settings_table
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert README_TABLE_START in text and README_TABLE_END in text
+    table = text.split(README_TABLE_START, 1)[1].split(README_TABLE_END, 1)[0].strip()
+    want = settings_table(WindConfig)
+    assert table == want, "README table out of date; it should read:\n" + want
+
+
+def test_every_setting_is_declared_with_a_doc_and_a_group():
+    from sphtau.validate import declared
+
+    names = [f.name for f, s in declared(WindConfig)]
+    assert names == [f.name for f in __import__("dataclasses").fields(WindConfig)]
+    assert all(s.doc and s.group for _, s in declared(WindConfig))

@@ -82,7 +82,7 @@ class Setting:
     """What a setting declares besides its name, type and default: ``doc`` (one line, written as the config
     comment), ``unit`` (shown in brackets; "" for dimensionless), bounds ``lo``/``hi`` (``lo_open``/``hi_open``:
     strict), allowed values ``choices``, ``group`` (the heading it is listed under), ``allow_inf`` (a float may
-    be +inf)."""
+    be +inf), ``tags`` (names of sets of settings a caller selects, e.g. "tracer")."""
 
     doc: str
     unit: str = ""
@@ -93,6 +93,7 @@ class Setting:
     choices: tuple | None = None
     group: str = ""
     allow_inf: bool = False
+    tags: tuple = ()
 
     def describe(self) -> str:
         """The doc with its unit, e.g. ``"mass of the star [Msun]"``."""
@@ -100,16 +101,21 @@ class Setting:
 
 
 def setting(default, doc: str, unit: str = "", *, lo=None, hi=None, lo_open=False, hi_open=False, choices=None,
-            group: str = "", allow_inf: bool = False):
+            group: str = "", allow_inf: bool = False, tags=()):
     """A dataclass field declared with its documentation, unit, bounds and allowed values (see :class:`Setting`)."""
     meta = Setting(doc, unit, lo, hi, lo_open, hi_open, tuple(choices) if choices is not None else None, group,
-                   allow_inf)
+                   allow_inf, tuple(tags))
     return field(default=default, metadata={"setting": meta})
 
 
 def declared(cls_or_obj):
     """The (dataclass Field, Setting) pairs of the declared settings of a dataclass, in declaration order."""
     return [(f, f.metadata["setting"]) for f in fields(cls_or_obj) if "setting" in f.metadata]
+
+
+def tagged(cls_or_obj, tag: str) -> tuple:
+    """Names of the declared settings carrying ``tag``, in declaration order."""
+    return tuple(f.name for f, s in declared(cls_or_obj) if tag in s.tags)
 
 
 def check_value(where: str, ftype: str, s: Setting, v):

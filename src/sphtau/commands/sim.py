@@ -161,7 +161,8 @@ def benchmark(args) -> int:
 
 def study(args) -> int:
     from ..errors import InputError
-    from ..study.binary.run import SWEEP_ALPHAS, StudyInterrupted, format_summary, run_study
+    from ..study.binary.run import SWEEP_ALPHAS, StudyInterrupted, run_study
+    from ..study.binary.tables import format_summary
 
     _set_threads(args.threads)
     alphas = SWEEP_ALPHAS

@@ -24,7 +24,7 @@ from ..interpolate import ALLOWED_RAYS, ALLOWED_WEIGHT_POWERS
 from ..models.wind import MAX_Q
 from ..opacity import LAWS
 from ..rays.uniform import MAX_ORDER
-from ..validate import check_settings, declared, setting
+from ..validate import check_settings, declared, setting, tagged
 from .cooling import T_MIN
 from .wind1d import TABLE_4_1
 
@@ -43,6 +43,7 @@ INJECTION = "wind injection (PHANTOM geodesic shells)"
 RADIATION = "radiation and dust"
 COMPANION = "the companion (sink 1)"
 COOLING = "cooling"
+TRACER = ("tracer",)   # tag of the keys that only the ray tracer reads (no effect without attenuation)
 
 # (name, type, declared setting): the [setup] keys of a wind run in the order sim init writes them
 SETTINGS = [
@@ -88,17 +89,17 @@ SETTINGS = [
                                       "T_gas, PHANTOM iget_tdust = 0)", choices=DUST_TEMPERATURES, group=RADIATION)),
     # (the opacity laws' parameters are inserted here)
     ("tau_method", str, setting(api.DEFAULT_METHOD, "\"exact\" (exact kernel integrals at the particles, default) "
-                                "or \"outward\" (thesis ray walk)", choices=TAU_METHODS, group=RADIATION)),
+                                "or \"outward\" (thesis ray walk)", choices=TAU_METHODS, group=RADIATION, tags=TRACER)),
     ("tau_order", int, setting(api.DEFAULT_ORDER, "HEALPix order of the rays (12 x 4^order rays)", lo=0,
-                               hi=MAX_ORDER, group=RADIATION)),
+                               hi=MAX_ORDER, group=RADIATION, tags=TRACER)),
     ("tau_rays", int, setting(api.DEFAULT_RAYS, "rays used in the interpolation to a particle",
-                              choices=ALLOWED_RAYS, group=RADIATION)),
+                              choices=ALLOWED_RAYS, group=RADIATION, tags=TRACER)),
     ("tau_weight_power", int, setting(api.DEFAULT_WEIGHT_POWER, "k of the 1/d^k interpolation weights",
-                                      choices=ALLOWED_WEIGHT_POWERS, group=RADIATION)),
+                                      choices=ALLOWED_WEIGHT_POWERS, group=RADIATION, tags=TRACER)),
     ("predict_opacity", bool, setting(True, "tracer opacities at the current positions with predicted tau (false: "
-                                      "last step's, PHANTOM)", group=RADIATION)),
+                                      "last step's, PHANTOM)", group=RADIATION, tags=TRACER)),
     ("tau_every", int, setting(1, "trace tau every this many hydro steps (1: every step; between: tau advanced by "
-                               "kappa rho dr)", lo=1, group=RADIATION)),
+                               "kappa rho dr)", lo=1, group=RADIATION, tags=TRACER)),
     ("companion_mass_msun", float, setting(0.0, "companion mass (0: single star)", "Msun", lo=0.0,
                                            group=COMPANION)),
     ("separation_au", float, setting(DUMP_SEPARATION_AU, "circular-orbit separation (centre-of-mass frame, stars "
@@ -181,5 +182,7 @@ def groups() -> list:
     return out
 
 
+TRACER_KEYS = tagged(WindConfig, "tracer")
 RADIATION_KEYS = tuple(k for title, keys in groups() if title == RADIATION for k in keys) + ("t_eff",)
 # the WindConfig keys that sphtau.wind.radiation.RadiationParams takes over unchanged
+

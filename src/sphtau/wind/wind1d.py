@@ -30,6 +30,9 @@ and solutions whose numerator turns positive while subsonic (too slow: they dece
 are integrated in a regularised parameter ``xi`` (``dr/dxi = -D``, ``dv/dxi = -N``, the standard
 trick that removes the singularity), the critical point is solved for exactly, and the solution is
 continued through it along the accelerating slope given by l'Hopital's rule.
+
+(Over 600 lines: one ODE problem, whose model, plain and regularised integrations, critical point and bisection
+share the private ``_Model``; the Parker solution and Table 4.1 helpers are its analytic checks.)
 """
 from __future__ import annotations
 
