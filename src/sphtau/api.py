@@ -16,7 +16,8 @@ from .interpolate import check_interpolation, interpolate_to_points
 from .particles import DEAD_TAU, Particles
 from .rays import RaySet, uniform_rays
 
-OUTWARD_METHODS = ("outward", "exact", "adaptive")  # rays from the source + interpolation
+UNIFORM_METHODS = ("outward", "exact")  # ray integrators on a uniform HEALPix ray set (of a given order)
+OUTWARD_METHODS = UNIFORM_METHODS + ("adaptive",)  # rays from the source + interpolation
 INWARD_METHODS = ("inward", "exact-inward", "inward-delaunay")  # one ray per particle (references)
 METHODS = OUTWARD_METHODS + INWARD_METHODS
 DEFAULT_METHOD = "exact"  # exact kernel columns: ~5x more accurate than the walk at equal cost (bench_tau.py)

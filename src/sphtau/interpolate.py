@@ -34,8 +34,10 @@ from .healpix import neighbours_nest, vec2pix_nest
 from .integrate.base import END_SHADOW, RayTau
 from .rays.base import RaySet
 
-ALLOWED_RAYS = (1, 4, 9)
-ALLOWED_WEIGHT_POWERS = (1, 2, 3, 4)
+# what the interpolation accepts (any n <= 9 candidates and any k > 0 would run; these are the documented schemes).
+# The one list: the API's checks, the CLI's choices and the study's default sweep all read them.
+ALLOWED_RAYS = (1, 4, 9)               # rays combined per particle (nearest of the 9 candidates)
+ALLOWED_WEIGHT_POWERS = (1, 2, 3, 4)   # k of the 1/d^k weights
 POINT_CHUNKS_PER_THREAD = 16  # points are interpolated in contiguous chunks (scratch allocated once per chunk)
 
 

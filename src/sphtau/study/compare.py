@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..api import UNIFORM_METHODS
 from ..errors import InputError
 from ..interpolate import ALLOWED_RAYS, ALLOWED_WEIGHT_POWERS
 from ..particles import Particles, Sink
@@ -41,10 +42,10 @@ from .metrics import attenuation_error, relative_error, sharp_edge_count
 
 REFERENCES = ("exact-inward", "inward")     # allowed per-particle references
 DEFAULT_REFERENCE = "exact-inward"
-SCHEME_METHODS = ("outward", "exact")       # ray integrators whose schemes are swept
+SCHEME_METHODS = UNIFORM_METHODS             # ray integrators whose schemes are swept
 DEFAULT_ORDERS = (3, 4, 5)
-DEFAULT_RAYS = (1, 4, 9)
-DEFAULT_WEIGHT_POWERS = (1, 2, 3, 4)
+DEFAULT_RAYS = ALLOWED_RAYS                  # by default every interpolation ...
+DEFAULT_WEIGHT_POWERS = ALLOWED_WEIGHT_POWERS  # ... and every weight power
 DEFAULT_SAMPLE = 1000
 MAX_ORDER = 10                               # 12 * 4**10 = 12.6 million rays: the largest order accepted
 SHARP_EDGE_THRESHOLD = 1.0                   # eq.-3.13 error above which a particle counts for eta (thesis)
