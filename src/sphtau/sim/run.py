@@ -17,6 +17,7 @@ import time as _time
 from pathlib import Path
 
 from ..errors import InputError
+from ..threads import set_threads
 from . import setups
 from .config import RunConfig
 from .external import as_external_force
@@ -109,10 +110,7 @@ def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, strea
     (steps, wall time, files, whether it was interrupted)."""
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if cfg.threads is not None:
-        import numba
-
-        numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))
+    set_threads(cfg.threads, "config [run] threads")
     name = cfg.name
     files: list[Path] = []
 
