@@ -19,13 +19,12 @@ set them (code length units).
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from pathlib import Path
 
 from ..errors import InputError
-from . import tau as tau_cmd
+from . import common
 
 CSV_NAME = "compare.csv"
 DEFAULT_OUTPUT = "sphtau-compare"
@@ -33,8 +32,13 @@ DEFAULT_MODEL_PARTICLES = 100_000
 
 
 def register(sub) -> None:
-    from ..study.compare import (DEFAULT_REFERENCE, DEFAULT_SAMPLE, REFERENCES, SCHEME_METHODS,
+    from ..interpolate import ALLOWED_RAYS, ALLOWED_WEIGHT_POWERS
+    from ..study.compare import (DEFAULT_ORDERS, DEFAULT_RAYS, DEFAULT_REFERENCE, DEFAULT_SAMPLE,
+                                 DEFAULT_WEIGHT_POWERS, MAX_ORDER, REFERENCES, SCHEME_METHODS,
                                  SHARP_EDGE_KAPPA_FACTOR)
+
+    def csv(values):
+        return ",".join(map(str, values))
 
     p = sub.add_parser("compare", help="accuracy/speed of the ray schemes against a reference (thesis §3.4)",
                        description="Compare outward schemes (HEALPix orders, interpolation rays, weights, "
@@ -44,17 +48,20 @@ def register(sub) -> None:
                               "measured on the subsample and extrapolated linearly to all particles. eta = "
                               "particles with eq.-3.13 error > 1 divided by that count for 1-ray interpolation "
                               "at the same order and method.",
-                       formatter_class=tau_cmd.HelpFormatter)
+                       formatter_class=common.HelpFormatter)
     p.add_argument("dump", nargs="?", metavar="DUMP", help="PHANTOM dump (or use --model)")
     p.add_argument("--model", action="store_true", help="use the built-in synthetic binary wind instead of a dump")
     p.add_argument("--particles", type=int, default=DEFAULT_MODEL_PARTICLES, help="particles of --model")
     p.add_argument("--reference", default=DEFAULT_REFERENCE, choices=REFERENCES, help="per-particle reference")
     p.add_argument("--sample", type=int, default=DEFAULT_SAMPLE, help="particles in the reference subsample")
     p.add_argument("--seed", type=int, default=0, help="seed of the subsample (and of --model)")
-    p.add_argument("--methods", default="outward,exact", help=f"comma list of ray integrators ({', '.join(SCHEME_METHODS)})")
-    p.add_argument("--orders", default="3,4,5", help="comma list of HEALPix orders")
-    p.add_argument("--rays", default="1,4,9", help="comma list of interpolation ray counts (1, 4, 9)")
-    p.add_argument("--weight-powers", default="1,2,3,4", help="comma list of k for the 1/d^k weights (1..4)")
+    p.add_argument("--methods", default=csv(SCHEME_METHODS),
+                   help=f"comma list of ray integrators ({', '.join(SCHEME_METHODS)})")
+    p.add_argument("--orders", default=csv(DEFAULT_ORDERS), help=f"comma list of HEALPix orders (0..{MAX_ORDER})")
+    p.add_argument("--rays", default=csv(DEFAULT_RAYS),
+                   help=f"comma list of interpolation ray counts ({', '.join(map(str, ALLOWED_RAYS))})")
+    p.add_argument("--weight-powers", default=csv(DEFAULT_WEIGHT_POWERS),
+                   help=f"comma list of k for the 1/d^k weights ({', '.join(map(str, ALLOWED_WEIGHT_POWERS))})")
     p.add_argument("--adaptive", default="", metavar="SPECS",
                    help="comma list of adaptive cases criterion:min_order:max_order[:tolerance] (criterion error, "
                         "halving or overdense), e.g. error:3:8:1e-3,halving:4:6")
@@ -66,9 +73,9 @@ def register(sub) -> None:
                    help="opacity in the sphere = F x the largest opacity of the snapshot")
     p.add_argument("--output", default=DEFAULT_OUTPUT, metavar="DIR", help="directory for the CSV and figures")
     p.add_argument("--no-figures", action="store_true", help="write only the CSV")
-    p.add_argument("--force", action="store_true", help="overwrite existing CSV/figures in --output")
-    tau_cmd.add_input_options(p)
-    tau_cmd.add_threads_option(p)
+    common.add_force_option(p, help="overwrite existing CSV/figures in --output")
+    common.add_input_options(p)
+    common.add_threads_option(p)
     p.set_defaults(func=run)
 
 
@@ -89,8 +96,8 @@ def _inputs(args):
                 f"built-in binary wind model ({model.particles.n:,} particles, seed {args.seed})")
     if args.dump is None:
         raise InputError("give a PHANTOM DUMP or --model")
-    snap = tau_cmd.load_snapshot(args.dump, args)
-    geom = tau_cmd.resolve_geometry(snap, args)
+    snap = common.load_snapshot(args.dump, args)
+    geom = common.resolve_geometry(snap, args)
     return (snap.particles, geom.source, geom.companion, geom.r_start,
             f"{snap.path.name} ({snap.particles.n_alive:,} live particles, t = {snap.time:g}; "
             f"kappa {snap.kappa_source})")
@@ -116,15 +123,12 @@ def parse_adaptive(text: str) -> list:
 
 
 def run(args) -> int:
-    import numpy as np
-
     from ..study.compare import SCHEME_METHODS, add_sharp_edge_sphere, build_schemes, sweep_schemes
-    from .demo import Status
 
-    methods = tau_cmd.parse_name_list(args.methods, "--methods", SCHEME_METHODS)
-    orders = tau_cmd.parse_int_list(args.orders, "--orders")
-    rays = tau_cmd.parse_int_list(args.rays, "--rays")
-    ks = tau_cmd.parse_int_list(args.weight_powers, "--weight-powers")
+    methods = common.parse_name_list(args.methods, "--methods", SCHEME_METHODS)
+    orders = common.parse_int_list(args.orders, "--orders")
+    rays = common.parse_int_list(args.rays, "--rays")
+    ks = common.parse_int_list(args.weight_powers, "--weight-powers")
     cases = parse_adaptive(args.adaptive)
     try:  # validate the scheme lists before any expensive work, naming the options
         build_schemes(methods, orders, rays, ks)
@@ -138,11 +142,10 @@ def run(args) -> int:
         raise InputError(f"--sample: must be >= 1, got {args.sample}")
     if args.seed < 0:
         raise InputError(f"--seed: must be >= 0, got {args.seed}")
-    if np.isnan(args.shadow_value) or args.shadow_value < 0:
-        raise InputError(f"--shadow-value: must be >= 0 (inf allowed), got {args.shadow_value}")
+    common.check_shadow_value(args.shadow_value)
     if not args.sharp_edge and (args.sharp_edge_radius is not None or args.sharp_edge_centre is not None):
         raise InputError("--sharp-edge-radius/--sharp-edge-centre: only with --sharp-edge")
-    centre = tau_cmd.parse_vector(args.sharp_edge_centre, "--sharp-edge-centre") if args.sharp_edge_centre else None
+    centre = common.parse_vector(args.sharp_edge_centre, "--sharp-edge-centre") if args.sharp_edge_centre else None
     out_dir = Path(args.output)
     from ..study.plots import COMPARE_FIGURES
 
@@ -156,9 +159,9 @@ def run(args) -> int:
     for pth in outputs:
         if pth.exists() and not args.force:
             raise FileExistsError(f"{pth} exists; refusing to overwrite it (pass --force)")
-    tau_cmd.set_threads(args.threads)
+    common.set_threads(args.threads)
 
-    status = Status(sys.stderr)  # the current stderr (Status binds its default at import)
+    status = common.Status(sys.stderr)  # the current stderr (Status binds its default at import)
     status("reading the input")
     particles, source, companion, r_start, what = _inputs(args)
     status.done()

@@ -1,23 +1,26 @@
 """``sphtau demo``: the built-in binary-wind model, tau on it, a table and a figure."""
 from __future__ import annotations
 
-import argparse
 import os
 import sys
-import time
+
+from .common import Status, add_interpolation_options, add_order_option, add_threads_option, check_order, set_threads
+
+DEMO_METHOD = "exact"  # the demo's default ray integrator
 
 
 def register(sub) -> None:
+    from ..api import UNIFORM_METHODS
+
     p = sub.add_parser("demo", help="compute tau on the built-in synthetic binary AGB wind and draw it",
                        description="Build the built-in binary AGB wind model, compute tau for every particle, compare "
                                    "with the references on a subsample, print a table and write a figure.")
     p.add_argument("--particles", type=int, default=100_000, help="number of SPH particles (1e3 to 1e7; default 1e5)")
-    p.add_argument("--order", type=int, default=5, help="HEALPix order: 12*4**order rays (default 5)")
-    p.add_argument("--rays", type=int, default=4, choices=(1, 4, 9), help="rays in the interpolation (default 4)")
-    p.add_argument("--weight-power", type=int, default=2, choices=(1, 2, 3, 4), help="k of the 1/d^k weights (default 2)")
-    p.add_argument("--method", default="exact", choices=("outward", "exact"),
+    add_order_option(p)
+    add_interpolation_options(p, weight_help="k of the 1/d^k weights")
+    p.add_argument("--method", default=DEMO_METHOD, choices=UNIFORM_METHODS,
                    help="ray integrator: exact kernel line integrals (default) or outward, the thesis walk")
-    p.add_argument("--threads", type=int, default=None, help="numba threads (default: all cores)")
+    add_threads_option(p)
     p.add_argument("--sample", type=int, default=1000, help="particles in the reference subsample (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the model and of the subsample (default 0)")
     p.add_argument("--output", default="sphtau-demo", help="directory for the figure (default ./sphtau-demo)")
@@ -25,36 +28,13 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-class Status:
-    """One status line per stage with its wall time (stderr, so stdout holds just the table)."""
-
-    def __init__(self, stream=None):
-        self.stream = stream if stream is not None else sys.stderr
-
-    def __call__(self, text):
-        self.stream.write(f"  {text} ...")
-        self.stream.flush()
-        self.t0 = time.perf_counter()
-        return self
-
-    def done(self, extra=""):
-        dt = time.perf_counter() - self.t0
-        self.stream.write(f" {dt:.2f} s{(' ' + extra) if extra else ''}\n")
-        self.stream.flush()
-        return dt
-
-
 def run(args) -> int:
     from ..errors import InputError
 
     if not 1_000 <= args.particles <= 10_000_000:
         raise InputError(f"--particles: expected between 1e3 and 1e7, got {args.particles}")
-    if args.threads is not None:
-        import numba
-
-        if not 1 <= args.threads <= numba.config.NUMBA_NUM_THREADS:
-            raise InputError(f"--threads: expected 1..{numba.config.NUMBA_NUM_THREADS}, got {args.threads}")
-        numba.set_num_threads(args.threads)
+    check_order(args)
+    set_threads(args.threads)
     import numpy as np
 
     from .. import api

@@ -9,12 +9,11 @@ dimensionless; kappa and tau normalised interpolants), on log scales, blank insi
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from ..errors import InputError
-from . import tau as tau_cmd
+from . import common
 
 PLANE_CHOICES = {"xy": ("xy",), "xz": ("xz",), "both": ("xy", "xz")}
 
@@ -26,7 +25,7 @@ def register(sub) -> None:
                        description="Draw SPH-interpolated slices through the star in the orbital (xy) and "
                                    "meridional (xz) planes and the profile along the axis through both stars, for "
                                    "density, opacity and/or optical depth, with log colour scales.",
-                       formatter_class=tau_cmd.HelpFormatter)
+                       formatter_class=common.HelpFormatter)
     p.add_argument("dump", metavar="DUMP", help="PHANTOM dump")
     p.add_argument("--quantity", default="rho,kappa,tau",
                    help="comma list of rho (g/cm^3), kappa (cm^2/g), tau (dimensionless), or gas columns of the "
@@ -41,10 +40,10 @@ def register(sub) -> None:
     p.add_argument("--no-profile", action="store_true", help="slices only")
     p.add_argument("--tau-file", metavar="RESULT.h5", help="tau from a 'sphtau tau' result instead of computing it")
     p.add_argument("-o", "--output", metavar="PNG", help="figure file (default NAME_QUANTITIES.png here)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing figure")
-    tau_cmd.add_scheme_options(p)
-    tau_cmd.add_input_options(p)
-    tau_cmd.add_threads_option(p)
+    common.add_force_option(p, help="overwrite an existing figure")
+    common.add_scheme_options(p)
+    common.add_input_options(p)
+    common.add_threads_option(p)
     p.set_defaults(func=run)
 
 
@@ -69,7 +68,6 @@ def run(args) -> int:
 
     from ..study.plots import QUANTITIES, default_extent, structure_figure, tau_for_display
     from ..tree import build_tree
-    from .demo import Status
 
     quantities = tuple(dict.fromkeys(q for q in args.quantity.replace(" ", "").split(",") if q))
     if not quantities:
@@ -79,7 +77,7 @@ def run(args) -> int:
     if not 8 <= args.pixels <= 4000:
         raise InputError(f"--pixels: expected 8..4000, got {args.pixels}")
     if "tau" in quantities and args.tau_file is None:
-        tau_cmd.check_scheme_args(args)
+        common.check_scheme_args(args)
     dump = Path(args.dump)
     out = Path(args.output) if args.output else Path.cwd() / f"{dump.name}_{'-'.join(quantities)}.png"
     if out.suffix.lower() not in (".png", ".pdf", ".svg", ".jpg"):
@@ -88,15 +86,15 @@ def run(args) -> int:
         raise FileExistsError(f"{out} exists; refusing to overwrite it (pass --force)")
     if not out.parent.exists():
         raise FileNotFoundError(f"-o/--output: directory {out.parent} does not exist")
-    tau_cmd.set_threads(args.threads)
+    common.set_threads(args.threads)
 
-    status = Status(sys.stderr)  # the current stderr (Status binds its default at import)
+    status = common.Status(sys.stderr)  # the current stderr (Status binds its default at import)
     status(f"reading {dump.name}")
     if args.kappa is None and not {"kappa", "tau"} & set(quantities):
         args.kappa = 0.0  # no opacity needed: do not insist that the dump can provide one
-    snap = tau_cmd.load_snapshot(dump, args)
+    snap = common.load_snapshot(dump, args)
     status.done()
-    geom = tau_cmd.resolve_geometry(snap, args)
+    geom = common.resolve_geometry(snap, args)
     p = snap.particles
     columns = {q: snap.column(q) for q in quantities if q not in QUANTITIES}  # InputError for unknown names
     status("building the tree")
@@ -115,7 +113,7 @@ def run(args) -> int:
                 tau = _tau_from_file(args.tau_file, snap)
             else:
                 status(f"computing tau ({args.method}, order {args.order})")
-                tau, _, _ = tau_cmd.compute_tau(snap, geom, args, tree=tree)
+                tau, _, _ = common.compute_tau(snap, geom, args, tree=tree)
                 status.done()
             fields[q] = tau_for_display(tau, p.alive)
     comp_pos = None if geom.companion is None else geom.companion.position

@@ -3,6 +3,14 @@ from __future__ import annotations
 
 import sys
 
+from .common import LazyChoices, add_force_option, add_no_progress_option, add_threads_option, set_threads
+
+# choices owned by the wind physics, read when an option is used or help is shown (importing the wind physics
+# would slow every command's start); each needs a metavar, which argparse formats when the option is added
+PRESET_CHOICES = LazyChoices("sphtau.wind.presets", "PRESETS")
+STUDY_LEVEL_CHOICES = LazyChoices("sphtau.wind.study", "LEVELS")
+TAU_METHOD_CHOICES = LazyChoices("sphtau.wind.radiation", "TAU_METHODS")
+
 
 def register(sub) -> None:
     p = sub.add_parser("sim", help="run the SPH hydrodynamics engine",
@@ -14,8 +22,8 @@ def register(sub) -> None:
     r.add_argument("config", help="TOML configuration file")
     r.add_argument("--restart", metavar="SNAPSHOT", default=None,
                    help="continue from this sphtau snapshot (.h5) instead of the configured setup")
-    r.add_argument("--threads", type=int, default=None, help="numba threads (overrides [run] threads)")
-    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_option(r, help="numba threads (overrides [run] threads)")
+    add_no_progress_option(r)
     r.set_defaults(func=run)
     i = s.add_parser("info", help="summarise a sphtau snapshot", description="Print time, particle counts, "
                                                                             "energies and parameters of a snapshot.")
@@ -24,10 +32,11 @@ def register(sub) -> None:
     n = s.add_parser("init", help="write a commented TOML configuration for a preset setup",
                      description="Write a commented TOML configuration of a preset (for `sphtau sim run`).")
     n.add_argument("setup", choices=["wind"], help="kind of setup")
-    n.add_argument("--preset", choices=["spherical", "binary"], default="spherical",
-                   help="spherical: the benchmark's single dusty star; binary: thesis Table 4.1 (default: %(default)s)")
+    n.add_argument("--preset", choices=PRESET_CHOICES, default="spherical", metavar="PRESET",
+                   help="wind preset (%(choices)s): spherical: the benchmark's single dusty star; binary: thesis "
+                        "Table 4.1 (default: %(default)s)")
     n.add_argument("-o", "--output", default=None, help="file to write (default: <preset>_wind.toml)")
-    n.add_argument("--force", action="store_true", help="overwrite an existing file")
+    add_force_option(n, help="overwrite an existing file")
     n.set_defaults(func=init)
     b = s.add_parser("benchmark", help="run a validation benchmark of the wind physics",
                      description="spherical: SPH dusty winds without and with attenuation vs the 1D stationary "
@@ -36,8 +45,8 @@ def register(sub) -> None:
     b.add_argument("case", choices=["spherical"], help="benchmark to run")
     b.add_argument("--quick", action="store_true", help="the reduced CI version (coarser, looser tolerances)")
     b.add_argument("--out", default="benchmark_spherical", help="output folder (default: %(default)s)")
-    b.add_argument("--threads", type=int, default=None, help="numba threads (default: all)")
-    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_option(b, help="numba threads (default: all)")
+    add_no_progress_option(b)
     b.add_argument("--no-tau-scan", action="store_true",
                    help="skip the scan of the tau cost fraction vs particle number (full benchmark only)")
     b.set_defaults(func=benchmark)
@@ -47,39 +56,35 @@ def register(sub) -> None:
                                   "figures, tables (study.json, study_tables.md), configurations and run times in "
                                   "--out. Running it again continues every run from its latest snapshot.")
     st.add_argument("case", choices=["binary"], help="study to run")
-    st.add_argument("--level", choices=["quick", "medium", "default"], default="default",
-                    help="quick: CI (q = 2, 0.2 orbits, ~2 min); medium: q = 3, tau order 4, 1 orbit (~0.5 hour "
+    st.add_argument("--level", choices=STUDY_LEVEL_CHOICES, default="default", metavar="LEVEL",
+                    help="study level (%(choices)s): quick: CI (q = 2, 0.2 orbits, ~2 min); medium: q = 3, tau order 4, 1 orbit (~0.5 hour "
                          "in all on 2 cores); default: q = 4, tau order 5, 1 orbit, ~10 min per attenuated run "
                          "(default: %(default)s)")
     st.add_argument("--resolution", type=int, default=None, help="shell resolution q (10 (2q-1)^2 + 2 particles "
                                                                  "per shell), overriding the level's")
     st.add_argument("--orbits", type=float, default=None, help="run length in orbital periods (overrides the level)")
-    st.add_argument("--tau-method", choices=["outward", "exact"], default=None,
-                    help="tau method of the attenuated runs (default: the binary preset's)")
+    st.add_argument("--tau-method", choices=TAU_METHOD_CHOICES, default=None, metavar="METHOD",
+                    help="tau method of the attenuated runs (%(choices)s; default: the binary preset's)")
     st.add_argument("--alphas", default=None, help="comma-separated alpha values of the sweep (default: 1,0.5,0.2,0)")
     st.add_argument("--no-edge", action="store_true", help="do not add the lowest launching alpha to the sweep")
     st.add_argument("--out", default="binary_study", help="output folder (default: %(default)s)")
-    st.add_argument("--threads", type=int, default=None, help="numba threads (default: all)")
-    st.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_threads_option(st, help="numba threads (default: all)")
+    add_no_progress_option(st, help="no progress bars")
     st.set_defaults(func=study)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
 def run(args) -> int:
-    from ..errors import InputError
     from ..sim.config import load_config
     from ..sim.run import build_simulation, run_simulation
     from ..sim.snapshot import read_snapshot
 
     cfg = load_config(args.config)
     if args.threads is not None:
-        if args.threads < 1:
-            raise InputError(f"--threads: expected an integer >= 1, got {args.threads}")
-        cfg.threads = args.threads
-    if cfg.threads is not None:
-        import numba
-
-        numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))
+        set_threads(args.threads)       # an InputError naming --threads unless it is an integer >= 1
+        cfg.threads = args.threads      # overrides [run] threads (run_simulation sets it again)
+    else:
+        set_threads(cfg.threads)        # [run] threads, checked by load_config
     if args.restart:
         sim = read_snapshot(args.restart)
         if sim.aux.get("setup", {}).get("name") == "wind":      # continue a wind run with its wind physics
@@ -122,22 +127,10 @@ def init(args) -> int:
     return 0
 
 
-def _set_threads(threads) -> None:
-    """numba threads from --threads (None: leave the default)."""
-    from ..errors import InputError
-
-    if threads is not None:
-        if threads < 1:
-            raise InputError(f"--threads: expected an integer >= 1, got {threads}")
-        import numba
-
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-
-
 def benchmark(args) -> int:
     from ..wind.benchmark import format_summary, run_benchmark
 
-    _set_threads(args.threads)
+    set_threads(args.threads)
     factory = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -166,7 +159,7 @@ def study(args) -> int:
     from ..errors import InputError
     from ..wind.study import SWEEP_ALPHAS, StudyInterrupted, format_summary, run_study
 
-    _set_threads(args.threads)
+    set_threads(args.threads)
     alphas = SWEEP_ALPHAS
     if args.alphas is not None:
         try:
