@@ -1,8 +1,9 @@
 """One set of input checks, and settings declared once.
 
 The checks (:func:`integer`, :func:`number`, :func:`boolean`, :func:`choice`) take ``where``, the name the user
-wrote (an argument name, or a config key such as ``"[setup] tau_rays"``), and raise
-:class:`sphtau.errors.InputError` with a one-line message naming it. ``True``/``False`` are never integers or
+wrote (an argument name, or a config key such as ``"[setup] tau_rays"``; a unit or a short description may follow
+it, as in ``"r_start [au]"`` or ``"q (shell resolution)"``), and raise :class:`sphtau.errors.InputError` with a
+one-line message naming it. ``True``/``False`` are never integers or
 numbers here (Python's ``bool`` subclasses ``int``).
 
 A *setting* is a dataclass field that carries its documentation, unit, bounds and allowed values
@@ -133,11 +134,16 @@ def check_value(where: str, ftype: str, s: Setting, v):
     return v
 
 
+def _type_name(t) -> str:
+    """A field's annotation as written: ``"int"`` for both ``int`` and the string ``"int"`` (postponed annotations)."""
+    return t if isinstance(t, str) else getattr(t, "__name__", str(t))
+
+
 def check_settings(obj, section: str) -> None:
     """Validate (and normalise in place) every declared setting of the frozen dataclass ``obj``; errors name the
     key as the user wrote it: ``"{section} {name}: ..."`` (e.g. ``"[setup] tau_rays: must be 1, 4 or 9, got 3"``)."""
     for f, s in declared(obj):
-        v = check_value(f"{section} {f.name}", str(f.type), s, getattr(obj, f.name))
+        v = check_value(f"{section} {f.name}", _type_name(f.type), s, getattr(obj, f.name))
         object.__setattr__(obj, f.name, v)
 
 
