@@ -15,6 +15,7 @@ from .integrate.base import RayTau
 from .interpolate import check_interpolation, interpolate_to_points
 from .particles import DEAD_TAU, Particles
 from .rays import RaySet, uniform_rays
+from .validate import integer
 
 UNIFORM_METHODS = ("outward", "exact")  # ray integrators on a uniform HEALPix ray set (of a given order)
 OUTWARD_METHODS = UNIFORM_METHODS + ("adaptive",)  # rays from the source + interpolation
@@ -32,9 +33,11 @@ MAX_READS_PER_RAY = 64
 def reads_pay_off(particles: Particles, order: int, rays: int = 4) -> bool:
     """Whether method "exact" should evaluate tau at the read radii (``trace_rays(read_by=...)``) rather than
     sample whole rays, for these particles, HEALPix order and interpolation rays: reads per ray <= MAX_READS_PER_RAY."""
-    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
+    try:
+        order = integer("order", order, lo=0)
+    except InputError:
         return False  # trace_rays reports the bad order
-    return rays * particles.n_alive <= MAX_READS_PER_RAY * 12 * 4 ** int(order)
+    return rays * particles.n_alive <= MAX_READS_PER_RAY * 12 * 4 ** order
 
 
 @dataclass(frozen=True)

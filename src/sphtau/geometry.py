@@ -12,6 +12,7 @@ from numba import njit, prange
 
 from .errors import InputError
 from .particles import Sink, as_float_array, check_finite
+from .validate import number
 
 
 @dataclass(frozen=True)
@@ -58,9 +59,7 @@ def make_geometry(source, r_start=None, companion=None, companion_radius=None) -
         if r_start is None:
             raise InputError("r_start: required when the source is given as a position (use the stellar radius, code units)")
         r0 = r_start
-    r0 = float(r0)
-    if not np.isfinite(r0) or r0 < 0:
-        raise InputError(f"r_start: must be finite and >= 0 (code length units), got {r0!r}")
+    r0 = number("r_start [code length]", r0, lo=0)
     if companion is None:
         return SourceGeometry(pos, r0)
     if isinstance(companion, Sink):

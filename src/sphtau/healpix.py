@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import InputError
+from .validate import integer
 
 MAX_ORDER = 29  # nside = 2**29: 12 * 4**29 = 3.5e18 pixels, the largest that fits int64
 N_BASE_PIXELS = 12  # base faces of the HEALPix sphere
@@ -344,10 +345,7 @@ def _neighbours_all_kernel(nside, out):
 # Python API
 # ----------------------------------------------------------------------------------------------------------
 def _check_order(order, name="order") -> int:
-    if isinstance(order, (bool, np.bool_)) or not isinstance(order, (int, np.integer)) \
-            or not 0 <= order <= MAX_ORDER:
-        raise InputError(f"{name}: HEALPix order must be an integer in [0, {MAX_ORDER}], got {order!r}")
-    return int(order)
+    return integer(name, order, 0, MAX_ORDER)
 
 
 def npix(order: int) -> int:
@@ -460,10 +458,7 @@ MAX_PIXRAD_MARGIN = 1e-9  # relative margin on max_pixel_radius covering roundin
 
 
 def _check_levels(levels) -> int:
-    if isinstance(levels, (bool, np.bool_)) or not isinstance(levels, (int, np.integer)) \
-            or not 0 <= levels <= MAX_ORDER:
-        raise InputError(f"levels: must be an integer in [0, {MAX_ORDER}], got {levels!r}")
-    return int(levels)
+    return integer("levels", levels, 0, MAX_ORDER)
 
 
 def parent(ipix, levels: int = 1):

@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import InputError
 from .units import CGS, UnitSystem
+from .validate import number
 
 DEAD_TAU = np.nan  # optical depth reported for dead/accreted particles (h < 0)
 
@@ -149,7 +150,4 @@ class Sink:
         check_finite(f"{self.name}.position", pos[None, :])
         object.__setattr__(self, "position", pos)
         for attr in ("mass", "radius", "luminosity"):
-            v = float(getattr(self, attr))
-            if not np.isfinite(v) or v < 0:
-                raise InputError(f"{self.name}.{attr}: must be finite and >= 0, got {v!r}")
-            object.__setattr__(self, attr, v)
+            object.__setattr__(self, attr, number(f"{self.name}.{attr}", getattr(self, attr), lo=0))

@@ -7,7 +7,7 @@ Opacities are always in cm^2/g, so an optical depth is
 from dataclasses import dataclass
 import math
 
-from .errors import InputError
+from .validate import number
 
 # cgs constants
 G_CGS = 6.67430e-8          # cm^3 g^-1 s^-2
@@ -33,14 +33,12 @@ class UnitSystem:
     utime: float | None = None
 
     def __post_init__(self):
-        for name in ("udist", "umass"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise InputError(f"UnitSystem.{name} must be a positive finite number (cgs), got {v!r}")
+        for name, unit in (("udist", "cm"), ("umass", "g")):
+            number(f"UnitSystem.{name} [{unit}]", getattr(self, name), lo=0, lo_open=True)
         if self.utime is None:
             object.__setattr__(self, "utime", math.sqrt(self.udist**3 / (G_CGS * self.umass)))
-        elif not (math.isfinite(self.utime) and self.utime > 0):
-            raise InputError(f"UnitSystem.utime must be a positive finite number (s), got {self.utime!r}")
+        else:
+            number("UnitSystem.utime [s]", self.utime, lo=0, lo_open=True)
 
     @property
     def column_to_cgs(self) -> float:

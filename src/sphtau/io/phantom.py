@@ -26,6 +26,7 @@ from .atomic import atomic_write
 from ..opacity import BOWEN_DELTA, BOWEN_KAPPA_MAX, BOWEN_T_COND, KAPPA_GAS, bowen_kappa
 from ..particles import Particles, Sink
 from ..units import K_BOLTZMANN, M_HYDROGEN, UnitSystem
+from ..validate import number
 
 DEFAULT_MU = 2.381          # mean molecular weight used for T from u when none is given (PHANTOM's AGB wind gmw)
 DEAD_TAU_FILL = -99.0       # tau written to a dump for dead particles whose tau is NaN (what PHANTOM itself writes)
@@ -194,9 +195,7 @@ def _opacity(gas, n: int, units: UnitSystem, params: dict, path: Path, *, kappa,
         if not g > 1.0:
             raise InputError(f"gamma: must be > 1 to derive a temperature from u, got {g!r} "
                              f"(isothermal dump? pass kappa= instead)")
-        m = DEFAULT_MU if mu is None else float(mu)
-        if not (math.isfinite(m) and m > 0):
-            raise InputError(f"mu: must be a positive number, got {mu!r}")
+        m = DEFAULT_MU if mu is None else number("mu", mu, lo=0, lo_open=True)
         t = gas_temperature(gas[U_COLUMN].to_numpy(), units, g, m)
         return bowen_kappa(t, **bp), _bowen_label(f"T from u, gamma={g:g}, mu={m:g}", bp)
     raise InputError(f"{path.name}: no opacity information: none of the columns {KAPPA_COLUMN!r}, {TDUST_COLUMN!r}, "

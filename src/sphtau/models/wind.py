@@ -32,6 +32,7 @@ from ..kernel import HFACT
 from ..opacity import bowen_kappa
 from ..particles import Particles, Sink
 from ..units import AU_MSUN, CGS, KM_S, LSUN, MSUN, YEAR, UnitSystem
+from ..validate import choice, integer, number
 
 # --- the thesis model (Table 4.1, data/README.md), code units au / Msun unless stated ---------------------
 PRIMARY_MASS = 1.5            # Msun
@@ -80,9 +81,7 @@ def neighbour_distance(q: int) -> float:
 
 
 def _check_q(q) -> int:
-    if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not 1 <= q <= MAX_Q:
-        raise InputError(f"q: shell resolution must be an integer in [1, {MAX_Q}], got {q!r}")
-    return int(q)
+    return integer("q (shell resolution)", q, 1, MAX_Q)
 
 
 def _icosahedron() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -198,9 +197,7 @@ class WindModel:
         model has a constant kappa and ``spiral=False``.
         """
         pref = self._tau_prefactor("analytic_tau")
-        r0 = self.params["r_in"] if r_start is None else float(r_start)
-        if not (math.isfinite(r0) and r0 > 0):
-            raise InputError(f"r_start: must be a positive finite length [au], got {r_start!r}")
+        r0 = self.params["r_in"] if r_start is None else number("r_start [au]", r_start, lo=0, lo_open=True)
         r = np.asarray(r, dtype=np.float64)
         with np.errstate(divide="ignore"):
             tau = np.where(r > r0, pref * (1.0 / r0 - 1.0 / np.maximum(r, r0)), 0.0)
@@ -228,13 +225,8 @@ def _layout(n_particles, r_in, r_out, shell_spacing, q_fixed):
 
 
 def _positive(name, value, allow_zero=False):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise InputError(f"{name}: must be finite and {'>= 0' if allow_zero else '> 0'}, got {value!r}")
-    return v
+    """``value`` as a finite float > 0 (>= 0 with ``allow_zero``)."""
+    return number(name, value, lo=0, lo_open=not allow_zero)
 
 
 def binary_wind(n_particles: int = DEFAULT_N_PARTICLES, *, seed: int = 0, spiral: bool = True,
@@ -292,11 +284,8 @@ def binary_wind(n_particles: int = DEFAULT_N_PARTICLES, *, seed: int = 0, spiral
     With ``spiral=False, companion=False`` the snapshot is the plain analytic wind (equal masses).
     The star Sink has ``primary_mass`` [Msun], ``star_radius`` [au] and ``luminosity_lsun`` [Lsun] as erg/s.
     """
-    if isinstance(n_particles, bool) or not isinstance(n_particles, (int, np.integer)) or n_particles < 1:
-        raise InputError(f"n_particles: expected a positive integer, got {n_particles!r}")
-    n_particles = int(n_particles)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InputError(f"seed: expected a non-negative integer, got {seed!r}")
+    n_particles = integer("n_particles", n_particles, lo=1)
+    integer("seed", seed, lo=0)
     r_in = _positive("r_in", r_in)
     r_out_requested = r_out
     if r_out is None:
@@ -309,8 +298,7 @@ def binary_wind(n_particles: int = DEFAULT_N_PARTICLES, *, seed: int = 0, spiral
         shell_spacing = _positive("shell_spacing", shell_spacing)
     q_fixed = None
     if n_shell_particles is not None:
-        if isinstance(n_shell_particles, bool) or not isinstance(n_shell_particles, (int, np.integer)):
-            raise InputError(f"n_shell_particles: expected an integer 10 (2q - 1)^2 + 2, got {n_shell_particles!r}")
+        integer("n_shell_particles (10 (2q - 1)^2 + 2)", n_shell_particles)
         m2 = (int(n_shell_particles) - 2) / 10.0
         m = int(round(math.sqrt(max(m2, 0.0))))
         if m % 2 == 0 or 10 * m * m + 2 != n_shell_particles or (m + 1) // 2 > MAX_Q:
@@ -322,14 +310,10 @@ def binary_wind(n_particles: int = DEFAULT_N_PARTICLES, *, seed: int = 0, spiral
     r_star = _positive("star_radius", star_radius)
     r_comp = _positive("companion_radius", companion_radius, allow_zero=True)
     a_orb = _positive("separation", separation)
-    phase = float(orbital_phase)
-    if not math.isfinite(phase):
-        raise InputError(f"orbital_phase: must be finite [rad], got {orbital_phase!r}")
+    phase = number("orbital_phase [rad]", orbital_phase)
     lum = _positive("luminosity_lsun", luminosity_lsun, allow_zero=True)
     teff = _positive("t_eff", t_eff)
-    t_exp = float(t_exponent)
-    if not math.isfinite(t_exp):
-        raise InputError(f"t_exponent: must be finite, got {t_exponent!r}")
+    t_exp = number("t_exponent", t_exponent)
     mdot_yr = _positive("mdot_msun_yr", mdot_msun_yr)
     v_kms = _positive("v_wind_km_s", v_wind_km_s)
     amp = _positive("spiral_amplitude", spiral_amplitude, allow_zero=True)
@@ -436,16 +420,13 @@ def uniform_sphere(n_particles: int, radius: float = 1.0, rho: float = 1.0, kapp
     Mass per particle m = ``rho`` [code density] x the lattice volume per particle, so the bulk density is
     ``rho``; h = HFACT (m / rho)^(1/3); ``kappa`` [cm^2/g]. The actual count is ``particles.n``.
     """
-    if isinstance(n_particles, bool) or not isinstance(n_particles, (int, np.integer)) or n_particles < 1:
-        raise InputError(f"n_particles: expected a positive integer, got {n_particles!r}")
+    n_particles = integer("n_particles", n_particles, lo=1)
     radius = _positive("radius", radius)
     rho = _positive("rho", rho)
     kappa = _positive("kappa", kappa, allow_zero=True)
     jitter = _positive("jitter", jitter, allow_zero=True)
-    if lattice not in LATTICES:
-        raise InputError(f"lattice: expected one of {LATTICES}, got {lattice!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InputError(f"seed: expected a non-negative integer, got {seed!r}")
+    choice("lattice", lattice, LATTICES)
+    integer("seed", seed, lo=0)
     if not isinstance(units, UnitSystem):
         raise InputError(f"units: expected a sphtau.UnitSystem, got {type(units).__name__}")
     rng = np.random.default_rng(seed)

@@ -25,12 +25,12 @@ Example (all times in code units)::
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import InputError
 from ..units import UnitSystem
+from ..validate import boolean, integer, number
 from .params import HydroParams
 
 RUN_DEFAULTS = {"tmax": None, "dt_output": 0.0, "output_dir": ".", "name": "snap", "phantom_dumps": False,
@@ -67,14 +67,6 @@ def _load_toml(path: Path) -> dict:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
 
 
-def _number(where, v, positive=True, allow_zero=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise InputError(f"{where}: expected a finite number, got {v!r}")
-    if positive and not (v > 0 or (allow_zero and v == 0)):
-        raise InputError(f"{where}: must be {'>= 0' if allow_zero else '> 0'}, got {v!r}")
-    return float(v)
-
-
 def parse_config(d: dict, base: Path = Path(".")) -> RunConfig:
     """Validate a configuration dict (as read from TOML); relative paths are taken from ``base``."""
     if not isinstance(d, dict):
@@ -90,20 +82,17 @@ def parse_config(d: dict, base: Path = Path(".")) -> RunConfig:
     run.update(given)
     if run["tmax"] is None:
         raise InputError("config [run]: tmax is required")
-    tmax = _number("[run] tmax", run["tmax"], allow_zero=True)
-    dt_out = _number("[run] dt_output", run["dt_output"], allow_zero=True)
+    tmax = number("config [run] tmax", run["tmax"], lo=0)
+    dt_out = number("config [run] dt_output", run["dt_output"], lo=0)
     if not isinstance(run["name"], str) or not run["name"] or "/" in run["name"]:
         raise InputError(f"config [run] name: expected a file prefix without '/', got {run['name']!r}")
     if not isinstance(run["output_dir"], str):
         raise InputError(f"config [run] output_dir: expected a string, got {run['output_dir']!r}")
-    if not isinstance(run["phantom_dumps"], bool):
-        raise InputError(f"config [run] phantom_dumps: expected true or false, got {run['phantom_dumps']!r}")
+    boolean("config [run] phantom_dumps", run["phantom_dumps"])
     threads = run["threads"]
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise InputError(f"config [run] threads: expected an integer >= 1, got {threads!r}")
-    max_steps = run["max_steps"]
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
-        raise InputError(f"config [run] max_steps: expected an integer >= 0, got {max_steps!r}")
+    if threads is not None:
+        threads = integer("config [run] threads", threads, lo=1)
+    max_steps = integer("config [run] max_steps", run["max_steps"], lo=0)
     setup = dict(d.get("setup", {}))
     if "kind" not in setup:
         raise InputError("config [setup]: 'kind' is required (sod, sedov, kepler, rotating_sphere, wind, snapshot)")
@@ -119,7 +108,8 @@ def parse_config(d: dict, base: Path = Path(".")) -> RunConfig:
         bad = sorted(set(ud) - {"udist", "umass"})
         if bad:
             raise InputError(f"config [units]: unknown key {bad[0]!r} (known: udist, umass)")
-        units = UnitSystem(_number("[units] udist", ud.get("udist", 1.0)), _number("[units] umass", ud.get("umass", 1.0)))
+        units = UnitSystem(number("config [units] udist", ud.get("udist", 1.0), lo=0, lo_open=True),
+                           number("config [units] umass", ud.get("umass", 1.0), lo=0, lo_open=True))
     out = Path(run["output_dir"])
     if not out.is_absolute():
         out = base / out

@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, fields
 
 from ..errors import InputError
 from ..kernel import HFACT
+from ..validate import number
 
 # PHANTOM defaults (Price et al. 2018, sections 2.1.4, 2.2.7-2.2.9, 2.3.2)
 GAMMA_AGB = 1.2          # adiabatic index of the AGB wind runs
@@ -63,24 +64,17 @@ class HydroParams:
 
     def __post_init__(self):
         for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
-                raise InputError(f"HydroParams.{f.name}: expected a number, got {v!r}")
-            object.__setattr__(self, f.name, float(v))
+            object.__setattr__(self, f.name, number(f"HydroParams.{f.name}", getattr(self, f.name), finite=False))
         positive = ("gamma", "mu", "hfact", "tolh", "c_cour", "c_force", "c_sink", "sigma_decay", "dtmax")
         for name in positive:
-            if not getattr(self, name) > 0:
-                raise InputError(f"HydroParams.{name}: must be > 0, got {getattr(self, name)!r}")
+            number(f"HydroParams.{name}", getattr(self, name), lo=0, lo_open=True, finite=False)
         if not self.gamma > 1.0:
             raise InputError(f"HydroParams.gamma: the adiabatic EOS needs gamma > 1, got {self.gamma!r}")
         for name in ("alpha_min", "alpha_max", "beta", "alpha_u"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise InputError(f"HydroParams.{name}: must be finite and >= 0, got {v!r}")
+            number(f"HydroParams.{name}", getattr(self, name), lo=0)
         if self.alpha_min > self.alpha_max:
             raise InputError(f"HydroParams.alpha_min: {self.alpha_min} exceeds alpha_max = {self.alpha_max}")
-        if not self.tolh < 1:
-            raise InputError(f"HydroParams.tolh: must be < 1, got {self.tolh!r}")
+        number("HydroParams.tolh", self.tolh, hi=1, hi_open=True)
 
     def to_dict(self) -> dict:
         return asdict(self)

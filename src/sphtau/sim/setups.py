@@ -15,6 +15,7 @@ from .integrator import Simulation
 from .params import HydroParams
 from .state import Box, GasState, SinkState
 from ..units import CGS, UnitSystem
+from ..validate import integer, number
 
 FCC_OFFSETS = np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [0.5, 0.0, 0.5], [0.0, 0.5, 0.5]]) + 0.25
 # sites of the face-centred cubic (close-packed) lattice in a unit cell, shifted by a quarter cell so that no
@@ -31,9 +32,7 @@ SEDOV_PRESSURE = 1.0e-5      # ambient pressure (cold: the strong-shock solution
 
 
 def _int_cells(name: str, n) -> int:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise InputError(f"{name}: expected an integer >= 1, got {n!r}")
-    return int(n)
+    return integer(name, n, lo=1)
 
 
 def fcc_lattice(lo, ncells, cell: float) -> np.ndarray:
@@ -127,8 +126,7 @@ def kepler_binary(m1: float = 1.0, m2: float = 0.5, separation: float = 1.0, hso
     """Two sinks on a circular orbit (G = 1) in the centre-of-mass frame, no gas; the orbit lies in the x-y plane.
     Period 2 pi sqrt(a^3 / (m1 + m2))."""
     for name, v in (("m1", m1), ("m2", m2), ("separation", separation)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise InputError(f"{name}: must be a positive number, got {v!r}")
+        number(name, v, lo=0, lo_open=True)
     mt = m1 + m2
     vrel = math.sqrt(mt / separation)
     x = np.array([[-m2 / mt * separation, 0.0, 0.0], [m1 / mt * separation, 0.0, 0.0]])

@@ -38,6 +38,7 @@ from ..api import UNIFORM_METHODS
 from ..errors import InputError
 from ..interpolate import ALLOWED_RAYS, ALLOWED_WEIGHT_POWERS
 from ..particles import Particles, Sink
+from ..validate import integer, number
 from .metrics import attenuation_error, relative_error, sharp_edge_count
 
 REFERENCES = ("exact-inward", "inward")     # allowed per-particle references
@@ -269,9 +270,7 @@ def _int_list(name: str, values, allowed=None, lo=None, hi=None) -> tuple:
         raise InputError(f"{name}: give at least one value")
     out = []
     for i, v in enumerate(vals):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-            raise InputError(f"{name}: expected integers, got {v!r} at position {i}")
-        v = int(v)
+        v = integer(f"{name}: position {i}", v)
         if allowed is not None and v not in allowed:
             raise InputError(f"{name}: {v} is not one of {allowed}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
@@ -313,16 +312,13 @@ def build_adaptive_cases(specs) -> list:
         if c.criterion not in CRITERIA:
             raise InputError(f"adaptive: case {i}: criterion {c.criterion!r} is not one of {CRITERIA}")
         for name in ("min_order", "max_order"):
-            v = getattr(c, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= ADAPTIVE_MAX_ORDER:
-                raise InputError(f"adaptive: case {i}: {name} must be an integer in [0, {ADAPTIVE_MAX_ORDER}], got {v!r}")
+            integer(f"adaptive: case {i}: {name}", getattr(c, name), 0, ADAPTIVE_MAX_ORDER)
         if c.max_order < c.min_order:
             raise InputError(f"adaptive: case {i}: max_order {c.max_order} < min_order {c.min_order}")
         if c.criterion == "error":
             tol = DEFAULT_TOLERANCE if c.tolerance is None else c.tolerance
-            if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
-                raise InputError(f"adaptive: case {i}: tolerance must be > 0, got {c.tolerance!r}")
-            c = AdaptiveCase(c.criterion, int(c.min_order), int(c.max_order), float(tol))
+            tol = number(f"adaptive: case {i}: tolerance", tol, lo=0, lo_open=True)
+            c = AdaptiveCase(c.criterion, int(c.min_order), int(c.max_order), tol)
         elif c.tolerance is not None:
             raise InputError(f"adaptive: case {i}: a tolerance is only used by criterion 'error', not {c.criterion!r}")
         if c not in out:
