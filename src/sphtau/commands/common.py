@@ -23,13 +23,14 @@ from ..errors import InputError
 from ..interpolate import ALLOWED_RAYS, ALLOWED_WEIGHT_POWERS
 from ..rays.uniform import MAX_ORDER
 from ..threads import set_threads as _set_threads
-from ..validate import integer
+from ..validate import integer, number
 
 _API_DEFAULTS = {k: v.default for k, v in inspect.signature(optical_depth).parameters.items()}
 DEFAULT_ORDER = _API_DEFAULTS["order"]                 # HEALPix order of the uniform rays
 DEFAULT_RAYS = _API_DEFAULTS["rays"]                   # rays in the interpolation
 DEFAULT_WEIGHT_POWER = _API_DEFAULTS["weight_power"]   # k of the 1/d^k weights
 ADAPTIVE_OPTIONS = ("min_order", "max_order", "criterion", "tolerance")  # --min-order ... of method adaptive
+MODEL_PARTICLES = (1_000, 10_000_000)  # --particles of the built-in model (demo, compare --model): min, max
 
 
 # ------------------------------------------------------------------------------------------ help and choices
@@ -196,15 +197,17 @@ def add_scheme_options(p, method_default: str = DEFAULT_METHOD) -> None:
                         f"(default {DEFAULT_TOLERANCE:g})")
 
 
+def check_model_particles(n) -> None:
+    integer("--particles", n, *MODEL_PARTICLES)
+
+
 def check_shadow_value(v) -> None:
-    if math.isnan(v) or v < 0:
-        raise InputError(f"--shadow-value: must be >= 0 (inf allowed), got {v}")
+    number("--shadow-value (inf allowed)", v, lo=0, finite=False)
 
 
 def check_scheme_args(args) -> None:
     check_order(args)
-    if not args.tau_max > 0:
-        raise InputError(f"--tau-max: must be > 0, got {args.tau_max}")
+    number("--tau-max", args.tau_max, lo=0, lo_open=True, finite=False)
     check_shadow_value(args.shadow_value)
     given = [k for k in ADAPTIVE_OPTIONS if getattr(args, k, None) is not None]
     if given and args.method != "adaptive":
@@ -279,8 +282,8 @@ class Geometry:
 
 def resolve_geometry(snap, args) -> Geometry:
     """Source = ``--source`` (with ``--r-start``) or sink 1; companion = sink 2 unless ``--no-companion``."""
-    if args.r_start is not None and not (math.isfinite(args.r_start) and args.r_start >= 0):
-        raise InputError(f"--r-start: must be finite and >= 0 (code length units), got {args.r_start}")
+    if args.r_start is not None:
+        number("--r-start", args.r_start, lo=0)
     if args.source is not None:
         if args.r_start is None:
             raise InputError("--r-start: required with --source (the stellar radius, code length units)")

@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
+from ..validate import integer
 from . import common
 
 CSV_NAME = "compare.csv"
@@ -51,7 +52,8 @@ def register(sub) -> None:
                        formatter_class=common.HelpFormatter)
     p.add_argument("dump", nargs="?", metavar="DUMP", help="PHANTOM dump (or use --model)")
     p.add_argument("--model", action="store_true", help="use the built-in synthetic binary wind instead of a dump")
-    p.add_argument("--particles", type=int, default=DEFAULT_MODEL_PARTICLES, help="particles of --model")
+    p.add_argument("--particles", type=int, default=DEFAULT_MODEL_PARTICLES,
+                   help="particles of --model ({:,} to {:,})".format(*common.MODEL_PARTICLES))
     p.add_argument("--reference", default=DEFAULT_REFERENCE, choices=REFERENCES, help="per-particle reference")
     p.add_argument("--sample", type=int, default=DEFAULT_SAMPLE, help="particles in the reference subsample")
     p.add_argument("--seed", type=int, default=0, help="seed of the subsample (and of --model)")
@@ -87,8 +89,7 @@ def _inputs(args):
         for opt in ("source", "r_start", "kappa", "gamma", "mu", "companion_radius"):
             if getattr(args, opt) is not None:
                 raise InputError(f"--{opt.replace('_', '-')}: not used with --model")
-        if not 1_000 <= args.particles <= 10_000_000:
-            raise InputError(f"--particles: expected between 1e3 and 1e7, got {args.particles}")
+        common.check_model_particles(args.particles)
         from ..models import binary_wind
 
         model = binary_wind(args.particles, seed=args.seed, companion=args.companion is not False)
@@ -138,10 +139,8 @@ def run(args) -> int:
             if msg.startswith(key + ":"):
                 msg = "--" + key.replace("_", "-") + msg[len(key):]
         raise InputError(msg) from None
-    if args.sample < 1:
-        raise InputError(f"--sample: must be >= 1, got {args.sample}")
-    if args.seed < 0:
-        raise InputError(f"--seed: must be >= 0, got {args.seed}")
+    integer("--sample", args.sample, lo=1)
+    integer("--seed", args.seed, lo=0)
     common.check_shadow_value(args.shadow_value)
     if not args.sharp_edge and (args.sharp_edge_radius is not None or args.sharp_edge_centre is not None):
         raise InputError("--sharp-edge-radius/--sharp-edge-centre: only with --sharp-edge")

@@ -4,7 +4,8 @@ from __future__ import annotations
 import os
 import sys
 
-from .common import Status, add_interpolation_options, add_order_option, add_threads_option, check_order, set_threads
+from .common import (MODEL_PARTICLES, Status, add_interpolation_options, add_order_option, add_threads_option, check_model_particles,
+                     check_order, set_threads)
 
 DEMO_METHOD = "exact"  # the demo's default ray integrator
 
@@ -15,7 +16,9 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="compute tau on the built-in synthetic binary AGB wind and draw it",
                        description="Build the built-in binary AGB wind model, compute tau for every particle, compare "
                                    "with the references on a subsample, print a table and write a figure.")
-    p.add_argument("--particles", type=int, default=100_000, help="number of SPH particles (1e3 to 1e7; default 1e5)")
+    lo, hi = MODEL_PARTICLES
+    p.add_argument("--particles", type=int, default=100_000,
+                   help=f"number of SPH particles ({lo:,} to {hi:,}; default 100,000)")
     add_order_option(p)
     add_interpolation_options(p, weight_help="k of the 1/d^k weights")
     p.add_argument("--method", default=DEMO_METHOD, choices=UNIFORM_METHODS,
@@ -29,10 +32,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..errors import InputError
-
-    if not 1_000 <= args.particles <= 10_000_000:
-        raise InputError(f"--particles: expected between 1e3 and 1e7, got {args.particles}")
+    check_model_particles(args.particles)
     check_order(args)
     set_threads(args.threads)
     import numpy as np

@@ -13,13 +13,15 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
+from ..validate import integer, number
 from . import common
 
 PLANE_CHOICES = {"xy": ("xy",), "xz": ("xz",), "both": ("xy", "xz")}
+MIN_PIXELS, MAX_PIXELS = 8, 4000   # accepted --pixels (per side of a slice)
 
 
 def register(sub) -> None:
-    from ..study.plots import SLICE_PIXELS
+    from ..study.plots import FRAMES, SLICE_PIXELS
 
     p = sub.add_parser("plot", help="slices and profiles of rho, kappa, tau through the star (Figs 4.3-4.4)",
                        description="Draw SPH-interpolated slices through the star in the orbital (xy) and "
@@ -34,8 +36,9 @@ def register(sub) -> None:
     p.add_argument("--extent", type=float, metavar="R",
                    help="half-width of slices and profile, code length units (default 2.5 x the separation, "
                         "or the radius holding 90%% of the particles)")
-    p.add_argument("--pixels", type=int, default=SLICE_PIXELS, help="pixels per side of each slice")
-    p.add_argument("--frame", default="binary", choices=("binary", "world"),
+    p.add_argument("--pixels", type=int, default=SLICE_PIXELS,
+                   help=f"pixels per side of each slice ({MIN_PIXELS}..{MAX_PIXELS})")
+    p.add_argument("--frame", default="binary", choices=FRAMES,
                    help="binary: x' towards the companion; world: the dump's axes")
     p.add_argument("--no-profile", action="store_true", help="slices only")
     p.add_argument("--tau-file", metavar="RESULT.h5", help="tau from a 'sphtau tau' result instead of computing it")
@@ -72,10 +75,9 @@ def run(args) -> int:
     quantities = tuple(dict.fromkeys(q for q in args.quantity.replace(" ", "").split(",") if q))
     if not quantities:
         raise InputError(f"--quantity: expected a comma-separated list, got {args.quantity!r}")
-    if args.extent is not None and not args.extent > 0:
-        raise InputError(f"--extent: must be > 0 (code length units), got {args.extent}")
-    if not 8 <= args.pixels <= 4000:
-        raise InputError(f"--pixels: expected 8..4000, got {args.pixels}")
+    if args.extent is not None:
+        number("--extent", args.extent, lo=0, lo_open=True)
+    integer("--pixels", args.pixels, MIN_PIXELS, MAX_PIXELS)
     if "tau" in quantities and args.tau_file is None:
         common.check_scheme_args(args)
     dump = Path(args.dump)

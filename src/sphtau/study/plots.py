@@ -17,6 +17,7 @@ from .fields import sph_density, sph_interpolate
 
 # --- structure plots ---------------------------------------------------------------------------------------
 SLICE_PIXELS = 200           # default pixels per side of a slice image
+FRAMES = ("binary", "world")  # plotting frames: x' towards the companion, or the dump's axes
 PROFILE_POINTS = 1000        # points along the profile line
 TAU_DISPLAY_MAX = 20.0       # shadowed particles (tau = inf) and larger values are drawn at this tau
 COLOUR_DECADES = {"rho": 5.0, "kappa": 5.0, "tau": 4.0}   # decades below the maximum shown by the log scales
@@ -52,7 +53,7 @@ def length_label(udist: float) -> str:
 
 def binary_frame(source_position, companion_position=None, frame: str = "binary") -> np.ndarray:
     """Rows e_x', e_y', e_z' of the plotting frame (see the module docstring)."""
-    if frame not in ("binary", "world"):
+    if frame not in FRAMES:
         raise ValueError(f"frame: 'binary' or 'world', got {frame!r}")
     if frame == "world" or companion_position is None:
         return np.eye(3)
