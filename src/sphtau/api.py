@@ -21,12 +21,12 @@ UNIFORM_METHODS = ("outward", "exact")  # ray integrators on a uniform HEALPix r
 OUTWARD_METHODS = UNIFORM_METHODS + ("adaptive",)  # rays from the source + interpolation
 INWARD_METHODS = ("inward", "exact-inward", "inward-delaunay")  # one ray per particle (references)
 METHODS = OUTWARD_METHODS + INWARD_METHODS
-DEFAULT_METHOD = "exact"  # exact kernel columns: ~5x more accurate than the walk at equal cost (bench_tau.py)
+DEFAULT_METHOD = "exact"  # exact kernel columns: more accurate than the walk at equal cost (docs/benchmarks.md)
 SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
 # method "exact" evaluates tau only at the radii the interpolation reads while the reads per ray stay below this;
-# above it sampling whole rays is cheaper (a read costs ~57 kernel columns, a sampled ray ~35 nodes x ~70 kernels;
-# bench_tau.py, built-in model, order 5, 2 threads: reads win 1.1-1.4x at 34 reads/ray (1e5 particles), tie at 66
-# (2e5), lose 2.1x at 325 (1e6); reads win 2.7x at 9 reads/ray (1e5, order 6))
+# above it sampling whole rays is cheaper: a read costs one partial column per kernel covering the read point (the
+# SPH neighbour number), a sampled ray one per active kernel at each of its nodes, so reads win while a ray has
+# few readers (the crossover, measured with bench_tau.py: docs/benchmarks.md, "tau only where it is read")
 MAX_READS_PER_RAY = 64
 
 
@@ -98,8 +98,8 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         ``read_rays`` rays (``tau_at_particles``) this trace will serve. Each ray then holds the exact column sum
         at the radii of the live, unshadowed particles that read it (and at r_start and its companion end), not
         samples along its length: ``tau_at_particles(read_by, trace, rays=read_rays)`` is then exact on every
-        ray it reads (no sampling error) and ~2-3x cheaper in dense winds, but the trace is no use for tau
-        between those radii (``RayTrace.sparse``).
+        ray it reads (no sampling error) and cheaper while few particles read each ray (``MAX_READS_PER_RAY``),
+        but the trace is no use for tau between those radii (``RayTrace.sparse``).
     """
     _check_particles(particles)
     if method not in OUTWARD_METHODS:

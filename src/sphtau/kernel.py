@@ -41,7 +41,7 @@ def kernel_w(r, h):
 
 
 # ---------------------------------------------------------------------------------------------
-# Column kernels: line integrals of the normalised kernel (issue 4).
+# Column kernels: line integrals of the normalised kernel.
 #
 # A particle of mass m, opacity kappa and smoothing length h, at impact parameter b from a line,
 # contributes m kappa / h^2 * G(b/h, z/h) to the column integrated along the line from -inf to

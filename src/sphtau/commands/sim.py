@@ -57,8 +57,8 @@ def register(sub) -> None:
                                   "--out. Running it again continues every run from its latest snapshot.")
     st.add_argument("case", choices=["binary"], help="study to run")
     st.add_argument("--level", choices=STUDY_LEVEL_CHOICES, default="default", metavar="LEVEL",
-                    help="study level (%(choices)s): quick: CI (q = 2, 0.2 orbits, ~2 min); medium: q = 3, tau order 4, 1 orbit (~0.5 hour "
-                         "in all on 2 cores); default: q = 4, tau order 5, 1 orbit, ~10 min per attenuated run "
+                    help="study level (%(choices)s): quick: CI (q = 2, 0.2 orbits); medium: q = 3, tau order 4, 1 "
+                         "orbit; default: q = 4, tau order 5, 1 orbit; run times in docs/benchmarks.md "
                          "(default: %(default)s)")
     st.add_argument("--resolution", type=int, default=None, help="shell resolution q (10 (2q-1)^2 + 2 particles "
                                                                  "per shell), overriding the level's")

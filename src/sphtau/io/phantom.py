@@ -1,7 +1,7 @@
 """Reading PHANTOM dumps into sphtau containers, and writing a dump with an optical-depth column.
 
 Both directions go through sarracen (``sarracen.read_phantom`` / ``sarracen.write_phantom``), imported lazily
-because importing it costs about a second and a half.
+because importing it is slow (seconds; docs/benchmarks.md, I/O).
 
 Conventions
 -----------
