@@ -32,6 +32,7 @@ from sphtau.healpix import vec2pix
 from sphtau.models import binary_wind
 from sphtau.rays import adaptive
 from sphtau.study.metrics import relative_error
+from sphtau.threads import set_threads
 from sphtau.tree import build_tree
 
 DUMP = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "windbin_00004"
@@ -157,10 +158,7 @@ def main(argv=None):
     ap.add_argument("--oracle-base", default="3", help="pixel order(s) of the oracle allocation (comma list)")
     args = ap.parse_args(argv)
     auto_oracle = {"model": [3, 4, 5, 6, 7], "dump": [3, 4, 5, 6, 7, 8]}
-    if args.threads is not None:
-        import numba
-
-        numba.set_num_threads(args.threads)
+    set_threads(args.threads, "--threads")
     auto_tols = {"model": [2e-3, 1e-3, 7e-4], "dump": [5e-4, 3e-4, 2.5e-4, 2e-4]}
     thesis = [tuple(int(x) for x in s.split(":")) for s in args.thesis.split(",") if s]
 

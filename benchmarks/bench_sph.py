@@ -84,10 +84,9 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-wind", action="store_true")
     args = ap.parse_args(argv)
-    import numba
+    from sphtau.threads import set_threads
 
-    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
-    print(f"numba threads: {numba.get_num_threads()}; "
+    print(f"numba threads: {set_threads(args.threads, '--threads')}; "
           f"us per particle per step, mean of {args.steps} steps after one warm-up step")
     cases = [lambda n=int(s): box_case(n) for s in args.sizes]
     if not args.no_wind and (DATA / "windbin_00004").exists():
