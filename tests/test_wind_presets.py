@@ -83,7 +83,7 @@ def test_config_errors_name_the_key():
         parse_config({**base, "setup": {**base["setup"], "mdot_msun_yr": "lots"}})
     with pytest.raises(InputError, match=r"^\[setup\] tau_rays: must be 1, 4 or 9, got 3$"):
         parse_config({**base, "setup": {**base["setup"], "tau_rays": 3}})
-    with pytest.raises(InputError, match=r"^\[setup\] tau_method: must be one of 'exact', 'outward', got 'walk'$"):
+    with pytest.raises(InputError, match=r"^\[setup\] tau_method: must be one of 'outward', 'exact', got 'walk'$"):
         parse_config({**base, "setup": {**base["setup"], "tau_method": "walk"}})
     with pytest.raises(InputError, match=r"\[setup\] tau_every: must be >= 1, got 0"):
         parse_config({**base, "setup": {**base["setup"], "tau_every": 0}})

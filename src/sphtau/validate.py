@@ -1,8 +1,9 @@
 """One set of input checks, and settings declared once.
 
 The checks (:func:`integer`, :func:`number`, :func:`boolean`, :func:`choice`) take ``where``, the name the user
-wrote (an argument name, or a config key such as ``"[setup] tau_rays"``), and raise
-:class:`sphtau.errors.InputError` with a one-line message naming it. ``True``/``False`` are never integers or
+wrote (an argument name, or a config key such as ``"[setup] tau_rays"``; a unit or a short description may follow
+it, as in ``"r_start [au]"`` or ``"q (shell resolution)"``), and raise :class:`sphtau.errors.InputError` with a
+one-line message naming it. ``True``/``False`` are never integers or
 numbers here (Python's ``bool`` subclasses ``int``).
 
 A *setting* is a dataclass field that carries its documentation, unit, bounds and allowed values
@@ -141,7 +142,8 @@ def check_value(where: str, ftype: str, s: Setting, v):
 
 def check_settings(obj, section: str) -> None:
     """Validate (and normalise in place) every declared setting of the frozen dataclass ``obj``; errors name the
-    key as the user wrote it: ``"{section} {name}: ..."`` (no space after a section ending in "."; e.g. ``"[setup] tau_rays: must be 1, 4 or 9, got 3"``)."""
+    key as the user wrote it: ``"{section} {name}: ..."`` (no space after a section ending in "."; e.g.
+    ``"[setup] tau_rays: must be 1, 4 or 9, got 3"``)."""
     sep = "" if section.endswith(".") else " "
     for f, s in declared(obj):
         v = check_value(f"{section}{sep}{f.name}", type_name(f), s, getattr(obj, f.name))

@@ -32,7 +32,7 @@ DUMP_PRIMARY_RACC_AU = 0.2568   # primary accretion radius in windbin_00004 [au]
 DUMP_SEPARATION_AU = 4.0        # binary separation in windbin_00004 [au]
 DUMP_COMPANION_RADIUS_AU = 0.1  # companion Reff = accretion radius in windbin_00004 [au]
 R_OUT_AU = 20.0                 # default removal radius [au]
-TAU_METHODS = ("exact", "outward")   # the API methods a wind may trace tau with (rays from the primary)
+TAU_METHODS = api.UNIFORM_METHODS   # the API methods a wind may trace tau with (uniform rays from the primary)
 DUST_TEMPERATURES = ("radiative", "gas")  # T_d from the attenuated diluted stellar flux, or T_d = T_gas (PHANTOM)
 OPACITY_DEFAULTS = {"kappa_max": TABLE_4_1["kappa_max"], "t_cond": TABLE_4_1["t_cond"],
                     "delta": TABLE_4_1["delta"], "kappa_gas": TABLE_4_1["kappa_gas"]}

@@ -51,6 +51,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..validate import integer, number
 from ..models.wind import geodesic_points, neighbour_distance, random_rotations, shell_size
 from ..sim.external import ExternalForce
 from ..sim.gravity import F_ACC
@@ -58,6 +59,7 @@ from ..sim.integrator import Simulation
 from ..sim.params import HydroParams
 from ..sim.state import GasState, SinkState
 from ..units import K_BOLTZMANN, M_HYDROGEN, UnitSystem
+from .radiation import AUX_KEYS as RADIATION_AUX_KEYS
 
 N_BOUNDARY = 5              # boundary shells (PHANTOM iboundary_spheres)
 DT_FRACTION = 0.2           # hydro step <= DT_FRACTION * dt_shell (PHANTOM inject_particles)
@@ -67,7 +69,6 @@ TRAJECTORY_POINTS = 4000    # samples of the 1D solution used for the trajectory
 SEED_OFFSET = 1 << 40       # shell indices (may be negative for filled shells) are offset into the seed
 GAS_ARRAYS = GasState.PRIMARY + GasState.DERIVED + ("ids",)
 WIND_AUX = ("wind_shell", "wind_boundary")      # per-particle arrays kept in sim.aux by the injector
-RADIATION_AUX = ("tau", "kappa", "T_dust", "r_tau")   # per-particle arrays of sphtau.wind.radiation
 
 
 @dataclass(frozen=True)
@@ -101,15 +102,9 @@ class InjectionParams:
 
     def __post_init__(self):
         for name in ("r_inject", "mdot", "v_launch", "shell_spacing", "dt_fraction"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise InputError(f"injection.{name}: must be a finite number > 0, got {v!r}")
-            object.__setattr__(self, name, float(v))
+            object.__setattr__(self, name, number(f"injection.{name}", getattr(self, name), lo=0.0, lo_open=True))
         for name in ("r_out", "fill_radius", "f_acc", "compact_fraction"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v < 0:
-                raise InputError(f"injection.{name}: must be a number >= 0, got {v!r}")
-            object.__setattr__(self, name, float(v))
+            object.__setattr__(self, name, number(f"injection.{name}", getattr(self, name), lo=0.0, finite=False))
         if self.r_out == 0.0:
             object.__setattr__(self, "r_out", math.inf)
         if self.r_out <= self.r_inject:
@@ -117,9 +112,7 @@ class InjectionParams:
         if self.f_acc > 1.0:
             raise InputError(f"injection.f_acc: must lie in [0, 1], got {self.f_acc!r}")
         for name in ("resolution", "n_boundary", "seed", "source"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-                raise InputError(f"injection.{name}: expected an integer >= 0, got {v!r}")
+            object.__setattr__(self, name, integer(f"injection.{name}", getattr(self, name), lo=0))
         shell_size(self.resolution)          # validates q
         if self.n_boundary < 1:
             raise InputError(f"injection.n_boundary: at least one boundary shell is needed, got {self.n_boundary}")
@@ -282,7 +275,7 @@ class WindSimulation(Simulation):
             setattr(g, name, np.ascontiguousarray(np.concatenate([getattr(g, name), new[name]])))
         self.aux["wind_shell"] = np.concatenate([self.aux["wind_shell"], shell.astype(np.int64)])
         self.aux["wind_boundary"] = np.concatenate([self.aux["wind_boundary"], np.ones(n_new, dtype=np.bool_)])
-        for key in RADIATION_AUX:
+        for key in RADIATION_AUX_KEYS:
             if key in self.aux:
                 self.aux[key] = np.concatenate([self.aux[key], np.full(n_new, np.nan)])
         self._omega2 = np.zeros(g.n)
@@ -293,7 +286,7 @@ class WindSimulation(Simulation):
         g = self.gas
         for name in GAS_ARRAYS:
             setattr(g, name, np.ascontiguousarray(getattr(g, name)[keep]))
-        for key in WIND_AUX + RADIATION_AUX:
+        for key in WIND_AUX + RADIATION_AUX_KEYS:
             if key in self.aux:
                 self.aux[key] = np.ascontiguousarray(self.aux[key][keep])
         self._omega2 = np.zeros(g.n)

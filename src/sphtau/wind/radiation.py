@@ -4,7 +4,7 @@ attenuated radiation force (thesis §2.5.3 eq. 2.44 and §3.5).
 Per hydro evaluation (the step hook, called after the tree, h and rho, before the forces):
 
 1. tau from the primary's surface to every gas particle with :func:`sphtau.api.optical_depth` (method
-   ``"exact"`` by default: exact kernel columns at the radii the 4-ray interpolation reads, 2.5x cheaper than the
+   ``"exact"`` by default: exact kernel columns at the radii the 4-ray interpolation reads, cheaper than the
    walk in the spherical benchmark wind and free of its sampling error; or ``"outward"``, the thesis walk,
    reusing the engine's kd-tree of that evaluation, which is built over the same particle arrays and order
    (``build_tree(gas.x, gas.h)``, dead particles excluded, open boundaries)); the opacities given to it are Bowen(T_d) at the particles' current positions with tau
@@ -46,7 +46,7 @@ from ..sim.eos import temperature
 from ..sim.external import ExternalForce
 from ..sim.gravity import soft_force
 from ..units import C_CGS, G_CGS, UnitSystem
-from ..validate import check_settings, setting
+from ..validate import check_settings, integer, setting
 from .config import RADIATION_KEYS, WindConfig
 from .dust import dilution_factor, dust_temperature
 
@@ -81,9 +81,11 @@ class _RadiationMethods:
 
     def __post_init__(self):
         check_settings(self, "radiation.")
-        if self.companion is not None and (isinstance(self.companion, bool) or not isinstance(self.companion, int)
-                                           or self.companion < 0 or self.companion == self.source):
-            raise InputError(f"radiation.companion: expected a sink index other than source, got {self.companion!r}")
+        if self.companion is not None:
+            c = integer("radiation.companion", self.companion, lo=0)
+            if c == self.source:
+                raise InputError(f"radiation.companion: expected a sink index other than source, got {c!r}")
+            object.__setattr__(self, "companion", c)
 
     @property
     def needs_tau(self) -> bool:

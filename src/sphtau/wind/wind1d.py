@@ -45,6 +45,7 @@ from scipy.integrate import solve_ivp
 from scipy.special import lambertw
 
 from ..errors import InputError
+from ..validate import integer, number
 from ..opacity import BOWEN, CONSTANT, get_law
 from ..units import (AU_MSUN, C_CGS, G_CGS, K_BOLTZMANN, KM_S, LSUN, M_HYDROGEN, MSUN, PHANTOM_AU, YEAR,
                      UnitSystem)
@@ -109,16 +110,7 @@ class WindSolveError(RuntimeError):
 def _num(name, value, *, positive=False, nonneg=False, allow_none=False):
     if value is None and allow_none:
         return None
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise InputError(f"{name} must be a real number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise InputError(f"{name} must be finite, got {value!r}")
-    if positive and value <= 0.0:
-        raise InputError(f"{name} must be > 0, got {value!r}")
-    if nonneg and value < 0.0:
-        raise InputError(f"{name} must be >= 0, got {value!r}")
-    return value
+    return number(name, value, lo=0.0 if (positive or nonneg) else None, lo_open=positive)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -492,8 +484,7 @@ def solve_wind(*, mdot, r0, mass, luminosity, t0, v0=None, t_eff=None, r_star=No
         if gamma <= 1.0:
             raise InputError(f"gamma must be > 1 for the adiabatic EOS (use isothermal=True for gamma = 1), "
                              f"got {gamma!r}")
-    if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 2:
-        raise InputError(f"n_points must be an integer >= 2, got {n_points!r}")
+    n_points = integer("n_points", n_points, lo=2)
     if transonic and v0 is not None:
         raise InputError("v0 must be None when transonic=True (the inner velocity is what the bisection finds)")
     if not transonic and v0 is None:

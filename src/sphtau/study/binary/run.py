@@ -20,14 +20,11 @@ shell-rotation seed (``reference_seed1``) measures the run-to-run noise of the m
 
 Levels (all runs of a level end at the same time, so the models are compared at equal time):
 
-* ``quick`` (CI): q = 2 (92 particles per shell) at half the shell spacing, r_out = 6 au, tau order 3, 0.2 orbits
-  (~2 min for everything);
-* ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit (~1,000 steps per run; measured 0.5-8 min per run
-  depending on the load of the shared 2 cores, 24 min for the whole level);
-* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 1 orbit (~1,600-2,000 steps, ~10,000
-  particles; measured 1.5 min per thin run and 6-10 min per attenuated run on 2 cores at load ~2, 32 min for the
-  level with alphas 1 and 0); ``--resolution 8`` (2,252 particles per shell) is the ~1 hour per attenuated run
-  of a 2-core machine (scaled by particles x steps).
+* ``quick`` (CI): q = 2 (92 particles per shell) at half the shell spacing, r_out = 6 au, tau order 3, 0.2 orbits;
+* ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit;
+* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 1 orbit;
+  ``--resolution 8`` gives 2,252 particles per shell.
+  Measured run times of each level: docs/benchmarks.md, "Binary study run times".
 
 The number of boundary shells is chosen per level so that the boundary zone (the shells held on the 1D solution,
 which do not feel the companion) ends near 2 au, where PHANTOM's default (q = 5, 5 boundary shells) ends it: with
@@ -50,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import InputError
+from ...validate import integer, number
 from ...sim.params import HydroParams
 from ...units import AU_MSUN, KM_S
 from . import measure as sm
@@ -164,9 +162,7 @@ def make_plan(level: str = "quick", *, resolution: int | None = None, orbits: fl
     lv = LEVELS[level]
     keys = dict(lv["config"], **overrides)
     if resolution is not None:
-        if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 1:
-            raise InputError(f"resolution: expected an integer q >= 1, got {resolution!r}")
-        keys["resolution"] = resolution
+        keys["resolution"] = integer("resolution", resolution, lo=1)
     if tau_method is not None:
         keys["tau_method"] = tau_method
     base = preset_config("binary", **keys)
@@ -176,8 +172,7 @@ def make_plan(level: str = "quick", *, resolution: int | None = None, orbits: fl
         raise InputError(f"r_out_au: the study needs r_out beyond the companion ({base.separation_au} au), "
                          f"got {base.r_out_au}")
     orb = lv["orbits"] if orbits is None else orbits
-    if isinstance(orb, bool) or not isinstance(orb, (int, float)) or not (math.isfinite(orb) and orb > 0):
-        raise InputError(f"orbits: expected a number > 0, got {orb!r}")
+    orb = number("orbits", orb, lo=0.0, lo_open=True)
     period = orbital_period(base)
     return Plan(level, base, float(orb), period, period / lv["snapshots_per_orbit"], lv["pixels"],
                 tuple(lv["mdot_scan"]), tuple(lv.get("mdot_pairs", ())))
