@@ -13,8 +13,8 @@ from sphtau.particles import Particles, Sink
 from sphtau.sim import GasState, Simulation, SinkState
 from sphtau.tree import build_tree
 from sphtau.units import AU_MSUN, C_CGS, G_CGS, LSUN, MSUN
-from sphtau.wind.radiation import (RadiationParams, WindRadiation, dilution_factor, dust_temperature,
-                                   eddington_factor, radiation_constant)
+from sphtau.wind.dust import dilution_factor, dust_temperature
+from sphtau.wind.radiation import RadiationParams, WindRadiation, eddington_factor, radiation_constant
 
 L_STAR = 4300 * LSUN
 M_STAR = 1.5          # Msun = code mass

@@ -40,8 +40,6 @@ def run(args) -> int:
     check_model_particles(args.particles)
     check_order(args)
     set_threads(args.threads)
-    import numpy as np
-
     from .. import api
     from ..models import binary_wind
     from ..study.metrics import attenuation_error, relative_error

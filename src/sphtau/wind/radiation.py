@@ -48,7 +48,7 @@ from ..sim.gravity import soft_force
 from ..units import C_CGS, G_CGS, UnitSystem
 from ..validate import check_settings, integer, setting
 from .config import RADIATION_KEYS, WindConfig
-from .dust import dilution_factor, dust_temperature
+from .dust import dust_temperature
 
 MAX_INSIDE_FRACTION = 0.5  # optical_depth refuses a cloud with more live particles than this inside r_start
 AUX_KEYS = ("tau", "kappa", "T_dust", "r_tau")  # per-particle arrays the radiation keeps in sim.aux

@@ -4,6 +4,7 @@ velocities km/s, radii au, densities g/cm^3, mass-loss rates Msun/yr)."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
