@@ -21,8 +21,8 @@ import numpy as np
 from numba import njit, prange
 
 from ..kernel import C_NORM, RADKERN, kernel_df, kernel_f
-from .neighbours import (NEIGH_CAP0, PAD_RTOL, cell_geometry, gather, gather_cell_grow, images_unique,
-                         leaf_nodes)
+from .neighbours import (NEIGH_CAP0, PAD_RTOL, active_leaves, cell_geometry, gather, gather_cell_grow,
+                         images_unique, leaf_nodes)
 from .params import ALPHA_LOC_FACTOR
 
 HSAFE = 1.1          # gather radius = RADKERN * h * HSAFE: h may grow 10% during the iteration without a new query
@@ -98,8 +98,8 @@ def _neighbours(data, px, py, pz, radius, complete, ccount, cidx, cdx, cdy, cdz,
 
 
 @njit(parallel=True, cache=True)
-def _density_pass(data, leaves, vel, acc, mass, u, box_lo, box_len, periodic, hfact, tolh, gamma, alpha_min,
-                  alpha_max, h_out, rho_out, omega_out, divv_out, curl_out, ddivvdt_out, alphaloc_out,
+def _density_pass(data, leaves, active, vel, acc, mass, u, box_lo, box_len, periodic, hfact, tolh, gamma,
+                  alpha_min, alpha_max, h_out, rho_out, omega_out, divv_out, curl_out, ddivvdt_out, alphaloc_out,
                   nneigh_out, niter_out):
     pos = data[0]
     hin = data[1]
@@ -130,45 +130,59 @@ def _density_pass(data, leaves, vel, acc, mass, u, box_lo, box_len, periodic, hf
         ry = np.empty(cap)
         rz = np.empty(cap)
         for a in range(s, e):
-            px = pos[a, 0]
-            py = pos[a, 1]
-            pz = pos[a, 2]
-            offx = px - cx
-            offy = py - cy
-            offz = pz - cz
-            complete = rcand - np.sqrt(offx * offx + offy * offy + offz * offz) if use_cell else -1.0
-            ma = mass[a]
-            h = hin[a]
+            if active[a]:
+                niter_out[a], idx, rx, ry, rz = _solve_one(
+                    a, data, pos, hin, cx, cy, cz, rcand, use_cell, ccount, cidx, cdx, cdy, cdz, vel, acc, mass, u,
+                    box_lo, box_len, periodic, hfact, tolh, gamma, alpha_min, alpha_max, idx, rx, ry, rz, h_out,
+                    rho_out, omega_out, divv_out, curl_out, ddivvdt_out, alphaloc_out, nneigh_out)
+            else:
+                niter_out[a] = 0
+
+
+@njit(cache=True)
+def _solve_one(a, data, pos, hin, cx, cy, cz, rcand, use_cell, ccount, cidx, cdx, cdy, cdz, vel, acc, mass, u,
+               box_lo, box_len, periodic, hfact, tolh, gamma, alpha_min, alpha_max, idx, rx, ry, rz, h_out, rho_out,
+               omega_out, divv_out, curl_out, ddivvdt_out, alphaloc_out, nneigh_out):
+    """The h-rho iteration of particle a (tree slot) and its final pass; returns (niter or -1, the buffers)."""
+    px = pos[a, 0]
+    py = pos[a, 1]
+    pz = pos[a, 2]
+    offx = px - cx
+    offy = py - cy
+    offz = pz - cz
+    complete = rcand - np.sqrt(offx * offx + offy * offy + offz * offz) if use_cell else -1.0
+    ma = mass[a]
+    h = hin[a]
+    radius = RADKERN * h * HSAFE
+    count, idx, rx, ry, rz = _neighbours(data, px, py, pz, radius, complete, ccount, cidx, cdx, cdy, cdz,
+                                         offx, offy, offz, box_lo, box_len, periodic, idx, rx, ry, rz)
+    niter = -1
+    for it in range(MAXITER):
+        rhosum, dsum = _sums(h, count, idx, rx, ry, rz, mass)
+        rhoh = ma * (hfact / h) ** 3
+        func = rhoh - rhosum
+        dfdh = -3.0 * rhoh / h - dsum
+        if dfdh < 0.0:
+            hnew = h - func / dfdh
+        else:  # non-monotonic region (should not happen for M4): step towards the root by halving
+            hnew = h * (0.5 if func < 0.0 else H_STEP_MAX)
+        if hnew > H_STEP_MAX * h:
+            hnew = H_STEP_MAX * h
+        elif hnew < h / H_STEP_MAX:
+            hnew = h / H_STEP_MAX
+        converged = abs(hnew - h) < tolh * h
+        h = hnew
+        if RADKERN * h > radius:
             radius = RADKERN * h * HSAFE
-            count, idx, rx, ry, rz = _neighbours(data, px, py, pz, radius, complete, ccount, cidx, cdx, cdy, cdz,
-                                                 offx, offy, offz, box_lo, box_len, periodic, idx, rx, ry, rz)
-            niter = -1
-            for it in range(MAXITER):
-                rhosum, dsum = _sums(h, count, idx, rx, ry, rz, mass)
-                rhoh = ma * (hfact / h) ** 3
-                func = rhoh - rhosum
-                dfdh = -3.0 * rhoh / h - dsum
-                if dfdh < 0.0:
-                    hnew = h - func / dfdh
-                else:  # non-monotonic region (should not happen for M4): step towards the root by halving
-                    hnew = h * (0.5 if func < 0.0 else H_STEP_MAX)
-                if hnew > H_STEP_MAX * h:
-                    hnew = H_STEP_MAX * h
-                elif hnew < h / H_STEP_MAX:
-                    hnew = h / H_STEP_MAX
-                converged = abs(hnew - h) < tolh * h
-                h = hnew
-                if RADKERN * h > radius:
-                    radius = RADKERN * h * HSAFE
-                    count, idx, rx, ry, rz = _neighbours(data, px, py, pz, radius, complete, ccount, cidx, cdx,
-                                                         cdy, cdz, offx, offy, offz, box_lo, box_len, periodic,
-                                                         idx, rx, ry, rz)
-                if converged:
-                    niter = it + 1
-                    break
-            _final_pass(a, h, ma, count, idx, rx, ry, rz, vel, acc, mass, u, hfact, gamma, alpha_min, alpha_max,
-                        h_out, rho_out, omega_out, divv_out, curl_out, ddivvdt_out, alphaloc_out, nneigh_out)
-            niter_out[a] = niter
+            count, idx, rx, ry, rz = _neighbours(data, px, py, pz, radius, complete, ccount, cidx, cdx,
+                                                 cdy, cdz, offx, offy, offz, box_lo, box_len, periodic,
+                                                 idx, rx, ry, rz)
+        if converged:
+            niter = it + 1
+            break
+    _final_pass(a, h, ma, count, idx, rx, ry, rz, vel, acc, mass, u, hfact, gamma, alpha_min, alpha_max,
+                h_out, rho_out, omega_out, divv_out, curl_out, ddivvdt_out, alphaloc_out, nneigh_out)
+    return niter, idx, rx, ry, rz
 
 
 @njit(cache=True)
@@ -282,18 +296,24 @@ class DensityResult(NamedTuple):
     niter: np.ndarray
 
 
-def density_tree_order(tree, vel, acc, mass, u, box, params) -> DensityResult:
+def density_tree_order(tree, vel, acc, mass, u, box, params, active=None) -> DensityResult:
     """Solve h-rho for the particles of ``tree`` (initial guesses: the tree's h).
 
     vel, acc (n, 3), mass, u (n,) are in tree order (``tree.perm``); box a :class:`~sphtau.sim.state.Box`;
-    params a :class:`~sphtau.sim.params.HydroParams`. Raises RuntimeError naming the first particle (original
-    index) whose iteration did not converge.
+    params a :class:`~sphtau.sim.params.HydroParams`; ``active`` (n,) bool in tree order: only these particles are
+    solved (None: all; the entries of the others are left unset, ``niter`` 0). Raises RuntimeError naming the first
+    particle (original index) whose iteration did not converge.
     """
     n = tree.n
     out = DensityResult(np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty((n, 3)), np.empty(n),
-                        np.empty(n), np.empty(n, np.int64), np.empty(n, np.int64))
+                        np.empty(n), np.empty(n, np.int64), np.zeros(n, np.int64))   # niter 0: not solved
     lo, length, per = box.numba_args()
-    _density_pass(tree.data, leaf_nodes(tree), vel, acc, mass, u, lo, length, per, params.hfact, params.tolh,
+    leaves = leaf_nodes(tree)
+    if active is None:
+        active = np.ones(n, dtype=np.bool_)
+    else:
+        leaves = active_leaves(tree, leaves, active)
+    _density_pass(tree.data, leaves, active, vel, acc, mass, u, lo, length, per, params.hfact, params.tolh,
                   params.gamma, params.alpha_min, params.alpha_max, *out)
     bad = out.niter < 0
     if bad.any():

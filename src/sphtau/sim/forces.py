@@ -25,7 +25,8 @@ import numpy as np
 from numba import njit, prange
 
 from ..kernel import C_NORM, RADKERN, kernel_df
-from .neighbours import NEIGH_CAP0, PAD_RTOL, cell_geometry, gather, gather_cell_grow, images_unique, leaf_nodes
+from .neighbours import (NEIGH_CAP0, PAD_RTOL, active_leaves, cell_geometry, gather, gather_cell_grow,
+                         images_unique, leaf_nodes)
 
 
 @njit(cache=True)
@@ -129,7 +130,7 @@ def _force_one(a, count, idx, dx, dy, dz, offx, offy, offz, hs, vel, mass, u, rh
 
 
 @njit(parallel=True, cache=True)
-def _force_pass(data, leaves, hmax, vel, mass, u, rho, omega, pres, cs, alpha, box_lo, box_len, periodic,
+def _force_pass(data, leaves, active, hmax, vel, mass, u, rho, omega, pres, cs, alpha, box_lo, box_len, periodic,
                 beta, alpha_u, c_cour, c_force, acc_out, du_out, dt_out, vsig_out):
     pos = data[0]
     hs = data[1]
@@ -155,17 +156,19 @@ def _force_pass(data, leaves, hmax, vel, mass, u, rho, omega, pres, cs, alpha, b
                                                       rcell * grow, reach, box_lo, box_len, periodic,
                                                       idx, dx, dy, dz)
             for a in range(s, e):
-                _force_one(a, count, idx, dx, dy, dz, pos[a, 0] - cx, pos[a, 1] - cy, pos[a, 2] - cz, hs, vel,
-                           mass, u, rho, omega, pres, cs, alpha, beta, alpha_u, c_cour, c_force,
-                           acc_out, du_out, dt_out, vsig_out)
+                if active[a]:
+                    _force_one(a, count, idx, dx, dy, dz, pos[a, 0] - cx, pos[a, 1] - cy, pos[a, 2] - cz, hs,
+                               vel, mass, u, rho, omega, pres, cs, alpha, beta, alpha_u, c_cour, c_force,
+                               acc_out, du_out, dt_out, vsig_out)
         else:   # box too small for one cell-wide query per image: query per particle
             for a in range(s, e):
-                ha = hs[a]
-                count, idx, dx, dy, dz = _gather_sym(data, pos[a, 0], pos[a, 1], pos[a, 2], RADKERN * ha,
-                                                     RADKERN * max(ha, hmax), box_lo, box_len, periodic,
-                                                     idx, dx, dy, dz)
-                _force_one(a, count, idx, dx, dy, dz, 0.0, 0.0, 0.0, hs, vel, mass, u, rho, omega, pres, cs,
-                           alpha, beta, alpha_u, c_cour, c_force, acc_out, du_out, dt_out, vsig_out)
+                if active[a]:
+                    ha = hs[a]
+                    count, idx, dx, dy, dz = _gather_sym(data, pos[a, 0], pos[a, 1], pos[a, 2], RADKERN * ha,
+                                                         RADKERN * max(ha, hmax), box_lo, box_len, periodic,
+                                                         idx, dx, dy, dz)
+                    _force_one(a, count, idx, dx, dy, dz, 0.0, 0.0, 0.0, hs, vel, mass, u, rho, omega, pres, cs,
+                               alpha, beta, alpha_u, c_cour, c_force, acc_out, du_out, dt_out, vsig_out)
 
 
 class ForceResult(NamedTuple):
@@ -177,16 +180,23 @@ class ForceResult(NamedTuple):
     vsig: np.ndarray
 
 
-def forces_tree_order(tree, vel, mass, u, rho, omega, pres, cs, alpha, box, params) -> ForceResult:
+def forces_tree_order(tree, vel, mass, u, rho, omega, pres, cs, alpha, box, params, active=None) -> ForceResult:
     """Hydro accelerations, du/dt and per-particle timesteps for the particles of ``tree``.
 
     The tree must hold the converged smoothing lengths (see :func:`sphtau.sim.neighbours.refit_h`); all
-    arrays are in tree order; box a :class:`~sphtau.sim.state.Box`; params a HydroParams.
+    arrays are in tree order; box a :class:`~sphtau.sim.state.Box`; params a HydroParams; ``active`` (n,) bool in
+    tree order: forces only on these particles (None: all; the entries of the others are left unset). Neighbours
+    enter with their stored h, rho, Omega, P, c_s, alpha and the given (predicted) velocities and energies.
     """
     n = tree.n
     out = ForceResult(np.empty((n, 3)), np.empty(n), np.empty(n), np.empty(n))
     lo, length, per = box.numba_args()
     hmax = float(tree.data[5][0]) if n else 0.0
-    _force_pass(tree.data, leaf_nodes(tree), hmax, vel, mass, u, rho, omega, pres, cs, alpha, lo, length, per,
+    leaves = leaf_nodes(tree)
+    if active is None:
+        active = np.ones(n, dtype=np.bool_)
+    else:
+        leaves = active_leaves(tree, leaves, active)
+    _force_pass(tree.data, leaves, active, hmax, vel, mass, u, rho, omega, pres, cs, alpha, lo, length, per,
                 params.beta, params.alpha_u, params.c_cour, params.c_force, *out)
     return out

@@ -33,6 +33,7 @@ import numpy as np
 from ..errors import InputError
 from ..tree import build_tree
 from ..units import UnitSystem
+from . import blocksteps as blocks
 from .density import HSAFE, density_tree_order
 from .external import as_external_force
 from .forces import forces_tree_order
@@ -41,6 +42,7 @@ from .neighbours import check_box, refit_h
 from .params import HydroParams
 from .state import DEFAULT_UNITS, Box, GasState, SinkState
 
+H_GUESS_LOG = math.log(2.0)   # block steps: the predicted h of a closing particle changes by at most 2x
 MAX_SUBSTEPS = 1_000_000   # refuse a hydro step that would need more point-mass substeps than this
 TIMERS = ("tree", "density", "hook", "force", "ext", "step")
 
@@ -95,6 +97,9 @@ class Simulation:
         self.epot = 0.0              # sink-sink + sink-gas + external potential energy at the current positions
         self.tree = None             # tree of the last hydro evaluation
         self._omega2 = np.zeros(gas.n)  # squared orbital frequency of each gas particle about its sinks
+        self.dt_particle = np.full(gas.n, math.inf)  # each particle's own step limit at its last evaluation
+        self.active = None           # particles evaluated by the last hydro evaluation (None: all)
+        self.cycle = None            # block-step cycle (sphtau.sim.blocksteps.Cycle) with individual timesteps
         self.aux: dict = {}
         self.timings = dict.fromkeys(TIMERS, 0.0)   # wall seconds of the last step
         self.n_accreted_last = 0
@@ -115,6 +120,8 @@ class Simulation:
             if isinstance(v, np.ndarray) and v.shape[:1] == (n,):
                 self.aux[k] = v
         self._omega2 = np.zeros(n)
+        self.dt_particle = np.full(n, math.inf)
+        self.cycle = other.cycle
 
     # ----------------------------------------------------------------------------------- derivatives
     def initialise(self) -> None:
@@ -149,10 +156,15 @@ class Simulation:
         self.epot = epot
         self.timings["ext"] += _time.perf_counter() - t0
 
-    def _hydro(self, v, u, dt_since: float) -> None:
-        """Tree, density, hooks and forces at the current positions with velocities v and energies u."""
+    def _hydro(self, v, u, dt_since, active=None) -> None:
+        """Tree, density, hooks and forces at the current positions with velocities v and energies u.
+
+        ``dt_since``: time since each particle's last evaluation (scalar or (N,)), for the decay of alpha;
+        ``active``: (N,) bool, the particles that get new densities, forces and timestep limits (None: all live
+        ones; the others keep theirs and enter as neighbours with their stored h, rho, Omega, alpha)."""
         g, p = self.gas, self.params
         live = g.h > 0
+        self.active = active
         if not live.any():
             g.a_sph[:] = 0.0
             g.du_sph[:] = 0.0
@@ -167,19 +179,27 @@ class Simulation:
         tree = build_tree(g.x, g.h)
         perm = tree.perm
         t1 = _time.perf_counter()
+        act_t = None if active is None else active[perm]
         v_t = v[perm]
         acc_prev = (g.a_sph + g.a_ext)[perm]
         m_t = g.m[perm]
         u_t = u[perm]
-        dens = density_tree_order(tree, v_t, acc_prev, m_t, u_t, self.box, p)
+        dens = density_tree_order(tree, v_t, acc_prev, m_t, u_t, self.box, p, act_t)
+        if act_t is not None:            # the inactive particles keep their h, rho, Omega, velocity gradients
+            keep = ~act_t
+            for name in ("h", "rho", "omega", "divv", "alpha_loc"):
+                getattr(dens, name)[keep] = getattr(g, name)[perm][keep]
+            dens.curlv[keep] = g.curlv[perm][keep]
         refit_h(tree.data, dens.h)
         check_box(self.box, float(dens.h.max()))
         cs = np.sqrt(p.gamma * (p.gamma - 1.0) * u_t)
         alpha = g.alpha[perm]
         aloc = dens.alpha_loc
-        with np.errstate(divide="ignore", invalid="ignore"):
-            decay = np.exp(-dt_since * p.sigma_decay * cs / dens.h) if dt_since > 0 else np.ones_like(cs)
-        alpha = np.where(aloc > alpha, aloc, aloc + (alpha - aloc) * decay)
+        dts = np.broadcast_to(np.asarray(dt_since, dtype=np.float64), g.h.shape)[perm]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            decay = np.where(dts > 0, np.exp(-dts * p.sigma_decay * cs / dens.h), 1.0)
+        new_alpha = np.where(aloc > alpha, aloc, aloc + (alpha - aloc) * decay)
+        alpha = new_alpha if act_t is None else np.where(act_t, new_alpha, alpha)
         h_all = g.h.copy()
         h_all[perm] = dens.h
         g.h[:] = h_all
@@ -195,18 +215,33 @@ class Simulation:
             hk(self, tree)
         t3 = _time.perf_counter()
         pres = (p.gamma - 1.0) * dens.rho * u_t
-        force = forces_tree_order(tree, v_t, m_t, u_t, dens.rho, dens.omega, pres, cs, alpha, self.box, p)
-        g.a_sph[:] = 0.0
-        g.du_sph[:] = 0.0
-        g.a_sph[perm] = force.acc
-        g.du_sph[perm] = force.dudt
-        dt = min(float(force.dt.min()), p.dtmax)
-        w2 = float(self._omega2[live].max()) if self.sinks.n else 0.0
-        if w2 > 0:   # tidal limit: gas near a sink must not move far relative to its neighbours in one step
-            dt = min(dt, p.c_force / np.sqrt(w2))
+        force = forces_tree_order(tree, v_t, m_t, u_t, dens.rho, dens.omega, pres, cs, alpha, self.box, p, act_t)
+        if act_t is None:
+            g.a_sph[:] = 0.0
+            g.du_sph[:] = 0.0
+            g.a_sph[perm] = force.acc
+            g.du_sph[perm] = force.dudt
+            dt_t = force.dt
+        else:
+            sel = perm[act_t]
+            g.a_sph[sel] = force.acc[act_t]
+            g.du_sph[sel] = force.dudt[act_t]
+            dt_t = np.where(act_t, force.dt, np.inf)
+        dt_part = np.full(g.n, np.inf)
+        dt_part[perm] = np.minimum(dt_t, p.dtmax)
+        if self.sinks.n:   # tidal limit: gas near a sink must not move far relative to its neighbours in one step
+            with np.errstate(divide="ignore"):
+                tidal = np.where(self._omega2 > 0, p.c_force / np.sqrt(self._omega2), np.inf)
+            dt_part = np.minimum(dt_part, tidal)
+        dt_glob = math.inf
         for f in self.external:
-            dt = min(dt, float(f.timestep(self)))
-        self.dt_hydro = dt
+            dt_glob = min(dt_glob, float(f.timestep(self)))
+        dt_part = np.minimum(dt_part, dt_glob)
+        if act_t is None:
+            self.dt_particle = dt_part
+        else:                     # block steps: the others keep the limit of their last evaluation
+            self.dt_particle = np.where(active, dt_part, self.aux.get("ts_dt", self.dt_particle))
+        self.dt_hydro = float(self.dt_particle[live].min()) if live.any() else math.inf
         t4 = _time.perf_counter()
         tm = self.timings
         tm["tree"] += t1 - t0
@@ -216,11 +251,16 @@ class Simulation:
 
     # ----------------------------------------------------------------------------------- stepping
     def next_dt(self) -> float:
-        """The hydro timestep the state asks for (inf if there is no gas and no limit)."""
+        """The hydro timestep the state asks for (inf if there is no gas and no limit); with individual timesteps
+        the smallest particle limit (the substeps are set by the bins, see :meth:`step`)."""
         return min(self.dt_hydro, self.params.dtmax)
 
     def step(self, dt: float | None = None) -> float:
-        """Advance by one hydro step of length ``dt`` (default :meth:`next_dt`); returns the dt taken."""
+        """Advance by one hydro step of length ``dt`` (default :meth:`next_dt`); returns the dt taken. With
+        individual timesteps one step is one substep of the block-step cycle (``dt`` is not used: the cycle's
+        end is set with :meth:`begin_cycle`)."""
+        if self.params.individual_timesteps:
+            return self._block_step()
         if dt is None:
             dt = self.next_dt()
         if not (math.isfinite(dt) and dt > 0):
@@ -246,17 +286,7 @@ class Simulation:
             self._external_accelerations()
             g.v += (0.5 * dte) * g.a_ext
             s.v += (0.5 * dte) * s.a
-        self.n_accreted_last = 0
-        if s.n and (s.racc > 0).any() and g.n:
-            self.n_accreted_last = accrete(g.x, g.v, g.m, g.h, s.x, s.v, s.m, s.racc, s.macc, s.spin,
-                                           criteria=self.accretion_criteria, f_acc=self.f_acc,
-                                           eligible=self.accretion_eligible())
-            if self.n_accreted_last:
-                dead = g.h < 0
-                g.v[dead] = 0.0
-                g.a_sph[dead] = 0.0
-                g.du_sph[dead] = 0.0
-                self._external_accelerations()
+        self._accrete()
         v_star = g.v + half * g.a_sph
         u_star = g.u + half * g.du_sph
         live = g.h > 0
@@ -273,8 +303,183 @@ class Simulation:
         self.timings["step"] = _time.perf_counter() - t0
         return dt
 
+    # ----------------------------------------------------------------------------- individual timesteps
+    def cycle_done(self) -> bool:
+        """Whether every particle is synchronised at the end of the current block-step cycle (or none is open)."""
+        return self.cycle is None or self.cycle.tick >= blocks.TICKS
+
+    def begin_cycle(self, t_end: float) -> None:
+        """Open a block-step cycle from the current time to ``t_end`` (all particles synchronised at both ends):
+        every live particle starts a step in the bin of its own limit (at most the whole cycle)."""
+        if not self.cycle_done():
+            raise RuntimeError("begin_cycle: the current cycle has not ended")
+        if not t_end > self.time:
+            raise InputError(f"t_end: the cycle must end after t = {self.time!r}, got {t_end!r}")
+        n = self.gas.n
+        self.cycle = blocks.Cycle(0, float(self.time), float(t_end))
+        fresh = "ts_dt" not in self.aux or self.aux["ts_dt"].shape != (n,)
+        for k in blocks.TS_KEYS:
+            if k not in self.aux or self.aux[k].shape != (n,):
+                self.aux[k] = np.zeros(n, dtype=np.float64 if k == "ts_dt" else np.int64)
+        if fresh:                        # limits of the last (global) evaluation; later, of each particle's own
+            self.aux["ts_dt"][:] = self.dt_particle
+        self.aux["ts_minbin"][:] = 0
+        self.aux["ts_start"][:] = 0
+        self.aux["ts_end"][:] = 0        # every particle starts its next step at tick 0
+        live = self.gas.h > 0
+        if live.any() and self.tree is not None:   # the limiter on the starting bins, to a fixed point
+            perm = self.tree.perm
+            bins = np.zeros(n, np.int64)
+            bins[live] = blocks.bin_of(self.aux["ts_dt"][live], t_end - self.time)
+            act_t = live[perm]
+            for _ in range(blocks.LEVELS):
+                minbin_t, _wake = blocks.limiter(self.tree, self.box, act_t, bins[perm])
+                floor = np.zeros(n, np.int64)
+                floor[perm] = minbin_t
+                if not (floor > bins).any():
+                    break
+                bins = np.maximum(bins, floor)
+            self.aux["ts_minbin"][:] = bins
+
+    def _block_step(self) -> float:
+        """One substep of the block-step cycle (see :mod:`sphtau.sim.blocksteps`): particles whose step starts
+        now take their first half kick with their own dt; all drift (point-mass forces substepped as in the
+        global scheme) to the next tick at which some step ends; those particles get new densities and forces at
+        the predicted state of all, their second half kick, and new bins; the limiter wakes neighbours whose
+        steps are too long. Returns the substep's length."""
+        if self.cycle_done():
+            t_end = self.time + (self.params.dtmax if math.isfinite(self.params.dtmax) else self._default_cycle())
+            self.begin_cycle(t_end)
+        self.timings = dict.fromkeys(TIMERS, 0.0)
+        t0 = _time.perf_counter()
+        g, s, cyc, aux = self.gas, self.sinks, self.cycle, self.aux
+        live = g.h > 0
+        tick = cyc.tick
+        unit = cyc.unit
+        start, end, bins = aux["ts_start"], aux["ts_end"], aux["ts_bin"]
+        starting = live & (end == tick)
+        if starting.any():                       # new steps: bins from each particle's own limit
+            want = blocks.bin_of(aux["ts_dt"][starting], cyc.end - cyc.start)
+            want = np.maximum(want, aux["ts_minbin"][starting])
+            if tick > 0:                         # coarser by at most one bin per step, and only where synchronised
+                want = np.maximum(want, bins[starting] - 1)
+            nb = blocks.aligned_bin(tick, want)
+            bins[starting] = nb
+            start[starting] = tick
+            end[starting] = tick + (np.int64(1) << (blocks.LEVELS - nb))
+            half = 0.5 * (end[starting] - tick) * unit
+            g.v[starting] += half[:, None] * g.a_sph[starting]
+            g.u[starting] += half * g.du_sph[starting]
+        nxt = int(end[live].min()) if live.any() else blocks.TICKS
+        dt = cyc.time_at(nxt) - cyc.time_at(tick)
+        nsub = 1 if not math.isfinite(self.dt_ext) else max(1, math.ceil(dt / self.dt_ext))
+        if nsub > MAX_SUBSTEPS:
+            raise RuntimeError(f"step: dt = {dt:.6g} would need {nsub} point-mass substeps of {self.dt_ext:.6g}")
+        dte = dt / nsub
+        for _ in range(nsub):
+            g.v += (0.5 * dte) * g.a_ext
+            s.v += (0.5 * dte) * s.a
+            g.x[live] += dte * g.v[live]
+            s.x += dte * s.v
+            if self.box.any_periodic:
+                self.box.wrap(g.x)
+            self._external_accelerations()
+            g.v += (0.5 * dte) * g.a_ext
+            s.v += (0.5 * dte) * s.a
+        self._accrete()
+        live = g.h > 0
+        active = live & (end == nxt)
+        # predicted state of every particle at the new time: v(t) = v_half + (t - t_mid) a over its current step
+        lever = ((nxt - start) - 0.5 * (end - start)) * unit
+        v_star = g.v + lever[:, None] * g.a_sph
+        u_star = g.u + lever * g.du_sph
+        span = (end - start) * unit                              # the closing particles' step lengths
+        growth = np.clip(span[active] * g.divv[active] / 3.0, -H_GUESS_LOG, H_GUESS_LOG)
+        g.h[active] *= np.exp(growth)          # the initial guess of the h iteration (a long step is bounded)
+        a_old = g.a_sph.copy()
+        du_old = g.du_sph.copy()
+        cyc.tick = nxt
+        self.time = cyc.time_at(nxt)
+        self._hydro(v_star, u_star, span, active)
+        half = 0.5 * span[active]
+        g.v[active] = v_star[active] + half[:, None] * (g.a_sph[active] - a_old[active])
+        g.u[active] = u_star[active] + half * (g.du_sph[active] - du_old[active])
+        aux["ts_dt"][active] = self.dt_particle[active]
+        if nxt < blocks.TICKS and active.any():
+            self._limit_neighbours(active, nxt)
+        self.nstep += 1
+        self.dt_last = dt
+        self.nsub_last = nsub
+        self.timings["step"] = _time.perf_counter() - t0
+        return dt
+
+    def _default_cycle(self) -> float:
+        """Cycle length without dtmax: the largest particle limit rounded up to a power of two [code time]."""
+        live = self.gas.h > 0
+        dmax = float(self.dt_particle[live].max()) if live.any() else math.inf
+        if not math.isfinite(dmax):
+            raise InputError("individual timesteps: no particle limits its step; set params.dtmax")
+        return 2.0 ** math.ceil(math.log2(dmax))
+
+    def _limit_neighbours(self, active, tick: int) -> None:
+        """The timestep limiter after the active particles' evaluation at ``tick``: their next bins are floored
+        by their neighbours' (ts_minbin), and inactive neighbours more than LIMIT_BINS bins coarser than an active
+        particle's next bin are woken: their step is cut to end at that particle's next tick (the next substep at
+        which it is evaluated), and their next bins are floored by the allowed one."""
+        g, aux, cyc = self.gas, self.aux, self.cycle
+        tree = self.tree
+        perm = tree.perm
+        bins_now = aux["ts_bin"].copy()
+        want = blocks.bin_of(aux["ts_dt"][active], cyc.end - cyc.start)
+        bins_now[active] = np.maximum(want, bins_now[active] - 1)
+        minbin_t, wake_t = blocks.limiter(tree, self.box, active[perm], bins_now[perm])
+        aux["ts_minbin"][perm[active[perm]]] = minbin_t[active[perm]]
+        wake = np.zeros(g.n, np.int64)
+        wake[perm] = wake_t
+        start, end, bins = aux["ts_start"], aux["ts_end"], aux["ts_bin"]
+        woken = (g.h > 0) & ~active & (wake > bins) & (end > tick)
+        if not woken.any():
+            return
+        nw = wake[woken]
+        step = np.left_shift(np.int64(1), blocks.LEVELS - np.minimum(nw + blocks.LIMIT_BINS, blocks.LEVELS))
+        new_end = (tick // step + 1) * step          # the waker's next tick (Saitoh & Makino: woken at once)
+        new_end = np.minimum(new_end, end[woken])
+        unit = cyc.unit
+        d_half = 0.5 * ((new_end - start[woken]) - (end[woken] - start[woken])) * unit   # <= 0
+        elapsed = (tick - start[woken]) * unit
+        idx = np.flatnonzero(woken)
+        g.x[idx] += (d_half * elapsed)[:, None] * g.a_sph[idx]   # the drift so far with the corrected half kick
+        g.v[idx] += d_half[:, None] * g.a_sph[idx]
+        g.u[idx] += d_half * g.du_sph[idx]
+        end[idx] = new_end
+        bins[idx] = nw
+        aux["ts_minbin"][idx] = np.maximum(aux["ts_minbin"][idx], nw)
+
+    def _accrete(self) -> None:
+        g, s = self.gas, self.sinks
+        self.n_accreted_last = 0
+        if s.n and (s.racc > 0).any() and g.n:
+            self.n_accreted_last = accrete(g.x, g.v, g.m, g.h, s.x, s.v, s.m, s.racc, s.macc, s.spin,
+                                           criteria=self.accretion_criteria, f_acc=self.f_acc,
+                                           eligible=self.accretion_eligible())
+            if self.n_accreted_last:
+                dead = g.h < 0
+                g.v[dead] = 0.0
+                g.a_sph[dead] = 0.0
+                g.du_sph[dead] = 0.0
+                self._external_accelerations()
+
     def evolve(self, tmax: float, callback=None) -> None:
-        """Step until ``time`` reaches tmax exactly (the last step is shortened); ``callback(sim)`` after each step."""
+        """Step until ``time`` reaches tmax exactly (the last step is shortened); ``callback(sim)`` after each step.
+        With individual timesteps the remaining time is one block-step cycle."""
+        if self.params.individual_timesteps:
+            if self.cycle_done() and tmax > self.time:
+                self.begin_cycle(tmax)
+            while not self.cycle_done():
+                self.step()
+                if callback is not None:
+                    callback(self)
+            return
         while self.time < tmax:
             dt = self.next_dt()
             remaining = tmax - self.time

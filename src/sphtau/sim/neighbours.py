@@ -249,3 +249,12 @@ def leaf_nodes(tree) -> np.ndarray:
     child, start, end = d[CHILD], d[START], d[END]
     ids = np.flatnonzero((child[:, 0] < 0) & (end > start))
     return ids[np.argsort(start[ids], kind="stable")].astype(np.int64)
+
+
+def active_leaves(tree, leaves: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """The leaves (from :func:`leaf_nodes`) that hold at least one ``active`` particle (tree order mask)."""
+    d = tree.data
+    if not leaves.size:
+        return leaves
+    counts = np.add.reduceat(active.astype(np.int64), d[START][leaves]) if active.size else np.zeros(0, np.int64)
+    return leaves[counts > 0]

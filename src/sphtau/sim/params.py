@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass, fields
 
 from ..errors import InputError
 from ..kernel import HFACT
-from ..validate import number
+from ..validate import boolean, number
 
 # PHANTOM defaults (Price et al. 2018, sections 2.1.4, 2.2.7-2.2.9, 2.3.2)
 GAMMA_AGB = 1.2          # adiabatic index of the AGB wind runs
@@ -46,6 +46,9 @@ class HydroParams:
         10 orbits; the error scales as c_sink^2, see the Kepler test).
     sigma_decay : alpha decays to alpha_loc on the time h / (sigma_decay c_s).
     dtmax : largest hydro step [code time] (inf: no limit).
+    individual_timesteps : block timesteps (PHANTOM's individual steps, :mod:`sphtau.sim.blocksteps`): each
+        particle takes the largest step dt_cycle / 2^n within its own limits, and only the particles at the end of
+        their step get new densities and forces; False: one global step (the smallest of all limits).
     """
 
     gamma: float = GAMMA_AGB
@@ -61,9 +64,13 @@ class HydroParams:
     c_sink: float = C_SINK
     sigma_decay: float = SIGMA_DECAY
     dtmax: float = math.inf
+    individual_timesteps: bool = False
 
     def __post_init__(self):
         for f in fields(self):
+            if f.name == "individual_timesteps":
+                object.__setattr__(self, f.name, boolean(f"HydroParams.{f.name}", getattr(self, f.name)))
+                continue
             object.__setattr__(self, f.name, number(f"HydroParams.{f.name}", getattr(self, f.name), finite=False))
         positive = ("gamma", "mu", "hfact", "tolh", "c_cour", "c_force", "c_sink", "sigma_decay", "dtmax")
         for name in positive:

@@ -142,13 +142,21 @@ def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, strea
                 target = cfg.tmax
                 if dto > 0:
                     target = min(target, next_k * dto)
-                dt = sim.next_dt()
-                remaining = target - sim.time
-                land = dt >= remaining * (1 - TIME_RTOL)
                 t_before = sim.time
-                sim.step(remaining if land else dt)
-                if land:
-                    sim.time = target
+                if sim.params.individual_timesteps:     # block steps: one cycle per output interval
+                    if sim.cycle_done():
+                        sim.begin_cycle(target)
+                    sim.step()
+                    land = sim.cycle_done()
+                    if land:
+                        target = sim.time               # the cycle's end (the output time of this cycle)
+                else:
+                    dt = sim.next_dt()
+                    remaining = target - sim.time
+                    land = dt >= remaining * (1 - TIME_RTOL)
+                    sim.step(remaining if land else dt)
+                    if land:
+                        sim.time = target
                 nsteps += 1
                 log.write("\t".join(repr(float(v)) if isinstance(v, float) else str(v) for v in _log_row(sim))
                           + "\n")  # float(): numpy 2 reprs np.float64 as "np.float64(...)"

@@ -13,7 +13,8 @@ HDF5 layout (``format`` attribute "sphtau-sim", version 2)
                    attributes below.
 root attributes    format, version, sphtau_version, time, nstep, dt_hydro, dt_ext, dt_last, epot (code units),
                    udist [cm], umass [g], utime [s], and JSON strings params (HydroParams), box, setup, config,
-                   accretion (version 2: the accretion criteria and f_acc, see sphtau.sim.gravity.accrete).
+                   accretion (version 2: the accretion criteria and f_acc, see sphtau.sim.gravity.accrete),
+                   cycle (with individual timesteps: the open block-step cycle, :mod:`sphtau.sim.blocksteps`).
 Everything the integrator needs is stored bit for bit (float64), so a run restarted from a snapshot continues
 exactly as the uninterrupted run. External forces and hooks are code, not state: pass them again on restart.
 Version-1 files (no ``/aux``) are read with an empty aux (apart from setup and config); a hook that needs its
@@ -76,6 +77,8 @@ def write_snapshot(sim: Simulation, path, *, config: dict | None = None, overwri
             f.attrs["setup"] = json.dumps(sim.aux.get("setup", {}), default=float)
             f.attrs["config"] = json.dumps(config or {}, default=str)
             f.attrs["accretion"] = json.dumps({"criteria": sim.accretion_criteria, "f_acc": float(sim.f_acc)})
+            if sim.cycle is not None:        # individual timesteps: the open block-step cycle (tick, start, end)
+                f.attrs["cycle"] = json.dumps(sim.cycle.to_dict())
             gg = f.create_group("gas")
             for k in GAS_FIELDS:
                 gg.create_dataset(k, data=getattr(g, k))
@@ -128,6 +131,11 @@ def read_snapshot(path, *, external=(), hooks=()) -> Simulation:
         acc = json.loads(attrs["accretion"])
         sim.accretion_criteria = acc["criteria"]
         sim.f_acc = float(acc["f_acc"])
+    if "cycle" in attrs:
+        from .blocksteps import Cycle
+
+        c = json.loads(attrs["cycle"])
+        sim.cycle = Cycle(int(c["tick"]), float(c["start"]), float(c["end"]))
     for k, v in aux_d.items():
         if v.ndim < 1 or v.shape[0] != gas.n:
             raise InputError(f"{path}: aux/{k} has shape {v.shape}, expected first axis {gas.n} (the gas length)")

@@ -212,6 +212,9 @@ class WindSimulation(Simulation):
                  trajectory: Trajectory, radiation=None, cooling=None, external=(), hooks=(), time: float = 0.0):
         if not isinstance(injection, InjectionParams):
             raise InputError(f"injection: expected an InjectionParams, got {type(injection).__name__}")
+        if params is not None and params.individual_timesteps:
+            raise InputError("HydroParams.individual_timesteps: the wind (injection at release times, boundary "
+                             "shells, tau for active particles) runs with the global step for now")
         if injection.source >= sinks.n:
             raise InputError(f"injection.source: sink {injection.source} does not exist ({sinks.n} sinks)")
         gas = GasState(np.zeros((0, 3)), np.zeros((0, 3)), [], [], [])
