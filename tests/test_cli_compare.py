@@ -191,7 +191,7 @@ def test_compare_on_the_wind_dump(tmp_path, capsys):
 def test_default_reference_is_exact_inward_and_exact_schemes_run(model, tmp_path, capsys):
     """The default reference (exact line integrals) and the 'exact' ray integrator through the command; the
     exact scheme's error against the exact reference is far below the walk's (same rays, same interpolation)."""
-    pytest.importorskip("sphtau.integrate.exact")
+    pytest.importorskip("sphtau.inward.exact")
     out = tmp_path / "ex"
     rc = main(["compare", "--model", "--particles", str(N_MODEL), "--seed", "1", "--sample", "100", "--orders", "2",
                "--rays", "4", "--weight-powers", "2", "--methods", "outward,exact", "--output", str(out),

@@ -222,7 +222,7 @@ def test_bad_options_are_usage_errors(argv, capsys):
 
 @pytest.mark.parametrize("method", ["exact", "exact-inward"])
 def test_exact_methods_match_the_api(method, tmp_path, capsys):
-    pytest.importorskip("sphtau.integrate.exact")
+    pytest.importorskip("sphtau.inward.exact")
     _need(WIND)
     rc, _, _ = _run(capsys, "tau", WIND, "--method", method, "--order", "1", "-o", tmp_path / "e.h5", "--quiet")
     assert rc == 0

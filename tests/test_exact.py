@@ -11,9 +11,11 @@ import pytest
 from sphtau import AU_MSUN, CGS, InputError, Particles
 from sphtau.healpix import pix2vec
 from sphtau.integrate import END_FREE, END_SHADOW, END_TAU_MAX
-from sphtau.integrate.exact import (BUFFER_EXTRA, BUFFER_SLACK, DEFAULT_ATOL, DEFAULT_RTOL, DESCENT_MAX_ORDER,
-                                    _check_common, _find_overlaps, exact_tau_at, exact_tau_points, find_overlaps,
-                                    trace_exact)
+from sphtau.integrate.columns import column_inputs
+from sphtau.integrate.overlaps import (BUFFER_EXTRA, BUFFER_SLACK, DESCENT_MAX_ORDER, find_overlaps,
+                                       find_overlaps_and_members)
+from sphtau.integrate.sweep import DEFAULT_ATOL, DEFAULT_RTOL, trace_exact
+from sphtau.inward.exact import exact_tau_at, exact_tau_points
 from sphtau.kernel import C_NORM, COLUMN_KERNEL_0, column_kernel, kernel_f
 from sphtau.rays import RaySet, uniform_rays
 
@@ -171,12 +173,12 @@ def test_overlaps_equal_brute_force(case):
     if case == "shadow":
         ends[::3] = np.random.default_rng(1).uniform(r_start, 3.0, ends[::3].size)
         ends[5] = r_start
-    _, s0, rel, h, w = _check_common(p, src, r_start)
+    _, s0, rel, h, w = column_inputs(p, src, r_start)
     if case == "uniform":
         ray_off, parts, members = find_overlaps(rel, h, w, rays.directions, rays.frame, rays.lookup_order, s0, ends)
     else:
         slack = (0.0, 0.0) if case == "no-buffer" else (BUFFER_SLACK, BUFFER_EXTRA)  # no-buffer: chunks redone
-        ray_off, parts, members, _ = _find_overlaps(rel, h, w, rays.directions, rays.frame, rays.lookup_order, s0,
+        ray_off, parts, members, _ = find_overlaps_and_members(rel, h, w, rays.directions, rays.frame, rays.lookup_order, s0,
                                                     ends, *slack)
     got = set()
     for i in range(rays.nray):

@@ -14,8 +14,9 @@ from sphtau import InputError, Particles, Sink
 from sphtau.api import optical_depth, tau_at_particles, trace_rays
 from sphtau.geometry import make_geometry, ray_ends
 from sphtau.integrate import END_FREE, END_SHADOW
-from sphtau.integrate.exact import exact_tau_points, trace_exact_at
+from sphtau.integrate.reads import trace_exact_at
 from sphtau.interpolate import query_radii
+from sphtau.inward.exact import exact_tau_points
 from sphtau.rays import uniform_rays
 
 from test_exact import random_cloud
@@ -64,7 +65,7 @@ def test_optical_depth_exact_equals_the_sampled_trace_read_the_same_way(n_rays):
     fast = optical_depth(p, star, method="exact", order=2, rays=n_rays, companion=comp)
     tr = trace_rays(p, star, method="exact", order=2, companion=comp)
     # a tight sampling tolerance makes the sampled trace a near-exact oracle of the same interpolation
-    from sphtau.integrate.exact import trace_exact
+    from sphtau.integrate.sweep import trace_exact
 
     tight = trace_exact(p, tr.geometry.position, tr.geometry.r_start, tr.rays, tr.tau.end * 0 + ray_ends(
         tr.rays.directions, tr.geometry), rtol=1e-8, atol=1e-14)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sphtau import InputError, Particles, optical_depth
-from sphtau.inward_delaunay import delaunay_inward_tau, delaunay_neighbours
+from sphtau.inward.delaunay import delaunay_inward_tau, delaunay_neighbours
 from sphtau.models import binary_wind
 from sphtau.study.metrics import relative_error
 from sphtau.tree import build_tree

@@ -246,7 +246,7 @@ def test_held_steps_follow_the_companion_shadow():
     """Between traced steps with a companion: particles now in its shadow get inf, particles it has left (held
     inf) get their exact line integral, the others the advanced value."""
     from sphtau.geometry import in_shadow, make_geometry
-    from sphtau.integrate.exact import exact_tau_points
+    from sphtau.inward.exact import exact_tau_points
 
     sim, rad, m = _wind_sim(n=4000, companion=True, tau_every=2, companion_radius=0.6)  # a wide shadow
     sim.initialise()                                   # nstep 0: traced

@@ -120,7 +120,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         tree = _build_tree(particles) if tree is None else tree
         raytau = trace_walk(particles, tree, geometry.position, geometry.r_start, rays, ends, tau_max)
     elif read_by is not None:
-        from .integrate.exact import trace_exact_at
+        from .integrate.reads import trace_exact_at
         from .interpolate import query_radii
 
         _check_particles(read_by)
@@ -131,7 +131,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         raytau = trace_exact_at(particles, geometry.position, geometry.r_start, rays, ends, q_off, q_r)
         return RayTrace(geometry, rays, raytau, method, read_by=read_by, read_rays=int(read_rays))
     else:
-        from .integrate.exact import trace_exact
+        from .integrate.sweep import trace_exact
 
         raytau = trace_exact(particles, geometry.position, geometry.r_start, rays, ends, tau_max=tau_max)
     return RayTrace(geometry, rays, raytau, method)
@@ -203,7 +203,7 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
         "exact-inward" (exact line integral per particle; the accuracy reference), "adaptive" (exact integrals on
         adaptive mixed-order rays + interpolation; see ``trace_rays``) or "inward-delaunay" (the IRS walking the
         Delaunay neighbour graph, thesis §3.3; at most ``delaunay_max_particles`` live particles, default
-        sphtau.inward_delaunay.DEFAULT_MAX_PARTICLES).
+        sphtau.inward.delaunay.DEFAULT_MAX_PARTICLES).
     min_order, max_order, criterion, tolerance : options of method "adaptive" (see ``trace_rays``).
     order, rays, weight_power : HEALPix order; rays used in the interpolation (1, 4, 9); k of the 1/d^k weights.
     companion : Sink (radius = opaque sphere) or (3,) position with ``companion_radius``; particles behind it get
@@ -245,19 +245,19 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     out[~particles.alive] = DEAD_TAU
     out[targets[shadow]] = shadow_value
     if method == "inward":
-        from .inward import inward_tau
+        from .inward.irs import inward_tau
 
         tree = _build_tree(particles) if tree is None else tree
         out[lit] = inward_tau(particles, tree, geometry.position, geometry.r_start, lit, tau_max)
     elif method == "inward-delaunay":
-        from .inward_delaunay import DEFAULT_MAX_PARTICLES, delaunay_inward_tau
+        from .inward.delaunay import DEFAULT_MAX_PARTICLES, delaunay_inward_tau
 
         tree = _build_tree(particles) if tree is None else tree
         limit = DEFAULT_MAX_PARTICLES if delaunay_max_particles is None else delaunay_max_particles
         out[lit] = delaunay_inward_tau(particles, tree, geometry.position, geometry.r_start, lit, tau_max,
                                        max_particles=limit)
     else:
-        from .integrate.exact import exact_tau_at
+        from .inward.exact import exact_tau_at
 
         out[lit] = exact_tau_at(particles, geometry.position, geometry.r_start, lit, tree=tree)
     return out

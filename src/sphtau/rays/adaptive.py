@@ -263,9 +263,9 @@ def _descent_order(order: np.ndarray, pixel: np.ndarray) -> int:
 
 def trace_batch(particles, geometry, frame, order, pixel):
     """Exact tau along the rays through the centres of pixels (order, pixel), one call of the exact integrator
-    (``sphtau.integrate.exact.trace_exact``) with a descent order suited to the batch. Returns a RayTau."""
+    (``sphtau.integrate.sweep.trace_exact``) with a descent order suited to the batch. Returns a RayTau."""
     from ..geometry import ray_ends
-    from ..integrate.exact import trace_exact
+    from ..integrate.sweep import trace_exact
 
     order = np.asarray(order, np.int64)
     pixel = np.asarray(pixel, np.int64)

@@ -308,7 +308,7 @@ class WindRadiation:
         particles inside it get inf, particles it has left get their exact line integral (method "exact-inward",
         on the engine's tree; a few particles per step)."""
         from ..geometry import in_shadow, make_geometry
-        from ..integrate.exact import exact_tau_points
+        from ..inward.exact import exact_tau_points
         from ..particles import Particles
 
         out = self._advanced_tau(sim, r)

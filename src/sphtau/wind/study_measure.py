@@ -263,7 +263,7 @@ def beam_map(state: State, r_out: float):
     orbital plane) and elevation around the companion direction (+x). Exact kernel line integrals of the gas
     (no geometric shadow: the companion's own opaque sphere is reported separately as theta_0).
     Returns (azimuths [deg], elevations [deg], tau (n_el, n_az)); cached on the state."""
-    from ..integrate.exact import exact_tau_points
+    from ..inward.exact import exact_tau_points
 
     key = ("_beam_map", float(r_out))
     if key in state.__dict__:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .integrate.walk import walk_ray
-from .kernel import RADKERN
+from ..integrate.walk import walk_ray
+from ..kernel import RADKERN
 
 
 @njit(parallel=True, cache=True)

@@ -3,7 +3,7 @@
 The thesis's first reference traced one ray per particle towards the star, stepping each time to the Delaunay
 neighbour of the current particle that lies ahead on the ray (positive projection) and closest to it, "the
 minimal set of neighbours", so the segments are as short as possible; §3.4.1 then replaced the Delaunay graph by
-the SPH neighbours of the kd-tree (``sphtau.inward``) and measured a 1% difference. This module is that Delaunay
+the SPH neighbours of the kd-tree (``sphtau.inward.irs``) and measured a 1% difference. This module is that Delaunay
 variant: the neighbour graph comes from ``scipy.spatial.Delaunay`` on the live particles (the vertices sharing a
 simplex). Everything else is the walk of ``sphtau.integrate.walk``: kappa*rho at each point is the scatter sum
 over every particle whose support reaches it, the trapezoid rule between consecutive points, and a tree ray-cast
@@ -19,9 +19,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .errors import InputError
-from .integrate.walk import STEP_EPS, _first_kernel_ahead, _kappa_rho_and_next
-from .kernel import RADKERN
+from ..errors import InputError
+from ..integrate.walk import STEP_EPS, _first_kernel_ahead, _kappa_rho_and_next
+from ..kernel import RADKERN
 
 DEFAULT_MAX_PARTICLES = 300_000  # live particles at most: the 3D triangulation of 3e5 points takes ~1 min, ~0.3 GB
 QUERY_BUFFER = 256                # initial scatter-query buffer per ray (grows on demand)

@@ -1,0 +1,60 @@
+"""Inputs shared by the exact column integrators (``sweep``, ``reads`` and ``sphtau.inward.exact``): the particles'
+positions relative to the source and their column weights, the ray-end checks, and the thread count they schedule
+by. Code units; kappa in cm^2/g; weights carry ``column_to_cgs`` so that tau is dimensionless."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from ..particles import Particles, as_float_array
+from ..rays.base import RaySet
+
+RAY_CHUNKS_PER_THREAD = 8  # rays of a block are dealt out round-robin over this many chunks per thread
+
+
+def column_inputs(particles, source_position, r_start):
+    """Checked inputs of an exact column integral: (source (3,), r_start, rel (N, 3) positions relative to the
+    source (0 for dead particles), h (N,) (-1 for dead ones), weight (N,) = m kappa column_to_cgs / h^2 (0 for
+    dead ones)). InputError on a bad particles object, source or r_start."""
+    if not isinstance(particles, Particles):
+        raise InputError(f"particles: expected sphtau.Particles, got {type(particles).__name__}")
+    if particles.n >= 2**31:
+        raise InputError(f"particles: at most 2**31 - 1 particles supported, got {particles.n}")
+    src = as_float_array("source_position", source_position, (3,))
+    if not np.isfinite(src).all():
+        raise InputError(f"source_position: must be finite, got {src}")
+    try:
+        r_start = float(r_start)
+    except (TypeError, ValueError):
+        raise InputError(f"r_start: expected a number (code length units), got {r_start!r}") from None
+    if not (np.isfinite(r_start) and r_start >= 0.0):
+        raise InputError(f"r_start: must be finite and >= 0 (code length units), got {r_start!r}")
+    rel = np.ascontiguousarray(particles.positions - src)
+    alive = particles.alive
+    h = np.where(alive, particles.h, -1.0)
+    rel[~alive] = 0.0
+    weight = np.zeros(particles.n)
+    weight[alive] = (particles.masses[alive] * particles.kappa[alive] * particles.units.column_to_cgs
+                     / particles.h[alive] ** 2)
+    return src, r_start, rel, np.ascontiguousarray(h), weight
+
+
+def check_rays(rayset, ray_end, r_start):
+    """(directions, ray_end) of a RaySet, ray_end defaulting to inf and checked to lie in [r_start, inf]."""
+    if not isinstance(rayset, RaySet):
+        raise InputError(f"rayset: expected a sphtau RaySet, got {type(rayset).__name__}")
+    dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
+    nray = dirs.shape[0]
+    ray_end = np.full(nray, np.inf) if ray_end is None else as_float_array("ray_end", ray_end, (nray,))
+    bad = np.isnan(ray_end) | (ray_end < r_start)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"ray_end: must be >= r_start = {r_start:g} or inf; bad value {ray_end[i]!r} at index {i}")
+    return dirs, ray_end
+
+
+def numba_threads() -> int:
+    """Threads numba's parallel loops use now (scheduling only: results do not depend on it)."""
+    import numba
+
+    return int(numba.get_num_threads())

@@ -1,0 +1,378 @@
+"""Ray-kernel overlaps by a descent of the nested HEALPix hierarchy (no neighbour walk).
+
+For each particle the set of ray directions whose ray segment ``[r_start, ray_end]`` meets its support is a cap of
+half-angle ``asin(2h/r)`` around its direction (smaller when ``r_start`` cuts into it, the whole sky when the kernel
+holds the start of every ray). A descent of the nested HEALPix hierarchy (pixel centres within cap + pixel radius)
+finds the pixels at the ray set's ``lookup_order`` that may hold such rays; each candidate (particle, ray) pair is
+then decided by geometry alone (distance from the particle to the ray segment < 2h), so any ray set whose rays can
+be located by a pixel at ``lookup_order`` works (mixed orders included). Particles are processed in direction
+order, in chunks: one descent pass counts the hits per (chunk, ray) and buffers each particle's rays, a prefix sum
+gives every (chunk, ray) its slot, and a scatter writes the ray-major CSR (chunks whose buffer estimate was too
+small descend again). Peak memory ~8 bytes per overlap.
+
+Used by the sampled sweep (``sphtau.integrate.sweep``) and the read-radii evaluation (``sphtau.integrate.reads``).
+Code length units throughout. Results do not depend on the number of threads.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from ..healpix import max_pixel_radius, pixel_centres, vec2pix, vec2pix_nest
+from ..kernel import RADKERN, RADKERN2
+from .columns import numba_threads
+
+ANGLE_MARGIN = 1e-9           # rad added to every cap: the HEALPix pruning never drops a pair the exact test keeps
+COS_MARGIN = 1e-12            # and this much on the cosine thresholds of the descent
+CHUNKS_PER_THREAD = 4         # particle chunks of the counting sort (contiguous in direction order) per thread,
+MAX_CHUNKS = 64               #   at most this many
+BUFFER_SLACK = 1.25           # per-chunk hit buffer: BUFFER_SLACK * expected rays in each cap + BUFFER_EXTRA
+BUFFER_EXTRA = 8
+SORT_ORDER = 8                # particles are ordered by their HEALPix pixel at min(lookup_order, this)
+DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, this) (tables: 25 MB at order 8)
+CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
+
+
+@njit(cache=True)
+def _cap(r, h, s0):
+    """Cosine of the half-angle of the cap of directions u whose ray s >= s0 meets the ball of radius
+    RADKERN*h at distance r from the source; > 1 when no ray does, <= -1 when every ray does."""
+    R = RADKERN * h
+    if r + R <= s0:
+        return 2.0
+    if r <= 0.0:
+        return -2.0 if s0 < R else 2.0
+    R2 = R * R
+    if r > R:
+        st = math.sqrt(r * r - R2)  # tangent distance: the widest direction
+        if s0 <= st:
+            theta = math.asin(R / r)
+            return math.cos(min(math.pi, theta + ANGLE_MARGIN))
+        s = s0
+    else:
+        if s0 <= 0.0:
+            return -2.0
+        s = s0
+    c = (s * s + r * r - R2) / (2.0 * s * r)
+    if c <= -1.0:
+        return -2.0
+    if c >= 1.0:
+        c = 1.0
+    theta = math.acos(c)
+    return math.cos(min(math.pi, theta + ANGLE_MARGIN))
+
+
+@njit(cache=True)
+def segment_meets(x, y, z, r2, ux, uy, uz, s0, s1, R2):
+    """Whether the segment s in [s0, s1] along unit u comes closer than sqrt(R2) to the point (x, y, z)."""
+    t = x * ux + y * uy + z * uz
+    s = t
+    if s < s0:
+        s = s0
+    elif s > s1:
+        s = s1
+    d2 = r2 - 2.0 * s * t + s * s
+    return d2 < R2
+
+
+@njit(cache=True)
+def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays,
+             thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts, buf, curs, cend):
+    """Every ray of the pixels at the finest level whose centre lies within (cap + pixel radius) of the
+    particle's direction ``v``, tested exactly. Mode 1: write j to ``parts`` at ``pos[c, ray]``; mode 2: count
+    the hit in ``hist[c, ray]`` and append the ray to ``buf`` at ``curs[c]`` while below ``cend[c]``.
+    Returns the number of hits."""
+    L = cos_r.size - 1
+    sinc = math.sqrt(max(0.0, 1.0 - cosc * cosc))
+    theta = math.acos(max(-1.0, min(1.0, cosc)))
+    for o in range(L + 1):
+        # thr: the pixel may hold rays in the cap; thr_in: every ray of the pixel lies in the cap
+        if cosc <= -1.0 or theta + rad[o] >= math.pi:
+            thr[o] = -2.0
+        else:
+            thr[o] = cosc * cos_r[o] - sinc * sin_r[o] - COS_MARGIN
+        if cosc <= -1.0:
+            thr_in[o] = -2.0
+        elif theta > rad[o]:
+            thr_in[o] = cosc * cos_r[o] + sinc * sin_r[o] + COS_MARGIN
+        else:
+            thr_in[o] = 2.0
+    vx, vy, vz = v[0], v[1], v[2]
+    x, y, z = rel[j, 0], rel[j, 1], rel[j, 2]
+    rr = r2[j]
+    R2 = RADKERN2 * h[j] * h[j]
+    hrow = hist[c]
+    prow = pos[c]
+    cur = curs[c]
+    cend_c = cend[c]
+    sp = 0
+    for p in range(11, -1, -1):
+        stack_o[sp] = 0
+        stack_p[sp] = p
+        sp += 1
+    hits = 0
+    while sp > 0:
+        sp -= 1
+        o = stack_o[sp]
+        p = stack_p[sp]
+        k = lev_off[o] + p
+        dot = cen[k, 0] * vx + cen[k, 1] * vy + cen[k, 2] * vz
+        if dot < thr[o]:
+            continue
+        if o < L and dot < thr_in[o]:
+            for ch in range(3, -1, -1):
+                stack_o[sp] = o + 1
+                stack_p[sp] = 4 * p + ch
+                sp += 1
+            continue
+        # rays homed in the pixel (or, for a pixel inside the cap, in all its descendants at level L)
+        shift = 2 * (L - o)
+        for q in range(pix_off[p << shift], pix_off[(p + 1) << shift]):
+            i = pix_rays[q]
+            if segment_meets(x, y, z, rr, dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], R2):
+                hits += 1
+                if mode == 1:
+                    parts[prow[i]] = j
+                    prow[i] += 1
+                else:
+                    hrow[i] += 1
+                    if cur < cend_c:
+                        buf[cur] = i
+                    cur += 1
+    curs[c] = cur
+    return hits
+
+
+@njit(parallel=True, cache=True)
+def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
+                  sin_r, pix_off, pix_rays, hist, pos, parts, buf, curs, cend, pcount):
+    """Overlaps of the particles of the listed chunks (contiguous ranges of the direction-sorted particles):
+    mode 2 counts them per (chunk, ray) and buffers each particle's rays; mode 1 writes them ray-major."""
+    n = vdir.shape[0]
+    L = cos_r.size - 1
+    for ic in prange(chunks.size):
+        c = chunks[ic]
+        thr = np.empty(L + 1)
+        thr_in = np.empty(L + 1)
+        stack_o = np.empty(12 + 4 * (L + 1), np.int64)
+        stack_p = np.empty(12 + 4 * (L + 1), np.int64)
+        for j in range(c * n // nchunk, (c + 1) * n // nchunk):
+            pcount[j] = _descend(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
+                                 sin_r, pix_off, pix_rays, thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts,
+                                 buf, curs, cend)
+
+
+@njit(parallel=True, cache=True)
+def _scatter_buffered(chunks, nchunk, n, cbeg, pcount, buf, pos, parts):
+    """Ray-major fill from the per-chunk buffers of mode 2: particle j goes to parts[pos[c, ray]]."""
+    for ic in prange(chunks.size):
+        c = chunks[ic]
+        k = cbeg[c]
+        for j in range(c * n // nchunk, (c + 1) * n // nchunk):
+            for e in range(pcount[j]):
+                i = buf[k]
+                parts[pos[c, i]] = j
+                pos[c, i] += 1
+                k += 1
+
+
+@njit(parallel=True, cache=True)
+def _hit_estimates(cosc, nray, nchunk, slack, extra, out):
+    """Buffer slots per chunk: the expected number of rays in each particle's cap (uniform ray density) times
+    ``slack``, plus ``extra`` per particle; a chunk that needs more is redone without buffer."""
+    n = cosc.size
+    for c in prange(nchunk):
+        tot = 0.0
+        for j in range(c * n // nchunk, (c + 1) * n // nchunk):
+            frac = 0.5 * (1.0 - max(-1.0, cosc[j]))
+            tot += slack * nray * frac + extra
+        out[c] = np.int64(tot)
+
+
+@njit(parallel=True, cache=True)
+def _chunk_positions(hist, ray_off, pos):
+    """pos[c, i] = where chunk c starts writing the particles of ray i (chunk-major within each ray)."""
+    nchunk, nray = hist.shape
+    for i in prange(nray):
+        p = ray_off[i]
+        for c in range(nchunk):
+            pos[c, i] = p
+            p += hist[c, i]
+
+
+def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
+    """Pixel centres of every level 0..order (flat, per-level offsets), pixel radii, and the CSR map from
+    a pixel at ``order`` to the rays whose direction it holds. The radius of the finest level is the largest
+    angle between a ray and its pixel's centre (0 for rays at pixel centres, the pixel radius for rays finer
+    than ``order``), not the pixel's own radius."""
+    lev_off = np.zeros(order + 2, dtype=np.int64)
+    for o in range(order + 1):
+        lev_off[o + 1] = lev_off[o] + 12 * 4 ** o
+    cen = np.empty((lev_off[-1], 3))
+    for o in range(order + 1):
+        cen[lev_off[o]:lev_off[o + 1]] = pixel_centres(o)
+    rad = np.array([max_pixel_radius(o) for o in range(order + 1)])
+    local = dirs @ frame.T  # rows: frame @ d
+    home = vec2pix(order, local)
+    if dirs.shape[0]:
+        c = cen[lev_off[order] + home]
+        offset = np.arctan2(np.linalg.norm(np.cross(c, local), axis=1), np.einsum("ij,ij->i", c, local))
+        rad[order] = min(rad[order], float(offset.max()))
+    rad = np.minimum(rad + ANGLE_MARGIN, math.pi)
+    npx = 12 * 4 ** order
+    pix_off = np.zeros(npx + 1, dtype=np.int64)
+    np.cumsum(np.bincount(home, minlength=npx), out=pix_off[1:])
+    pix_rays = np.argsort(home, kind="stable").astype(np.int64)
+    return cen, lev_off, rad, np.cos(rad), np.sin(rad), pix_off, pix_rays
+
+
+def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
+    """The (ray, particle) pairs whose ray segment [r_start, ray_end[i]] meets the particle's support 2h.
+
+    rel : (N, 3) positions relative to the source (world frame); h : (N,) (h <= 0: not taking part);
+    weight : (N,) column weights (only weight > 0 take part); dirs : (nray, 3) unit ray directions (world);
+    frame, lookup_order : the RaySet's HEALPix frame and order. Code length units.
+    Returns (ray_off, parts, members): the pairs of ray i are particles ``members[parts[ray_off[i]:ray_off[i+1]]]``;
+    ``members`` lists the participating particles sorted by direction (HEALPix nested order), so that the
+    particles of one ray sit close together in ``members``-ordered arrays.
+    """
+    ray_off, parts, members, _ = find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end)
+    return ray_off, parts, members
+
+
+def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end, buffer_slack=BUFFER_SLACK,
+                   buffer_extra=BUFFER_EXTRA):
+    """find_overlaps, also returning the members' (rel, r2, h, weight) in members order. ``buffer_slack``,
+    ``buffer_extra``: sizing of the per-chunk hit buffers (tests force the no-buffer fallback with 0, 0)."""
+    nray = dirs.shape[0]
+    far = float(np.max(ray_end)) if nray else 0.0
+    n_all = rel.shape[0]
+    r2 = np.empty(n_all)
+    cosc_all = np.empty(n_all)
+    _select(rel, h, weight, float(r_start), far, r2, cosc_all)
+    members = np.flatnonzero(cosc_all <= 1.0).astype(np.int64)
+    sort_order = min(int(lookup_order), SORT_ORDER)
+    key = np.empty(members.size, dtype=np.int64)
+    _direction_keys(rel, r2, members, frame, np.int64(2 ** sort_order), key)
+    members = members[_counting_argsort(key, 12 * 4 ** sort_order + 1)]
+    n = members.size
+    vdir = np.empty((n, 3))
+    cosc = np.empty(n)
+    m_rel = np.empty((n, 3))
+    m_r2 = np.empty(n)
+    m_h = np.empty(n)
+    m_w = np.empty(n)
+    _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
+    cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
+                                                                        frame, dirs)
+    # chunks are contiguous ranges of the direction-sorted members, so every ray lists its particles in members
+    # order whatever the number of chunks: it may follow the thread count without changing any result
+    nchunk = int(max(1, min(CHUNKS_PER_THREAD * numba_threads(), MAX_CHUNKS, CHUNK_TABLE_ENTRIES // max(nray, 1),
+                            n)))
+    hist = np.zeros((nchunk, nray), dtype=np.int64)
+    est = np.empty(nchunk, dtype=np.int64)
+    _hit_estimates(cosc, nray, nchunk, float(buffer_slack), float(buffer_extra), est)
+    cbeg = np.zeros(nchunk + 1, dtype=np.int64)
+    np.cumsum(est, out=cbeg[1:])
+    buf = np.empty(cbeg[-1], dtype=np.int32)
+    curs = cbeg[:-1].copy()
+    cend = cbeg[1:].copy()
+    pcount = np.empty(n, dtype=np.int64)
+    no_pos = np.zeros((nchunk, 0), dtype=np.int64)
+    no_parts = np.zeros(0, dtype=np.int32)
+    args = (vdir, cosc, m_rel, m_r2, m_h, dirs, float(r_start), ray_end, cen, lev_off, rad, cos_r, sin_r,
+            pix_off, pix_rays)
+    all_chunks = np.arange(nchunk, dtype=np.int64)
+    _overlap_pass(2, all_chunks, nchunk, *args, hist, no_pos, no_parts, buf, curs, cend, pcount)
+    counts = hist.sum(axis=0)
+    ray_off = np.zeros(nray + 1, dtype=np.int64)
+    np.cumsum(counts, out=ray_off[1:])
+    pos = np.empty_like(hist)
+    _chunk_positions(hist, ray_off, pos)
+    del hist
+    parts = np.empty(ray_off[-1], dtype=np.int32)  # member indices < 2**31 (checked by the caller)
+    fits = curs <= cend
+    _scatter_buffered(all_chunks[fits], nchunk, n, cbeg, pcount, buf, pos, parts)
+    del buf
+    if not fits.all():  # chunks whose buffer was too small: descend again, writing ray-major directly
+        _overlap_pass(1, all_chunks[~fits], nchunk, *args, np.zeros((nchunk, 0), dtype=np.int64), pos, parts,
+                      np.zeros(0, dtype=np.int32), curs, cend, pcount)
+    return ray_off, parts, members, (m_rel, m_r2, m_h, m_w)
+
+
+@njit(parallel=True, cache=True)
+def _select(rel, h, weight, s0, far, r2, cosc):
+    """|rel|^2 and the cap cosine of every particle; cosc = 2 (> 1) for those taking no part: dead, zero
+    weight, support inside the start sphere or beyond every ray's end."""
+    for j in prange(h.size):
+        x = rel[j, 0]
+        y = rel[j, 1]
+        z = rel[j, 2]
+        rr = x * x + y * y + z * z
+        r2[j] = rr
+        hj = h[j]
+        if not (hj > 0.0 and weight[j] > 0.0):
+            cosc[j] = 2.0
+            continue
+        r = math.sqrt(rr)
+        if r - RADKERN * hj >= far:
+            cosc[j] = 2.0
+            continue
+        cosc[j] = _cap(r, hj, s0)
+
+
+@njit(parallel=True, cache=True)
+def _direction_keys(rel, r2, members, frame, nside, key):
+    """Nested pixel at nside of each member's direction in the HEALPix frame (-1 at the source)."""
+    for k in prange(members.size):
+        j = members[k]
+        if r2[j] > 0.0:
+            x = frame[0, 0] * rel[j, 0] + frame[0, 1] * rel[j, 1] + frame[0, 2] * rel[j, 2]
+            y = frame[1, 0] * rel[j, 0] + frame[1, 1] * rel[j, 1] + frame[1, 2] * rel[j, 2]
+            z = frame[2, 0] * rel[j, 0] + frame[2, 1] * rel[j, 1] + frame[2, 2] * rel[j, 2]
+            key[k] = vec2pix_nest(nside, x, y, z)
+        else:
+            key[k] = -1
+
+
+@njit(cache=True)
+def _counting_argsort(key, nkeys):
+    """Stable argsort of integer keys in [-1, nkeys - 1) (O(n + nkeys))."""
+    count = np.zeros(nkeys + 1, np.int64)
+    for i in range(key.size):
+        count[key[i] + 2] += 1
+    for b in range(nkeys):
+        count[b + 1] += count[b]
+    order = np.empty(key.size, np.int64)
+    for i in range(key.size):
+        b = key[i] + 1
+        order[count[b]] = i
+        count[b] += 1
+    return order
+
+
+@njit(parallel=True, cache=True)
+def _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w):
+    """Member arrays in members order, with each member's unit direction in the HEALPix frame (0 at the source)."""
+    for k in prange(members.size):
+        j = members[k]
+        x = rel[j, 0]
+        y = rel[j, 1]
+        z = rel[j, 2]
+        m_rel[k, 0] = x
+        m_rel[k, 1] = y
+        m_rel[k, 2] = z
+        m_r2[k] = r2[j]
+        m_h[k] = h[j]
+        m_w[k] = weight[j]
+        cosc[k] = cosc_all[j]
+        if r2[j] > 0.0:
+            ir = 1.0 / math.sqrt(r2[j])
+            for d in range(3):
+                vdir[k, d] = (frame[d, 0] * x + frame[d, 1] * y + frame[d, 2] * z) * ir
+        else:
+            vdir[k, 0] = 0.0
+            vdir[k, 1] = 0.0
+            vdir[k, 2] = 0.0

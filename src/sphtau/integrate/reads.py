@@ -1,0 +1,230 @@
+"""Exact tau at the radii an interpolation will read (method "exact" while reads per ray are few): ``trace_exact_at``.
+
+Only the distances ``sphtau.interpolate.query_radii`` lists are evaluated, on uniform rays. Candidates are listed
+per group of 4**READ_GROUP_LEVELS rays (``read_groups``: the overlap search of ``sphtau.integrate.overlaps`` on
+the groups' centre rays with supports widened by the group's angular radius, ~3x fewer pairs), then each ray takes
+its group's candidates in one pass, no sorting: a kernel with no read radius inside its chord adds its tabulated
+full column to the radii beyond its exit (difference array), one around a radius is evaluated there in closed form
+(one log).
+
+Units: positions, h in code length units, masses in code mass units, kappa in cm^2/g; the factor
+``particles.units.column_to_cgs`` makes tau dimensionless. Results do not depend on the number of threads.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from ..errors import InputError
+from ..healpix import pixel_centres
+from ..kernel import RADKERN, RADKERN2, column_at, full_column_table, q_lookup, split_column_table
+from ..particles import Particles, as_float_array
+from ..rays.base import RaySet
+from .base import END_FREE, END_SHADOW, RayTau
+from .columns import RAY_CHUNKS_PER_THREAD, check_rays, column_inputs, numba_threads
+from .overlaps import ANGLE_MARGIN, find_overlaps_and_members
+
+READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
+READ_LUT_BINS_PER_READ = 16  # and located among a ray's radii by a table of this many bins per radius ...
+READ_LUT_MAX_BINS = 1 << 16   # ... at most this many
+
+
+@njit(cache=True)
+def _read_lut(s0, radii, lut):
+    """lut[b] = number of radii <= s0 + b * width on nb equal bins of [s0, radii[-1]]; returns (nb, 1 / width).
+    Lookups start one bin low (``_first_read_beyond``), so rounding in the bin index never skips a radius."""
+    nr = radii.size
+    nb = min(READ_LUT_BINS_PER_READ * nr, lut.size - 1)
+    span = radii[nr - 1] - s0
+    scale = nb / span if span > 0.0 else 0.0
+    width = span / nb if nb > 0 else 0.0
+    k = 0
+    for b in range(nb + 1):
+        edge = s0 + b * width
+        while k < nr and radii[k] <= edge:
+            k += 1
+        lut[b] = k
+    return nb, scale
+
+
+@njit(cache=True)
+def _first_read_beyond(x, s0, radii, lut, nb, scale):
+    """Index of the first of the increasing ``radii`` >= x, for x in (s0, radii[-1]] (``_read_lut``'s table)."""
+    nr = radii.size
+    b = int((x - s0) * scale) - 1  # a lut edge below x
+    k = lut[min(max(b, 0), nb)]
+    while k < nr and radii[k] < x:
+        k += 1
+    return k
+
+
+@njit(cache=True)
+def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, full_table, split_table, diff,
+                 lut):
+    """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
+    the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
+    sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated,
+    ``full_table``; error < 3e-15 of a central column) to every radius beyond its exit, through the difference
+    array ``diff``; one around a radius is evaluated there in closed form (``sphtau.kernel.column_at``, its
+    constants from ``full_table`` and ``split_table``). ``lut`` (scratch) locates a distance
+    among the radii in O(1). ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]);
+    returns the last kernel exit (code lengths)."""
+    nr = radii.size
+    for k in range(nr + 1):
+        diff[k] = 0.0
+    for k in range(nr):
+        out[k] = 0.0
+    rmax = radii[nr - 1] if nr else s0
+    nb, scale = _read_lut(s0, radii, lut) if nr else (0, 0.0)
+    s_last = s0
+    for kk in range(cand.size):
+        j = cand[kk]
+        t = rel[j, 0] * ux + rel[j, 1] * uy + rel[j, 2] * uz
+        hj = h[j]
+        R2 = RADKERN2 * hj * hj
+        b2 = r2[j] - t * t
+        if b2 >= R2:
+            continue
+        if b2 < 0.0:
+            b2 = 0.0
+        c = math.sqrt(R2 - b2)
+        ent = t - c
+        ext = t + c
+        if ext <= s0 or ent >= s1:
+            continue
+        if ext > s_last:
+            s_last = ext
+        if not ent < rmax:
+            continue
+        kb = nr if ext > rmax else _first_read_beyond(ext, s0, radii, lut, nb, scale)  # first radius >= exit
+        ihj = ih[j]
+        qj = math.sqrt(b2) * ihj
+        A = weight[j]
+        full = q_lookup(qj, full_table)
+        if ent >= s0 and (kb == 0 or radii[kb - 1] <= ent):  # passed whole between two radii
+            if kb < nr:
+                diff[kb] += A * full
+            continue
+        ka = kb  # first radius > entry: the radii inside the chord lie just below kb
+        while ka > 0 and radii[ka - 1] > ent:
+            ka -= 1
+        split = q_lookup(qj, split_table)
+        g0 = column_at(qj, (s0 - t) * ihj, full, split) if ent < s0 else 0.0
+        for k in range(ka, kb):
+            out[k] += A * (column_at(qj, (radii[k] - t) * ihj, full, split) - g0)
+        if kb < nr:
+            diff[kb] += A * (full - g0)
+    acc = 0.0
+    for k in range(nr):
+        acc += diff[k]
+        out[k] += acc
+    return s_last
+
+
+@njit(parallel=True, cache=True)
+def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
+                 dist, tau, ends, full_table, split_table, max_radii):
+    """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
+    candidates of ray i are the particles listed for its group ``group_of[i]``."""
+    nray = dirs.shape[0]
+    for c in prange(nchunk):
+        diff = np.empty(max_radii + 1)
+        lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
+        for i in range(c, nray, nchunk):
+            a = offsets[i]
+            qa = q_off[i]
+            nq = q_off[i + 1] - qa
+            dist[a] = s0
+            tau[a] = 0.0
+            s1 = ray_end[i]
+            shadowed = s1 < np.inf
+            end_sample = shadowed and s1 > s0
+            for k in range(nq):
+                dist[a + 1 + k] = q_r[qa + k]
+            if end_sample:
+                dist[a + 1 + nq] = s1
+            nr = nq + 1 if end_sample else nq
+            g = group_of[i]
+            s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel, r2,
+                                  h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
+                                  split_table, diff, lut)
+            if shadowed:
+                ends[i] = s1
+            else:
+                ends[i] = max(s_last, dist[a + nr]) if nr else max(s_last, s0)
+
+
+def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GROUP_LEVELS):
+    """Candidate particles per group of rays (the rays of one nested HEALPix pixel ``levels`` orders above the
+    uniform ``rayset``'s): every particle whose support may meet the segment [r_start, ray_end] of any ray of the
+    group. The group's centre ray meets the support inflated by (r + 2h) * rho (rho: the largest angle between a
+    group centre and its rays) whenever one of its rays meets the support, so ``find_overlaps_and_members`` on the centre
+    rays with h -> h + (r + 2h) rho / 2 lists them all: ~3x fewer pairs than the rays' own at levels = 1
+    (4x fewer groups, ~1.4x more candidates per ray than overlaps in the benchmark wind).
+    Returns (group_of (nray,), g_off, gparts, members, (rel, r2, h, 1/h, weight) of the members); code lengths."""
+    order = int(rayset.lookup_order)
+    go = max(0, order - int(levels))
+    group_of = (np.asarray(rayset.ray_pixel, dtype=np.int64) >> (2 * (order - go))).astype(np.int64)
+    ngroup = 12 * 4 ** go
+    frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
+    gdir = np.ascontiguousarray(pixel_centres(go) @ frame)
+    dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
+    cos_off = np.einsum("ij,ij->i", dirs, gdir[group_of]) if dirs.shape[0] else np.ones(1)
+    rho = float(np.arccos(np.clip(cos_off.min(), -1.0, 1.0))) + ANGLE_MARGIN
+    g_end = np.full(ngroup, -np.inf)
+    np.maximum.at(g_end, group_of, ray_end)
+    g_end = np.maximum(g_end, r_start)  # groups without rays: an empty segment
+    r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    h_wide = np.where(h > 0.0, h + 0.5 * (r + RADKERN * h) * rho, h)
+    g_off, gparts, members, (m_rel, m_r2, _, m_w) = find_overlaps_and_members(rel, h_wide, weight, gdir, frame, go, r_start,
+                                                                     g_end)
+    m_h = np.ascontiguousarray(h[members])
+    return group_of, g_off, gparts, members, (m_rel, m_r2, m_h, 1.0 / m_h, m_w)
+
+
+def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySet, ray_end, query_offsets,
+                   query_radii) -> RayTau:
+    """Exact tau along the rays of ``rayset`` at given distances only (what an interpolation will read).
+
+    query_offsets (nray + 1,) int64 and query_radii: the distances [code length] ray i must provide are
+    ``query_radii[query_offsets[i]:query_offsets[i+1]]``, strictly increasing, in (r_start, ray_end[i]]
+    (``sphtau.interpolate.query_radii`` gives them for the particles' 1/4/9-ray interpolation). Other arguments as
+    ``trace_exact`` (full rays: no tau_max). The RayTau holds, per ray, a sample at r_start (tau 0), one at every
+    query radius and, for rays stopped at the companion (finite ray_end, END_SHADOW), one at ray_end; each value is
+    the exact column sum, so reading tau at a query radius is exact, while linear interpolation between these
+    sparse samples is not (use ``trace_exact`` for tau anywhere along the rays). Free rays end at
+    max(last kernel exit, last query) (END_FREE).
+    """
+    src, r_start, rel, h, weight = column_inputs(particles, source_position, r_start)
+    dirs, ray_end = check_rays(rayset, ray_end, r_start)
+    nray = dirs.shape[0]
+    q_off = np.ascontiguousarray(query_offsets, dtype=np.int64)
+    q_r = as_float_array("query_radii", query_radii, (None,))
+    if q_off.shape != (nray + 1,) or q_off[0] != 0 or q_off[-1] != q_r.size or np.any(np.diff(q_off) < 0):
+        raise InputError(f"query_offsets: expected nondecreasing CSR offsets of {nray} rays into {q_r.size} radii")
+    if q_r.size:
+        ray_of = np.repeat(np.arange(nray), np.diff(q_off))
+        first = np.zeros(q_r.size, dtype=bool)
+        first[q_off[:-1][np.diff(q_off) > 0]] = True
+        bad = ~(q_r > r_start) | (q_r > ray_end[ray_of]) | (~first & ~(q_r > np.roll(q_r, 1)))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise InputError(f"query_radii: each ray's radii must increase strictly within (r_start, ray_end]; "
+                             f"bad value {q_r[k]!r} at index {k} (ray {ray_of[k]})")
+    if not rayset.is_uniform:
+        raise InputError("rayset: tau at query radii needs a uniform ray set (one ray per pixel at lookup_order)")
+    group_of, g_off, gparts, _, (rel, r2, h, ih, weight) = read_groups(rel, h, weight, rayset, r_start, ray_end)
+    shadowed = ray_end < np.inf
+    counts = 1 + np.diff(q_off) + (shadowed & (ray_end > r_start))  # shadowed rays: a sample at the end
+    offsets = np.zeros(nray + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    dist = np.empty(offsets[-1])
+    tau = np.empty(offsets[-1])
+    ends = np.empty(nray)
+    nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
+    _trace_reads(nchunk, dirs, r_start, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
+                 dist, tau, ends, full_column_table(), split_column_table(), int(counts.max()) if nray else 0)
+    kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
+    return RayTau(offsets, dist, tau, ends, kinds, r_start)
