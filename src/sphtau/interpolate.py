@@ -114,11 +114,11 @@ def _interpolate_one(rx, ry, rz, frame, nside, lookup, directions, offsets, dist
                      n_use, power, cand, cdist, nb):
     r = np.sqrt(rx * rx + ry * ry + rz * rz)
     nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb)
-    return _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+    return combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
 
 
 @njit(cache=True)
-def _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind):
+def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind):
     """The 1/d^k mean over the ``n_use`` nearest of the ``nc`` candidates (sorted by distance), with the
     module's rules for a particle on a ray and for shadowed rays."""
     nuse = min(n_use, nc)
@@ -185,8 +185,9 @@ def _interpolate_all(positions, sx, sy, sz, r_start, alive, shadow, shadow_value
 
 @njit(cache=True)
 def _reads(cand, cdist, nc, n_use, r, ray_end, out):
-    """The rays ``_combine`` reads at radius r (into out; returns their number), knowing only where each ray
-    stops: a ray read beyond a finite ray_end (the companion) gives no value. Mirrors ``_combine``'s rules."""
+    """The rays ``combine_candidates`` reads at radius r (into out; returns their number), knowing only where each
+    ray stops: a ray read beyond a finite ray_end (the companion) gives no value. Mirrors ``combine_candidates``'s
+    rules."""
     nuse = min(n_use, nc)
     if cdist[0] == 0.0 and not r > ray_end[cand[0]]:
         out[0] = cand[0]
@@ -202,7 +203,7 @@ def _reads(cand, cdist, nc, n_use, r, ray_end, out):
         if not r > ray_end[cand[m]]:
             out[0] = cand[m]
             return 1
-    return 0  # every candidate shadowed: _combine reads cand[0] at its end, a sample every such ray has
+    return 0  # every candidate shadowed: combine_candidates reads cand[0] at its end, a sample every such ray has
 
 
 @njit(parallel=True, cache=True)
@@ -373,7 +374,7 @@ def _interpolate_mixed_all(positions, sx, sy, sz, r_start, alive, shadow, shadow
             vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
             nc = mixed_candidates(rx, ry, rz, r, vx, vy, vz, omin, omax, lookup, ray_order, node_off, node_rays,
                                   directions, cand, cdist, nb)
-            out[i] = _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+            out[i] = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
     return out
 
 

@@ -37,7 +37,7 @@ def _query(tree, px, py, pz, radius, hfac, buf):
 
 
 @njit(cache=True)
-def _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, dr_min, buf):
+def kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, dr_min, buf):
     """kappa*rho at p (scatter: every particle whose support reaches p) and the particle ahead closest to the
     ray among those within ``radius`` of p. Returns (kappa_rho, next index or -1, projected step, buf)."""
     count, buf = _query(tree, px, py, pz, radius, RADKERN, buf)
@@ -69,7 +69,7 @@ RAYCAST_STACK = 128  # traversal stack of the gap-crossing search (tree depth + 
 
 
 @njit(cache=True)
-def _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s_min, exclude):
+def first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s_min, exclude):
     """The particle ahead of ``s_min`` (projection t > s_min, not ``exclude``) whose kernel the ray enters first.
 
     A tree traversal pruned by the slab test of each node box widened by 2 hmax: cheap, and exact.
@@ -144,10 +144,10 @@ def _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s, radius, pr
     """kappa*rho at origin + s u and the next particle: the one ahead closest to the ray within ``radius``,
     or, across a gap, the particle whose kernel the ray enters next (-1 when the ray has left the cloud)."""
     dr_min = STEP_EPS * (abs(s) + radius)
-    kr, nxt, dr, buf = _kappa_rho_and_next(tree, pos, h, mass, kappa, ox + s * ux, oy + s * uy, oz + s * uz,
+    kr, nxt, dr, buf = kappa_rho_and_next(tree, pos, h, mass, kappa, ox + s * ux, oy + s * uy, oz + s * uz,
                                            ux, uy, uz, radius, prev, dr_min, buf)
     if nxt < 0:
-        nxt, t = _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s + dr_min, prev)
+        nxt, t = first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s + dr_min, prev)
         dr = t - s
     return kr, nxt, dr, buf
 

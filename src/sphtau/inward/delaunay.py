@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import InputError
-from ..integrate.walk import STEP_EPS, _first_kernel_ahead, _kappa_rho_and_next
+from ..integrate.walk import STEP_EPS, first_kernel_ahead, kappa_rho_and_next
 from ..kernel import RADKERN
 
 DEFAULT_MAX_PARTICLES = 300_000  # live particles at most: the 3D triangulation of 3e5 points takes ~1 min, ~0.3 GB
@@ -58,8 +58,8 @@ def delaunay_neighbours(positions: np.ndarray, *, max_particles: int = DEFAULT_M
 @njit(cache=True)
 def _kappa_rho(tree, pos, h, mass, kappa, px, py, pz, buf):
     """kappa*rho at p: every particle whose support reaches p (scatter), as in the tree walk (its
-    ``_kappa_rho_and_next`` with no search radius for the next particle)."""
-    kr, _, _, buf = _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, 0.0, 0.0, 0.0, 0.0, -1, 0.0, buf)
+    ``kappa_rho_and_next`` with no search radius for the next particle)."""
+    kr, _, _, buf = kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, 0.0, 0.0, 0.0, 0.0, -1, 0.0, buf)
     return kr, buf
 
 
@@ -91,7 +91,7 @@ def _next_delaunay(tree, pos, indptr, indices, local_of, global_of, cur, prev, o
                 best = j
                 best_dr = dr
     if best < 0:
-        best, t = _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s + dr_min, cur)
+        best, t = first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s + dr_min, cur)
         best_dr = t - s
     return best, best_dr
 

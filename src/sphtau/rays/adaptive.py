@@ -40,7 +40,7 @@ from numba import njit, prange
 from ..errors import InputError
 from ..healpix import max_pixel_radius, neighbours, pix2vec_nest, vec2pix, vec2pix_nest
 from ..integrate.base import RayTau
-from ..interpolate import _combine, mixed_candidate_capacity, mixed_candidates, node_table, tau_on_ray
+from ..interpolate import combine_candidates, mixed_candidate_capacity, mixed_candidates, node_table, tau_on_ray
 from .base import RaySet
 
 CRITERIA = ("halving", "overdense", "error")
@@ -335,7 +335,7 @@ def _spread_estimate(positions, sx, sy, sz, r_start, use, frame, omin, omax, loo
         own = lookup[vec2pix_nest(np.int64(1) << omax, vx, vy, vz)]
         leaf[i] = own
         coarsest = ray_order[own]
-        value = _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+        value = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
         lo = np.inf
         hi = -np.inf
         m = 0
