@@ -30,7 +30,7 @@ from sphtau import api
 from sphtau.geometry import make_geometry
 from sphtau.healpix import vec2pix
 from sphtau.models import binary_wind
-from sphtau.rays import adaptive
+from sphtau import adaptive
 from sphtau.study.metrics import relative_error
 from sphtau.tree import build_tree
 

@@ -9,19 +9,12 @@ from sphtau import InputError, optical_depth
 from sphtau.api import RayTrace, tau_at_particles, trace_rays
 from sphtau.geometry import make_geometry
 from sphtau.healpix import npix, pix2vec, vec2pix
-from sphtau.integrate.base import END_FREE, RayTau
+from sphtau.integrate.base import END_FREE, RayTau, merge_raytaus
 from sphtau.interpolate import _interpolate_mixed_all, interpolate_to_points, mixed_candidate_capacity, node_table
 from sphtau.models import binary_wind
 from sphtau.rays import uniform_rays
-from sphtau.rays.adaptive import (
-    adaptive_trace,
-    merge_raytaus,
-    mixed_rays,
-    refinement_threshold,
-    rim_pixels,
-    thesis_leaves,
-    thesis_rays,
-)
+from sphtau.adaptive import adaptive_trace, refinement_threshold
+from sphtau.rays.mixed import mixed_rays, rim_pixels, thesis_leaves, thesis_rays
 from sphtau.study.metrics import relative_error
 
 
@@ -376,7 +369,7 @@ def test_compare_command_adaptive_option(tmp_path, capsys):
 
 def test_balance_keeps_adjacent_leaves_within_one_order():
     from sphtau.healpix import neighbours
-    from sphtau.rays.adaptive import balance_leaves
+    from sphtau.rays.mixed import balance_leaves
 
     lo, lp = random_leaves(0, 5, seed=9, p_refine=0.35)
     bo, bp, ro, rp = balance_leaves(lo, lp, 5)
@@ -404,7 +397,7 @@ def test_adaptive_results_do_not_depend_on_the_thread_count(small_binary):
 
 
 def test_refinement_depth_predicts_the_orders_a_leaf_needs():
-    from sphtau.rays.adaptive import refinement_depth
+    from sphtau.adaptive import refinement_depth
 
     g = 2.5
     e = np.array([1e-3, 1e-3 / (4 * g) ** 2 * 1.01, 1e-7, 0.0])
@@ -416,10 +409,10 @@ def test_refinement_depth_predicts_the_orders_a_leaf_needs():
 
 
 def test_error_driven_jumps_orders_without_tracing_the_intermediate_ones(error_runs):
-    from sphtau.rays.adaptive import _rim_angle, _rim_refined
+    from sphtau.rays.mixed import rim_angle, rim_refined_leaves
 
     m, g, _, runs = error_runs
-    n0 = _rim_refined(1, 5, _rim_angle(g))[0].size  # leaves before the first pass (rim refined, traced once)
+    n0 = rim_refined_leaves(1, 5, rim_angle(g))[0].size  # leaves before the first pass (rim refined, traced once)
     for a in runs.values():
         refined = a.n_traced - a.n_leaves  # traced leaves that were refined later
         # one order at a time, every refinement of a traced leaf would add exactly 3 leaves

@@ -107,7 +107,7 @@ def test_query_radii_cover_every_read():
     # every particle outside r_start is read by at least one ray at its own radius
     reads = np.isin(r, radii)
     assert reads[r > geo.r_start].mean() > 0.99
-    from sphtau.rays.adaptive import mixed_rays
+    from sphtau.rays.mixed import mixed_rays
 
     mixed = mixed_rays(np.r_[[2] * 4, [1] * 47], np.r_[0:4, 1:48])
     with pytest.raises(InputError, match="uniform"):

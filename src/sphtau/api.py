@@ -44,7 +44,7 @@ class RayTrace:
     rays: RaySet
     tau: RayTau
     method: str
-    adaptive: object = None  # method "adaptive": the sphtau.rays.adaptive.AdaptiveTrace (passes, rays traced, times)
+    adaptive: object = None  # method "adaptive": the sphtau.adaptive.AdaptiveTrace (passes, rays traced, times)
     read_by: object = None  # trace_rays(read_by=...): tau only at the radii these Particles read ...
     read_rays: int = 0      # ... in an interpolation with this many rays
 
@@ -82,7 +82,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     """Cast rays from the source and compute tau along each (stages 2-3).
 
     method : "outward" (the thesis walk), "exact" (exact kernel line integrals) or "adaptive" (exact integrals on
-        a mixed-order HEALPix ray set, ``sphtau.rays.adaptive``: ``criterion`` "error" (default; refine until the
+        a mixed-order HEALPix ray set, ``sphtau.adaptive``: ``criterion`` "error" (default; refine until the
         estimated mean relative error is below ``tolerance``, default 1e-3), "halving" or "overdense" (thesis),
         rays of orders ``min_order`` (default 3) to ``max_order`` (default 8); tau_max must be inf).
     order : HEALPix order of the uniform ray set (12 * 4**order rays), unless ``rayset`` is given.
@@ -138,7 +138,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
 
 
 def _trace_adaptive(particles, geometry, rayset, tau_max, opts) -> RayTrace:
-    from .rays import adaptive
+    from . import adaptive
 
     if rayset is not None:
         raise InputError("rayset: method 'adaptive' builds its own rays (trace a prebuilt mixed RaySet with 'exact')")

@@ -7,7 +7,7 @@ distance from the particle to the point of the ray at the same radius r (PHANTOM
 perpendicular distance to second order in the pixel size). Along each ray tau is linear in distance
 between samples.
 
-Mixed-order ray sets (``sphtau.rays.adaptive``; leaves from o_min to o_max, lookup table at o_max): the 8
+Mixed-order ray sets (``sphtau.rays.mixed``; leaves from o_min to o_max, lookup table at o_max): the 8
 neighbours of a fine pixel often map to one coarse ray, so the candidates are gathered level by level
 (``mixed_candidates``): the point's own pixel at every order up to one finer than its leaf (this picks up
 rays through the centres of coarser pixels, where a ray set has such internal rays), and the 3x3
@@ -285,7 +285,7 @@ def query_radii(positions: np.ndarray, source_position: np.ndarray, rayset: RayS
 
 
 # ---------------------------------------------------------------------------------------------------------
-# mixed-order ray sets (sphtau.rays.adaptive): rays from order o_min to o_max, lookup table at o_max
+# mixed-order ray sets (sphtau.rays.mixed): rays from order o_min to o_max, lookup table at o_max
 # ---------------------------------------------------------------------------------------------------------
 MIXED_NEIGHBOUR_LEVELS = 1  # 3x3 neighbourhoods are searched at the particle's leaf order and this many orders
                             # either side of it (a 2:1-balanced refinement has every adjacent leaf in that range)

@@ -116,7 +116,7 @@ def add_scheme_options(p, method_default: str = DEFAULT_METHOD) -> None:
                    help="tau given to particles in the companion's shadow (default inf; PHANTOM uses 99)")
     g.add_argument("--tau-max", type=float, default=math.inf,
                    help="stop outward rays once tau reaches this (default inf: full rays)")
-    from ..rays.adaptive import CRITERIA, DEFAULT_CRITERION, DEFAULT_MAX_ORDER, DEFAULT_MIN_ORDER, DEFAULT_TOLERANCE
+    from ..adaptive import CRITERIA, DEFAULT_CRITERION, DEFAULT_MAX_ORDER, DEFAULT_MIN_ORDER, DEFAULT_TOLERANCE
 
     a = p.add_argument_group("adaptive rays (--method adaptive)")
     a.add_argument("--criterion", choices=CRITERIA, default=None,
@@ -266,7 +266,7 @@ def scheme_params(args, geom: Geometry, threads: int) -> dict:
     comp = geom.companion
     extra = {}
     if args.method == "adaptive":
-        from ..rays import adaptive as ad
+        from .. import adaptive as ad
 
         kw = {"min_order": ad.DEFAULT_MIN_ORDER, "max_order": ad.DEFAULT_MAX_ORDER, "criterion": ad.DEFAULT_CRITERION,
               "tolerance": ad.DEFAULT_TOLERANCE, **adaptive_kwargs(args)}

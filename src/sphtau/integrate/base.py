@@ -5,6 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import InputError
+
 END_FREE = 0     # the ray left the particle cloud: beyond its last sample tau stays at the last value
 END_TAU_MAX = 1  # stopped once tau reached the requested tau_max: beyond it tau >= the last value
 END_SHADOW = 2   # stopped at the companion's surface: beyond ``end`` the ray is in the shadow
@@ -54,3 +56,28 @@ class RayTau:
         tau = np.concatenate([np.asarray(t, dtype=np.float64) for t in taus]) if counts.sum() else np.zeros(0)
         return cls(offsets, dist, tau, np.asarray(end, dtype=np.float64),
                    np.asarray(end_kind, dtype=np.int8), float(r_start))
+
+
+def merge_raytaus(pieces, nray: int) -> RayTau:
+    """One RayTau for ``nray`` rays from (RayTau, ray indices) pieces that together hold every ray once."""
+    counts = np.full(nray, -1, dtype=np.int64)
+    ends = np.empty(nray)
+    kinds = np.empty(nray, dtype=np.int8)
+    r_start = None
+    for rt, ids in pieces:
+        counts[ids] = np.diff(rt.offsets)
+        ends[ids] = rt.end
+        kinds[ids] = rt.end_kind
+        r_start = rt.r_start
+    if (counts < 0).any():
+        raise InputError(f"pieces: ray {int(np.flatnonzero(counts < 0)[0])} was not traced")
+    offsets = np.zeros(nray + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    dist = np.empty(offsets[-1])
+    tau = np.empty(offsets[-1])
+    for rt, ids in pieces:
+        n = np.diff(rt.offsets)
+        dst = np.repeat(offsets[ids] - rt.offsets[:-1], n) + np.arange(rt.offsets[-1])
+        dist[dst] = rt.distance
+        tau[dst] = rt.tau
+    return RayTau(offsets, dist, tau, ends, kinds, float(r_start))

@@ -303,8 +303,9 @@ def build_schemes(methods=("outward",), orders=DEFAULT_ORDERS, rays=DEFAULT_RAYS
 
 def build_adaptive_cases(specs) -> list:
     """AdaptiveCase list from specs: AdaptiveCase objects or tuples (criterion, min_order, max_order[, tolerance]);
-    validated like the API (criteria of sphtau.rays.adaptive, orders 0..10, tolerance > 0 for "error" only)."""
-    from ..rays.adaptive import CRITERIA, DEFAULT_TOLERANCE, MAX_ORDER as ADAPTIVE_MAX_ORDER
+    validated like the API (criteria of sphtau.adaptive, orders 0..10, tolerance > 0 for "error" only)."""
+    from ..adaptive import CRITERIA, DEFAULT_TOLERANCE
+    from ..rays.mixed import MAX_ORDER as ADAPTIVE_MAX_ORDER
 
     out = []
     for i, spec in enumerate(specs):

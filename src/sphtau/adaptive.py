@@ -1,32 +1,20 @@
-"""Adaptive (mixed-order) HEALPix ray sets: thesis §3.4.3 / appendix B ``get_rays``, and error-driven refinement.
-
-A mixed-order ray set has *leaves*: nested HEALPix pixels of orders ``o_min .. o_max`` that tile the sphere, one
-ray through the centre of each. The RaySet's ``lookup`` is the thesis's table at ``lookup_order = o_max``: the leaf
-ray covering each o_max pixel, so finding the ray of a direction is one ``vec2pix`` and one array read.
-``sphtau.interpolate`` interpolates from the 4 nearest rays across refinement levels (see its module docstring).
-``mixed_rays`` also accepts *internal* rays (through the centres of refined pixels), but the adaptive schemes
-keep leaves only: the error-driven scheme traces the parents of refined pixels before refining them, yet adding
-those rays to the interpolation made it less accurate (on the wind dump, 0.050% -> 0.063% where o4 rays were
-added to o5 leaves: the 4 nearest rays then cluster on one side), so they count as cost only (``n_traced``).
+"""Adaptive rays (method "adaptive"): trace -> estimate -> refine, above the stages it drives.
 
 Criteria (``criterion``):
 
-* ``"halving"`` (thesis, after De Ceuster et al. 2020a): count the live particles per pixel; at each order from
-  o_min, the sparser half of the still-active pixels become leaves and the denser half are refined.
-* ``"overdense"`` (thesis): at each order, active pixels holding fewer particles than the mean per pixel of that
-  order over the whole sphere, ``N // (12 * 4**o)`` (the thesis's integer division), become leaves; the others
-  are refined.
-* ``"error"`` (error-driven, a posteriori): trace the o_min rays (exact integrator), estimate the interpolation
-  error of every particle from the spread of tau on its 4 interpolation rays at its radius, sum the estimates per
-  leaf, refine the leaves holding the largest estimated error until the predicted mean relative error (thesis
-  eq. 3.13) reaches ``tolerance``, trace only the new rays, and repeat. A leaf predicted to need n refinements
-  is refined n orders at once (``JUMP_HOLD``): the intermediate orders are never traced (on the wind dump this
-  cut the rays traced at equal error by 10% and the passes from 8 to 6).
+* ``"halving"`` / ``"overdense"`` (thesis): the leaves follow from particle counts (``sphtau.rays.mixed``), then
+  their rays are traced once.
+* ``"error"`` (error-driven, a posteriori): trace the o_min rays (exact integrator, ``sphtau.integrate.sweep``),
+  estimate the interpolation error of every particle from the spread of tau on its 4 interpolation rays at its
+  radius (``sphtau.interpolate``), sum the estimates per leaf, refine the leaves holding the largest estimated
+  error until the predicted mean relative error (thesis eq. 3.13) reaches ``tolerance``, trace only the new rays,
+  and repeat. A leaf predicted to need n refinements is refined n orders at once (``JUMP_HOLD``): the intermediate
+  orders are never traced (on the wind dump this cut the rays traced at equal error by 10% and the passes from 8
+  to 6).
 
-The rim of the companion's shadow (the cone of half-angle asin(R_c / d) around the companion) is always refined to
-o_max (thesis appendix B; every leaf whose pixel may intersect the rim circle is an o_max pixel), for every
-criterion. Ray directions are pixel centres in the HEALPix frame (companion on +x), rotated to the world frame.
-Units: code lengths; tolerance is dimensionless (a mean relative error of tau).
+The companion's rim is refined to o_max for every criterion (``sphtau.rays.mixed``). The result is a mixed-order
+RaySet of leaves and the RayTau along its rays. Units: code lengths; tolerance is dimensionless (a mean relative
+error of tau).
 """
 from __future__ import annotations
 
@@ -37,19 +25,20 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from ..errors import InputError
-from ..healpix import max_pixel_radius, neighbours, pix2vec_nest, vec2pix, vec2pix_nest
-from ..integrate.base import RayTau
-from ..interpolate import combine_candidates, mixed_candidate_capacity, mixed_candidates, node_table, tau_on_ray
-from .base import RaySet
+from .errors import InputError
+from .geometry import in_shadow, ray_ends
+from .healpix import vec2pix_nest
+from .integrate.base import RayTau
+from .integrate.sweep import trace_exact
+from .interpolate import combine_candidates, mixed_candidate_capacity, mixed_candidates, node_table, tau_on_ray
+from .rays.base import RaySet
+from .rays.mixed import (DEFAULT_MAX_ORDER, DEFAULT_MIN_ORDER, THESIS_CRITERIA, balance_leaves,
+                         check_order_range, leaf_rayset, particle_counts, pixel_directions, pixel_key, rim_angle,
+                         rim_refined_leaves, thesis_leaves)
 
-CRITERIA = ("halving", "overdense", "error")
-THESIS_CRITERIA = ("halving", "overdense")
+CRITERIA = THESIS_CRITERIA + ("error",)
 DEFAULT_CRITERION = "error"
-DEFAULT_MIN_ORDER = 3
-DEFAULT_MAX_ORDER = 8
 DEFAULT_TOLERANCE = 1e-3      # target mean relative error (eq. 3.13) of the error-driven scheme
-MAX_ORDER = 10                # o_max at most 10: a lookup table of 12 * 4**10 = 12.6 million entries (100 MB)
 
 # --- error-driven refinement ---------------------------------------------------------------------------------
 ERROR_INTERP_RAYS = 4         # the estimate looks at the rays of the 4-ray interpolation ...
@@ -72,183 +61,11 @@ JUMP_HOLD = 0                 # a leaf predicted to need n refinements is refine
 RAYS_PER_DESCENT_PIXEL = 4    # a batch of new rays is handed to the exact integrator with the coarsest HEALPix
                               #   order at which its rays hold at most this many per occupied pixel on average
                               #   (its overlap search descends to that order; deeper costs more for sparse batches)
-RIM_MARGIN = 1e-9             # rad added to the pixel radius in the rim test (rounding never drops a rim pixel)
 
-
-# =============================================================================================================
-# the ray set
-# =============================================================================================================
-@njit(parallel=True, cache=True)
-def _fill_lookup(leaf_order, leaf_pixel, leaf_ray, omax, lookup):
-    for i in prange(leaf_order.size):
-        d = 2 * (omax - leaf_order[i])
-        a = leaf_pixel[i] << d
-        b = (leaf_pixel[i] + 1) << d
-        for q in range(a, b):
-            lookup[q] = leaf_ray[i]
-
-
-@njit(parallel=True, cache=True)
-def _centres(order, pixel, out):
-    for i in prange(order.size):
-        x, y, z = pix2vec_nest(np.int64(1) << order[i], pixel[i])
-        out[i, 0] = x
-        out[i, 1] = y
-        out[i, 2] = z
-
-
-def _check_order_range(min_order, max_order):
-    for name, v in (("min_order", min_order), ("max_order", max_order)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= MAX_ORDER:
-            raise InputError(f"{name}: HEALPix order must be an integer in [0, {MAX_ORDER}], got {v!r}")
-    if max_order < min_order:
-        raise InputError(f"max_order: must be >= min_order = {min_order}, got {max_order}")
-    return int(min_order), int(max_order)
-
-
-def mixed_rays(leaf_order, leaf_pixel, frame=None, *, max_order: int | None = None, internal_order=None,
-               internal_pixel=None) -> RaySet:
-    """A mixed-order RaySet from leaves (order, nested pixel) that tile the sphere, plus optional internal rays.
-
-    The leaves must cover every pixel at ``max_order`` (default: the largest leaf order) exactly once
-    (InputError naming the first uncovered or doubly covered pixel otherwise). Internal rays (through the centres
-    of refined pixels) must not coincide with a leaf. Rays are ordered by (order, pixel); ``lookup`` at
-    ``max_order`` holds the leaf ray covering each pixel; ``frame`` (3x3) rotates world vectors to the HEALPix
-    frame.
-    """
-    lo = np.ascontiguousarray(leaf_order, dtype=np.int64).reshape(-1)
-    lp = np.ascontiguousarray(leaf_pixel, dtype=np.int64).reshape(-1)
-    if lo.shape != lp.shape or lo.size == 0:
-        raise InputError(f"leaf_order/leaf_pixel: need equal, non-empty lengths, got {lo.size} and {lp.size}")
-    io = np.zeros(0, np.int64) if internal_order is None else np.ascontiguousarray(internal_order, np.int64).ravel()
-    ip = np.zeros(0, np.int64) if internal_pixel is None else np.ascontiguousarray(internal_pixel, np.int64).ravel()
-    if io.shape != ip.shape:
-        raise InputError(f"internal_order/internal_pixel: lengths differ ({io.size} and {ip.size})")
-    omax = int(lo.max()) if max_order is None else int(max_order)
-    _check_order_range(0, omax)
-    for name, o, p in (("leaf", lo, lp), ("internal", io, ip)):
-        bad = (o < 0) | (o > omax) | (p < 0) | (p >= 12 * 4 ** np.clip(o, 0, omax))
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise InputError(f"{name} rays: ({o[i]}, {p[i]}) at index {i} is not a pixel of order 0..{omax}")
-    frame = np.eye(3) if frame is None else np.ascontiguousarray(frame, dtype=np.float64)
-    order = np.concatenate([lo, io])
-    pixel = np.concatenate([lp, ip])
-    is_leaf = np.concatenate([np.ones(lo.size, bool), np.zeros(io.size, bool)])
-    perm = np.lexsort((pixel, order))
-    order, pixel, is_leaf = order[perm], pixel[perm], is_leaf[perm]
-    if order.size > 1:
-        same = (np.diff(order) == 0) & (np.diff(pixel) == 0)
-        if same.any():
-            i = int(np.flatnonzero(same)[0])
-            raise InputError(f"rays: pixel ({order[i]}, {pixel[i]}) is given twice")
-    n_fine = 12 * 4 ** omax
-    covered = int(np.sum(4 ** (omax - lo)))
-    lookup = np.full(n_fine, -1, dtype=np.int64)
-    rays = np.flatnonzero(is_leaf).astype(np.int64)
-    _fill_lookup(order[rays], pixel[rays], rays, np.int64(omax), lookup)
-    if covered != n_fine or (lookup < 0).any():
-        gap = np.flatnonzero(lookup < 0)
-        where = f"pixel {int(gap[0])} of order {omax} has no ray" if gap.size else \
-            f"leaves cover {covered} pixels of order {omax} instead of {n_fine} (some overlap)"
-        raise InputError(f"leaves: they must tile the sphere exactly; {where}")
-    local = np.empty((order.size, 3))
-    _centres(order, pixel, local)
-    return RaySet(directions=np.ascontiguousarray(local @ frame), frame=frame, lookup_order=omax, lookup=lookup,
-                  ray_order=order.astype(np.int8), ray_pixel=pixel)
-
-
-def leaves_of(rayset: RaySet) -> np.ndarray:
-    """Boolean mask of the leaf rays of a (mixed or uniform) RaySet: the rays some lookup entry points to."""
-    mask = np.zeros(rayset.nray, dtype=bool)
-    mask[rayset.lookup] = True
-    return mask
 
 
 # =============================================================================================================
-# the companion's rim and the particle counts
-# =============================================================================================================
-def rim_pixels(order: int, theta0: float, min_order: int = 0) -> np.ndarray:
-    """Nested pixels at ``order`` (HEALPix frame, companion on +x) that may intersect the circle at angle
-    ``theta0`` [rad] from +x: | angle(centre, +x) - theta0 | <= pixel radius. Found level by level from
-    ``min_order`` (a pixel meeting the circle lies in a parent that does). Sorted int64."""
-    cand = np.arange(12 * 4 ** min_order, dtype=np.int64)
-    for o in range(min_order, order + 1):
-        if o > min_order:
-            cand = (cand[:, None] * 4 + np.arange(4, dtype=np.int64)[None, :]).ravel()
-        v = np.empty((cand.size, 3))
-        _centres(np.full(cand.size, o, np.int64), cand, v)
-        ang = np.arccos(np.clip(v[:, 0], -1.0, 1.0))
-        cand = cand[np.abs(ang - theta0) <= max_pixel_radius(o) + RIM_MARGIN]
-    return cand
-
-
-def _rim_angle(geometry):
-    if geometry is None or not geometry.has_companion:
-        return None
-    d = float(np.linalg.norm(geometry.companion_rel))
-    return math.asin(geometry.companion_radius / d)
-
-
-def particle_counts(particles, geometry, order: int) -> np.ndarray:
-    """Live particles per nested pixel at ``order`` (HEALPix frame of ``geometry``), as seen from the source;
-    particles at the source position are not counted. int64 (12 * 4**order,)."""
-    rel = particles.positions[particles.alive] - geometry.position
-    rel = rel[np.any(rel != 0.0, axis=1)]
-    if rel.shape[0] == 0:
-        return np.zeros(12 * 4 ** order, dtype=np.int64)
-    pix = vec2pix(order, rel @ geometry.frame().T)
-    return np.bincount(pix, minlength=12 * 4 ** order).astype(np.int64)
-
-
-def thesis_leaves(counts_fine, min_order: int, max_order: int, criterion: str, theta0=None):
-    """Leaves (order, pixel) of the thesis criteria from the particle counts at ``max_order`` (appendix B
-    ``get_rays``; see the module docstring). ``theta0``: the rim angle of the companion [rad], whose rim pixels
-    are always refined to max_order (None: no companion)."""
-    if criterion not in THESIS_CRITERIA:
-        raise InputError(f"criterion: thesis criteria are {THESIS_CRITERIA}, got {criterion!r}")
-    n_total = int(counts_fine.sum())
-    counts = {max_order: np.asarray(counts_fine, dtype=np.int64)}
-    for o in range(max_order - 1, min_order - 1, -1):
-        counts[o] = counts[o + 1].reshape(-1, 4).sum(axis=1)
-    leaf_o, leaf_p = [], []
-    active = np.arange(12 * 4 ** min_order, dtype=np.int64)
-    for o in range(min_order, max_order):
-        c = counts[o][active]
-        rim = np.zeros(active.size, bool)
-        if theta0 is not None:
-            rim = np.isin(active, rim_pixels(o, theta0, min_order=min(min_order, o)))
-        if criterion == "halving":
-            n_leaf = active.size // 2
-            order_ = np.lexsort((active, c))          # ascending count, ties by pixel index (stable)
-            order_ = order_[~rim[order_]]            # the rim is never a leaf before max_order
-            make_leaf = np.zeros(active.size, bool)
-            make_leaf[order_[:n_leaf]] = True
-        else:
-            make_leaf = (c < n_total // (12 * 4 ** o)) & ~rim
-        leaf_o.append(np.full(int(make_leaf.sum()), o, np.int64))
-        leaf_p.append(active[make_leaf])
-        refine = active[~make_leaf]
-        active = (refine[:, None] * 4 + np.arange(4, dtype=np.int64)[None, :]).ravel()
-    leaf_o.append(np.full(active.size, max_order, np.int64))
-    leaf_p.append(active)
-    return np.concatenate(leaf_o), np.concatenate(leaf_p)
-
-
-def thesis_rays(particles, geometry, min_order: int = DEFAULT_MIN_ORDER, max_order: int = DEFAULT_MAX_ORDER,
-                criterion: str = "halving", refine_rim: bool = True) -> RaySet:
-    """The thesis's adaptive ray set (criterion "halving" or "overdense") for ``particles`` seen from the source of
-    ``geometry`` (sphtau.geometry.SourceGeometry); the companion's rim is refined to max_order unless
-    ``refine_rim`` is False."""
-    min_order, max_order = _check_order_range(min_order, max_order)
-    counts = particle_counts(particles, geometry, max_order)
-    theta0 = _rim_angle(geometry) if refine_rim else None
-    lo, lp = thesis_leaves(counts, min_order, max_order, criterion, theta0)
-    return mixed_rays(lo, lp, geometry.frame(), max_order=max_order)
-
-
-# =============================================================================================================
-# tracing batches of rays and assembling one RayTau
+# tracing batches of rays
 # =============================================================================================================
 def _descent_order(order: np.ndarray, pixel: np.ndarray) -> int:
     """The coarsest order at which the batch holds <= RAYS_PER_DESCENT_PIXEL rays per occupied pixel."""
@@ -264,44 +81,14 @@ def _descent_order(order: np.ndarray, pixel: np.ndarray) -> int:
 def trace_batch(particles, geometry, frame, order, pixel):
     """Exact tau along the rays through the centres of pixels (order, pixel), one call of the exact integrator
     (``sphtau.integrate.sweep.trace_exact``) with a descent order suited to the batch. Returns a RayTau."""
-    from ..geometry import ray_ends
-    from ..integrate.sweep import trace_exact
-
     order = np.asarray(order, np.int64)
     pixel = np.asarray(pixel, np.int64)
-    local = np.empty((order.size, 3))
-    _centres(order, pixel, local)
-    dirs = np.ascontiguousarray(local @ frame)
+    dirs = pixel_directions(order, pixel, frame)
     L = _descent_order(order, pixel)
     # Only directions, frame and lookup_order are read by the exact integrator; the lookup is a placeholder.
     batch = RaySet(directions=dirs, frame=frame, lookup_order=L, lookup=np.zeros(0, np.int64),
                    ray_order=order.astype(np.int8), ray_pixel=pixel)
     return trace_exact(particles, geometry.position, geometry.r_start, batch, ray_ends(dirs, geometry))
-
-
-def merge_raytaus(pieces, nray: int) -> RayTau:
-    """One RayTau for ``nray`` rays from (RayTau, ray indices) pieces that together hold every ray once."""
-    counts = np.full(nray, -1, dtype=np.int64)
-    ends = np.empty(nray)
-    kinds = np.empty(nray, dtype=np.int8)
-    r_start = None
-    for rt, ids in pieces:
-        counts[ids] = np.diff(rt.offsets)
-        ends[ids] = rt.end
-        kinds[ids] = rt.end_kind
-        r_start = rt.r_start
-    if (counts < 0).any():
-        raise InputError(f"pieces: ray {int(np.flatnonzero(counts < 0)[0])} was not traced")
-    offsets = np.zeros(nray + 1, dtype=np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    dist = np.empty(offsets[-1])
-    tau = np.empty(offsets[-1])
-    for rt, ids in pieces:
-        n = np.diff(rt.offsets)
-        dst = np.repeat(offsets[ids] - rt.offsets[:-1], n) + np.arange(rt.offsets[-1])
-        dist[dst] = rt.distance
-        tau[dst] = rt.tau
-    return RayTau(offsets, dist, tau, ends, kinds, float(r_start))
 
 
 # =============================================================================================================
@@ -361,8 +148,6 @@ def spread_estimate(particles, geometry, rayset: RaySet, raytau: RayTau, use=Non
     the interpolated tau (dimensionless; 0 where that is 0, for particles inside r_start and where ``use`` (bool,
     N; default: live particles outside the companion's shadow) is False; there the leaf is -1).
     """
-    from ..geometry import in_shadow
-
     if use is None:
         use = particles.alive & ~in_shadow(particles.positions, geometry)
     omin, node_off, node_rays = node_table(rayset)
@@ -380,72 +165,8 @@ def spread_estimate(particles, geometry, rayset: RaySet, raytau: RayTau, use=Non
 
 
 # =============================================================================================================
-# refinement bookkeeping
+# the refinement loop
 # =============================================================================================================
-def _key(order, pixel):
-    """A unique int64 key of a nested pixel of any order: (pixels of all coarser orders) + pixel."""
-    order = np.asarray(order, np.int64)
-    return 4 * (4 ** order - 1) + np.asarray(pixel, np.int64)  # 12 * (4**o - 1) / 3 = 4 (4**o - 1)
-
-
-def _children(pixel):
-    return (np.asarray(pixel, np.int64)[:, None] * 4 + np.arange(4, dtype=np.int64)[None, :]).ravel()
-
-
-def _refine(leaf_o, leaf_p, which):
-    """Replace the leaves ``which`` (bool) by their 4 children; returns (leaf_o, leaf_p, refined_o, refined_p)."""
-    ro, rp = leaf_o[which], leaf_p[which]
-    co = np.repeat(ro + 1, 4)
-    cp = _children(rp)
-    return (np.concatenate([leaf_o[~which], co]), np.concatenate([leaf_p[~which], cp]), ro, rp)
-
-
-def _order_map(leaf_o, leaf_p, omax):
-    """The order of the leaf covering every pixel at omax."""
-    out = np.full(12 * 4 ** omax, -1, dtype=np.int64)
-    _fill_lookup(leaf_o, leaf_p, leaf_o, np.int64(omax), out)
-    return out
-
-
-def balance_leaves(leaf_o, leaf_p, omax):
-    """Refine leaves until adjacent leaves differ by at most one order (2:1 balance). Returns (leaf_o, leaf_p,
-    refined_o, refined_p) with the refined pixels in the order they were refined."""
-    ref_o, ref_p = [], []
-    while True:
-        level = _order_map(leaf_o, leaf_p, omax)
-        pyramid = {omax: level}
-        for o in range(omax - 1, int(leaf_o.min()) - 1, -1):
-            pyramid[o] = pyramid[o + 1].reshape(-1, 4).max(axis=1)
-        need = np.zeros(leaf_o.size, bool)
-        for o in np.unique(leaf_o):
-            if o >= omax - 1:
-                continue
-            sel = np.flatnonzero(leaf_o == o)
-            nb = neighbours(int(o), leaf_p[sel])
-            finest = np.where(nb >= 0, pyramid[int(o)][np.maximum(nb, 0)], -1).max(axis=1)
-            need[sel] = finest > o + 1
-        if not need.any():
-            break
-        leaf_o, leaf_p, ro, rp = _refine(leaf_o, leaf_p, need)
-        ref_o.append(ro)
-        ref_p.append(rp)
-    cat = lambda a: np.concatenate(a) if a else np.zeros(0, np.int64)  # noqa: E731
-    return leaf_o, leaf_p, cat(ref_o), cat(ref_p)
-
-
-def _rim_refined(min_order, max_order, theta0):
-    """Leaves: the o_min pixels with every pixel that may meet the rim circle refined down to max_order."""
-    leaf_o = np.full(12 * 4 ** min_order, min_order, np.int64)
-    leaf_p = np.arange(12 * 4 ** min_order, dtype=np.int64)
-    if theta0 is None:
-        return leaf_o, leaf_p
-    for o in range(min_order, max_order):
-        rim = rim_pixels(o, theta0, min_order=min_order)
-        which = (leaf_o == o) & np.isin(leaf_p, rim)
-        leaf_o, leaf_p, _, _ = _refine(leaf_o, leaf_p, which)
-    return leaf_o, leaf_p
-
-
 @dataclass
 class AdaptiveTrace:
     """What ``adaptive_trace`` produced: the RaySet (the leaves), tau along its rays, and a record of the passes
@@ -565,12 +286,12 @@ class _Leaves:
 
     def balance(self, omax):
         """2:1-balance the leaves, keeping the stored rays of leaves that stay."""
-        old_key = _key(self.order, self.pixel)
+        old_key = pixel_key(self.order, self.pixel)
         self.order, self.pixel, ro, _ = balance_leaves(self.order, self.pixel, omax)
         if ro.size == 0:
             return
         srt = np.argsort(old_key)
-        new_key = _key(self.order, self.pixel)
+        new_key = pixel_key(self.order, self.pixel)
         pos = np.minimum(np.searchsorted(old_key[srt], new_key), old_key.size - 1)
         hit = old_key[srt][pos] == new_key
         self.ray = np.where(hit, self.ray[srt][pos], -1)
@@ -586,13 +307,7 @@ class _Leaves:
         """RaySet of the leaves (ordered by (order, pixel)) and their RayTau."""
         perm = np.lexsort((self.pixel, self.order))
         self.order, self.pixel, self.ray = self.order[perm], self.pixel[perm], self.ray[perm]
-        lookup = np.empty(12 * 4 ** omax, dtype=np.int64)
-        _fill_lookup(self.order, self.pixel, np.arange(self.order.size, dtype=np.int64), np.int64(omax), lookup)
-        local = np.empty((self.order.size, 3))
-        _centres(self.order, self.pixel, local)
-        rs = RaySet(directions=np.ascontiguousarray(local @ frame), frame=frame, lookup_order=omax, lookup=lookup,
-                    ray_order=self.order.astype(np.int8), ray_pixel=self.pixel.copy())
-        return rs, store.select(self.ray)
+        return leaf_rayset(self.order, self.pixel, frame, omax), store.select(self.ray)
 
 
 def refinement_depth(e_leaf, lam, levels_left, reduction=ERROR_REDUCTION) -> np.ndarray:
@@ -654,7 +369,7 @@ def adaptive_trace(particles, geometry, *, min_order: int = DEFAULT_MIN_ORDER, m
     refine_rim : refine the rim of the companion's shadow to max_order. balance : 2:1 balance ("error" only).
     The returned RaySet holds the leaves only; ``n_traced`` counts every ray traced (refined ones included).
     """
-    min_order, max_order = _check_order_range(min_order, max_order)
+    min_order, max_order = check_order_range(min_order, max_order)
     if criterion not in CRITERIA:
         raise InputError(f"criterion: must be one of {CRITERIA}, got {criterion!r}")
     tol = _check_tolerance(tolerance) if criterion == "error" else None
@@ -662,7 +377,7 @@ def adaptive_trace(particles, geometry, *, min_order: int = DEFAULT_MIN_ORDER, m
     store = _Store(geometry.r_start)
     out = AdaptiveTrace(None, None, criterion, min_order, max_order, tol)
     t0 = time.perf_counter()
-    theta0 = _rim_angle(geometry) if refine_rim else None
+    theta0 = rim_angle(geometry) if refine_rim else None
     if criterion in THESIS_CRITERIA:
         counts = particle_counts(particles, geometry, max_order)
         leaves = _Leaves(*thesis_leaves(counts, min_order, max_order, criterion, theta0))
@@ -675,11 +390,9 @@ def adaptive_trace(particles, geometry, *, min_order: int = DEFAULT_MIN_ORDER, m
         out.n_traced = store.n
         return out
 
-    from ..geometry import in_shadow
-
     use = particles.alive & ~in_shadow(particles.positions, geometry)
     n_metric = max(int(use.sum()), 1)
-    leaves = _Leaves(*_rim_refined(min_order, max_order, theta0))
+    leaves = _Leaves(*rim_refined_leaves(min_order, max_order, theta0))
     if balance:
         leaves.balance(max_order)
     out.time_estimate += time.perf_counter() - t0
