@@ -181,3 +181,24 @@ def test_a_sparse_trace_serves_only_its_own_interpolation():
             trace_rays(p, star, order=2, read_by=p, **kw)
     with pytest.raises(InputError, match="rays"):
         trace_rays(p, star, method="exact", order=2, read_by=p, read_rays=3)
+
+
+def test_scheme_decisions_are_the_apis():
+    """Callers ask the API: which methods walk a kd-tree, when a trace reads radii only, and tau at any point."""
+    from sphtau import api
+    from sphtau.tree import build_tree
+
+    assert {m for m in api.METHODS if api.needs_tree(m)} == {"outward", "inward", "inward-delaunay", "exact-inward"}
+    p = random_cloud(600, 13, spread=(0.15, 0.6), box=3.0)
+    star = Sink(np.zeros(3), 1.0, 0.3, 1.0)
+    assert api.uses_reads(p, "exact", 2, 4) and not api.uses_reads(p, "exact", 0, 4)
+    assert not api.uses_reads(p, "exact", 2, 4, tau_max=1.0) and not api.uses_reads(p, "outward", 2, 4)
+    assert api.trace_for_particles(p, star, method="exact", order=2, rays=4).sparse
+    assert not api.trace_for_particles(p, star, method="exact", order=0, rays=4).sparse
+    pts = np.random.default_rng(2).normal(size=(50, 3))
+    want = exact_tau_points(p, star.position, star.radius, pts)
+    assert np.array_equal(api.tau_at_points(p, star, pts), want)
+    got = api.tau_at_points(p, star.position, pts, r_start=star.radius, tree=build_tree(p.positions, p.h))
+    assert np.array_equal(got, want)
+    with pytest.raises(InputError, match="r_start"):
+        api.tau_at_points(p, star.position, pts)

@@ -1,7 +1,10 @@
 """``optical_depth``: wires the pipeline stages (geometry -> rays -> tau along rays -> tau at particles).
 
-Nothing here computes; it validates, dispatches and keeps units straight. Units: particle arrays in the
-code units of ``particles.units``; kappa in cm^2/g; the returned tau is dimensionless.
+Nothing here computes; it validates, dispatches and keeps units straight. It also owns the scheme decisions
+callers must not re-derive: which methods walk a kd-tree (``needs_tree``), when method "exact" evaluates tau only
+at the radii the interpolation reads (``uses_reads``, ``trace_for_particles``), and how tau is evaluated at
+arbitrary points, e.g. a held tau between traced steps (``tau_at_points``). Units: particle arrays in the code
+units of ``particles.units``; kappa in cm^2/g; the returned tau is dimensionless.
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ from .rays import RaySet, uniform_rays
 OUTWARD_METHODS = ("outward", "exact", "adaptive")  # rays from the source + interpolation
 INWARD_METHODS = ("inward", "exact-inward", "inward-delaunay")  # one ray per particle (references)
 METHODS = OUTWARD_METHODS + INWARD_METHODS
+TREE_METHODS = ("outward", "inward", "inward-delaunay", "exact-inward")  # these walk a kd-tree of the particles
 DEFAULT_METHOD = "exact"  # exact kernel columns: ~5x more accurate than the walk at equal cost (bench_tau.py)
 SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
 # method "exact" evaluates tau only at the radii the interpolation reads while the reads per ray stay below this;
@@ -34,6 +38,19 @@ def reads_pay_off(particles: Particles, order: int, rays: int = 4) -> bool:
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
         return False  # trace_rays reports the bad order
     return rays * particles.n_alive <= MAX_READS_PER_RAY * 12 * 4 ** int(order)
+
+
+def uses_reads(particles: Particles, method: str, order: int, rays: int = 4, tau_max: float = np.inf) -> bool:
+    """Whether the trace behind the ``rays``-ray interpolation of ``particles`` themselves evaluates tau only at the
+    radii they read (``trace_rays(read_by=particles)``) rather than sampling whole rays: method "exact" on full rays
+    (tau_max = inf) while ``reads_pay_off``."""
+    return method == "exact" and not np.isfinite(tau_max) and reads_pay_off(particles, order, rays)
+
+
+def needs_tree(method: str) -> bool:
+    """Whether ``method`` walks a kd-tree of the particles (``TREE_METHODS``): pass a prebuilt one as ``tree`` to
+    reuse it (it is built when missing); the other methods ignore ``tree``."""
+    return method in TREE_METHODS
 
 
 @dataclass(frozen=True)
@@ -137,6 +154,17 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     return RayTrace(geometry, rays, raytau, method)
 
 
+def trace_for_particles(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, rays: int = 4,
+                        tau_max: float = np.inf, **options) -> RayTrace:
+    """``trace_rays`` for the ``rays``-ray interpolation of ``particles`` themselves (what ``optical_depth`` traces):
+    tau only at the radii they read where that pays off (``uses_reads``), samples along whole rays otherwise.
+    ``options``: the other keywords of ``trace_rays`` (companion, r_start, companion_radius, tree, adaptive
+    options); interpolate with ``tau_at_particles(particles, trace, rays=rays)``."""
+    read_by = particles if uses_reads(particles, method, order, rays, tau_max) else None
+    return trace_rays(particles, source, method=method, order=order, tau_max=tau_max, read_by=read_by,
+                      read_rays=rays, **options)
+
+
 def _trace_adaptive(particles, geometry, rayset, tau_max, opts) -> RayTrace:
     from . import adaptive
 
@@ -223,12 +251,10 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
             raise InputError("sample: only the inward methods evaluate a subsample; outward methods give every particle")
         if delaunay_max_particles is not None:
             raise InputError("delaunay_max_particles: only used with method 'inward-delaunay'")
-        trace = trace_rays(particles, source, method=method, order=order, companion=companion, r_start=r_start,
-                           companion_radius=companion_radius, tau_max=tau_max, tree=tree, min_order=min_order,
-                           max_order=max_order, criterion=criterion, tolerance=tolerance,
-                           read_by=particles if (method == "exact" and not np.isfinite(tau_max)
-                                                 and reads_pay_off(particles, order, rays)) else None,
-                           read_rays=rays)
+        trace = trace_for_particles(particles, source, method=method, order=order, rays=rays, tau_max=tau_max,
+                                    companion=companion, r_start=r_start, companion_radius=companion_radius,
+                                    tree=tree, min_order=min_order, max_order=max_order, criterion=criterion,
+                                    tolerance=tolerance)
         return tau_at_particles(particles, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)
     given = [k for k, v in dict(min_order=min_order, max_order=max_order, criterion=criterion,
                                 tolerance=tolerance).items() if v is not None]
@@ -261,3 +287,18 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
 
         out[lit] = exact_tau_at(particles, geometry.position, geometry.r_start, lit, tree=tree)
     return out
+
+
+def tau_at_points(particles: Particles, source, points, *, r_start=None, tree=None) -> np.ndarray:
+    """Exact tau (dimensionless) from the source's surface to arbitrary points (M, 3), along the line from the
+    source: the line integral of method "exact-inward" (``sphtau.inward.exact``), no companion shadow. This is how a
+    held tau is brought to where particles are now, or tau mapped off the particles.
+
+    source : Sink (its radius is r_start) or a (3,) position with ``r_start`` (code length units); tree : a
+    sphtau.tree.KDTree of these particles (built when None). Points within r_start of the source get 0.
+    """
+    from .inward.exact import exact_tau_points
+
+    _check_particles(particles)
+    geometry = make_geometry(source, r_start)
+    return exact_tau_points(particles, geometry.position, geometry.r_start, points, tree=tree)

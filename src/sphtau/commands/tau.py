@@ -231,17 +231,14 @@ def compute_tau(snap, geom: Geometry, args, tree=None):
     p = snap.particles
     timings = {}
     common = dict(companion=geom.companion, r_start=geom.r_start)
-    if args.method in ("outward", "inward", "inward-delaunay") and tree is None:
+    if api.needs_tree(args.method) and tree is None:
         t0 = time.perf_counter()
         tree = build_tree(p.positions, p.h)
         timings["tree_s"] = time.perf_counter() - t0
-    if args.method in ("outward", "exact", "adaptive"):
+    if args.method in api.OUTWARD_METHODS:
         t0 = time.perf_counter()
-        sparse = (args.method == "exact" and not math.isfinite(args.tau_max)  # exact values at the read radii
-                  and api.reads_pay_off(p, args.order, args.rays))
-        trace = api.trace_rays(p, geom.source, method=args.method, order=args.order, tau_max=args.tau_max,
-                               tree=tree, read_by=p if sparse else None, read_rays=args.rays, **common,
-                               **adaptive_kwargs(args))
+        trace = api.trace_for_particles(p, geom.source, method=args.method, order=args.order, rays=args.rays,
+                                        tau_max=args.tau_max, tree=tree, **common, **adaptive_kwargs(args))
         timings["trace_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         tau = api.tau_at_particles(p, trace, rays=args.rays, weight_power=args.weight_power,

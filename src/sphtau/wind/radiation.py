@@ -307,8 +307,8 @@ class WindRadiation:
         """tau on a step between traced ones: ``_advanced_tau``, and with a companion its shadow where it is now:
         particles inside it get inf, particles it has left get their exact line integral (method "exact-inward",
         on the engine's tree; a few particles per step)."""
+        from ..api import tau_at_points
         from ..geometry import in_shadow, make_geometry
-        from ..inward.exact import exact_tau_points
         from ..particles import Particles
 
         out = self._advanced_tau(sim, r)
@@ -323,8 +323,7 @@ class WindRadiation:
         out[shade] = np.inf
         if relit.any():
             kap = np.where(live, self._tracer_opacity(sim, r), 0.0)
-            out[relit] = exact_tau_points(Particles(g.x, g.h, g.m, kap, sim.units), geo.position, geo.r_start,
-                                          g.x[relit], tree=tree)
+            out[relit] = tau_at_points(Particles(g.x, g.h, g.m, kap, sim.units), src, g.x[relit], tree=tree)
         return out
 
     def _advanced_tau(self, sim, r) -> np.ndarray:
@@ -343,7 +342,7 @@ class WindRadiation:
     # the hook -------------------------------------------------------------------------------------------------
     def __call__(self, sim, tree) -> None:
         """Step hook: tau (if attenuated), T_d and kappa for every live particle, into sim.aux."""
-        from ..api import optical_depth
+        from ..api import needs_tree, optical_depth
         from ..particles import Particles
 
         t0 = _time.perf_counter()
@@ -373,7 +372,7 @@ class WindRadiation:
                 ta = _time.perf_counter()
                 new_tau = optical_depth(parts, src, method=p.tau_method, order=p.tau_order, rays=p.tau_rays,
                                         weight_power=p.tau_weight_power, companion=comp,
-                                        tree=tree if p.tau_method == "outward" else None)
+                                        tree=tree if needs_tree(p.tau_method) else None)
                 t_tau = _time.perf_counter() - ta
             tau[:] = new_tau
         elif live.any():

@@ -263,7 +263,7 @@ def beam_map(state: State, r_out: float):
     orbital plane) and elevation around the companion direction (+x). Exact kernel line integrals of the gas
     (no geometric shadow: the companion's own opaque sphere is reported separately as theta_0).
     Returns (azimuths [deg], elevations [deg], tau (n_el, n_az)); cached on the state."""
-    from ..inward.exact import exact_tau_points
+    from ..api import tau_at_points
 
     key = ("_beam_map", float(r_out))
     if key in state.__dict__:
@@ -275,7 +275,7 @@ def beam_map(state: State, r_out: float):
     pts = state.primary + beam_radius(state, r_out) * d
     p, tree = state.particles()
     r_star = state.config["r_eff_au"]
-    tau = exact_tau_points(p, state.primary, r_star, pts, tree=tree)
+    tau = tau_at_points(p, state.primary, pts, r_start=r_star, tree=tree)
     state.__dict__[key] = (ang, ang, tau.reshape(A.shape))
     return state.__dict__[key]
 
