@@ -2,11 +2,12 @@
 import numba
 import numpy as np
 import pytest
-from numba import njit
+from numba import carray, njit
 
 from sphtau.errors import InputError
 from sphtau.tree import (CHILD, END, H, HI, HMAX, LEAF_SIZE, LO, PERM, POS, STACK_DEPTH, START,
-                         _select, build_tree, query_ball, query_ball_sorted, tree_depth)
+                         _select, build_tree, next_leaf_on_segment, query_ball, query_ball_sorted, stack_buffer,
+                         traversal_start, tree_depth)
 
 MODES = {  # name: (radius factor on the query point's own h (or a fixed radius), hfac)
     "gather": ("fixed", 0.0),
@@ -385,3 +386,57 @@ def test_bad_input():
         tree.query(np.zeros((2, 3)), [1.0, 1.0, 1.0])
     with pytest.raises(InputError, match="hfac"):
         tree.query(np.zeros((2, 3)), 1.0, hfac=-1.0)
+
+
+@njit
+def _padded_hits(data, p, radius, hfac, pad):
+    out = np.empty(4096, np.int64)
+    n = query_ball_sorted(data, p[0], p[1], p[2], radius, hfac, out, pad)
+    return out[:n].copy()
+
+
+@njit
+def _segment_leaves(data, o, u, tmin, tmax, hfac):
+    """Leaves handed out by the segment descent, in order."""
+    stack = carray(stack_buffer(), STACK_DEPTH)
+    sp = traversal_start(stack)
+    found = []
+    while True:
+        leaf, sp = next_leaf_on_segment(data, stack, sp, o[0], o[1], o[2], u[0], u[1], u[2], tmin, tmax, hfac)
+        if leaf < 0:
+            break
+        found.append(leaf)
+    return np.array(found, np.int64)
+
+
+def test_padded_query_and_segment_descent_against_brute_force():
+    """query_ball_sorted with pad: |x_j - p| < max(radius, hfac h_j + pad); the segment descent visits every leaf
+    holding a particle whose support 2h meets the segment, in increasing tree order."""
+    rng = np.random.default_rng(11)
+    x = clustered(rng, 3000)
+    h = loguniform_h(rng, x.shape[0], 1e-4, 0.1)
+    tree = build_tree(x, h, leaf_size=8)
+    pos, hs = tree.data[POS], tree.data[H]
+    n_met = 0
+    for _ in range(40):
+        p = rng.uniform(-1, 1, 3)
+        pad = rng.uniform(0, 0.05)
+        d = pos - p
+        want = np.flatnonzero((d * d).sum(axis=1) < np.maximum(2.0 * hs + pad, 0.01) ** 2)
+        np.testing.assert_array_equal(_padded_hits(tree.data, p, 0.01, 2.0, pad), want)
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        tmin, tmax = rng.uniform(0, 0.5), rng.uniform(0.5, 2.0)
+        t = np.clip(d @ u, tmin, tmax)  # closest point of the segment p + t u to each particle
+        gap = pos - (p + t[:, None] * u)
+        meets = np.flatnonzero((gap * gap).sum(axis=1) < (2.0 * hs) ** 2)
+        leaves = _segment_leaves(tree.data, p, u, tmin, tmax, 2.0 * (1 + 1e-9))
+        starts = tree.data[START][leaves]
+        assert np.all(np.diff(starts) > 0), "leaves come in tree order"
+        covered = np.zeros(tree.n, bool)
+        for leaf in leaves:
+            covered[tree.data[START][leaf]:tree.data[END][leaf]] = True
+        assert covered[meets].all()
+        assert covered.sum() < tree.n  # the descent prunes
+        n_met += meets.size
+    assert n_met > 50  # not vacuous

@@ -1,8 +1,12 @@
-"""A balanced kd-tree in numba for SPH radius queries with per-particle support.
+"""A balanced kd-tree in numba for SPH radius queries with per-particle support, and its traversal primitives.
 
 Built once per snapshot (or hydro step) with :func:`build_tree`; queried from numba code through
 :func:`query_ball` / :func:`query_ball_sorted` on ``tree.data``, or from Python through
 :meth:`KDTree.query`. All lengths are in whatever unit the positions are given in (code units).
+Every other walk over a tree (the SPH engine's cell queries, the ray walk's gap crossing, the exact segment
+columns of ``sphtau.inward.exact``) uses the same primitives: the node tests :func:`box_dist2` (ball) and
+:func:`box_segment` (segment), and the descents :func:`next_leaf_near` / :func:`next_leaf_on_segment` over a stack
+from :func:`stack_buffer` (pattern in the comment above them).
 
 Query semantics
 ---------------
@@ -257,59 +261,158 @@ def tree_depth(n: int, leaf_size: int) -> int:
     return d
 
 
-# --------------------------------------------------------------------------------------------- query
+# --------------------------------------------------------------------------------------------- traversal
+# Every walk over a tree (the queries here, the SPH engine's cell queries, the walk's gap crossing, the exact
+# segment columns) uses these primitives: a node test against a ball (``box_dist2``) or a segment
+# (``box_segment``), and a depth-first descent that hands out the leaves passing it, left child first
+# (``next_leaf_near``, ``next_leaf_on_segment``). The node stack lives on the native stack of the traversing
+# function; the pattern is
+#
+#     stack = carray(stack_buffer(), STACK_DEPTH)
+#     sp = traversal_start(stack)
+#     while True:
+#         leaf, sp = next_leaf_near(data, stack, sp, px, py, pz, radius, hfac, pad)
+#         if leaf < 0:
+#             break
+#         for k in range(data[START][leaf], data[END][leaf]):   # tree slots of the leaf
+#             ...
+#
+# The test parameters may change between calls (``next_leaf_on_segment``'s tmax shrinking as a search
+# narrows): each call tests the nodes it pops with the values it is given.
 @intrinsic
-def _stack_buffer(typingctx):
+def stack_buffer(typingctx):
     """Pointer to STACK_DEPTH int64 on the native stack of the calling function (an ``alloca`` in its
-    entry block): the traversal stack without a heap allocation per query."""
+    entry block): the traversal stack without a heap allocation per query. Wrap it as
+    ``carray(stack_buffer(), STACK_DEPTH)`` in the function that traverses (never return it)."""
     def codegen(context, builder, sig, args):
         return cgutils.alloca_once(builder, context.get_value_type(types.int64), size=STACK_DEPTH)
     return types.CPointer(types.int64)(), codegen
 
 
 @njit(cache=True)
-def _query(data, px, py, pz, radius, hfac, out, tree_order):
-    pos, hs, perm, lo, hi, hmax, start, end, child = data
-    cap = out.size
-    count = 0
-    stack = carray(_stack_buffer(), STACK_DEPTH)
+def traversal_start(stack):
+    """Put the root on an empty traversal stack; returns the stack size (1)."""
     stack[0] = 0
-    sp = 1
+    return 1
+
+
+@njit(cache=True)
+def box_dist2(lo, hi, i, px, py, pz):
+    """Squared distance from the point p to the bounding box of node i (0 inside it; inf for an empty node)."""
+    d = 0.0
+    t = lo[i, 0] - px
+    if t > 0.0:
+        d += t * t
+    else:
+        t = px - hi[i, 0]
+        if t > 0.0:
+            d += t * t
+    t = lo[i, 1] - py
+    if t > 0.0:
+        d += t * t
+    else:
+        t = py - hi[i, 1]
+        if t > 0.0:
+            d += t * t
+    t = lo[i, 2] - pz
+    if t > 0.0:
+        d += t * t
+    else:
+        t = pz - hi[i, 2]
+        if t > 0.0:
+            d += t * t
+    return d
+
+
+@njit(cache=True)
+def _slab(o, u, lo, hi, tmin, tmax):
+    """Clip the parameter range [tmin, tmax] of o + t u to the slab lo <= x <= hi (one axis)."""
+    if u == 0.0:
+        if o < lo or o > hi:
+            return 1.0, 0.0
+        return tmin, tmax
+    t1 = (lo - o) / u
+    t2 = (hi - o) / u
+    if t1 > t2:
+        t1, t2 = t2, t1
+    return max(tmin, t1), min(tmax, t2)
+
+
+@njit(cache=True)
+def box_segment(lo, hi, i, pad, ox, oy, oz, ux, uy, uz, tmin, tmax):
+    """The part (a, b) of [tmin, tmax] where o + t u lies in the bounding box of node i widened by ``pad`` on
+    every side; a > b when the segment misses it."""
+    a, b = _slab(ox, ux, lo[i, 0] - pad, hi[i, 0] + pad, tmin, tmax)
+    if a > b:
+        return a, b
+    a, b = _slab(oy, uy, lo[i, 1] - pad, hi[i, 1] + pad, a, b)
+    if a > b:
+        return a, b
+    return _slab(oz, uz, lo[i, 2] - pad, hi[i, 2] + pad, a, b)
+
+
+@njit(cache=True)
+def next_leaf_near(data, stack, sp, px, py, pz, radius, hfac, pad):
+    """Descend from the traversal stack (``sp`` entries) to the next leaf whose box lies closer to p than
+    max(radius, hfac * hmax + pad) of its particles (the reach of a ball query, exact in floating point); nodes
+    farther are dropped, nearer internal ones replaced by their children. Returns (leaf id, stack size), or
+    (-1, 0) when the traversal is done."""
+    lo = data[LO]
+    hi = data[HI]
+    hmax = data[HMAX]
+    child = data[CHILD]
     while sp > 0:
         sp -= 1
         i = stack[sp]
-        # squared distance from p to the node box
-        d = 0.0
-        t = lo[i, 0] - px
-        if t > 0.0:
-            d += t * t
-        else:
-            t = px - hi[i, 0]
-            if t > 0.0:
-                d += t * t
-        t = lo[i, 1] - py
-        if t > 0.0:
-            d += t * t
-        else:
-            t = py - hi[i, 1]
-            if t > 0.0:
-                d += t * t
-        t = lo[i, 2] - pz
-        if t > 0.0:
-            d += t * t
-        else:
-            t = pz - hi[i, 2]
-            if t > 0.0:
-                d += t * t
-        reff = max(hfac * hmax[i], radius)
+        d = box_dist2(lo, hi, i, px, py, pz)
+        reff = max(hfac * hmax[i] + pad, radius)
         if not d < reff * reff:
             continue
         c = child[i, 0]
-        if c >= 0:
-            stack[sp] = child[i, 1]
-            stack[sp + 1] = c
-            sp += 2
+        if c < 0:
+            return i, sp
+        stack[sp] = child[i, 1]
+        stack[sp + 1] = c
+        sp += 2
+    return -1, 0
+
+
+@njit(cache=True)
+def next_leaf_on_segment(data, stack, sp, ox, oy, oz, ux, uy, uz, tmin, tmax, hfac):
+    """As :func:`next_leaf_near` for the segment o + t u, t in [tmin, tmax] (u a unit vector): the next leaf
+    whose box widened by hfac * hmax meets it (with hfac >= 2, every leaf holding a particle whose support meets
+    the segment)."""
+    lo = data[LO]
+    hi = data[HI]
+    hmax = data[HMAX]
+    child = data[CHILD]
+    while sp > 0:
+        sp -= 1
+        i = stack[sp]
+        a, b = box_segment(lo, hi, i, hfac * hmax[i], ox, oy, oz, ux, uy, uz, tmin, tmax)
+        if a > b:
             continue
+        c = child[i, 0]
+        if c < 0:
+            return i, sp
+        stack[sp] = child[i, 1]
+        stack[sp + 1] = c
+        sp += 2
+    return -1, 0
+
+
+# --------------------------------------------------------------------------------------------- query
+@njit(cache=True)
+def _query(data, px, py, pz, radius, hfac, pad, out, tree_order):
+    pos, hs, perm, lo, hi, hmax, start, end, child = data
+    cap = out.size
+    count = 0
+    stack = carray(stack_buffer(), STACK_DEPTH)
+    sp = traversal_start(stack)
+    while True:
+        i, sp = next_leaf_near(data, stack, sp, px, py, pz, radius, hfac, pad)
+        if i < 0:
+            break
         s = start[i]
         e = end[i]
         if cap - count >= e - s:
@@ -318,7 +421,7 @@ def _query(data, px, py, pz, radius, hfac, out, tree_order):
                 dx = pos[j, 0] - px
                 dy = pos[j, 1] - py
                 dz = pos[j, 2] - pz
-                rj = max(hfac * hs[j], radius)
+                rj = max(hfac * hs[j] + pad, radius)
                 out[count] = j if tree_order else perm[j]
                 count += dx * dx + dy * dy + dz * dz < rj * rj
         elif count >= cap:
@@ -327,14 +430,14 @@ def _query(data, px, py, pz, radius, hfac, out, tree_order):
                 dx = pos[j, 0] - px
                 dy = pos[j, 1] - py
                 dz = pos[j, 2] - pz
-                rj = max(hfac * hs[j], radius)
+                rj = max(hfac * hs[j] + pad, radius)
                 count += dx * dx + dy * dy + dz * dz < rj * rj
         else:
             for j in range(s, e):
                 dx = pos[j, 0] - px
                 dy = pos[j, 1] - py
                 dz = pos[j, 2] - pz
-                rj = max(hfac * hs[j], radius)
+                rj = max(hfac * hs[j] + pad, radius)
                 if dx * dx + dy * dy + dz * dz < rj * rj:
                     if count < cap:
                         out[count] = j if tree_order else perm[j]
@@ -353,14 +456,16 @@ def query_ball(data, px, py, pz, radius, hfac, out):
     ``out`` past ``count`` may be overwritten with junk; an empty ``out`` makes a count-only call.
     No input checks (numba hot path): radius and hfac must be finite and >= 0.
     """
-    return _query(data, px, py, pz, radius, hfac, out, False)
+    return _query(data, px, py, pz, radius, hfac, 0.0, out, False)
 
 
 @njit(cache=True)
-def query_ball_sorted(data, px, py, pz, radius, hfac, out):
+def query_ball_sorted(data, px, py, pz, radius, hfac, out, pad=0.0):
     """As :func:`query_ball`, but writes tree slots k (ascending) instead of original indices:
-    use them with ``data[POS][k]``, ``data[H][k]`` (cache-friendly) and ``data[PERM][k]`` to map back."""
-    return _query(data, px, py, pz, radius, hfac, out, True)
+    use them with ``data[POS][k]``, ``data[H][k]`` (cache-friendly) and ``data[PERM][k]`` to map back.
+    ``pad`` >= 0 (length units) widens every particle's reach: |x_j - p| < max(radius, hfac * h_j + pad)
+    (the SPH engine's cell queries, one per leaf for all its particles)."""
+    return _query(data, px, py, pz, radius, hfac, pad, out, True)
 
 
 @njit(cache=True)
@@ -394,7 +499,7 @@ def _batch_query(data, pts, radius, hfac, tree_order, idx, buf, counts):
     """Query points idx[t] into row t of buf (capacity buf.shape[1]); counts[t] = total hits."""
     for t in prange(idx.size):
         i = idx[t]
-        counts[t] = _query(data, pts[i, 0], pts[i, 1], pts[i, 2], radius[i], hfac, buf[t], tree_order)
+        counts[t] = _query(data, pts[i, 0], pts[i, 1], pts[i, 2], radius[i], hfac, 0.0, buf[t], tree_order)
 
 
 @njit(parallel=True, cache=True)
@@ -410,7 +515,7 @@ def _batch_compact(data, pts, radius, hfac, tree_order, idx, buf, counts, offs, 
                 flat[a + k] = buf[t, k]
         else:
             i = idx[t]
-            _query(data, pts[i, 0], pts[i, 1], pts[i, 2], radius[i], hfac, flat[a:a + c], tree_order)
+            _query(data, pts[i, 0], pts[i, 1], pts[i, 2], radius[i], hfac, 0.0, flat[a:a + c], tree_order)
 
 
 @njit(parallel=True, cache=True)

@@ -13,10 +13,10 @@ Units: positions/h/masses in code units, kappa in cm^2/g; ``column`` = umass/udi
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import carray, njit, prange
 
 from ..kernel import C_NORM, RADKERN, kernel_f
-from ..tree import query_ball
+from ..tree import STACK_DEPTH, next_leaf_on_segment, query_ball, stack_buffer, traversal_start
 from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
 
 QUERY_BUFFER = 256          # initial neighbour buffer per ray (grows on demand)
@@ -65,58 +65,23 @@ def kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius
     return kr * C_NORM, best, best_dr, buf
 
 
-RAYCAST_STACK = 128  # traversal stack of the gap-crossing search (tree depth + 1 slots needed)
-
-
 @njit(cache=True)
 def first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s_min, exclude):
     """The particle ahead of ``s_min`` (projection t > s_min, not ``exclude``) whose kernel the ray enters first.
 
-    A tree traversal pruned by the slab test of each node box widened by 2 hmax: cheap, and exact.
-    Returns (original index or -1, projection t of that particle)."""
+    A tree traversal pruned by the slab test of each node box widened by 2 hmax, beyond the best entry found so
+    far (``sphtau.tree.next_leaf_on_segment``): cheap, and exact. Returns (original index or -1, projection t of
+    that particle)."""
     pos, hs, perm, lo, hi, hmax, start, end, child = tree
     best = -1
     best_entry = np.inf
     best_t = 0.0
-    stack = np.empty(RAYCAST_STACK, dtype=np.int64)
-    stack[0] = 0
-    sp = 1
-    while sp > 0:
-        sp -= 1
-        i = stack[sp]
-        e = RADKERN * hmax[i]
-        tnear = s_min
-        tfar = best_entry
-        empty = False
-        for d in range(3):
-            o = ox if d == 0 else (oy if d == 1 else oz)
-            u = ux if d == 0 else (uy if d == 1 else uz)
-            a = lo[i, d] - e
-            b = hi[i, d] + e
-            if u == 0.0:
-                if o < a or o > b:
-                    empty = True
-                    break
-            else:
-                t1 = (a - o) / u
-                t2 = (b - o) / u
-                if t1 > t2:
-                    t1, t2 = t2, t1
-                if t1 > tnear:
-                    tnear = t1
-                if t2 < tfar:
-                    tfar = t2
-                if tnear > tfar:
-                    empty = True
-                    break
-        if empty:
-            continue
-        c = child[i, 0]
-        if c >= 0:
-            stack[sp] = child[i, 1]
-            stack[sp + 1] = c
-            sp += 2
-            continue
+    stack = carray(stack_buffer(), STACK_DEPTH)
+    sp = traversal_start(stack)
+    while True:
+        i, sp = next_leaf_on_segment(tree, stack, sp, ox, oy, oz, ux, uy, uz, s_min, best_entry, RADKERN)
+        if i < 0:
+            break
         for k in range(start[i], end[i]):
             dx = pos[k, 0] - ox
             dy = pos[k, 1] - oy

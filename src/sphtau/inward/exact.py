@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import carray, njit, prange
 
 from ..errors import InputError
 from ..healpix import vec2pix
@@ -20,57 +20,26 @@ from ..integrate.columns import column_inputs
 from ..integrate.overlaps import segment_meets
 from ..kernel import RADKERN, RADKERN2, column_eval, column_setup
 from ..particles import Particles, as_float_array
-from ..tree import PERM, build_tree
+from ..tree import PERM, STACK_DEPTH, build_tree, next_leaf_on_segment, stack_buffer, traversal_start
 
-STACK_DEPTH = 64  # kd-tree traversal stack (sphtau.tree checks its trees need fewer)
 NODE_MARGIN = 1.0 + 1e-9  # node pruning reaches this much beyond 2 hmax: rounding never drops a particle
+NODE_REACH = RADKERN * NODE_MARGIN  # node boxes are widened by NODE_REACH * hmax
 POINT_SORT_ORDER = 8  # points are ordered by their HEALPix pixel at this order (neighbouring lines share tree nodes)
 
 
 @njit(cache=True)
-def _slab(o, u, lo, hi, tmin, tmax):
-    """Clip the parameter range [tmin, tmax] of o + t u to the slab lo <= x <= hi (one axis)."""
-    if u == 0.0:
-        if o < lo or o > hi:
-            return 1.0, 0.0
-        return tmin, tmax
-    t1 = (lo - o) / u
-    t2 = (hi - o) / u
-    if t1 > t2:
-        t1, t2 = t2, t1
-    return max(tmin, t1), min(tmax, t2)
-
-
-@njit(cache=True)
-def segment_column(data, wtree, sx, sy, sz, ux, uy, uz, s0, s1, stack):
+def segment_column(data, wtree, sx, sy, sz, ux, uy, uz, s0, s1):
     """Exact optical depth along s in [s0, s1] from the source (sx, sy, sz) along unit u: the sum of partial
     kernel columns of every tree particle whose support 2h meets the segment. ``data`` is KDTree.data,
     ``wtree`` the column weights m kappa column_to_cgs / h^2 in tree order. Sum in tree order."""
     pos, hs, perm, lo, hi, hmax, start, end, child = data
     tau = 0.0
-    stack[0] = 0
-    sp = 1
-    while sp > 0:
-        sp -= 1
-        i = stack[sp]
-        R = RADKERN * hmax[i] * NODE_MARGIN
-        a = s0
-        b = s1
-        a, b = _slab(sx, ux, lo[i, 0] - R, hi[i, 0] + R, a, b)
-        if a > b:
-            continue
-        a, b = _slab(sy, uy, lo[i, 1] - R, hi[i, 1] + R, a, b)
-        if a > b:
-            continue
-        a, b = _slab(sz, uz, lo[i, 2] - R, hi[i, 2] + R, a, b)
-        if a > b:
-            continue
-        c = child[i, 0]
-        if c >= 0:
-            stack[sp] = child[i, 1]
-            stack[sp + 1] = c
-            sp += 2
-            continue
+    stack = carray(stack_buffer(), STACK_DEPTH)
+    sp = traversal_start(stack)
+    while True:
+        i, sp = next_leaf_on_segment(data, stack, sp, sx, sy, sz, ux, uy, uz, s0, s1, NODE_REACH)
+        if i < 0:
+            break
         for j in range(start[i], end[i]):
             wj = wtree[j]
             if wj == 0.0:
@@ -105,8 +74,7 @@ def _tau_points(data, wtree, sx, sy, sz, s0, points, order, out):
         if not L > s0:
             out[k] = 0.0
             continue
-        stack = np.empty(STACK_DEPTH, np.int64)
-        out[k] = segment_column(data, wtree, sx, sy, sz, x / L, y / L, z / L, s0, L, stack)
+        out[k] = segment_column(data, wtree, sx, sy, sz, x / L, y / L, z / L, s0, L)
 
 
 def exact_tau_points(particles: Particles, source_position, r_start, points, *, tree=None) -> np.ndarray:

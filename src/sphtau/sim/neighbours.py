@@ -15,7 +15,7 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..kernel import RADKERN
-from ..tree import CHILD, END, H, HMAX, STACK_DEPTH, START, query_ball_sorted
+from ..tree import CHILD, END, H, HMAX, START, query_ball_sorted
 
 NEIGH_CAP0 = 512      # initial size of the per-thread neighbour buffers (grown on demand)
 
@@ -113,72 +113,17 @@ def neighbour_buffers(cap: int = NEIGH_CAP0):
 # ------------------------------------------------------------------------------------------------------------
 # Cell (leaf) queries: one tree walk per leaf of the tree instead of one per particle, as PHANTOM does. The walk
 # collects every particle that can be a neighbour of any particle of the leaf; each particle then filters that
-# candidate list. Cuts the tree-walk cost by about the leaf size.
-# NOTE: query_pad is a variant of sphtau.tree's query with a padded scatter radius; it belongs in sphtau.tree.
+# candidate list. Cuts the tree-walk cost by about the leaf size. The padded query is sphtau.tree's
+# query_ball_sorted with ``pad``.
 # ------------------------------------------------------------------------------------------------------------
 PAD_RTOL = 1e-10      # relative enlargement of cell-query radii, so that rounding never drops a true neighbour
 
 
 @njit(cache=True)
-def query_pad(data, px, py, pz, radius, hfac, pad, out):
-    """Tree slots j (ascending tree order) with |x_j - p| < max(radius, hfac h_j + pad); writes the first
-    out.size into ``out`` and returns the total count (grow and repeat if larger)."""
-    pos, hs, perm, lo, hi, hmax, start, end, child = data
-    cap = out.size
-    count = 0
-    stack = np.empty(STACK_DEPTH, np.int64)
-    stack[0] = 0
-    sp = 1
-    while sp > 0:
-        sp -= 1
-        i = stack[sp]
-        d = 0.0
-        t = lo[i, 0] - px
-        if t > 0.0:
-            d += t * t
-        else:
-            t = px - hi[i, 0]
-            if t > 0.0:
-                d += t * t
-        t = lo[i, 1] - py
-        if t > 0.0:
-            d += t * t
-        else:
-            t = py - hi[i, 1]
-            if t > 0.0:
-                d += t * t
-        t = lo[i, 2] - pz
-        if t > 0.0:
-            d += t * t
-        else:
-            t = pz - hi[i, 2]
-            if t > 0.0:
-                d += t * t
-        reff = max(hfac * hmax[i] + pad, radius)
-        if not d < reff * reff:
-            continue
-        c = child[i, 0]
-        if c >= 0:
-            stack[sp] = child[i, 1]
-            stack[sp + 1] = c
-            sp += 2
-            continue
-        for j in range(start[i], end[i]):
-            dx = pos[j, 0] - px
-            dy = pos[j, 1] - py
-            dz = pos[j, 2] - pz
-            rj = max(hfac * hs[j] + pad, radius)
-            if dx * dx + dy * dy + dz * dz < rj * rj:
-                if count < cap:
-                    out[count] = j
-                count += 1
-    return count
-
-
-@njit(cache=True)
 def gather_cell(data, cx, cy, cz, radius, hfac, pad, reach, box_lo, box_len, periodic, idx, dx, dy, dz):
-    """As :func:`gather` for a cell centre c with the padded criterion of :func:`query_pad`; the separations
-    written are c' - x_b (c' = c or its periodic image), so that r_ab = (x_a - c) + (c' - x_b)."""
+    """As :func:`gather` for a cell centre c with the padded criterion |x_b - c'| < max(radius, hfac h_b + pad)
+    (``sphtau.tree.query_ball_sorted`` with ``pad``); the separations written are c' - x_b (c' = c or its periodic
+    image), so that r_ab = (x_a - c) + (c' - x_b)."""
     pos = data[0]
     cap = idx.size
     s0, s1, s2, n0, n1, n2 = _image_shifts(cx, cy, cz, reach, box_lo, box_len, periodic)
@@ -190,7 +135,7 @@ def gather_cell(data, cx, cy, cz, radius, hfac, pad, reach, box_lo, box_len, per
             for c in range(n2):
                 qz = cz + (s2 if c == 1 else 0.0)
                 first = count if count < cap else cap
-                got = query_pad(data, qx, qy, qz, radius, hfac, pad, idx[first:])
+                got = query_ball_sorted(data, qx, qy, qz, radius, hfac, idx[first:], pad)
                 stored = got if first + got <= cap else cap - first
                 for t in range(first, first + stored):
                     j = idx[t]
