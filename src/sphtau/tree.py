@@ -6,7 +6,8 @@ Built once per snapshot (or hydro step) with :func:`build_tree`; queried from nu
 Every other walk over a tree (the SPH engine's cell queries, the ray walk's gap crossing, the exact segment
 columns of ``sphtau.inward.exact``) uses the same primitives: the node tests :func:`box_dist2` (ball) and
 :func:`box_segment` (segment), and the descents :func:`next_leaf_near` / :func:`next_leaf_on_segment` over a stack
-from :func:`stack_buffer` (pattern in the comment above them).
+from :func:`stack_buffer` (pattern in the comment above them). One module of ~700 lines on purpose: the build,
+the traversal primitives and the queries all read the node layout below, which is documented once here.
 
 Query semantics
 ---------------
