@@ -14,8 +14,9 @@ from sphtau import InputError, Particles, Sink
 from sphtau.api import optical_depth, tau_at_particles, trace_rays
 from sphtau.geometry import make_geometry, ray_ends
 from sphtau.integrate import END_FREE, END_SHADOW
-from sphtau.integrate.exact import exact_tau_points, trace_exact_at
+from sphtau.integrate.reads import trace_exact_at
 from sphtau.interpolate import query_radii
+from sphtau.inward.exact import exact_tau_points
 from sphtau.rays import uniform_rays
 
 from test_exact import random_cloud
@@ -64,7 +65,7 @@ def test_optical_depth_exact_equals_the_sampled_trace_read_the_same_way(n_rays):
     fast = optical_depth(p, star, method="exact", order=2, rays=n_rays, companion=comp)
     tr = trace_rays(p, star, method="exact", order=2, companion=comp)
     # a tight sampling tolerance makes the sampled trace a near-exact oracle of the same interpolation
-    from sphtau.integrate.exact import trace_exact
+    from sphtau.integrate.sweep import trace_exact
 
     tight = trace_exact(p, tr.geometry.position, tr.geometry.r_start, tr.rays, tr.tau.end * 0 + ray_ends(
         tr.rays.directions, tr.geometry), rtol=1e-8, atol=1e-14)
@@ -106,7 +107,7 @@ def test_query_radii_cover_every_read():
     # every particle outside r_start is read by at least one ray at its own radius
     reads = np.isin(r, radii)
     assert reads[r > geo.r_start].mean() > 0.99
-    from sphtau.rays.adaptive import mixed_rays
+    from sphtau.rays.mixed import mixed_rays
 
     mixed = mixed_rays(np.r_[[2] * 4, [1] * 47], np.r_[0:4, 1:48])
     with pytest.raises(InputError, match="uniform"):
@@ -180,3 +181,24 @@ def test_a_sparse_trace_serves_only_its_own_interpolation():
             trace_rays(p, star, order=2, read_by=p, **kw)
     with pytest.raises(InputError, match="rays"):
         trace_rays(p, star, method="exact", order=2, read_by=p, read_rays=3)
+
+
+def test_scheme_decisions_are_the_apis():
+    """Callers ask the API: which methods walk a kd-tree, when a trace reads radii only, and tau at any point."""
+    from sphtau import api
+    from sphtau.tree import build_tree
+
+    assert {m for m in api.METHODS if api.needs_tree(m)} == {"outward", "inward", "inward-delaunay", "exact-inward"}
+    p = random_cloud(600, 13, spread=(0.15, 0.6), box=3.0)
+    star = Sink(np.zeros(3), 1.0, 0.3, 1.0)
+    assert api.uses_reads(p, "exact", 2, 4) and not api.uses_reads(p, "exact", 0, 4)
+    assert not api.uses_reads(p, "exact", 2, 4, tau_max=1.0) and not api.uses_reads(p, "outward", 2, 4)
+    assert api.trace_for_particles(p, star, method="exact", order=2, rays=4).sparse
+    assert not api.trace_for_particles(p, star, method="exact", order=0, rays=4).sparse
+    pts = np.random.default_rng(2).normal(size=(50, 3))
+    want = exact_tau_points(p, star.position, star.radius, pts)
+    assert np.array_equal(api.tau_at_points(p, star, pts), want)
+    got = api.tau_at_points(p, star.position, pts, r_start=star.radius, tree=build_tree(p.positions, p.h))
+    assert np.array_equal(got, want)
+    with pytest.raises(InputError, match="r_start"):
+        api.tau_at_points(p, star.position, pts)

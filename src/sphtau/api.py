@@ -1,7 +1,10 @@
 """``optical_depth``: wires the pipeline stages (geometry -> rays -> tau along rays -> tau at particles).
 
-Nothing here computes; it validates, dispatches and keeps units straight. Units: particle arrays in the
-code units of ``particles.units``; kappa in cm^2/g; the returned tau is dimensionless.
+Nothing here computes; it validates, dispatches and keeps units straight. It also owns the scheme decisions
+callers must not re-derive: which methods walk a kd-tree (``needs_tree``), when method "exact" evaluates tau only
+at the radii the interpolation reads (``uses_reads``, ``trace_for_particles``), and how tau is evaluated at
+arbitrary points, e.g. a held tau between traced steps (``tau_at_points``). Units: particle arrays in the code
+units of ``particles.units``; kappa in cm^2/g; the returned tau is dimensionless.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ UNIFORM_METHODS = ("outward", "exact")  # ray integrators on a uniform HEALPix r
 OUTWARD_METHODS = UNIFORM_METHODS + ("adaptive",)  # rays from the source + interpolation
 INWARD_METHODS = ("inward", "exact-inward", "inward-delaunay")  # one ray per particle (references)
 METHODS = OUTWARD_METHODS + INWARD_METHODS
+TREE_METHODS = ("outward", "inward", "inward-delaunay", "exact-inward")  # these walk a kd-tree of the particles
 DEFAULT_METHOD = "exact"  # exact kernel columns: more accurate than the walk at equal cost (docs/benchmarks.md)
 DEFAULT_ORDER = 5  # HEALPix order of the rays (12 * 4^5 = 12,288): the thesis's and PHANTOM's choice
 DEFAULT_RAYS = 4  # rays in the interpolation to a particle (thesis §3.4.3)
@@ -43,6 +47,19 @@ def reads_pay_off(particles: Particles, order: int, rays: int = 4) -> bool:
     return rays * particles.n_alive <= MAX_READS_PER_RAY * 12 * 4 ** order
 
 
+def uses_reads(particles: Particles, method: str, order: int, rays: int = 4, tau_max: float = np.inf) -> bool:
+    """Whether the trace behind the ``rays``-ray interpolation of ``particles`` themselves evaluates tau only at the
+    radii they read (``trace_rays(read_by=particles)``) rather than sampling whole rays: method "exact" on full rays
+    (tau_max = inf) while ``reads_pay_off``."""
+    return method == "exact" and not np.isfinite(tau_max) and reads_pay_off(particles, order, rays)
+
+
+def needs_tree(method: str) -> bool:
+    """Whether ``method`` walks a kd-tree of the particles (``TREE_METHODS``): pass a prebuilt one as ``tree`` to
+    reuse it (it is built when missing); the other methods ignore ``tree``."""
+    return method in TREE_METHODS
+
+
 @dataclass(frozen=True)
 class RayTrace:
     """What the outward stages produced: the geometry, the rays and tau along them."""
@@ -51,7 +68,7 @@ class RayTrace:
     rays: RaySet
     tau: RayTau
     method: str
-    adaptive: object = None  # method "adaptive": the sphtau.rays.adaptive.AdaptiveTrace (passes, rays traced, times)
+    adaptive: object = None  # method "adaptive": the sphtau.adaptive.AdaptiveTrace (passes, rays traced, times)
     read_by: object = None  # trace_rays(read_by=...): tau only at the radii these Particles read ...
     read_rays: int = 0      # ... in an interpolation with this many rays
 
@@ -89,7 +106,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     """Cast rays from the source and compute tau along each (stages 2-3).
 
     method : "outward" (the thesis walk), "exact" (exact kernel line integrals) or "adaptive" (exact integrals on
-        a mixed-order HEALPix ray set, ``sphtau.rays.adaptive``: ``criterion`` "error" (default; refine until the
+        a mixed-order HEALPix ray set, ``sphtau.adaptive``: ``criterion`` "error" (default; refine until the
         estimated mean relative error is below ``tolerance``, default 1e-3), "halving" or "overdense" (thesis),
         rays of orders ``min_order`` (default 3) to ``max_order`` (default 8); tau_max must be inf).
     order : HEALPix order of the uniform ray set (12 * 4**order rays), unless ``rayset`` is given.
@@ -127,7 +144,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         tree = _build_tree(particles) if tree is None else tree
         raytau = trace_walk(particles, tree, geometry.position, geometry.r_start, rays, ends, tau_max)
     elif read_by is not None:
-        from .integrate.exact import trace_exact_at
+        from .integrate.reads import trace_exact_at
         from .interpolate import query_radii
 
         _check_particles(read_by)
@@ -138,14 +155,25 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         raytau = trace_exact_at(particles, geometry.position, geometry.r_start, rays, ends, q_off, q_r)
         return RayTrace(geometry, rays, raytau, method, read_by=read_by, read_rays=int(read_rays))
     else:
-        from .integrate.exact import trace_exact
+        from .integrate.sweep import trace_exact
 
         raytau = trace_exact(particles, geometry.position, geometry.r_start, rays, ends, tau_max=tau_max)
     return RayTrace(geometry, rays, raytau, method)
 
 
+def trace_for_particles(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = 5, rays: int = 4,
+                        tau_max: float = np.inf, **options) -> RayTrace:
+    """``trace_rays`` for the ``rays``-ray interpolation of ``particles`` themselves (what ``optical_depth`` traces):
+    tau only at the radii they read where that pays off (``uses_reads``), samples along whole rays otherwise.
+    ``options``: the other keywords of ``trace_rays`` (companion, r_start, companion_radius, tree, adaptive
+    options); interpolate with ``tau_at_particles(particles, trace, rays=rays)``."""
+    read_by = particles if uses_reads(particles, method, order, rays, tau_max) else None
+    return trace_rays(particles, source, method=method, order=order, tau_max=tau_max, read_by=read_by,
+                      read_rays=rays, **options)
+
+
 def _trace_adaptive(particles, geometry, rayset, tau_max, opts) -> RayTrace:
-    from .rays import adaptive
+    from . import adaptive
 
     if rayset is not None:
         raise InputError("rayset: method 'adaptive' builds its own rays (trace a prebuilt mixed RaySet with 'exact')")
@@ -212,7 +240,7 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
         "exact-inward" (exact line integral per particle; the accuracy reference), "adaptive" (exact integrals on
         adaptive mixed-order rays + interpolation; see ``trace_rays``) or "inward-delaunay" (the IRS walking the
         Delaunay neighbour graph, thesis §3.3; at most ``delaunay_max_particles`` live particles, default
-        sphtau.inward_delaunay.DEFAULT_MAX_PARTICLES).
+        sphtau.inward.delaunay.DEFAULT_MAX_PARTICLES).
     min_order, max_order, criterion, tolerance : options of method "adaptive" (see ``trace_rays``).
     order, rays, weight_power : HEALPix order; rays used in the interpolation (1, 4, 9); k of the 1/d^k weights.
     companion : Sink (radius = opaque sphere) or (3,) position with ``companion_radius``; particles behind it get
@@ -232,12 +260,10 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
             raise InputError("sample: only the inward methods evaluate a subsample; outward methods give every particle")
         if delaunay_max_particles is not None:
             raise InputError("delaunay_max_particles: only used with method 'inward-delaunay'")
-        trace = trace_rays(particles, source, method=method, order=order, companion=companion, r_start=r_start,
-                           companion_radius=companion_radius, tau_max=tau_max, tree=tree, min_order=min_order,
-                           max_order=max_order, criterion=criterion, tolerance=tolerance,
-                           read_by=particles if (method == "exact" and not np.isfinite(tau_max)
-                                                 and reads_pay_off(particles, order, rays)) else None,
-                           read_rays=rays)
+        trace = trace_for_particles(particles, source, method=method, order=order, rays=rays, tau_max=tau_max,
+                                    companion=companion, r_start=r_start, companion_radius=companion_radius,
+                                    tree=tree, min_order=min_order, max_order=max_order, criterion=criterion,
+                                    tolerance=tolerance)
         return tau_at_particles(particles, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)
     given = [k for k, v in dict(min_order=min_order, max_order=max_order, criterion=criterion,
                                 tolerance=tolerance).items() if v is not None]
@@ -254,19 +280,34 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     out[~particles.alive] = DEAD_TAU
     out[targets[shadow]] = shadow_value
     if method == "inward":
-        from .inward import inward_tau
+        from .inward.irs import inward_tau
 
         tree = _build_tree(particles) if tree is None else tree
         out[lit] = inward_tau(particles, tree, geometry.position, geometry.r_start, lit, tau_max)
     elif method == "inward-delaunay":
-        from .inward_delaunay import DEFAULT_MAX_PARTICLES, delaunay_inward_tau
+        from .inward.delaunay import DEFAULT_MAX_PARTICLES, delaunay_inward_tau
 
         tree = _build_tree(particles) if tree is None else tree
         limit = DEFAULT_MAX_PARTICLES if delaunay_max_particles is None else delaunay_max_particles
         out[lit] = delaunay_inward_tau(particles, tree, geometry.position, geometry.r_start, lit, tau_max,
                                        max_particles=limit)
     else:
-        from .integrate.exact import exact_tau_at
+        from .inward.exact import exact_tau_at
 
         out[lit] = exact_tau_at(particles, geometry.position, geometry.r_start, lit, tree=tree)
     return out
+
+
+def tau_at_points(particles: Particles, source, points, *, r_start=None, tree=None) -> np.ndarray:
+    """Exact tau (dimensionless) from the source's surface to arbitrary points (M, 3), along the line from the
+    source: the line integral of method "exact-inward" (``sphtau.inward.exact``), no companion shadow. This is how a
+    held tau is brought to where particles are now, or tau mapped off the particles.
+
+    source : Sink (its radius is r_start) or a (3,) position with ``r_start`` (code length units); tree : a
+    sphtau.tree.KDTree of these particles (built when None). Points within r_start of the source get 0.
+    """
+    from .inward.exact import exact_tau_points
+
+    _check_particles(particles)
+    geometry = make_geometry(source, r_start)
+    return exact_tau_points(particles, geometry.position, geometry.r_start, points, tree=tree)

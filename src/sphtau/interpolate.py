@@ -7,7 +7,7 @@ distance from the particle to the point of the ray at the same radius r (PHANTOM
 perpendicular distance to second order in the pixel size). Along each ray tau is linear in distance
 between samples.
 
-Mixed-order ray sets (``sphtau.rays.adaptive``; leaves from o_min to o_max, lookup table at o_max): the 8
+Mixed-order ray sets (``sphtau.rays.mixed``; leaves from o_min to o_max, lookup table at o_max): the 8
 neighbours of a fine pixel often map to one coarse ray, so the candidates are gathered level by level
 (``mixed_candidates``): the point's own pixel at every order up to one finer than its leaf (this picks up
 rays through the centres of coarser pixels, where a ray set has such internal rays), and the 3x3
@@ -116,11 +116,11 @@ def _interpolate_one(rx, ry, rz, frame, nside, lookup, directions, offsets, dist
                      n_use, power, cand, cdist, nb):
     r = np.sqrt(rx * rx + ry * ry + rz * rz)
     nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb)
-    return _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+    return combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
 
 
 @njit(cache=True)
-def _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind):
+def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind):
     """The 1/d^k mean over the ``n_use`` nearest of the ``nc`` candidates (sorted by distance), with the
     module's rules for a particle on a ray and for shadowed rays."""
     nuse = min(n_use, nc)
@@ -187,8 +187,9 @@ def _interpolate_all(positions, sx, sy, sz, r_start, alive, shadow, shadow_value
 
 @njit(cache=True)
 def _reads(cand, cdist, nc, n_use, r, ray_end, out):
-    """The rays ``_combine`` reads at radius r (into out; returns their number), knowing only where each ray
-    stops: a ray read beyond a finite ray_end (the companion) gives no value. Mirrors ``_combine``'s rules."""
+    """The rays ``combine_candidates`` reads at radius r (into out; returns their number), knowing only where each
+    ray stops: a ray read beyond a finite ray_end (the companion) gives no value. Mirrors ``combine_candidates``'s
+    rules."""
     nuse = min(n_use, nc)
     if cdist[0] == 0.0 and not r > ray_end[cand[0]]:
         out[0] = cand[0]
@@ -204,7 +205,7 @@ def _reads(cand, cdist, nc, n_use, r, ray_end, out):
         if not r > ray_end[cand[m]]:
             out[0] = cand[m]
             return 1
-    return 0  # every candidate shadowed: _combine reads cand[0] at its end, a sample every such ray has
+    return 0  # every candidate shadowed: combine_candidates reads cand[0] at its end, a sample every such ray has
 
 
 @njit(parallel=True, cache=True)
@@ -286,7 +287,7 @@ def query_radii(positions: np.ndarray, source_position: np.ndarray, rayset: RayS
 
 
 # ---------------------------------------------------------------------------------------------------------
-# mixed-order ray sets (sphtau.rays.adaptive): rays from order o_min to o_max, lookup table at o_max
+# mixed-order ray sets (sphtau.rays.mixed): rays from order o_min to o_max, lookup table at o_max
 # ---------------------------------------------------------------------------------------------------------
 MIXED_NEIGHBOUR_LEVELS = 1  # 3x3 neighbourhoods are searched at the particle's leaf order and this many orders
                             # either side of it (a 2:1-balanced refinement has every adjacent leaf in that range)
@@ -375,7 +376,7 @@ def _interpolate_mixed_all(positions, sx, sy, sz, r_start, alive, shadow, shadow
             vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
             nc = mixed_candidates(rx, ry, rz, r, vx, vy, vz, omin, omax, lookup, ray_order, node_off, node_rays,
                                   directions, cand, cdist, nb)
-            out[i] = _combine(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+            out[i] = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
     return out
 
 

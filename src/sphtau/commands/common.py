@@ -182,7 +182,7 @@ def add_scheme_options(p, method_default: str = DEFAULT_METHOD) -> None:
                    help="tau given to particles in the companion's shadow (default inf; PHANTOM uses 99)")
     g.add_argument("--tau-max", type=float, default=math.inf,
                    help="stop outward rays once tau reaches this (default inf: full rays)")
-    from ..rays.adaptive import CRITERIA, DEFAULT_CRITERION, DEFAULT_MAX_ORDER, DEFAULT_MIN_ORDER, DEFAULT_TOLERANCE
+    from ..adaptive import CRITERIA, DEFAULT_CRITERION, DEFAULT_MAX_ORDER, DEFAULT_MIN_ORDER, DEFAULT_TOLERANCE
 
     a = p.add_argument_group("adaptive rays (--method adaptive)")
     a.add_argument("--criterion", choices=CRITERIA, default=None,
@@ -309,17 +309,14 @@ def compute_tau(snap, geom: Geometry, args, tree=None):
     p = snap.particles
     timings = {}
     common = dict(companion=geom.companion, r_start=geom.r_start)
-    if args.method in ("outward", "inward", "inward-delaunay") and tree is None:
+    if api.needs_tree(args.method) and tree is None:
         t0 = time.perf_counter()
         tree = build_tree(p.positions, p.h)
         timings["tree_s"] = time.perf_counter() - t0
     if args.method in api.OUTWARD_METHODS:
         t0 = time.perf_counter()
-        sparse = (args.method == "exact" and not math.isfinite(args.tau_max)  # exact values at the read radii
-                  and api.reads_pay_off(p, args.order, args.rays))
-        trace = api.trace_rays(p, geom.source, method=args.method, order=args.order, tau_max=args.tau_max,
-                               tree=tree, read_by=p if sparse else None, read_rays=args.rays, **common,
-                               **adaptive_kwargs(args))
+        trace = api.trace_for_particles(p, geom.source, method=args.method, order=args.order, rays=args.rays,
+                                        tau_max=args.tau_max, tree=tree, **common, **adaptive_kwargs(args))
         timings["trace_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         tau = api.tau_at_particles(p, trace, rays=args.rays, weight_power=args.weight_power,

@@ -40,7 +40,7 @@ def scheme_params(args, geom: Geometry, threads: int) -> dict:
     comp = geom.companion
     extra = {}
     if args.method == "adaptive":
-        from ..rays import adaptive as ad
+        from .. import adaptive as ad
 
         kw = {"min_order": ad.DEFAULT_MIN_ORDER, "max_order": ad.DEFAULT_MAX_ORDER, "criterion": ad.DEFAULT_CRITERION,
               "tolerance": ad.DEFAULT_TOLERANCE, **adaptive_kwargs(args)}

@@ -3,7 +3,7 @@
 The thesis's first reference traced one ray per particle towards the star, stepping each time to the Delaunay
 neighbour of the current particle that lies ahead on the ray (positive projection) and closest to it, "the
 minimal set of neighbours", so the segments are as short as possible; §3.4.1 then replaced the Delaunay graph by
-the SPH neighbours of the kd-tree (``sphtau.inward``) and measured a 1% difference. This module is that Delaunay
+the SPH neighbours of the kd-tree (``sphtau.inward.irs``) and measured a 1% difference. This module is that Delaunay
 variant: the neighbour graph comes from ``scipy.spatial.Delaunay`` on the live particles (the vertices sharing a
 simplex). Everything else is the walk of ``sphtau.integrate.walk``: kappa*rho at each point is the scatter sum
 over every particle whose support reaches it, the trapezoid rule between consecutive points, and a tree ray-cast
@@ -19,9 +19,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .errors import InputError
-from .integrate.walk import STEP_EPS, _first_kernel_ahead, _kappa_rho_and_next
-from .kernel import RADKERN
+from ..errors import InputError
+from ..integrate.walk import STEP_EPS, first_kernel_ahead, kappa_rho_and_next
+from ..kernel import RADKERN
 
 DEFAULT_MAX_PARTICLES = 300_000  # live particles at most: the 3D triangulation of 3e5 points takes ~1 min, ~0.3 GB
 QUERY_BUFFER = 256                # initial scatter-query buffer per ray (grows on demand)
@@ -58,8 +58,8 @@ def delaunay_neighbours(positions: np.ndarray, *, max_particles: int = DEFAULT_M
 @njit(cache=True)
 def _kappa_rho(tree, pos, h, mass, kappa, px, py, pz, buf):
     """kappa*rho at p: every particle whose support reaches p (scatter), as in the tree walk (its
-    ``_kappa_rho_and_next`` with no search radius for the next particle)."""
-    kr, _, _, buf = _kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, 0.0, 0.0, 0.0, 0.0, -1, 0.0, buf)
+    ``kappa_rho_and_next`` with no search radius for the next particle)."""
+    kr, _, _, buf = kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, 0.0, 0.0, 0.0, 0.0, -1, 0.0, buf)
     return kr, buf
 
 
@@ -91,7 +91,7 @@ def _next_delaunay(tree, pos, indptr, indices, local_of, global_of, cur, prev, o
                 best = j
                 best_dr = dr
     if best < 0:
-        best, t = _first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s + dr_min, cur)
+        best, t = first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s + dr_min, cur)
         best_dr = t - s
     return best, best_dr
 
