@@ -67,6 +67,9 @@ Use from numba code (the buffer-retry pattern; ``query_ball_sorted`` gives tree 
 
 The traversal keeps its node stack (STACK_DEPTH slots) on the native stack, so a query allocates
 nothing and may run inside ``prange``.
+
+(Over 600 lines: the build, the traversal primitives and the queries share one node layout and inline into each
+other in numba; one module keeps that layout private to the code that depends on it.)
 """
 from __future__ import annotations
 
