@@ -267,26 +267,11 @@ class Simulation:
             raise InputError(f"dt: a step needs a finite dt > 0, got {dt!r} (no gas? set params.dtmax)")
         self.timings = dict.fromkeys(TIMERS, 0.0)
         t0 = _time.perf_counter()
-        g, s = self.gas, self.sinks
+        g = self.gas
         half = 0.5 * dt
         g.v += half * g.a_sph
         g.u += half * g.du_sph
-        nsub = 1 if not math.isfinite(self.dt_ext) else max(1, math.ceil(dt / self.dt_ext))
-        if nsub > MAX_SUBSTEPS:
-            raise RuntimeError(f"step: dt = {dt:.6g} would need {nsub} point-mass substeps of {self.dt_ext:.6g}")
-        dte = dt / nsub
-        live = g.h > 0
-        for _ in range(nsub):
-            g.v += (0.5 * dte) * g.a_ext
-            s.v += (0.5 * dte) * s.a
-            g.x[live] += dte * g.v[live]
-            s.x += dte * s.v
-            if self.box.any_periodic:
-                self.box.wrap(g.x)
-            self._external_accelerations()
-            g.v += (0.5 * dte) * g.a_ext
-            s.v += (0.5 * dte) * s.a
-        self._accrete()
+        nsub = self._drift(dt)
         v_star = g.v + half * g.a_sph
         u_star = g.u + half * g.du_sph
         live = g.h > 0
@@ -352,7 +337,7 @@ class Simulation:
             self.begin_cycle(t_end)
         self.timings = dict.fromkeys(TIMERS, 0.0)
         t0 = _time.perf_counter()
-        g, s, cyc, aux = self.gas, self.sinks, self.cycle, self.aux
+        g, cyc, aux = self.gas, self.cycle, self.aux
         live = g.h > 0
         tick = cyc.tick
         unit = cyc.unit
@@ -372,21 +357,7 @@ class Simulation:
             g.u[starting] += half * g.du_sph[starting]
         nxt = int(end[live].min()) if live.any() else blocks.TICKS
         dt = cyc.time_at(nxt) - cyc.time_at(tick)
-        nsub = 1 if not math.isfinite(self.dt_ext) else max(1, math.ceil(dt / self.dt_ext))
-        if nsub > MAX_SUBSTEPS:
-            raise RuntimeError(f"step: dt = {dt:.6g} would need {nsub} point-mass substeps of {self.dt_ext:.6g}")
-        dte = dt / nsub
-        for _ in range(nsub):
-            g.v += (0.5 * dte) * g.a_ext
-            s.v += (0.5 * dte) * s.a
-            g.x[live] += dte * g.v[live]
-            s.x += dte * s.v
-            if self.box.any_periodic:
-                self.box.wrap(g.x)
-            self._external_accelerations()
-            g.v += (0.5 * dte) * g.a_ext
-            s.v += (0.5 * dte) * s.a
-        self._accrete()
+        nsub = self._drift(dt)
         live = g.h > 0
         active = live & (end == nxt)
         # predicted state of every particle at the new time: v(t) = v_half + (t - t_mid) a over its current step
@@ -454,6 +425,28 @@ class Simulation:
         end[idx] = new_end
         bins[idx] = nw
         aux["ts_minbin"][idx] = np.maximum(aux["ts_minbin"][idx], nw)
+
+    def _drift(self, dt: float) -> int:
+        """Drift every live particle and the sinks by ``dt`` in substeps of the point-mass and external forces
+        (kick-drift-kick with a_ext on gas and sinks), then accrete; returns the number of substeps."""
+        g, s = self.gas, self.sinks
+        nsub = 1 if not math.isfinite(self.dt_ext) else max(1, math.ceil(dt / self.dt_ext))
+        if nsub > MAX_SUBSTEPS:
+            raise RuntimeError(f"step: dt = {dt:.6g} would need {nsub} point-mass substeps of {self.dt_ext:.6g}")
+        dte = dt / nsub
+        live = g.h > 0
+        for _ in range(nsub):
+            g.v += (0.5 * dte) * g.a_ext
+            s.v += (0.5 * dte) * s.a
+            g.x[live] += dte * g.v[live]
+            s.x += dte * s.v
+            if self.box.any_periodic:
+                self.box.wrap(g.x)
+            self._external_accelerations()
+            g.v += (0.5 * dte) * g.a_ext
+            s.v += (0.5 * dte) * s.a
+        self._accrete()
+        return nsub
 
     def _accrete(self) -> None:
         g, s = self.gas, self.sinks
