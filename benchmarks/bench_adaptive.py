@@ -35,7 +35,7 @@ from sphtau.study.metrics import relative_error
 from sphtau.threads import set_threads
 from sphtau.tree import build_tree
 
-DUMP = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "windbin_00004"
+DUMP = Path(__file__).resolve().parents[1] / "tests" / "data" / "windbin_00004"
 
 
 def load(which, n_particles, seed):

@@ -1,7 +1,7 @@
 """Issue-3 acceptance benchmark: reading a 10^6-particle PHANTOM dump + tau at order 5 + writing the HDF5 result
 must cost no more than 1.5x the tau computation alone.
 
-The dump is made by resampling the shared binary-wind dump (../shared/data/windbin_00004): every live gas
+The dump is made by resampling the binary-wind dump tests/data/windbin_00004: every live gas
 particle is replaced by ``k`` particles (k = ceil(N / N_live)) scattered uniformly in a ball of radius
 ``JITTER`` x h around it, with mass m/k and h / k^(1/3) (the same density field, smoothed on the scale h), all
 other columns copied; sinks unchanged. It is written with sarracen.write_phantom into a temporary directory.
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 WIND = DATA / "windbin_00004"
 JITTER = 1.0          # resampled particles lie within this many h of their parent
 ACCEPT_RATIO = 1.5    # issue-3 acceptance: pipeline time / tau time
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", help="directory to keep the dump and the result in (default: a temporary one)")
     args = ap.parse_args(argv)
     if not WIND.exists():
-        print(f"bench_io: {WIND} not found (the shared data folder); nothing to do", file=sys.stderr)
+        print(f"bench_io: {WIND} not found (tests/data); nothing to do", file=sys.stderr)
         return 2
 
     from sphtau import optical_depth, read_phantom

@@ -18,7 +18,7 @@ import numpy as np
 
 PHANTOM_US = 7.0          # PHANTOM density + force, us per particle-step, 2 threads (issue 6)
 TARGET_FACTOR = 5.0       # the issue's target: within 5x of PHANTOM
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 MACH = 0.3                # rms Mach number of the random velocities in the box case
 PERTURB = 0.05            # lattice perturbation in units of the cell size
 

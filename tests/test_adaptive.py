@@ -299,7 +299,7 @@ def test_adaptive_bad_inputs(small_binary):
 
 
 # ------------------------------------------------------------------------------------------------ CLI and study
-DATA = __import__("pathlib").Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = __import__("pathlib").Path(__file__).resolve().parent / "data"   # the real dumps (tests/data)
 
 
 def test_tau_command_method_adaptive_matches_the_api(tmp_path, capsys):
@@ -309,7 +309,7 @@ def test_tau_command_method_adaptive_matches_the_api(tmp_path, capsys):
 
     dump = DATA / "windbin_00004"
     if not dump.exists():
-        pytest.skip(f"test dump {dump} not found (expected the shared data folder at {DATA})")
+        raise FileNotFoundError(f"test dump {dump} missing: the real dumps live in tests/data")
     out = tmp_path / "a.h5"
     argv = ["tau", str(dump), "--method", "adaptive", "--min-order", "1", "--max-order", "4", "--tolerance", "3e-3",
             "-o", str(out), "--quiet"]

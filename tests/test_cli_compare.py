@@ -15,7 +15,7 @@ from sphtau.models import binary_wind
 from sphtau.study import compare as sc
 from sphtau.study.metrics import attenuation_error, relative_error, sharp_edge_count
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "data"        # the real dumps, in the repository (tests/data)
 WIND = DATA / "windbin_00004"
 N_MODEL = 4000
 SAMPLE = 150
@@ -181,7 +181,7 @@ def test_compare_bad_reference_is_usage_error(capsys):
 
 def test_compare_on_the_wind_dump(tmp_path, capsys):
     if not WIND.exists():
-        pytest.skip(f"test dump {WIND} not found (expected the shared data folder at {DATA})")
+        raise FileNotFoundError(f"test dump {WIND} missing: the real dumps live in tests/data")
     rc = main(["compare", str(WIND), "--reference", "inward", "--sample", "100", "--orders", "1", "--rays", "1,4",
                "--weight-powers", "2", "--output", str(tmp_path), "--no-figures"])
     assert rc == 0
@@ -191,7 +191,6 @@ def test_compare_on_the_wind_dump(tmp_path, capsys):
 def test_default_reference_is_exact_inward_and_exact_schemes_run(model, tmp_path, capsys):
     """The default reference (exact line integrals) and the 'exact' ray integrator through the command; the
     exact scheme's error against the exact reference is far below the walk's (same rays, same interpolation)."""
-    pytest.importorskip("sphtau.inward.exact")
     out = tmp_path / "ex"
     rc = main(["compare", "--model", "--particles", str(N_MODEL), "--seed", "1", "--sample", "100", "--orders", "2",
                "--rays", "4", "--weight-powers", "2", "--methods", "outward,exact", "--output", str(out),

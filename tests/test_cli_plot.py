@@ -13,7 +13,7 @@ from sphtau.models import binary_wind
 from sphtau.study import plots
 from sphtau.tree import build_tree
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "data"        # the real dumps, in the repository (tests/data)
 WIND = DATA / "windbin_00004"
 HYDRO = DATA / "hydro32_00020"
 PIX = "24"  # tiny images keep the command tests fast
@@ -21,7 +21,7 @@ PIX = "24"  # tiny images keep the command tests fast
 
 def _need(path):
     if not path.exists():
-        pytest.skip(f"test dump {path} not found (expected the shared data folder at {DATA})")
+        raise FileNotFoundError(f"test dump {path} missing: the real dumps live in tests/data")
     return path
 
 

@@ -1,4 +1,4 @@
-"""``sphtau tau`` on the shared PHANTOM dumps (skipped when absent), in-process via sphtau.cli.main.
+"""``sphtau tau`` on the real PHANTOM dumps in tests/data, in-process via sphtau.cli.main.
 
 Oracles: the API (optical_depth with the same parameters) for the numbers, sarracen for the written dump,
 hashlib for the recorded input hash; exit codes 0 / 2 and one-line messages for the error paths.
@@ -18,7 +18,7 @@ from sphtau.api import DEFAULT_METHOD
 from sphtau.cli import main
 from sphtau.io import read_result
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "data"        # the real dumps, in the repository (tests/data)
 WIND = DATA / "windbin_00004"
 HYDRO = DATA / "hydro32_00020"
 ORDER = "2"  # small orders keep this file fast; the numbers are checked against the API at the same order
@@ -26,7 +26,7 @@ ORDER = "2"  # small orders keep this file fast; the numbers are checked against
 
 def _need(path):
     if not path.exists():
-        pytest.skip(f"test dump {path} not found (expected the shared data folder at {DATA})")
+        raise FileNotFoundError(f"test dump {path} missing: the real dumps live in tests/data")
     return path
 
 
@@ -222,7 +222,6 @@ def test_bad_options_are_usage_errors(argv, capsys):
 
 @pytest.mark.parametrize("method", ["exact", "exact-inward"])
 def test_exact_methods_match_the_api(method, tmp_path, capsys):
-    pytest.importorskip("sphtau.inward.exact")
     _need(WIND)
     rc, _, _ = _run(capsys, "tau", WIND, "--method", method, "--order", "1", "-o", tmp_path / "e.h5", "--quiet")
     assert rc == 0

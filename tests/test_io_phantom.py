@@ -1,4 +1,4 @@
-"""PHANTOM dump reading/writing on the real dumps in ../shared/data (skipped when absent)."""
+"""PHANTOM dump reading/writing on the real dumps in tests/data."""
 from pathlib import Path
 
 import numpy as np
@@ -8,7 +8,7 @@ from sphtau.errors import InputError
 from sphtau.io import phantom as ph
 from sphtau.io import read_phantom, write_phantom_with_tau
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "data"        # the real dumps, in the repository (tests/data)
 WIND = DATA / "windbin_00004"
 HYDRO = DATA / "hydro32_00020"
 
@@ -24,7 +24,7 @@ M_H = 1.6735575e-24
 
 def _need(path):
     if not path.exists():
-        pytest.skip(f"test dump {path} not found (expected the shared data folder at {DATA})")
+        raise FileNotFoundError(f"test dump {path} missing: the real dumps live in tests/data")
     return path
 
 

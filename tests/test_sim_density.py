@@ -14,7 +14,7 @@ from sphtau.sim.setups import fcc_lattice
 from sphtau.sim.state import Box
 from sphtau.tree import build_tree
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "data"        # the real dumps, in the repository (tests/data)
 TOLH = 1e-4
 
 
@@ -170,7 +170,7 @@ def test_box_too_small_for_h_is_an_input_error():
 def test_h_matches_phantom_on_a_real_dump():
     path = DATA / "hydro32_00020"
     if not path.exists():
-        pytest.skip(f"shared test data not found: {path}")
+        raise FileNotFoundError(f"test dump {path} missing: the real dumps live in tests/data")
     sarracen = pytest.importorskip("sarracen")
     sdf = sarracen.read_phantom(str(path))
     x = sdf[["x", "y", "z"]].to_numpy()
