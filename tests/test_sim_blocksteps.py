@@ -195,3 +195,18 @@ def test_config_key_and_refusals():
     assert not sim.cycle_done()
     with pytest.raises(RuntimeError, match="has not ended"):
         sim.begin_cycle(0.3)
+
+
+def test_sim_info_shows_the_bin_occupancy(tmp_path, capsys):
+    from sphtau.cli import main
+
+    sim = sedov_blast(8, params=HydroParams(gamma=5 / 3, **BLOCK))
+    sim.initialise()
+    sim.begin_cycle(0.02)
+    for _ in range(3):
+        sim.step()
+    path = write_snapshot(sim, tmp_path / "b.h5")
+    assert main(["sim", "info", str(path)]) == 0
+    line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("bins")][0]
+    occ = np.bincount(sim.aux["ts_bin"])
+    assert all(f"{n}: {c}" in line for n, c in enumerate(occ) if c) and "cycle 0.02" in line

@@ -99,6 +99,8 @@ def run(args) -> int:
 
 
 def info(args) -> int:
+    import numpy as np
+
     from ..sim.snapshot import read_snapshot
 
     sim = read_snapshot(args.snapshot)
@@ -109,6 +111,12 @@ def info(args) -> int:
     print(f"energy    kin {c['ekin']:.10g}  int {c['eint']:.10g}  pot {c['epot']:.10g}  tot {c['etot']:.10g}")
     print(f"momentum  {c['px']:.6g} {c['py']:.6g} {c['pz']:.6g}; angular {c['lx']:.6g} {c['ly']:.6g} {c['lz']:.6g}")
     print(f"params    {sim.params.to_dict()}")
+    if sim.params.individual_timesteps and "ts_bin" in sim.aux:
+        live = sim.gas.h > 0
+        occ = np.bincount(sim.aux["ts_bin"][live])
+        span = sim.cycle.end - sim.cycle.start if sim.cycle is not None else float("nan")
+        print("bins      " + ", ".join(f"{n}: {c}" for n, c in enumerate(occ) if c)
+              + f"  (bin n: dt = cycle / 2^n, cycle {span:.4g})")
     return 0
 
 

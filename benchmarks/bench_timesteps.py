@@ -1,0 +1,94 @@
+"""Global vs individual (block) timesteps of the SPH engine, side by side in one run.
+
+    python benchmarks/bench_timesteps.py [--repeats 2] [--threads T]
+
+Cases (each run with the global step and with ``individual_timesteps = true``, alternating, min and median of
+the repeats): a Sedov blast (12^3 cells, t = 0.05: cold ambient gas whose Courant step is ~100x the blast's) and
+a warm gas ball falling onto a tight binary (the conservation test's setup at 10^3 cells, t = 0.2: the tidal and
+force limits near the sinks). Prints wall time, hydro (sub)steps, particle evaluations (the sum of active
+particles over steps: the work of density and forces), the energy error and the wall ratio global / individual.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+
+def sedov(block: bool):
+    from sphtau.sim import HydroParams
+    from sphtau.sim.setups import sedov_blast
+
+    sim = sedov_blast(12, params=HydroParams(gamma=5 / 3, individual_timesteps=block))
+    return sim, 0.05
+
+
+def infall(block: bool):
+    from test_sim_conservation import gas_ball
+
+    from sphtau.sim import HydroParams, Simulation, SinkState
+    from sphtau.units import CGS
+
+    m, a = 0.25, 0.1
+    vorb = np.sqrt(2 * m / a) / 2
+    sinks = SinkState([[-a / 2, 0, 0], [a / 2, 0, 0]], [[0, -vorb, 0], [0, vorb, 0]], [m, m], racc=0.0, hsoft=0.02)
+    sim = Simulation(gas_ball(10, u=0.05), sinks, HydroParams(gamma=5 / 3, c_sink=0.02, individual_timesteps=block),
+                     units=CGS)
+    return sim, 0.2
+
+
+CASES = {"sedov 12^3": sedov, "infall onto a binary": infall}
+
+
+def run(make, block: bool) -> dict:
+    sim, t_end = make(block)
+    sim.initialise()
+    e0 = sim.conserved()["etot"]
+    evals = [0]
+
+    def count(s):
+        evals[0] += int(s.active.sum()) if s.active is not None else s.gas.n_live
+
+    t0 = time.perf_counter()
+    sim.evolve(t_end, count)
+    wall = time.perf_counter() - t0
+    return {"wall": wall, "steps": sim.nstep, "evals": evals[0], "de": abs(sim.conserved()["etot"] / e0 - 1)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None)
+    args = ap.parse_args(argv)
+    from sphtau.threads import set_threads
+
+    n = set_threads(args.threads, "--threads")
+    for make in CASES.values():      # compile both paths before timing
+        run(make, False)
+        run(make, True)
+    print(f"bench_timesteps: {n} threads, {args.repeats} repeats (min / median wall)")
+    print(f"{'case':<22}{'mode':<12}{'wall min':>10}{'median':>9}{'steps':>7}{'evals':>10}{'dE/E':>10}")
+    for name, make in CASES.items():
+        res = {False: [], True: []}
+        for _ in range(args.repeats):
+            for block in (False, True):
+                res[block].append(run(make, block))
+        for block in (False, True):
+            r = res[block]
+            w = [x["wall"] for x in r]
+            print(f"{name:<22}{'individual' if block else 'global':<12}{min(w):>10.2f}{statistics.median(w):>9.2f}"
+                  f"{r[0]['steps']:>7d}{r[0]['evals']:>10d}{r[0]['de']:>10.1e}")
+        ratio = min(x["wall"] for x in res[False]) / min(x["wall"] for x in res[True])
+        work = res[False][0]["evals"] / res[True][0]["evals"]
+        print(f"{name:<22}{'ratio':<12}{ratio:>10.2f}   (global / individual wall; evaluations {work:.2f}x fewer)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
