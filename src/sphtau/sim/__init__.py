@@ -20,7 +20,8 @@ away, and every neighbour carries its minimum-image separation), which needs box
 The Sod tube uses a fully periodic box with a second, mirror interface at x = +-1 that cannot reach the analysed
 region |x| < 0.5 before t = 0.2; there are no fixed boundary particles.
 
-Deviations from PHANTOM: one global hydro timestep (PHANTOM uses individual timesteps); the gradient estimate in
+Timesteps: one global hydro step, or PHANTOM's individual (block) steps with ``HydroParams.individual_timesteps``
+(:mod:`sphtau.sim.blocksteps`; not yet for the wind). Deviations from PHANTOM: the gradient estimate in
 the Cullen & Dehnen switch is the standard SPH one (not the matrix-corrected one); no velocity-iteration of the
 corrector; a tidal limit on the hydro step near sinks (see :mod:`sphtau.sim.integrator`); the sink-sink substep
 factor ``c_sink`` is separate from ``c_force``.
