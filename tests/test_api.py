@@ -215,3 +215,27 @@ def test_walk_does_not_stall_on_equal_projections():
     assert np.isfinite(tau[132]) and tau[132] >= 0
     out = optical_depth(model.particles, model.star, method="outward", order=3, companion=model.companion)
     assert np.count_nonzero(np.isnan(out)) == 0
+
+
+@pytest.mark.parametrize("method", ["exact", "outward", "inward", "exact-inward"])
+def test_tau_max_and_shadow_value_are_checked_and_honoured(method):
+    """tau_max must be > 0 and shadow_value >= 0 (NaN refused) for every method; exact-inward caps at tau_max."""
+    from sphtau.models import binary_wind
+
+    m = binary_wind(2000, seed=1)
+    kw = dict(method=method, order=2, companion=m.companion)
+    if method == "inward":
+        kw["sample"] = 50
+    for bad in (-1.0, 0.0, float("nan"), "1"):
+        with pytest.raises(InputError, match="tau_max"):
+            optical_depth(m.particles, m.star, tau_max=bad, **kw)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(InputError, match="shadow_value"):
+            optical_depth(m.particles, m.star, shadow_value=bad, **kw)
+    full = optical_depth(m.particles, m.star, shadow_value=99.0, **kw)
+    capped = optical_depth(m.particles, m.star, shadow_value=99.0, tau_max=1e-3, **kw)
+    lit = np.isfinite(full) & (full < 99.0)
+    # a capped ray is sampled on other nodes: below the cap it agrees within the 1e-3 sampling tolerance
+    assert np.nanmax(capped[lit]) < 0.05 and np.all(capped[lit] <= full[lit] * (1 + 1e-3) + 1e-12)
+    if method == "exact-inward":
+        np.testing.assert_array_equal(capped[lit], np.minimum(full[lit], 1e-3))

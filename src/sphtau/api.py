@@ -18,7 +18,7 @@ from .integrate.base import RayTau
 from .interpolate import check_interpolation, interpolate_to_points
 from .particles import DEAD_TAU, Particles
 from .rays import RaySet, uniform_rays
-from .validate import integer
+from .validate import integer, number
 
 UNIFORM_METHODS = ("outward", "exact")  # ray integrators on a uniform HEALPix ray set (of a given order)
 OUTWARD_METHODS = UNIFORM_METHODS + ("adaptive",)  # rays from the source + interpolation
@@ -124,8 +124,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     _check_particles(particles)
     if method not in OUTWARD_METHODS:
         raise InputError(f"method: ray tracing needs one of {OUTWARD_METHODS}, got {method!r}")
-    if not (tau_max > 0):
-        raise InputError(f"tau_max: must be > 0 (inf for full rays), got {tau_max!r}")
+    tau_max = number("tau_max", tau_max, lo=0.0, lo_open=True, finite=False)   # inf: full rays
     if read_by is not None and (method != "exact" or np.isfinite(tau_max) or rayset is not None):
         raise InputError("read_by: needs method 'exact' on its own uniform rays with tau_max = inf")
     geometry = make_geometry(source, r_start, companion, companion_radius)
@@ -191,6 +190,7 @@ def tau_at_particles(particles: Particles, trace: RayTrace, *, rays: int = DEFAU
                      shadow_value: float = SHADOW_TAU) -> np.ndarray:
     """Interpolate tau from the rays of ``trace`` to every particle (stage 4); dead particles get DEAD_TAU."""
     check_interpolation(rays, weight_power)
+    shadow_value = check_shadow_value(shadow_value)
     if trace.sparse and (particles is not trace.read_by or rays != trace.read_rays):
         raise InputError(f"trace: made with read_by for other particles or rays={trace.read_rays}; a sparse trace "
                          "serves only the interpolation it was made for (trace_rays without read_by samples whole rays)")
@@ -245,7 +245,8 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     order, rays, weight_power : HEALPix order; rays used in the interpolation (1, 4, 9); k of the 1/d^k weights.
     companion : Sink (radius = opaque sphere) or (3,) position with ``companion_radius``; particles behind it get
         ``shadow_value`` (default inf, so exp(-tau) = 0).
-    tau_max : stop outward rays once tau reaches it (default inf); particles beyond get the value where it stopped.
+    tau_max : stop rays once tau reaches it (default inf; > 0); particles beyond get the value where the ray stopped
+        (method "exact-inward": the exact integral capped at tau_max).
     sample : inward methods only: an int N (a random subsample of N live particles, ``seed``) or indices; the
         others are NaN in the result.
     Returns an (N,) array aligned with the particles: dead particles (h < 0) get DEAD_TAU (NaN), particles inside
@@ -255,6 +256,8 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     if method not in METHODS:
         raise InputError(f"method: must be one of {METHODS}, got {method!r}")
     check_interpolation(rays, weight_power)
+    tau_max = number("tau_max", tau_max, lo=0.0, lo_open=True, finite=False)
+    shadow_value = check_shadow_value(shadow_value)
     if method in OUTWARD_METHODS:
         if sample is not None:
             raise InputError("sample: only the inward methods evaluate a subsample; outward methods give every particle")
@@ -294,8 +297,14 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     else:
         from .inward.exact import exact_tau_at
 
-        out[lit] = exact_tau_at(particles, geometry.position, geometry.r_start, lit, tree=tree)
+        # the exact line integral has no ray to stop: tau_max caps it, as a stopped ray caps what lies beyond
+        out[lit] = np.minimum(exact_tau_at(particles, geometry.position, geometry.r_start, lit, tree=tree), tau_max)
     return out
+
+
+def check_shadow_value(shadow_value) -> float:
+    """``shadow_value`` as a float >= 0 (inf allowed: exp(-tau) = 0); NaN and negative values are refused."""
+    return number("shadow_value", shadow_value, lo=0.0, finite=False)
 
 
 def tau_at_points(particles: Particles, source, points, *, r_start=None, tree=None) -> np.ndarray:
