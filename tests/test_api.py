@@ -239,3 +239,34 @@ def test_tau_max_and_shadow_value_are_checked_and_honoured(method):
     assert np.nanmax(capped[lit]) < 0.05 and np.all(capped[lit] <= full[lit] * (1 + 1e-3) + 1e-12)
     if method == "exact-inward":
         np.testing.assert_array_equal(capped[lit], np.minimum(full[lit], 1e-3))
+
+
+def test_tau_error_measures_the_interpolation_error_against_exact_inward():
+    """The a-posteriori check on the real dump: the error it reports at orders 2-4 falls with the order as the
+    full-sample comparison does (2.5e-3 at order 3, 1.0e-3 at order 4 on 1,500 particles, docs/benchmarks.md)."""
+    from pathlib import Path
+
+    import sphtau
+    from sphtau.api import tau_error
+
+    snap = sphtau.read_phantom(Path(__file__).parent / "data" / "windbin_00004")
+    p, src, comp = snap.particles, snap.source, snap.companion
+    errs = []
+    for order in (2, 3, 4):
+        tau = optical_depth(p, src, companion=comp, method="exact", order=order)
+        errs.append(tau_error(p, src, tau, companion=comp, sample=400, seed=3))
+    assert errs[0] > errs[1] > errs[2]
+    assert 1e-3 < errs[1] < 5e-3 and 3e-4 < errs[2] < 2.5e-3
+    exact = optical_depth(p, src, companion=comp, method="exact-inward", sample=400, seed=3)
+    assert tau_error(p, src, np.where(np.isnan(exact), 0.0, exact), companion=comp, sample=400, seed=3) == 0.0
+
+
+def test_next_order_moves_one_step_towards_the_tolerance():
+    from sphtau.api import AUTO_MAX_ORDER, next_order
+
+    assert next_order(3, 5e-3, 3e-3) == 4            # too coarse: one finer
+    assert next_order(3, 2e-3, 3e-3) == 3            # 2e-3 x 2.5 > 0.8 x 3e-3: stays
+    assert next_order(3, 5e-4, 3e-3) == 2            # one coarser would still meet it
+    assert next_order(0, 1e-6, 3e-3) == 0 and next_order(AUTO_MAX_ORDER, 1.0, 3e-3) == AUTO_MAX_ORDER
+    with pytest.raises(InputError, match="tolerance"):
+        next_order(3, 1e-3, 0.0)

@@ -176,3 +176,20 @@ def test_a_wind_snapshot_names_its_restorer(tmp_path):
             f"s = restart_simulation({str(path)!r}); print(type(s).__name__, s.gas.n)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["WindSimulation", str(sim.gas.n)]
+
+
+def test_ray_order_from_a_tolerance_moves_and_restarts_bit_for_bit(tmp_path):
+    """tau_tolerance > 0: each traced step checks tau against the exact integral on a subsample and moves the ray
+    order one step towards the tolerance; the order in use is part of the snapshot, so a restart continues it."""
+    keys = dict(SMALL, tau_order=0, tau_tolerance=3e-3)
+    full = _steps(_new(keys=keys), 12)
+    assert full.radiation.order > 0                             # order 0 is far too coarse: the order rose
+    assert full.aux["setup"]["radiation_state"]["order"] == full.radiation.order
+    first = _steps(_new(keys=keys), 6)
+    resumed = restore_wind(read_snapshot(write_snapshot(first, tmp_path / "mid.h5")))
+    assert resumed.radiation.order == first.radiation.order
+    _steps(resumed, 6)
+    assert_same(full, resumed)
+    assert resumed.radiation.order == full.radiation.order
+    fixed = _steps(_new(keys=dict(SMALL, tau_order=0)), 3)    # tau_tolerance = 0: the order stays
+    assert fixed.radiation.order == 0 and "radiation_state" not in fixed.aux["setup"]

@@ -363,6 +363,10 @@ class WindSimulation(Simulation):
                               "radiation state); they are recomputed at the first hydro evaluation, so the run "
                               "continues closely but not bit for bit", UserWarning, stacklevel=2)
             self.radiation.ensure_arrays(self)
+            state = other.aux.get("setup", {}).get("radiation_state")
+            if state is not None:            # the ray order chosen from tau_tolerance
+                self.radiation.order = int(state["order"])
+                self.aux["setup"]["radiation_state"] = dict(state)
         self._sync_state()
 
     def _sync_state(self) -> None:

@@ -117,6 +117,7 @@ def restore_wind(sim):
     if setup.pop("name", None) != "wind":
         raise InputError("restore_wind: the snapshot is not of a wind run (aux setup name != 'wind')")
     setup.pop("module", None)
+    setup.pop("radiation_state", None)   # the radiation's own state (continue_from restores it)
     if setup.pop("wind_state", None) is None:
         raise InputError("restore_wind: the snapshot holds no wind_state (counters); cannot continue the wind")
     new = build_wind(WindConfig(**setup), sim.params, sim.units)

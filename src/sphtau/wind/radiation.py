@@ -164,6 +164,7 @@ class WindRadiation:
             raise InputError(f"params: expected a RadiationParams, got {type(params).__name__}")
         self.params = params
         self.force = RadiationForce(self)
+        self.order = params.tau_order      # the HEALPix order in use (moves with tau_tolerance > 0)
 
     # per-particle storage ----------------------------------------------------------------------------------
     def ensure_arrays(self, sim) -> None:
@@ -289,7 +290,7 @@ class WindRadiation:
     # the hook -------------------------------------------------------------------------------------------------
     def __call__(self, sim, tree) -> None:
         """Step hook: tau (if attenuated), T_d and kappa for every live particle, into sim.aux."""
-        from ..api import needs_tree, optical_depth
+        from ..api import needs_tree, next_order, optical_depth, tau_error
         from ..particles import Particles
 
         t0 = _time.perf_counter()
@@ -317,9 +318,15 @@ class WindRadiation:
                 parts = Particles(g.x, g.h, g.m, kap, sim.units)
                 src, comp = self._light_sinks(sim)
                 ta = _time.perf_counter()
-                new_tau = optical_depth(parts, src, method=p.tau_method, order=p.tau_order, rays=p.tau_rays,
+                new_tau = optical_depth(parts, src, method=p.tau_method, order=self.order, rays=p.tau_rays,
                                         weight_power=p.tau_weight_power, companion=comp,
                                         tree=tree if needs_tree(p.tau_method) else None)
+                if p.tau_tolerance > 0:      # the a-posteriori check sets the order of the next traced step
+                    err = tau_error(parts, src, new_tau, companion=comp, seed=sim.nstep, tree=tree)
+                    sim.aux["tau_order_used"] = self.order
+                    sim.aux["tau_error"] = err
+                    self.order = next_order(self.order, err, p.tau_tolerance)
+                    sim.aux.setdefault("setup", {})["radiation_state"] = {"order": self.order}
                 t_tau = _time.perf_counter() - ta
             tau[:] = new_tau
         elif live.any():
