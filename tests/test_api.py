@@ -270,3 +270,24 @@ def test_next_order_moves_one_step_towards_the_tolerance():
     assert next_order(0, 1e-6, 3e-3) == 0 and next_order(AUTO_MAX_ORDER, 1.0, 3e-3) == AUTO_MAX_ORDER
     with pytest.raises(InputError, match="tolerance"):
         next_order(3, 1e-3, 0.0)
+
+
+@pytest.mark.parametrize("method", ["exact", "outward"])
+def test_tau_of_a_subset_is_the_full_tau_there(method):
+    """optical_depth_of: rays and columns from every particle, reads and interpolation at a subset only."""
+    from sphtau.api import optical_depth_of
+    from sphtau.models import binary_wind
+
+    m = binary_wind(20_000, seed=2)
+    p = m.particles
+    full = optical_depth(p, m.star, method=method, order=4, companion=m.companion)
+    which = np.flatnonzero(p.alive)[::37]
+    sub = optical_depth_of(p, m.star, which, method=method, order=4, companion=m.companion)
+    lit = np.isfinite(full[which])
+    np.testing.assert_array_equal(np.isinf(sub), np.isinf(full[which]))
+    if method == "outward":
+        np.testing.assert_array_equal(sub, full[which])                   # the same rays, the same interpolation
+    else:       # reads at other radii (or whole sampled rays for all): within the 1e-3 sampling tolerance
+        np.testing.assert_allclose(sub[lit], full[which][lit], rtol=2e-3, atol=1e-12)
+    with pytest.raises(InputError, match="which"):
+        optical_depth_of(p, m.star, [p.n], method=method)

@@ -193,3 +193,38 @@ def test_ray_order_from_a_tolerance_moves_and_restarts_bit_for_bit(tmp_path):
     assert resumed.radiation.order == full.radiation.order
     fixed = _steps(_new(keys=dict(SMALL, tau_order=0)), 3)    # tau_tolerance = 0: the order stays
     assert fixed.radiation.order == 0 and "radiation_state" not in fixed.aux["setup"]
+
+
+def test_wind_with_individual_timesteps(tmp_path):
+    """Block steps in the wind: new shells start steps at once, only the boundary shells are held to the injection
+    step, tau is traced at the active particles only (the others keep their last); the mass bookkeeping stays
+    exact, the flow follows the global-step run, and a restart mid-cycle continues bit for bit."""
+    def make(block):
+        sim = build_wind(preset_config("spherical", **SMALL), HydroParams(individual_timesteps=block))
+        sim.initialise()
+        return sim
+
+    glob = make(False)
+    glob.evolve(0.5)
+    blk = make(True)
+    blk.begin_cycle(0.5)
+    for _ in range(2):
+        blk.step()
+    mid = restore_wind(read_snapshot(write_snapshot(blk, tmp_path / "mid.h5")))
+    assert mid.cycle.tick == blk.cycle.tick and 0 < blk.cycle.tick
+    for sim in (blk, mid):
+        while not sim.cycle_done():
+            sim.step()
+    assert_same(blk, mid)
+    assert blk.time == 0.5 and blk.bookkeeping()["exact"]
+    assert len(np.unique(blk.aux["ts_bin"][blk.gas.h > 0])) > 1
+
+    def vr(sim):
+        g = sim.gas
+        live = g.h > 0
+        d = g.x[live] - sim.sinks.x[0]
+        r = np.linalg.norm(d, axis=1)
+        v = np.einsum("ij,ij->i", g.v[live] - sim.sinks.v[0], d) / r
+        return v[(r > 3) & (r < 4)].mean()
+
+    assert vr(blk) == pytest.approx(vr(glob), rel=0.02)      # measured 0.5%

@@ -359,3 +359,30 @@ def next_order(order: int, error: float, tolerance: float) -> int:
     if order > 0 and error * ERROR_PER_ORDER < ORDER_DOWN_MARGIN * tolerance:
         return order - 1
     return order
+
+
+def optical_depth_of(particles: Particles, source, which, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER,
+                     rays: int = DEFAULT_RAYS, weight_power: int = DEFAULT_WEIGHT_POWER, companion=None,
+                     r_start=None, companion_radius=None, shadow_value: float = SHADOW_TAU, tree=None) -> np.ndarray:
+    """tau (len(which),) of the live particles ``which`` (indices) through the field of all ``particles``: the
+    rays and their columns come from every particle, the reads and the interpolation only at these (method
+    "exact" evaluates the columns at their read radii alone while that pays off, so the cost scales with the
+    readers; "outward" walks every ray and interpolates to these). Equal to ``optical_depth(...)[which]`` up to
+    the sampling tolerance of whole rays (bitwise where both read the same radii)."""
+    if method not in UNIFORM_METHODS:
+        raise InputError(f"method: must be one of {UNIFORM_METHODS} for a subset, got {method!r}")
+    _check_particles(particles)
+    idx = np.asarray(which, dtype=np.int64)
+    if idx.ndim != 1 or idx.size == 0 or idx.min() < 0 or idx.max() >= particles.n:
+        raise InputError(f"which: expected indices of particles in [0, {particles.n}), got {which!r}")
+    if not particles.alive[idx].all():
+        raise InputError("which: dead particles (h < 0) have no tau")
+    sub = Particles(particles.positions[idx], particles.h[idx], particles.masses[idx], particles.kappa[idx],
+                    particles.units)
+    common = dict(companion=companion, r_start=r_start, companion_radius=companion_radius)
+    if method == "exact" and reads_pay_off(sub, order, rays):
+        trace = trace_rays(particles, source, method="exact", order=order, read_by=sub, read_rays=rays, **common)
+    else:
+        trace = trace_rays(particles, source, method=method, order=order, tree=tree if needs_tree(method) else None,
+                           **common)
+    return tau_at_particles(sub, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)

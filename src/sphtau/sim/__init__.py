@@ -21,7 +21,7 @@ The Sod tube uses a fully periodic box with a second, mirror interface at x = +-
 region |x| < 0.5 before t = 0.2; there are no fixed boundary particles.
 
 Timesteps: one global hydro step, or PHANTOM's individual (block) steps with ``HydroParams.individual_timesteps``
-(:mod:`sphtau.sim.blocksteps`; not yet for the wind). Deviations from PHANTOM: the gradient estimate in
+(:mod:`sphtau.sim.blocksteps`). Deviations from PHANTOM: the gradient estimate in
 the Cullen & Dehnen switch is the standard SPH one (not the matrix-corrected one); no velocity-iteration of the
 corrector; a tidal limit on the hydro step near sinks (see :mod:`sphtau.sim.integrator`); the sink-sink substep
 factor ``c_sink`` is separate from ``c_force``.

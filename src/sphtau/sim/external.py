@@ -32,6 +32,11 @@ class ExternalForce:
         """Largest hydro step this force allows at the current state [utime] (inf: no limit)."""
         return float("inf")
 
+    def particle_timestep(self, sim):
+        """With individual timesteps: the largest step of each gas particle ((N,) [utime]), or None to apply
+        :meth:`timestep` to all of them (the default)."""
+        return None
+
 
 class _CallableForce(ExternalForce):
     def __init__(self, func):

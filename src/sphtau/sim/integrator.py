@@ -233,10 +233,9 @@ class Simulation:
             with np.errstate(divide="ignore"):
                 tidal = np.where(self._omega2 > 0, p.c_force / np.sqrt(self._omega2), np.inf)
             dt_part = np.minimum(dt_part, tidal)
-        dt_glob = math.inf
         for f in self.external:
-            dt_glob = min(dt_glob, float(f.timestep(self)))
-        dt_part = np.minimum(dt_part, dt_glob)
+            per = f.particle_timestep(self) if act_t is not None else None
+            dt_part = np.minimum(dt_part, per if per is not None else float(f.timestep(self)))
         if act_t is None:
             self.dt_particle = dt_part
         else:                     # block steps: the others keep the limit of their last evaluation

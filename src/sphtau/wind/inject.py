@@ -55,6 +55,7 @@ from ..validate import integer, number
 from ..models.wind import geodesic_points, neighbour_distance, random_rotations, shell_size
 from ..sim.external import ExternalForce
 from ..sim.gravity import F_ACC
+from ..sim import blocksteps as blocks
 from ..sim.integrator import Simulation
 from ..sim.params import HydroParams
 from ..sim.state import GasState, SinkState
@@ -200,6 +201,14 @@ class BoundaryHold(ExternalForce):
     def timestep(self, sim) -> float:
         return self.dt_limit
 
+    def particle_timestep(self, sim):
+        """With individual timesteps only the boundary particles (held on the 1D solution, released shell by shell)
+        take steps of at most dt_limit; the free wind takes its own."""
+        b = sim.aux.get("wind_boundary")
+        if b is None or b.shape[0] != sim.gas.n:
+            return None
+        return np.where(b, self.dt_limit, np.inf)
+
 
 class WindSimulation(Simulation):
     """A :class:`sphtau.sim.Simulation` with wind injection from sink ``injection.source``, the outer boundary,
@@ -212,9 +221,6 @@ class WindSimulation(Simulation):
                  trajectory: Trajectory, radiation=None, cooling=None, external=(), hooks=(), time: float = 0.0):
         if not isinstance(injection, InjectionParams):
             raise InputError(f"injection: expected an InjectionParams, got {type(injection).__name__}")
-        if params is not None and params.individual_timesteps:
-            raise InputError("HydroParams.individual_timesteps: the wind (injection at release times, boundary "
-                             "shells, tau for active particles) runs with the global step for now")
         if injection.source >= sinks.n:
             raise InputError(f"injection.source: sink {injection.source} does not exist ({sinks.n} sinks)")
         gas = GasState(np.zeros((0, 3)), np.zeros((0, 3)), [], [], [])
@@ -281,6 +287,16 @@ class WindSimulation(Simulation):
         for key in RADIATION_AUX_KEYS:
             if key in self.aux:
                 self.aux[key] = np.concatenate([self.aux[key], np.full(n_new, np.nan)])
+        if self.cycle is not None and "ts_end" in self.aux:   # block steps: the new particles start a step now
+            tick = self.cycle.tick
+            fill = {"ts_start": tick, "ts_end": tick, "ts_bin": 0, "ts_minbin": 0}
+            for key in blocks.TS_KEYS:
+                if key == "ts_dt":
+                    add = np.full(n_new, self.boundary_force.dt_limit)
+                else:
+                    add = np.full(n_new, fill[key], dtype=np.int64)
+                self.aux[key] = np.concatenate([self.aux[key], add])
+        self.dt_particle = np.concatenate([self.dt_particle, np.full(n_new, self.boundary_force.dt_limit)])
         self._omega2 = np.zeros(g.n)
         self.wind["n_injected"] += n_new
 
@@ -289,9 +305,10 @@ class WindSimulation(Simulation):
         g = self.gas
         for name in GAS_ARRAYS:
             setattr(g, name, np.ascontiguousarray(getattr(g, name)[keep]))
-        for key in WIND_AUX + RADIATION_AUX_KEYS:
+        for key in WIND_AUX + RADIATION_AUX_KEYS + blocks.TS_KEYS:
             if key in self.aux:
                 self.aux[key] = np.ascontiguousarray(self.aux[key][keep])
+        self.dt_particle = np.ascontiguousarray(self.dt_particle[keep])
         self._omega2 = np.zeros(g.n)
         self.tree = None
 
@@ -436,17 +453,24 @@ class WindSimulation(Simulation):
     def step(self, dt: float | None = None) -> float:
         """One hydro step (with the engine's accretion, four criteria) with injection before it and the outer
         boundary, cooling and the bookkeeping after it."""
-        if dt is None:
-            dt = self.next_dt()
-        if not (math.isfinite(dt) and dt > 0):
-            raise InputError(f"dt: a step needs a finite dt > 0, got {dt!r}")
+        block = self.params.individual_timesteps
+        if block:
+            if self.cycle_done():                # the engine opens the cycle; the injection needs its tick
+                t_end = self.time + (self.params.dtmax if math.isfinite(self.params.dtmax)
+                                     else self._default_cycle())
+                self.begin_cycle(t_end)
+        else:
+            if dt is None:
+                dt = self.next_dt()
+            if not (math.isfinite(dt) and dt > 0):
+                raise InputError(f"dt: a step needs a finite dt > 0, got {dt!r}")
         t0 = _time.perf_counter()
         self._order_externals()
         self._inject_due()
-        self._update_boundary(dt)
+        self._update_boundary(None if block else dt)     # block steps: the substep is known only inside step()
         self._external_accelerations()
         t1 = _time.perf_counter()
-        super().step(dt)
+        dt = super().step(dt)
         t2 = _time.perf_counter()
         self._post_step(dt)
         t3 = _time.perf_counter()

@@ -290,7 +290,7 @@ class WindRadiation:
     # the hook -------------------------------------------------------------------------------------------------
     def __call__(self, sim, tree) -> None:
         """Step hook: tau (if attenuated), T_d and kappa for every live particle, into sim.aux."""
-        from ..api import needs_tree, next_order, optical_depth, tau_error
+        from ..api import needs_tree, next_order, optical_depth, optical_depth_of, tau_error
         from ..particles import Particles
 
         t0 = _time.perf_counter()
@@ -303,7 +303,10 @@ class WindRadiation:
         r = np.sqrt(np.einsum("ij,ij->i", d, d))
         tau = sim.aux["tau"]
         kappa = sim.aux["kappa"]
+        fresh = live & np.isnan(kappa)
         self._fill_fresh(sim, r)
+        act = getattr(sim, "active", None)           # block steps: the particles evaluated now
+        part_only = act is not None and bool((live & ~act).any())
         t_tau = 0.0
         if p.needs_tau and live.any() and sim.nstep % p.tau_every != 0:
             ta = _time.perf_counter()
@@ -318,10 +321,18 @@ class WindRadiation:
                 parts = Particles(g.x, g.h, g.m, kap, sim.units)
                 src, comp = self._light_sinks(sim)
                 ta = _time.perf_counter()
-                new_tau = optical_depth(parts, src, method=p.tau_method, order=self.order, rays=p.tau_rays,
-                                        weight_power=p.tau_weight_power, companion=comp,
-                                        tree=tree if needs_tree(p.tau_method) else None)
-                if p.tau_tolerance > 0:      # the a-posteriori check sets the order of the next traced step
+                if part_only:                # block steps: tau at the active particles, the others keep theirs
+                    new_tau = np.where(live, tau, np.nan)
+                    which = np.flatnonzero(act & live)
+                    if which.size:
+                        new_tau[which] = optical_depth_of(parts, src, which, method=p.tau_method, order=self.order,
+                                                          rays=p.tau_rays, weight_power=p.tau_weight_power,
+                                                          companion=comp, tree=tree)
+                else:
+                    new_tau = optical_depth(parts, src, method=p.tau_method, order=self.order, rays=p.tau_rays,
+                                            weight_power=p.tau_weight_power, companion=comp,
+                                            tree=tree if needs_tree(p.tau_method) else None)
+                if p.tau_tolerance > 0 and not part_only:   # the a-posteriori check sets the next traced order
                     err = tau_error(parts, src, new_tau, companion=comp, seed=sim.nstep, tree=tree)
                     sim.aux["tau_order_used"] = self.order
                     sim.aux["tau_error"] = err
@@ -333,9 +344,10 @@ class WindRadiation:
             tau[:] = np.where(live, 0.0, np.nan)
         tg = self.gas_temperature(sim) if p.dust_temperature == "gas" else None
         td, kap = self.opacity(r, np.where(np.isfinite(tau) | np.isinf(tau), tau, 0.0), tg)
-        sim.aux["T_dust"][:] = np.where(live, td, np.nan)
-        kappa[:] = np.where(live, kap, np.nan)
-        sim.aux["r_tau"][:] = np.where(live, r, np.nan)
+        upd = live if not part_only else live & (act | fresh)    # the others keep their last active step's
+        sim.aux["T_dust"][:] = np.where(upd, td, np.where(live, sim.aux["T_dust"], np.nan))
+        kappa[:] = np.where(upd, kap, np.where(live, kappa, np.nan))
+        sim.aux["r_tau"][:] = np.where(upd, r, np.where(live, sim.aux["r_tau"], np.nan))
         sim.aux["t_tau"] = sim.aux.get("t_tau", 0.0) + t_tau
         sim.aux["t_radiation"] = sim.aux.get("t_radiation", 0.0) + (_time.perf_counter() - t0)
 
