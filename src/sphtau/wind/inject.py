@@ -357,7 +357,7 @@ class WindSimulation(Simulation):
             self.aux["wind_boundary"] = (self.gas.h > 0) & (age < self._release_age())
         self.aux["wind_boundary"] = self.aux["wind_boundary"].astype(np.bool_)
         if self.radiation is not None:
-            missing = [k for k in self.radiation.AUX_KEYS if k not in stored]
+            missing = [k for k in self.radiation.RESTART_KEYS if k not in stored]
             if missing and self.gas.n:
                 warnings.warn(f"the snapshot holds no {', '.join(missing)} (written before sphtau stored the "
                               "radiation state); they are recomputed at the first hydro evaluation, so the run "

@@ -18,7 +18,10 @@ Per hydro evaluation (the step hook, called after the tree, h and rho, before th
    then holds no dust, the origin of the thesis's low-tau beam);
 3. the opacity kappa = Bowen(T_d) (:func:`sphtau.opacity.bowen_kappa`) or a constant.
 
-tau, T_d and kappa are stored per particle in ``sim.aux["tau"]``, ``["T_dust"]``, ``["kappa"]`` and held fixed
+tau, T_d and kappa are stored per particle in ``sim.aux["tau"]``, ``["T_dust"]``, ``["kappa"]`` (kappa is the one after
+the step, Bowen(T_d(new tau))), with ``["kappa_tau"]`` the opacities the rays were traced with (NaN on steps that
+did not trace, e.g. between ``tau_every`` traces: from a snapshot, tau = optical_depth(kappa_tau) reproduces the
+stored tau; with ``predict_opacity`` kappa_tau differs from kappa near the condensation front), and held fixed
 during the point-mass substeps, where :class:`RadiationForce` adds, on every live gas particle,
 
     a = (alpha M mu(q) / r^2 + Gamma exp(-tau) M / r^2) r_hat,   Gamma = kappa L / (4 pi c G M),
@@ -51,7 +54,8 @@ from .config import RADIATION_KEYS, WindConfig
 from .dust import dust_temperature
 
 MAX_INSIDE_FRACTION = 0.5  # optical_depth refuses a cloud with more live particles than this inside r_start
-AUX_KEYS = ("tau", "kappa", "T_dust", "r_tau")  # per-particle arrays the radiation keeps in sim.aux
+AUX_KEYS = ("tau", "kappa", "T_dust", "r_tau", "kappa_tau")  # per-particle arrays the radiation keeps in sim.aux
+RESTART_KEYS = AUX_KEYS[:4]  # the ones a bit-for-bit restart needs (kappa_tau is a record, recomputed every trace)
 
 
 def _config_field(name: str):
@@ -158,6 +162,7 @@ class WindRadiation:
     ``radiation.force`` as an external force (``external=[radiation.force]``). See the module docstring."""
 
     AUX_KEYS = AUX_KEYS
+    RESTART_KEYS = RESTART_KEYS
 
     def __init__(self, params: RadiationParams):
         if not isinstance(params, RadiationParams):
@@ -304,6 +309,8 @@ class WindRadiation:
         kappa = sim.aux["kappa"]
         self._fill_fresh(sim, r)
         t_tau = 0.0
+        kappa_tau = sim.aux["kappa_tau"]
+        kappa_tau[:] = np.nan                            # set below only when this evaluation traces rays
         if p.needs_tau and live.any() and sim.nstep % p.tau_every != 0:
             ta = _time.perf_counter()
             tau[:] = self._held_tau(sim, r, tree)
@@ -314,6 +321,7 @@ class WindRadiation:
                 new_tau = np.where(live, 0.0, np.nan)      # a wind still inside its star: nothing to attenuate
             else:
                 kap = np.where(live, self._tracer_opacity(sim, r), 0.0)
+                kappa_tau[:] = np.where(live, kap, np.nan)
                 parts = Particles(g.x, g.h, g.m, kap, sim.units)
                 src, comp = self._light_sinks(sim)
                 ta = _time.perf_counter()
