@@ -295,18 +295,23 @@ def test_write_dump_round_trip(tmp_path):
     rng = np.random.default_rng(3)
     tau = rng.uniform(0.0, 5.0, 21038)
     tau[20626] = np.nan                                      # the dead particle, as sphtau reports it
+    tau[5] = np.inf                                          # a shadowed particle, as the API reports it
     out = write_phantom_with_tau(WIND, tmp_path / "wind_tau_00004", tau)
     assert out == tmp_path / "wind_tau_00004"
     g0, s0 = _frames(WIND)
     g1, s1 = _frames(out)
-    assert list(g1.columns) == list(g0.columns)             # PHANTOM's tau column replaced in place
+    assert sorted(g1.columns) == sorted(list(g0.columns) + [ph.KEPT_TAU_COLUMN])   # PHANTOM's tau kept aside
+    np.testing.assert_array_equal(g1[ph.KEPT_TAU_COLUMN].to_numpy(), g0["tau"].to_numpy())
     for c in ("x", "y", "z", "h"):
         np.testing.assert_array_equal(g1[c].to_numpy(), g0[c].to_numpy())
         assert g1[c].dtype == g0[c].dtype
     want = tau.copy()
     want[20626] = ph.DEAD_TAU_FILL
+    want[5] = ph.SHADOW_TAU_FILL                             # PHANTOM's 99, not inf (other tools fail on inf)
     assert g1["tau"].dtype == np.float64
     np.testing.assert_array_equal(g1["tau"].to_numpy(), want)
+    again = write_phantom_with_tau(out, tmp_path / "again", tau)      # a rewrite keeps the first original
+    np.testing.assert_array_equal(_frames(again)[0][ph.KEPT_TAU_COLUMN].to_numpy(), g0["tau"].to_numpy())
     for c in g0.columns:
         if c != "tau":
             np.testing.assert_array_equal(g1[c].to_numpy(), g0[c].to_numpy(), err_msg=c)

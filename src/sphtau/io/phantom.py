@@ -30,6 +30,9 @@ from ..validate import number
 
 DEFAULT_MU = 2.381          # mean molecular weight used for T from u when none is given (PHANTOM's AGB wind gmw)
 DEAD_TAU_FILL = -99.0       # tau written to a dump for dead particles whose tau is NaN (what PHANTOM itself writes)
+SHADOW_TAU_FILL = 99.0      # tau PHANTOM writes in the companion's shadow (the API's inf; other tools break on inf)
+PHANTOM_TAU_COLUMN = "tau"  # PHANTOM's own optical-depth column
+KEPT_TAU_COLUMN = "tau_phantom"  # where a rewritten dump keeps the tau column it had
 KAPPA_COLUMN = "kappa"      # PHANTOM's radiation opacity column (stored in code units udist^2/umass)
 TDUST_COLUMN = "Tdust"      # dust temperature column [K]
 TEMPERATURE_COLUMN = "temperature"  # gas temperature column [K] (non-ideal / cooling EOS dumps)
@@ -285,13 +288,17 @@ def read_phantom(path, *, kappa=None, gamma=None, mu=None, bowen: dict | None = 
 
 
 def write_phantom_with_tau(src_path, out_path, tau, *, column: str = "tau", overwrite: bool = False,
-                           dead_fill: float = DEAD_TAU_FILL) -> Path:
+                           dead_fill: float = DEAD_TAU_FILL, shadow_fill: float = SHADOW_TAU_FILL,
+                           keep_as: str | None = KEPT_TAU_COLUMN) -> Path:
     """Write a copy of the dump ``src_path`` to ``out_path`` with a float64 gas column ``column`` = ``tau``.
 
     ``tau`` is (N,) in dump order (all gas rows, dead ones included; dimensionless). An existing ``column``
-    (e.g. PHANTOM's own ``tau``) is replaced. NaN entries on dead particles (sphtau's DEAD_TAU) become
-    ``dead_fill`` (default -99, PHANTOM's value), because the format and sarracen take no NaN; NaN on a live
-    particle is an InputError. Refuses to replace an existing ``out_path`` unless ``overwrite``
+    (e.g. PHANTOM's own ``tau``) is kept as ``keep_as`` (default ``tau_phantom``; an existing ``keep_as``
+    column, the original of an earlier rewrite, is left as it is; None: replaced). The dump follows PHANTOM's
+    convention, not the API's: infinite tau (the companion's shadow) becomes ``shadow_fill`` (default 99, what
+    PHANTOM writes; tools such as sarracen's render fail on inf), and NaN entries on dead particles (sphtau's
+    DEAD_TAU) become ``dead_fill`` (default -99, PHANTOM's value), because the format and sarracen take no NaN;
+    NaN on a live particle is an InputError. Refuses to replace an existing ``out_path`` unless ``overwrite``
     (FileExistsError); the file is written to a temporary name and renamed, so a failure leaves no partial file.
     Returns the output path.
     """
@@ -312,6 +319,11 @@ def write_phantom_with_tau(src_path, out_path, tau, *, column: str = "tau", over
         if live_nan.any():
             raise InputError(f"tau: NaN at index {int(np.flatnonzero(live_nan)[0])} (a live particle)")
         t[nan] = float(dead_fill)
+    t[np.isinf(t)] = float(shadow_fill)
+    if keep_as is not None and column in gas.columns and keep_as not in gas.columns:
+        if len(keep_as) > 16:
+            raise InputError(f"keep_as: a PHANTOM tag has at most 16 characters, got {keep_as!r}")
+        gas[keep_as] = gas[column].to_numpy(dtype=np.float64)
     if "mass" in gas.columns and ("itype" in gas.columns or "apr_level" in gas.columns):
         gas = gas.drop(columns="mass")  # made by sarracen from massoftype; not a dump array
     gas[column] = t
