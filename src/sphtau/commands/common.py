@@ -245,10 +245,15 @@ class Status:
 
 # ------------------------------------------------------------------------------------------ dump -> tau
 def load_snapshot(path, args):
-    """read_phantom with the command-line opacity and companion options."""
+    """The Snapshot of ``path`` with the command-line opacity and companion options: a sphtau simulation snapshot
+    (told by its content: ``sphtau.sim.snapshot.read_sim_snapshot``: sink 1 radiating from the run's star radius,
+    the opacities the run's rays saw) or a PHANTOM dump (``read_phantom``)."""
     from ..io import read_phantom
+    from ..sim.snapshot import is_sim_snapshot, read_sim_snapshot
 
     try:
+        if is_sim_snapshot(path):
+            return read_sim_snapshot(path, kappa=args.kappa, companion_radius=args.companion_radius)
         return read_phantom(path, kappa=args.kappa, gamma=args.gamma, mu=args.mu,
                             companion_radius=args.companion_radius)
     except InputError as exc:

@@ -28,7 +28,7 @@ def register(sub) -> None:
                                    "meridional (xz) planes and the profile along the axis through both stars, for "
                                    "density, opacity and/or optical depth, with log colour scales.",
                        formatter_class=common.HelpFormatter)
-    p.add_argument("dump", metavar="DUMP", help="PHANTOM dump")
+    p.add_argument("dump", metavar="DUMP", help="PHANTOM dump or sphtau simulation snapshot (.h5)")
     p.add_argument("--quantity", default="rho,kappa,tau",
                    help="comma list of rho (g/cm^3), kappa (cm^2/g), tau (dimensionless), or gas columns of the "
                         "dump (e.g. Tdust; code units)")

@@ -19,6 +19,15 @@ Everything the integrator needs is stored bit for bit (float64), so a run restar
 exactly as the uninterrupted run. External forces and hooks are code, not state: pass them again on restart.
 Version-1 files (no ``/aux``) are read with an empty aux (apart from setup and config); a hook that needs its
 per-particle state then starts it afresh (the wind warns that such a restart is close but not bit for bit).
+
+For the analysis tools, :func:`read_sim_snapshot` turns a snapshot into the :class:`sphtau.io.Snapshot` that
+:func:`sphtau.io.read_phantom` returns for a dump (``is_sim_snapshot`` tells the two apart by content), and
+:func:`write_phantom_dump` writes a PHANTOM dump with the columns PHANTOM writes for a dusty wind.
+
+Particle ids: the engine's ``GasState.ids`` count from 0 (the injection counter); everything that leaves the
+engine for the analysis tools (``Snapshot.ids`` of :func:`read_sim_snapshot`, ``iorig`` of the PHANTOM dumps) is
+PHANTOM's ``iorig`` convention, counting from 1 (``ids + 1``), so that a ``sphtau tau`` result of a snapshot and
+of its dump carry the same ids and those of PHANTOM's own dumps (``read_phantom`` takes ``iorig`` as it is).
 """
 from __future__ import annotations
 
@@ -30,7 +39,9 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.atomic import atomic_write
-from ..units import UnitSystem
+from ..io.phantom import DEAD_TAU_FILL, SHADOW_TAU_FILL, Snapshot
+from ..particles import Particles, Sink
+from ..units import AU_MSUN, UnitSystem
 from .eos import temperature
 from .integrator import Simulation
 from .params import HydroParams
@@ -42,6 +53,12 @@ GAS_FIELDS = ("x", "v", "u", "m", "h", "alpha", "ids") + GasState.DERIVED
 SINK_FIELDS = SinkState.FIELDS
 SCALARS = ("time", "nstep", "dt_hydro", "dt_ext", "dt_last", "epot")
 AUX_GROUP = "aux"
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"   # the first 8 bytes of every HDF5 file (no user block)
+# keys of a setup (``aux["setup"]``, lengths in au) that name the radiating radius of sink 1 (the light source) and
+# the opaque radius of sink 2, and sink 1's effective temperature [K]; a setup without them falls back to racc
+SOURCE_RADIUS_KEY, COMPANION_RADIUS_KEY, SOURCE_TEFF_KEY = "r_eff_au", "companion_radius_au", "t_eff"
+# per-particle aux arrays written to PHANTOM dumps under PHANTOM's column names
+DUMP_AUX_COLUMNS = {"tau": "tau", "T_dust": "Tdust", "kappa": "kappa"}
 
 
 def per_particle_aux(sim: Simulation) -> dict:
@@ -143,11 +160,145 @@ def read_snapshot(path, *, external=(), hooks=()) -> Simulation:
     return sim
 
 
+def is_sim_snapshot(path) -> bool:
+    """Whether ``path`` is a sphtau simulation snapshot (an HDF5 file whose ``format`` attribute is
+    FORMAT_NAME), told by its content, not its name; False for anything else (a PHANTOM dump, a missing file)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            if f.read(len(HDF5_SIGNATURE)) != HDF5_SIGNATURE:
+                return False
+    except OSError:
+        return False
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("format") == FORMAT_NAME
+    except OSError:
+        return False
+
+
+def sink_radiation(setup: dict, sinks: SinkState, units: UnitSystem) -> tuple:
+    """(radius (ns,) [code length], Teff (ns,) [K]) of the sinks as light source and shadow: sink 1's radius is the
+    setup's SOURCE_RADIUS_KEY (the wind: the radiation's star radius r_eff, where its rays start), sink 2's the
+    setup's COMPANION_RADIUS_KEY (the companion's opaque sphere); without those keys (or for further sinks) the
+    accretion radius racc. Teff: sink 1 the setup's SOURCE_TEFF_KEY, else 0."""
+    ns = sinks.n
+    radius = np.array(sinks.racc, dtype=np.float64, copy=True)
+    teff = np.zeros(ns)
+    au = AU_MSUN.udist / units.udist
+    for i, key in ((0, SOURCE_RADIUS_KEY), (1, COMPANION_RADIUS_KEY)):
+        if i < ns and setup.get(key) is not None:
+            radius[i] = float(setup[key]) * au
+    if ns and setup.get(SOURCE_TEFF_KEY) is not None:
+        teff[0] = float(setup[SOURCE_TEFF_KEY])
+    return radius, teff
+
+
+def read_sim_snapshot(path, *, kappa=None, opacity: str = "tracer", companion_radius=None) -> Snapshot:
+    """A sphtau simulation snapshot as the :class:`sphtau.io.Snapshot` that ``read_phantom`` returns for a dump,
+    for the analysis tools (``sphtau tau``, ``sphtau plot``).
+
+    Particles: every gas row in snapshot order (dead ones keep h < 0), code units of the run. ids: PHANTOM's
+    convention, ``GasState.ids + 1`` (see the module docstring). Sinks: positions, masses, luminosity [erg/s];
+    radius from :func:`sink_radiation` (sink 1: the wind radiation's star radius, so rays start where the run's
+    did; sink 2: the companion's opaque radius); ``companion_radius`` (code length) overrides sink 2's.
+
+    Opacity [cm^2/g], first that applies: ``kappa`` (scalar or (N,)); with ``opacity = "tracer"`` (default) the
+    run's ``aux/kappa_tau``, the opacities its rays were traced with, where every live particle has one (then
+    ``optical_depth`` with the run's method and order reproduces the stored ``aux/tau``); ``aux/kappa``, the
+    opacity after the step (Bowen(T_dust(new tau)); with ``predict_opacity`` it differs from the tracer's near the
+    condensation front); else InputError. Dead particles get kappa 0.
+
+    ``columns`` / ``column(name)``: x y z vx vy vz u h m rho temperature, every per-particle 1-D aux array under its
+    name (tau, kappa, T_dust, ...) and, where present, the PHANTOM names ``Tdust`` (= T_dust).
+    """
+    import h5py
+    import pandas as pd
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such snapshot")
+    if opacity not in ("tracer", "state"):
+        raise InputError(f"opacity: 'tracer' or 'state', got {opacity!r}")
+    if not is_sim_snapshot(path):
+        raise InputError(f"{path}: not a sphtau simulation snapshot")
+    with h5py.File(path, "r") as f:
+        if int(f.attrs["version"]) > FORMAT_VERSION:
+            raise InputError(f"{path}: snapshot version {int(f.attrs['version'])} is newer than this sphtau reads")
+        gas = {k: f["gas"][k][()] for k in ("x", "v", "u", "m", "h", "ids", "rho", "temperature")}
+        sk = {k: f["sinks"][k][()] for k in ("x", "v", "m", "racc", "hsoft", "luminosity")}
+        aux = {k: f[AUX_GROUP][k][()] for k in f[AUX_GROUP]} if AUX_GROUP in f else {}
+        attrs = {k: f.attrs[k] for k in f.attrs}
+    units = UnitSystem(float(attrs["udist"]), float(attrs["umass"]), float(attrs["utime"]))
+    setup = json.loads(attrs.get("setup", "{}"))
+    n = gas["h"].shape[0]
+    if n == 0:
+        raise InputError(f"{path.name}: the snapshot holds no gas particles")
+    h = gas["h"]
+    live = h > 0
+    if kappa is not None:
+        arr = np.asarray(kappa, dtype=np.float64)
+        if arr.ndim and arr.shape != (n,):
+            raise InputError(f"kappa: expected a scalar or shape ({n},) in snapshot order, got {arr.shape}")
+        kap = np.broadcast_to(arr, (n,)).copy()
+        source = f"argument (constant {float(arr):g} cm^2/g)" if arr.ndim == 0 else "argument (array, cm^2/g)"
+    else:
+        kap, source = None, None
+        keys = (("kappa_tau", "aux kappa_tau (the opacities the run's rays were traced with)"),
+                ("kappa", "aux kappa (the run's opacity after the step)"))
+        for key, label in keys[0 if opacity == "tracer" else 1:]:
+            if key in aux and np.isfinite(aux[key][live]).all():
+                kap, source = np.where(live, aux[key], 0.0), label
+                break
+        if kap is None:
+            raise InputError(f"{path.name}: no opacity information (aux holds no complete kappa_tau or kappa: not "
+                             f"a radiating wind run); give a constant or per-particle opacity in cm^2/g with kappa=")
+    particles = Particles(gas["x"], h, gas["m"], kap, units)
+    sinks_state = SinkState(sk["x"], sk["v"], sk["m"], sk["racc"], sk["hsoft"], sk["luminosity"])
+    radius, teff = sink_radiation(setup, sinks_state, units)
+    if companion_radius is not None:
+        if sinks_state.n < 2:
+            raise InputError(f"companion_radius: given, but {path.name} has {sinks_state.n} sink(s)")
+        radius[1] = float(companion_radius)
+    sinks = [Sink(sk["x"][i], float(sk["m"][i]), float(radius[i]), float(sk["luminosity"][i]), name=f"sink{i + 1}")
+             for i in range(sinks_state.n)]
+    cols = {"x": gas["x"][:, 0], "y": gas["x"][:, 1], "z": gas["x"][:, 2], "vx": gas["v"][:, 0],
+            "vy": gas["v"][:, 1], "vz": gas["v"][:, 2], "u": gas["u"], "h": h, "m": gas["m"], "rho": gas["rho"],
+            "temperature": gas["temperature"]}
+    for k, v in aux.items():
+        if v.ndim == 1 and v.shape[0] == n and k not in cols:
+            cols[k] = v
+    for ours, phantom in DUMP_AUX_COLUMNS.items():
+        if ours in aux and phantom not in cols:
+            cols[phantom] = aux[ours]
+    frame = pd.DataFrame(cols)
+    sink_frame = pd.DataFrame({"x": sk["x"][:, 0], "y": sk["x"][:, 1], "z": sk["x"][:, 2], "m": sk["m"],
+                               "h": sk["racc"], "Reff": radius, "Teff": teff, "lum": sk["luminosity"]})
+    time = float(attrs["time"])
+    params = {k: (v.item() if hasattr(v, "item") else v) for k, v in attrs.items()}
+    params["setup"] = setup
+    return Snapshot(particles=particles, sinks=sinks, time=time, time_s=time * units.utime,
+                    ids=gas["ids"].astype(np.int64) + 1, n_dead=int(np.count_nonzero(~live)),
+                    columns=list(frame.columns), params=params, path=path, kappa_source=source,
+                    sink_columns=list(sink_frame.columns), frame=frame, sink_frame=sink_frame)
+
+
 def write_phantom_dump(sim: Simulation, path, *, overwrite: bool = True) -> Path:
-    """Write a PHANTOM full dump (ieos = 2, adiabatic) through ``sarracen.write_phantom`` so that splash and sarracen
-    can open the run. Gas columns x, y, z, vx, vy, vz, u, h, alpha, iorig (dead particles keep h < 0); sink columns
-    x, y, z, m, h (accretion radius), hsoft, maccreted, spinx/y/z, lum (code units), vx, vy, vz. PHANTOM stores one gas
-    particle mass, so all gas masses must be equal (InputError otherwise)."""
+    """Write a PHANTOM full dump (ieos = 2, adiabatic) through ``sarracen.write_phantom`` with the columns PHANTOM
+    writes for a dusty wind, so that PHANTOM's tools, splash, sarracen and ``sphtau tau`` read the run.
+
+    Gas: x, y, z, vx, vy, vz, u, h (dead particles keep h < 0), alpha, iorig (= ids + 1: PHANTOM counts from 1;
+    see the module docstring), and, where ``sim.aux`` holds them (a radiating wind run), ``tau``, ``Tdust`` [K] and
+    ``kappa`` (the opacity after the step, in code units udist^2/umass as PHANTOM stores it). tau follows PHANTOM's
+    convention, not the API's: the companion's shadow (inf) is written as SHADOW_TAU_FILL = 99, dead particles (and
+    any particle without a value) as DEAD_TAU_FILL = -99; Tdust and kappa without a value are written as 0.
+    Sinks: x, y, z, m, h (accretion radius), hsoft, maccreted, spinx/y/z, lum (code units), Teff [K], Reff (sink
+    1: the radiation's star radius, sink 2: the companion's radius; :func:`sink_radiation`), vx, vy, vz — so that
+    ``read_phantom`` rebuilds the source (rays from Reff, luminosity) and the companion's shadow. The header holds
+    the code units (udist, umass, utime), massoftype, gamma, hfact and time. PHANTOM stores one gas particle mass,
+    so all gas masses must be equal (InputError otherwise)."""
     import sarracen
 
     path = Path(path)
@@ -161,9 +312,19 @@ def write_phantom_dump(sim: Simulation, path, *, overwrite: bool = True) -> Path
                          f"{int(np.flatnonzero(g.m != g.m[0])[0])}")
     import pandas as pd
 
+    u = sim.units
     cols = {"x": g.x[:, 0], "y": g.x[:, 1], "z": g.x[:, 2], "vx": g.v[:, 0], "vy": g.v[:, 1], "vz": g.v[:, 2],
             "u": g.u, "h": g.h, "alpha": g.alpha, "iorig": (g.ids + 1).astype(np.int32)}
-    u = sim.units
+    aux = per_particle_aux(sim)
+    if "tau" in aux:
+        t = np.array(aux["tau"], dtype=np.float64)
+        t[np.isinf(t)] = SHADOW_TAU_FILL
+        t[np.isnan(t) | (g.h < 0)] = DEAD_TAU_FILL
+        cols["tau"] = t
+    if "T_dust" in aux:
+        cols["Tdust"] = np.nan_to_num(np.asarray(aux["T_dust"], dtype=np.float64), nan=0.0)
+    if "kappa" in aux:
+        cols["kappa"] = np.nan_to_num(np.asarray(aux["kappa"], dtype=np.float64), nan=0.0) / (u.udist ** 2 / u.umass)
     params = {"massoftype": float(g.m[0]), "hfact": p.hfact, "gamma": p.gamma, "ieos": 2, "time": sim.time,
               "udist": u.udist, "umass": u.umass, "utime": u.utime,
               "umagfd": math.sqrt(4.0 * math.pi * u.umass / (u.udist * u.utime ** 2)), "tolh": p.tolh, "C_cour": p.c_cour,
@@ -176,9 +337,11 @@ def write_phantom_dump(sim: Simulation, path, *, overwrite: bool = True) -> Path
     sinks = None
     if s.n:
         lum_code = s.luminosity / (u.umass * u.udist ** 2 / u.utime ** 3)
+        reff, teff = sink_radiation(sim.aux.get("setup", {}), s, u)
         sinks = sarracen.SarracenDataFrame(pd.DataFrame({
             "x": s.x[:, 0], "y": s.x[:, 1], "z": s.x[:, 2], "m": s.m, "h": s.racc, "hsoft": s.hsoft,
-            "maccreted": s.macc, "spinx": s.spin[:, 0], "spiny": s.spin[:, 1], "spinz": s.spin[:, 2], "lum": lum_code, "vx": s.v[:, 0], "vy": s.v[:, 1], "vz": s.v[:, 2]}))
+            "maccreted": s.macc, "spinx": s.spin[:, 0], "spiny": s.spin[:, 1], "spinz": s.spin[:, 2], "lum": lum_code,
+            "Teff": teff, "Reff": reff, "vx": s.v[:, 0], "vy": s.v[:, 1], "vz": s.v[:, 2]}))
     with atomic_write(path) as tmp:
         sarracen.write_phantom(str(tmp), sdf, sinks)
     return path
