@@ -96,8 +96,20 @@ def test_write_dump_round_trip_with_sarracen(wind_result):
     tau = read_result(wind_result[0])["tau"]
     got = new["tau"].to_numpy()
     dead = orig["h"].to_numpy() < 0
-    np.testing.assert_array_equal(got[~dead], tau[~dead])
+    np.testing.assert_array_equal(got[~dead], np.where(np.isinf(tau), 99.0, tau)[~dead])  # PHANTOM's shadow
+    assert np.isinf(tau[~dead]).any() and np.isfinite(got).all()
     assert np.all(got[dead] == -99.0)  # PHANTOM's fill for dead particles
+    np.testing.assert_array_equal(new["tau_phantom"].to_numpy(), orig["tau"].to_numpy())  # PHANTOM's own kept
+
+
+def test_tau_reports_the_comparison_with_phantoms_tau(wind_result):
+    a = read_result(wind_result[0])["attrs"]
+    assert a["comparison.against"] == "PHANTOM's tau"
+    assert a["comparison.n"] > 20_000
+    assert a["comparison.p10"] < a["comparison.median"] < a["comparison.p90"]
+    assert 0.9 < a["comparison.median"] < 1.1
+    assert sum(a["comparison.bin_n_large"]) == a["comparison.n_large"]
+    assert sum(a["comparison.bin_n"]) == a["comparison.n"]
 
 
 def test_existing_output_needs_force(wind_result, capsys):
@@ -143,7 +155,9 @@ def test_several_dumps_directory_and_pattern(tmp_path, capsys):
     rc, out, _ = _run(capsys, "tau", a, b, "--order", "1", "-o", str(tmp_path / "res") + "/")
     assert rc == 0
     assert (tmp_path / "res" / "wa_00001.tau.h5").exists() and (tmp_path / "res" / "wb_00002.tau.h5").exists()
-    assert out.count("\n") == 2  # one summary line per dump
+    lines = out.splitlines()      # one summary line per dump, each followed by its comparison with PHANTOM's tau
+    assert [ln.split(":")[0] for ln in lines if not ln.startswith(" ")] == ["wa_00001", "wb_00002"]
+    assert sum("tau ours / PHANTOM's tau: median" in ln for ln in lines) == 2
     np.testing.assert_array_equal(read_result(tmp_path / "res" / "wa_00001.tau.h5")["tau"],
                                   read_result(tmp_path / "res" / "wb_00002.tau.h5")["tau"])
     rc, _, _ = _run(capsys, "tau", a, b, "--order", "1", "-o", str(tmp_path / "{stem}-x.h5"), "--quiet")

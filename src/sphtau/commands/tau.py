@@ -12,12 +12,21 @@ attributes). ``-o OUT`` names it:
 * default: ``NAME.tau.h5`` in the current directory.
 
 ``--write-dump OUT`` follows the same rules (default file name ``NAME_tau``) and writes a copy of each dump with a
-``tau`` column (PHANTOM's own ``tau`` is replaced; dead particles get -99, the companion shadow gets
-``--shadow-value``). Existing outputs are never replaced without ``--force``, all outputs are checked before
-anything is computed, and neither may be an input dump.
+``tau`` column in PHANTOM's convention (PHANTOM's own ``tau`` is kept as ``tau_phantom``; dead particles get -99,
+the companion's shadow 99 where ``--shadow-value`` is inf). Existing outputs are never replaced without
+``--force``, all outputs are checked before anything is computed, and neither may be an input dump.
+
+Inputs: PHANTOM dumps and sphtau simulation snapshots (``sphtau sim run``'s .h5, told by content; see
+``sphtau.sim.snapshot.read_sim_snapshot``: the run's star radius, companion and tracer opacities).
 
 Source and companion: sink 1 is the source (rays start at its radius ``Reff`` unless ``--r-start``), sink 2 the
 opaque companion; dumps without sinks need ``--source x,y,z --r-start R`` (code units of the dump).
+
+Comparison: when the input holds a tau column (PHANTOM's, or a snapshot's own stored tau), the command reports the
+ratio ours / theirs over the lit live particles (both finite, theirs > 0 and below PHANTOM's shadow value 99):
+median and 10/90 percentiles, the number of large differences (|ratio - 1| > LARGE_DIFFERENCE) and the radius
+ranges (from the source, code units) that hold them (:func:`tau_comparison`); it is also stored in the results
+file's ``comparison`` attribute.
 """
 from __future__ import annotations
 
@@ -33,6 +42,54 @@ from .common import (Geometry, HelpFormatter, adaptive_kwargs, add_force_option,
 
 HDF5_SUFFIX = ".tau.h5"        # default results file: NAME + this
 DUMP_SUFFIX = "_tau"           # default --write-dump file: NAME + this
+LARGE_DIFFERENCE = 0.1         # |ours / theirs - 1| above this counts as a large difference in the comparison
+RADIUS_BINS = 5                # radius ranges of the comparison: quantiles of the lit particles' radii
+SHADOW_THEIRS = 99.0           # PHANTOM's tau in the companion's shadow (sphtau.io.SHADOW_TAU_FILL)
+
+
+def tau_comparison(tau, reference, positions, source_position, alive) -> dict | None:
+    """Compare ``tau`` (ours, (N,)) with ``reference`` (the input's tau column, (N,)) over the lit live particles:
+    alive, ours finite, reference finite, > 0 and below SHADOW_THEIRS. Returns None when there are none, else a
+    dict: n (particles compared), median, p10, p90 of ours / reference, n_large (|ratio - 1| > LARGE_DIFFERENCE),
+    bins: [r_lo, r_hi, n, n_large] over RADIUS_BINS radius ranges (quantiles of the compared particles' distance
+    from the source, code units), n_shadow_mismatch (live particles shadowed in one and not the other)."""
+    import numpy as np
+
+    tau = np.asarray(tau, dtype=np.float64)
+    ref = np.asarray(reference, dtype=np.float64)
+    alive = np.asarray(alive, dtype=bool)
+    r = np.linalg.norm(np.asarray(positions, dtype=np.float64) - np.asarray(source_position, dtype=np.float64),
+                       axis=1)
+    shadow_ours = np.isinf(tau)
+    shadow_theirs = ref >= SHADOW_THEIRS
+    lit = alive & np.isfinite(tau) & np.isfinite(ref) & (ref > 0) & ~shadow_theirs
+    if not lit.any():
+        return None
+    ratio = tau[lit] / ref[lit]
+    large = np.abs(ratio - 1.0) > LARGE_DIFFERENCE
+    rl = r[lit]
+    edges = np.unique(np.quantile(rl, np.linspace(0.0, 1.0, RADIUS_BINS + 1)))
+    k = np.clip(np.searchsorted(edges, rl, side="right") - 1, 0, max(len(edges) - 2, 0))
+    bins = []
+    for j in range(max(len(edges) - 1, 1)):
+        sel = k == j
+        hi = float(edges[j + 1]) if len(edges) > 1 else float(edges[0])
+        bins.append([float(edges[j]), hi, int(sel.sum()), int((large & sel).sum())])
+    p10, med, p90 = (float(v) for v in np.percentile(ratio, [10, 50, 90]))
+    return {"n": int(lit.sum()), "median": med, "p10": p10, "p90": p90, "n_large": int(large.sum()),
+            "large_difference": LARGE_DIFFERENCE, "bins": bins,
+            "n_shadow_mismatch": int(np.count_nonzero(alive & (shadow_ours != shadow_theirs)))}
+
+
+def format_comparison(c: dict, label: str) -> str:
+    """The comparison of :func:`tau_comparison` as a few lines of text."""
+    lines = [f"  tau ours / {label}: median {c['median']:.4f}, 10-90% {c['p10']:.4f}-{c['p90']:.4f} over "
+             f"{c['n']:,} lit particles; {c['n_large']:,} differ by more than {c['large_difference']:.0%}"
+             f"; shadow mismatches {c['n_shadow_mismatch']:,}"]
+    where = [f"r {lo:.3g}-{hi:.3g}: {nl:,} of {nb:,}" for lo, hi, nb, nl in c["bins"] if nl]
+    if where:
+        lines.append("  large differences by radius from the source (code units): " + "; ".join(where))
+    return "\n".join(lines)
 
 
 def scheme_params(args, geom: Geometry, threads: int) -> dict:
@@ -139,7 +196,7 @@ def register(sub) -> None:
                               "Default NAME.tau.h5 in the current directory. Existing files are kept unless "
                               "--force. Lengths are in the dump's code units.",
                        formatter_class=HelpFormatter)
-    p.add_argument("dumps", nargs="+", metavar="DUMP", help="PHANTOM dump file(s)")
+    p.add_argument("dumps", nargs="+", metavar="DUMP", help="PHANTOM dump file(s) or sphtau simulation snapshots (.h5)")
     p.add_argument("-o", "--output", metavar="OUT", help="results file, directory or {stem} pattern (see below)")
     p.add_argument("--write-dump", metavar="OUT",
                    help="also write each dump with a tau column (file, directory or {stem} pattern)")
@@ -156,6 +213,8 @@ def run(args) -> int:
 
     from .. import __version__
     from ..io import file_sha256, write_phantom_with_tau, write_result
+    from ..io.phantom import PHANTOM_TAU_COLUMN
+    from ..sim.snapshot import is_sim_snapshot
 
     check_scheme_args(args)
     threads = set_threads(args.threads)
@@ -172,6 +231,11 @@ def run(args) -> int:
         dump_paths = output_paths(dumps, args.write_dump, DUMP_SUFFIX, "--write-dump")
         groups["--write-dump"] = dump_paths
     check_outputs(groups, dumps, args.force)
+    if dump_paths is not None:
+        for d in dumps:
+            if is_sim_snapshot(d):
+                raise InputError(f"--write-dump: {d} is a sphtau simulation snapshot, not a PHANTOM dump; the run "
+                                 f"writes its dumps itself with [run] phantom_dumps = true")
     for option, out_arg in (("-o/--output", args.output), ("--write-dump", args.write_dump)):
         for pth in groups.get(option, []):
             _make_parent(pth, option, out_arg)
@@ -204,6 +268,16 @@ def run(args) -> int:
                 "n_shadowed": n_shadowed(p, geom),
                 "timings": dict(timings),
             }
+            comparison, label = None, None
+            if PHANTOM_TAU_COLUMN in snap.columns:
+                comparison = tau_comparison(tau, snap.column(PHANTOM_TAU_COLUMN), p.positions,
+                                            geom.source_position, p.alive)
+                label = "the run's stored tau" if is_sim_snapshot(dump) else "PHANTOM's tau"
+                if comparison is not None:      # the attributes take flat lists: one per bin column
+                    flat = {k: v for k, v in comparison.items() if k != "bins"}
+                    for j, name in enumerate(("bin_r_lo", "bin_r_hi", "bin_n", "bin_n_large")):
+                        flat[name] = [b[j] for b in comparison["bins"]]
+                    attrs["comparison"] = {"against": label, **flat}
             t0 = time.perf_counter()
             write_result(h5_paths[i], tau=tau, kappa=p.kappa, ids=snap.ids, attrs=attrs, overwrite=args.force)
             t_write = time.perf_counter() - t0
@@ -217,8 +291,15 @@ def run(args) -> int:
                 t0 = time.perf_counter()
                 write_phantom_with_tau(dump, dump_paths[i], tau, overwrite=args.force)
                 msg += f"; dump with tau -> {dump_paths[i]} ({time.perf_counter() - t0:.2f} s)"
+                if PHANTOM_TAU_COLUMN in snap.columns:
+                    msg += " (its own tau kept as tau_phantom)"
             if not args.quiet:
                 tqdm.write(msg + f"; total {time.perf_counter() - t_start:.2f} s", file=sys.stdout)
+                if comparison is not None:
+                    tqdm.write(format_comparison(comparison, label), file=sys.stdout)
+                elif label is not None:
+                    tqdm.write(f"  tau column present, but no lit live particle to compare with {label}",
+                               file=sys.stdout)
             bar.update(1)
     finally:
         bar.close()
