@@ -7,7 +7,10 @@ Example (all times in code units)::
     dt_output = 0.05      # snapshot interval (snapshots at k * dt_output; 0: only the final one)
     output_dir = "sod"    # relative to the configuration file's folder
     name = "sod"          # file prefix: sod_00000.h5, sod_log.tsv
-    phantom_dumps = false # also write PHANTOM dumps (sod_00000) through sarracen
+    phantom_dumps = false # also write PHANTOM dumps (sod_00000) through sarracen, next to the .h5 snapshots
+                          # (sphtau.sim.snapshot.write_phantom_dump: a wind run's dumps carry tau (99 in the
+                          # companion's shadow, PHANTOM's convention), Tdust and kappa, and sinks with Reff, Teff,
+                          # lum, so that splash, sarracen and `sphtau tau` read them; `sphtau sim init` writes it)
     threads = 2           # numba threads (default: all)
     max_steps = 1000000   # stop after this many steps
 

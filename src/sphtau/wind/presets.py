@@ -192,7 +192,9 @@ def preset_toml(name: str, *, tmax: float | None = None, dt_output: float | None
              f"tmax = {tmax!r}            # end time [code]; the flow crosses r_eff -> r_out in {t_cross:.4g}",
              f"dt_output = {dt_output!r}       # snapshot interval [code]",
              f'output_dir = "{output_dir or name + "_wind"}"',
-             f'name = "{name}"', "",
+             f'name = "{name}"',
+             "phantom_dumps = false    # also write each snapshot as a PHANTOM dump <name>_<k> (tau with 99 in the "
+             "shadow, Tdust, kappa; sinks with Reff, Teff, lum) for splash, sarracen and `sphtau tau`", "",
              "[setup]", 'kind = "wind"']
     d = cfg.to_dict()
     notes = {f.name: s.describe() for f, s in declared(WindConfig)}
