@@ -141,6 +141,53 @@ def test_phantom_dump_reads_back_with_sarracen(tmp_path):
         write_phantom_dump(sim, tmp_path / "bad")
 
 
+def test_phantom_dump_columns_of_a_radiating_run(tmp_path):
+    """aux tau/T_dust/kappa become PHANTOM's tau (inf -> 99, NaN -> -99), Tdust, kappa (code units); iorig = ids + 1;
+    the setup's r_eff_au / companion_radius_au / t_eff become the sinks' Reff and Teff, which read_phantom uses."""
+    from sphtau.io import read_phantom
+
+    sim = ball_with_sinks()
+    sim.initialise()
+    n = sim.gas.n
+    tau = np.linspace(0.0, 2.0, n)
+    tau[1], tau[2] = np.inf, np.nan
+    sim.aux.update({"tau": tau, "T_dust": np.full(n, 900.0), "kappa": np.full(n, 3.0),
+                    "setup": {"r_eff_au": 0.2, "companion_radius_au": 0.05, "t_eff": 3000.0}})
+    sim.gas.h[2] = -abs(sim.gas.h[2])
+    p = write_phantom_dump(sim, tmp_path / "d_00000")
+    snap = read_phantom(p)
+    np.testing.assert_array_equal(snap.ids, sim.gas.ids + 1)
+    t = snap.column("tau")
+    assert t[1] == 99.0 and t[2] == -99.0 and np.isfinite(t).all()
+    np.testing.assert_array_equal(t[3:], tau[3:])
+    np.testing.assert_allclose(snap.particles.kappa, 3.0, rtol=1e-12)     # the kappa column, back in cm^2/g
+    assert snap.source.radius == pytest.approx(0.2) and snap.companion.radius == pytest.approx(0.05)
+    assert snap.sink_frame["Teff"].to_numpy()[0] == 3000.0
+
+
+def test_read_sim_snapshot_is_a_snapshot_like_read_phantoms(tmp_path):
+    from sphtau.sim.snapshot import is_sim_snapshot, read_sim_snapshot
+
+    sim = ball_with_sinks()
+    sim.initialise()
+    path = write_snapshot(sim, tmp_path / "s.h5")
+    assert is_sim_snapshot(path) and not is_sim_snapshot(tmp_path / "missing.h5")
+    (tmp_path / "not.h5").write_bytes(b"not hdf5 at all")
+    assert not is_sim_snapshot(tmp_path / "not.h5")
+    with pytest.raises(InputError, match="no opacity information"):     # not a radiating run: no kappa in aux
+        read_sim_snapshot(path)
+    snap = read_sim_snapshot(path, kappa=2.0)
+    assert snap.n == sim.gas.n and snap.time == sim.time and snap.units.udist == AU_MSUN.udist
+    np.testing.assert_array_equal(snap.particles.positions, sim.gas.x)
+    np.testing.assert_array_equal(snap.ids, sim.gas.ids + 1)
+    assert [s.radius for s in snap.sinks] == [0.15, 0.0]                 # no setup radii: the accretion radii
+    assert snap.source.luminosity == 3e36
+    np.testing.assert_array_equal(snap.column("rho"), sim.gas.rho)
+    sim.aux["kappa"] = np.full(sim.gas.n, 4.0)
+    snap = read_sim_snapshot(write_snapshot(sim, tmp_path / "k.h5"))
+    assert "aux kappa" in snap.kappa_source and np.all(snap.particles.kappa == 4.0)
+
+
 @pytest.mark.parametrize("bad, match", [
     ({"run": {"tmax": 1}, "setup": {"kind": "sod"}, "extra": {}}, "unknown section"),
     ({"run": {}, "setup": {"kind": "sod"}}, "tmax is required"),
