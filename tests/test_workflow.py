@@ -110,7 +110,7 @@ def test_tau_on_the_dump_reports_the_comparison(run_dir):
     assert snap.kappa_source.startswith("column 'kappa'")          # the run's opacity, not Bowen(T from u)
     out = sphtau("tau", "run/binary_00002", "--method", "exact", "--order", "3", "-o", "dump.tau.h5",
                  "--write-dump", "dump_tau", cwd=run_dir)
-    assert "tau ours / PHANTOM's tau: median" in out
+    assert "tau ours / the dump's tau: median" in out             # sarracen wrote it, not PHANTOM
     a = read_result(run_dir / "dump.tau.h5")["attrs"]
     # the dump holds the opacity after the step, the run traced with predicted opacities: close, not equal
     assert a["comparison.median"] == pytest.approx(1.0, abs=0.02)

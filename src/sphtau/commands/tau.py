@@ -81,6 +81,17 @@ def tau_comparison(tau, reference, positions, source_position, alive) -> dict | 
             "n_shadow_mismatch": int(np.count_nonzero(alive & (shadow_ours != shadow_theirs)))}
 
 
+def reference_label(snap, sim_snapshot: bool) -> str:
+    """What the input's tau column is: the run's stored tau (a sim snapshot), PHANTOM's (a dump PHANTOM wrote and
+    sphtau did not rewrite), or the dump's (written by sarracen, e.g. a sphtau run's dump or a --write-dump)."""
+    if sim_snapshot:
+        return "the run's stored tau"
+    ident = str(snap.params.get("file_identifier", ""))
+    if "Sarracen" in ident or "tau_phantom" in snap.columns:
+        return "the dump's tau"
+    return "PHANTOM's tau"
+
+
 def format_comparison(c: dict, label: str) -> str:
     """The comparison of :func:`tau_comparison` as a few lines of text."""
     lines = [f"  tau ours / {label}: median {c['median']:.4f}, 10-90% {c['p10']:.4f}-{c['p90']:.4f} over "
@@ -272,7 +283,7 @@ def run(args) -> int:
             if PHANTOM_TAU_COLUMN in snap.columns:
                 comparison = tau_comparison(tau, snap.column(PHANTOM_TAU_COLUMN), p.positions,
                                             geom.source_position, p.alive)
-                label = "the run's stored tau" if is_sim_snapshot(dump) else "PHANTOM's tau"
+                label = reference_label(snap, is_sim_snapshot(dump))
                 if comparison is not None:      # the attributes take flat lists: one per bin column
                     flat = {k: v for k, v in comparison.items() if k != "bins"}
                     for j, name in enumerate(("bin_r_lo", "bin_r_hi", "bin_n", "bin_n_large")):
