@@ -288,6 +288,18 @@ def test_all_dead(tmp_path):
         read_phantom(out)
 
 
+def test_ids_count_from_one_without_iorig(tmp_path):
+    """A dump without iorig gets PHANTOM's numbering 1..N, the convention of every Snapshot's ids."""
+    import sarracen
+
+    _need(HYDRO)
+    g0, _ = _frames(HYDRO)
+    g = g0.drop(columns=[c for c in ("iorig", "mass") if c in g0.columns])
+    sarracen.write_phantom(str(tmp_path / "noiorig"), g)
+    s = read_phantom(tmp_path / "noiorig", kappa=1.0)
+    np.testing.assert_array_equal(s.ids, np.arange(1, s.n + 1))
+
+
 # ---------------------------------------------------------------- writing a dump with tau
 
 def test_write_dump_round_trip(tmp_path):

@@ -99,6 +99,10 @@ def test_the_dump_carries_the_runs_columns(run_dir):
     assert sinks["Reff"].to_numpy() == pytest.approx([1.27, 0.1])
     assert sinks["Teff"].to_numpy()[0] == pytest.approx(3000.0)
     assert sinks["lum"].to_numpy()[0] > 0
+    import matplotlib
+
+    matplotlib.use("Agg")
+    gas.render("tau", xsec=0.0)           # finite tau (PHANTOM's 99, not inf): sarracen's render takes it
 
 
 def test_tau_on_the_dump_reports_the_comparison(run_dir):

@@ -7,7 +7,8 @@ Conventions
 -----------
 * Every gas row of the dump is kept, in dump order, dead/accreted particles (h < 0) included: they stay in the
   arrays with h < 0, ``sphtau.Particles`` marks them dead, and any per-particle output lines up with the dump
-  (``Snapshot.ids`` holds PHANTOM's ``iorig`` where present). ``Snapshot.n_dead`` counts them.
+  (``Snapshot.ids`` holds PHANTOM's ``iorig`` where present, else PHANTOM's numbering 1..N: ids count from 1 in
+  every Snapshot, those of sphtau's own simulation snapshots included). ``Snapshot.n_dead`` counts them.
 * All non-sink particle types that sarracen puts in the gas frame are kept (for multi-type dumps sarracen adds a
   per-particle ``mass`` column, which is used).
 * Arrays are in the dump's code units ``UnitSystem(udist, umass, utime)`` from the header; opacities in cm^2/g;
@@ -49,7 +50,7 @@ class Snapshot:
     particles : Particles in code units (all gas rows in dump order; dead ones have h < 0), kappa in cm^2/g.
     sinks : list of Sink (position/mass/radius in code units, luminosity in erg/s), in dump order.
     time : dump time in code units; time_s : the same in s.
-    ids : (N,) int64 particle identities (PHANTOM's ``iorig`` if present, else 0..N-1).
+    ids : (N,) int64 particle identities, counting from 1 (PHANTOM's ``iorig`` if present, else 1..N).
     n_dead : number of rows with h < 0.
     columns : gas column names found in the dump (sink_columns likewise for sinks).
     params : the header dictionary as sarracen returns it.
@@ -268,7 +269,7 @@ def read_phantom(path, *, kappa=None, gamma=None, mu=None, bowen: dict | None = 
     # np.ascontiguousarray turning a 0-d value into shape (1,))
     particles = Particles(pos, h, np.broadcast_to(np.asarray(masses, dtype=np.float64), (n,)),
                           np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)), units)
-    ids = gas["iorig"].to_numpy(dtype=np.int64) if "iorig" in gas.columns else np.arange(n, dtype=np.int64)
+    ids = gas["iorig"].to_numpy(dtype=np.int64) if "iorig" in gas.columns else np.arange(1, n + 1, dtype=np.int64)
     time = float(params.get("time", 0.0))
     return Snapshot(
         particles=particles,
