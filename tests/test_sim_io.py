@@ -183,9 +183,15 @@ def test_read_sim_snapshot_is_a_snapshot_like_read_phantoms(tmp_path):
     assert [s.radius for s in snap.sinks] == [0.15, 0.0]                 # no setup radii: the accretion radii
     assert snap.source.luminosity == 3e36
     np.testing.assert_array_equal(snap.column("rho"), sim.gas.rho)
+    assert snap.companion is None                                        # racc 0: no opaque sphere to cast a shadow
     sim.aux["kappa"] = np.full(sim.gas.n, 4.0)
+    sim.aux["setup"] = {"r_eff_au": 0.2, "companion_radius_au": 0.05, "shadow": True}
     snap = read_sim_snapshot(write_snapshot(sim, tmp_path / "k.h5"))
     assert "aux kappa" in snap.kappa_source and np.all(snap.particles.kappa == 4.0)
+    assert snap.source.radius == pytest.approx(0.2) and snap.companion.radius == pytest.approx(0.05)
+    sim.aux["setup"]["shadow"] = False                                   # the run cast no shadow: neither do we
+    assert read_sim_snapshot(write_snapshot(sim, tmp_path / "n.h5")).companion is None
+    assert read_sim_snapshot(tmp_path / "n.h5", companion_radius=0.1).companion.radius == 0.1
 
 
 @pytest.mark.parametrize("bad, match", [

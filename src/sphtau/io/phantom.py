@@ -57,6 +57,8 @@ class Snapshot:
     path : the file read.
     kappa_source : where the opacity came from, e.g. ``"bowen(Tdust column; kappa_max=...)"``.
     frame / sink_frame : the sarracen data frames (for plotting with sarracen's interpolation).
+    companion_shadow : False where the file says sink 2 casts no shadow (a sphtau run without the companion's
+        shadow); ``companion`` is then None. Dumps: always True.
     """
 
     particles: Particles
@@ -72,6 +74,7 @@ class Snapshot:
     sink_columns: list = field(default_factory=list)
     frame: object = field(default=None, repr=False)
     sink_frame: object = field(default=None, repr=False)
+    companion_shadow: bool = True
 
     @property
     def units(self) -> UnitSystem:
@@ -89,8 +92,8 @@ class Snapshot:
 
     @property
     def companion(self) -> Sink | None:
-        """The companion (an opaque sphere): sink 2, or None."""
-        return self.sinks[1] if len(self.sinks) > 1 else None
+        """The companion (an opaque sphere): sink 2, or None (no sink 2, or ``companion_shadow`` False)."""
+        return self.sinks[1] if len(self.sinks) > 1 and self.companion_shadow else None
 
     def column(self, name: str) -> np.ndarray:
         """The gas column ``name`` as a numpy array in dump order (code units); InputError if unknown."""

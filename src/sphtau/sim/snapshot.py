@@ -203,7 +203,9 @@ def read_sim_snapshot(path, *, kappa=None, opacity: str = "tracer", companion_ra
     Particles: every gas row in snapshot order (dead ones keep h < 0), code units of the run. ids: PHANTOM's
     convention, ``GasState.ids + 1`` (see the module docstring). Sinks: positions, masses, luminosity [erg/s];
     radius from :func:`sink_radiation` (sink 1: the wind radiation's star radius, so rays start where the run's
-    did; sink 2: the companion's opaque radius); ``companion_radius`` (code length) overrides sink 2's.
+    did; sink 2: the companion's opaque radius); ``companion_radius`` (code length) overrides sink 2's. Sink 2 is
+    the shadowing companion (``Snapshot.companion``) only where the run's rays had it (setup ``shadow`` true and a
+    radius > 0), or where ``companion_radius`` is given.
 
     Opacity [cm^2/g], first that applies: ``kappa`` (scalar or (N,)); with ``opacity = "tracer"`` (default) the
     run's ``aux/kappa_tau``, the opacities its rays were traced with, where every live particle has one (then
@@ -258,10 +260,12 @@ def read_sim_snapshot(path, *, kappa=None, opacity: str = "tracer", companion_ra
     particles = Particles(gas["x"], h, gas["m"], kap, units)
     sinks_state = SinkState(sk["x"], sk["v"], sk["m"], sk["racc"], sk["hsoft"], sk["luminosity"])
     radius, teff = sink_radiation(setup, sinks_state, units)
+    shadow = sinks_state.n > 1 and bool(setup.get("shadow", True)) and radius[1] > 0   # as the run's rays had it
     if companion_radius is not None:
         if sinks_state.n < 2:
             raise InputError(f"companion_radius: given, but {path.name} has {sinks_state.n} sink(s)")
         radius[1] = float(companion_radius)
+        shadow = True
     sinks = [Sink(sk["x"][i], float(sk["m"][i]), float(radius[i]), float(sk["luminosity"][i]), name=f"sink{i + 1}")
              for i in range(sinks_state.n)]
     cols = {"x": gas["x"][:, 0], "y": gas["x"][:, 1], "z": gas["x"][:, 2], "vx": gas["v"][:, 0],
@@ -282,7 +286,8 @@ def read_sim_snapshot(path, *, kappa=None, opacity: str = "tracer", companion_ra
     return Snapshot(particles=particles, sinks=sinks, time=time, time_s=time * units.utime,
                     ids=gas["ids"].astype(np.int64) + 1, n_dead=int(np.count_nonzero(~live)),
                     columns=list(frame.columns), params=params, path=path, kappa_source=source,
-                    sink_columns=list(sink_frame.columns), frame=frame, sink_frame=sink_frame)
+                    sink_columns=list(sink_frame.columns), frame=frame, sink_frame=sink_frame,
+                    companion_shadow=shadow)
 
 
 def write_phantom_dump(sim: Simulation, path, *, overwrite: bool = True) -> Path:
