@@ -244,3 +244,27 @@ def test_exact_methods_match_the_api(method, tmp_path, capsys):
     res = read_result(tmp_path / "e.h5")
     np.testing.assert_array_equal(res["tau"], exp)
     assert res["attrs"]["method"] == method
+
+
+def test_tau_comparison_counts_and_places_large_differences():
+    from sphtau.commands.tau import LARGE_DIFFERENCE, RADIUS_BINS, format_comparison, tau_comparison
+
+    n = 1000
+    r = np.linspace(1.0, 11.0, n)
+    pos = np.column_stack([r, np.zeros(n), np.zeros(n)])
+    ref = 0.01 * r
+    tau = ref.copy()
+    tau[-3:] *= 2.0                                   # three large differences, all in the outermost radius range
+    tau[:200] *= 1.0 + 0.5 * LARGE_DIFFERENCE        # small ones, not counted
+    tau[500] = np.inf                                 # shadowed in ours, lit in theirs: a mismatch, not compared
+    ref[501] = 99.0                                   # PHANTOM's shadow: not compared, a mismatch
+    alive = np.ones(n, bool)
+    alive[502] = False
+    c = tau_comparison(tau, ref, pos, [0.0, 0.0, 0.0], alive)
+    assert c["n"] == n - 3 and c["n_large"] == 3 and c["n_shadow_mismatch"] == 2
+    assert c["median"] == 1.0 and len(c["bins"]) == RADIUS_BINS
+    assert [b[3] for b in c["bins"]] == [0] * (RADIUS_BINS - 1) + [3]
+    assert c["bins"][0][0] == 1.0 and c["bins"][-1][1] == 11.0
+    text = format_comparison(c, "PHANTOM's tau")
+    assert "3 differ by more than 10%" in text and ": 3 of 200" in text
+    assert tau_comparison(tau, np.full(n, 99.0), pos, [0.0, 0.0, 0.0], alive) is None

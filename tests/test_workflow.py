@@ -127,3 +127,10 @@ def test_plot_accepts_the_snapshot(run_dir):
     out = sphtau("plot", "run/binary_00002.h5", "--method", "exact", "--order", "3", "--pixels", "16",
                  "-o", "snap.png", cwd=run_dir)
     assert "wrote" in out and (run_dir / "snap.png").stat().st_size > 0
+
+
+def test_write_dump_of_a_snapshot_is_refused(run_dir):
+    out = subprocess.run([sys.executable, "-m", "sphtau.cli", "tau", "run/binary_00002.h5", "-o", "x.h5",
+                          "--write-dump", "x_tau"], cwd=run_dir, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 2 and "phantom_dumps" in out.stderr
+    assert not (run_dir / "x.h5").exists() and not (run_dir / "x_tau").exists()
