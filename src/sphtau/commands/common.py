@@ -161,9 +161,9 @@ def add_input_options(p) -> None:
                    help="radius of the opaque companion sphere, code length units (default: sink 2's Reff)")
     g.add_argument("--kappa", type=float, metavar="K",
                    help="constant opacity in cm^2/g (default: the dump's kappa column, else Bowen(Tdust), "
-                        "else Bowen(T) with T from u)")
-    g.add_argument("--gamma", type=float, help="adiabatic index for T from u (default: the header's)")
-    g.add_argument("--mu", type=float, help="mean molecular weight for T from u (default 2.381)")
+                        "else Bowen(T) with T from u; a sphtau snapshot: the opacities the run's rays used)")
+    g.add_argument("--gamma", type=float, help="adiabatic index for T from u (default: the header's; dumps only)")
+    g.add_argument("--mu", type=float, help="mean molecular weight for T from u (default 2.381; dumps only)")
 
 
 def add_scheme_options(p, method_default: str = DEFAULT_METHOD) -> None:
