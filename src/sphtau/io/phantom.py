@@ -7,7 +7,8 @@ Conventions
 -----------
 * Every gas row of the dump is kept, in dump order, dead/accreted particles (h < 0) included: they stay in the
   arrays with h < 0, ``sphtau.Particles`` marks them dead, and any per-particle output lines up with the dump
-  (``Snapshot.ids`` holds PHANTOM's ``iorig`` where present). ``Snapshot.n_dead`` counts them.
+  (``Snapshot.ids`` holds PHANTOM's ``iorig`` where present, else PHANTOM's numbering 1..N: ids count from 1 in
+  every Snapshot, those of sphtau's own simulation snapshots included). ``Snapshot.n_dead`` counts them.
 * All non-sink particle types that sarracen puts in the gas frame are kept (for multi-type dumps sarracen adds a
   per-particle ``mass`` column, which is used).
 * Arrays are in the dump's code units ``UnitSystem(udist, umass, utime)`` from the header; opacities in cm^2/g;
@@ -30,6 +31,9 @@ from ..validate import number
 
 DEFAULT_MU = 2.381          # mean molecular weight used for T from u when none is given (PHANTOM's AGB wind gmw)
 DEAD_TAU_FILL = -99.0       # tau written to a dump for dead particles whose tau is NaN (what PHANTOM itself writes)
+SHADOW_TAU_FILL = 99.0      # tau PHANTOM writes in the companion's shadow (the API's inf; other tools break on inf)
+PHANTOM_TAU_COLUMN = "tau"  # PHANTOM's own optical-depth column
+KEPT_TAU_COLUMN = "tau_phantom"  # where a rewritten dump keeps the tau column it had
 KAPPA_COLUMN = "kappa"      # PHANTOM's radiation opacity column (stored in code units udist^2/umass)
 TDUST_COLUMN = "Tdust"      # dust temperature column [K]
 TEMPERATURE_COLUMN = "temperature"  # gas temperature column [K] (non-ideal / cooling EOS dumps)
@@ -46,13 +50,15 @@ class Snapshot:
     particles : Particles in code units (all gas rows in dump order; dead ones have h < 0), kappa in cm^2/g.
     sinks : list of Sink (position/mass/radius in code units, luminosity in erg/s), in dump order.
     time : dump time in code units; time_s : the same in s.
-    ids : (N,) int64 particle identities (PHANTOM's ``iorig`` if present, else 0..N-1).
+    ids : (N,) int64 particle identities, counting from 1 (PHANTOM's ``iorig`` if present, else 1..N).
     n_dead : number of rows with h < 0.
     columns : gas column names found in the dump (sink_columns likewise for sinks).
     params : the header dictionary as sarracen returns it.
     path : the file read.
     kappa_source : where the opacity came from, e.g. ``"bowen(Tdust column; kappa_max=...)"``.
     frame / sink_frame : the sarracen data frames (for plotting with sarracen's interpolation).
+    companion_shadow : False where the file says sink 2 casts no shadow (a sphtau run without the companion's
+        shadow); ``companion`` is then None. Dumps: always True.
     """
 
     particles: Particles
@@ -68,6 +74,7 @@ class Snapshot:
     sink_columns: list = field(default_factory=list)
     frame: object = field(default=None, repr=False)
     sink_frame: object = field(default=None, repr=False)
+    companion_shadow: bool = True
 
     @property
     def units(self) -> UnitSystem:
@@ -85,8 +92,8 @@ class Snapshot:
 
     @property
     def companion(self) -> Sink | None:
-        """The companion (an opaque sphere): sink 2, or None."""
-        return self.sinks[1] if len(self.sinks) > 1 else None
+        """The companion (an opaque sphere): sink 2, or None (no sink 2, or ``companion_shadow`` False)."""
+        return self.sinks[1] if len(self.sinks) > 1 and self.companion_shadow else None
 
     def column(self, name: str) -> np.ndarray:
         """The gas column ``name`` as a numpy array in dump order (code units); InputError if unknown."""
@@ -265,7 +272,7 @@ def read_phantom(path, *, kappa=None, gamma=None, mu=None, bowen: dict | None = 
     # np.ascontiguousarray turning a 0-d value into shape (1,))
     particles = Particles(pos, h, np.broadcast_to(np.asarray(masses, dtype=np.float64), (n,)),
                           np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)), units)
-    ids = gas["iorig"].to_numpy(dtype=np.int64) if "iorig" in gas.columns else np.arange(n, dtype=np.int64)
+    ids = gas["iorig"].to_numpy(dtype=np.int64) if "iorig" in gas.columns else np.arange(1, n + 1, dtype=np.int64)
     time = float(params.get("time", 0.0))
     return Snapshot(
         particles=particles,
@@ -285,13 +292,17 @@ def read_phantom(path, *, kappa=None, gamma=None, mu=None, bowen: dict | None = 
 
 
 def write_phantom_with_tau(src_path, out_path, tau, *, column: str = "tau", overwrite: bool = False,
-                           dead_fill: float = DEAD_TAU_FILL) -> Path:
+                           dead_fill: float = DEAD_TAU_FILL, shadow_fill: float = SHADOW_TAU_FILL,
+                           keep_as: str | None = KEPT_TAU_COLUMN) -> Path:
     """Write a copy of the dump ``src_path`` to ``out_path`` with a float64 gas column ``column`` = ``tau``.
 
     ``tau`` is (N,) in dump order (all gas rows, dead ones included; dimensionless). An existing ``column``
-    (e.g. PHANTOM's own ``tau``) is replaced. NaN entries on dead particles (sphtau's DEAD_TAU) become
-    ``dead_fill`` (default -99, PHANTOM's value), because the format and sarracen take no NaN; NaN on a live
-    particle is an InputError. Refuses to replace an existing ``out_path`` unless ``overwrite``
+    (e.g. PHANTOM's own ``tau``) is kept as ``keep_as`` (default ``tau_phantom``; an existing ``keep_as``
+    column, the original of an earlier rewrite, is left as it is; None: replaced). The dump follows PHANTOM's
+    convention, not the API's: infinite tau (the companion's shadow) becomes ``shadow_fill`` (default 99, what
+    PHANTOM writes; tools such as sarracen's render fail on inf), and NaN entries on dead particles (sphtau's
+    DEAD_TAU) become ``dead_fill`` (default -99, PHANTOM's value), because the format and sarracen take no NaN;
+    NaN on a live particle is an InputError. Refuses to replace an existing ``out_path`` unless ``overwrite``
     (FileExistsError); the file is written to a temporary name and renamed, so a failure leaves no partial file.
     Returns the output path.
     """
@@ -312,6 +323,11 @@ def write_phantom_with_tau(src_path, out_path, tau, *, column: str = "tau", over
         if live_nan.any():
             raise InputError(f"tau: NaN at index {int(np.flatnonzero(live_nan)[0])} (a live particle)")
         t[nan] = float(dead_fill)
+    t[np.isinf(t)] = float(shadow_fill)
+    if keep_as is not None and column in gas.columns and keep_as not in gas.columns:
+        if len(keep_as) > 16:
+            raise InputError(f"keep_as: a PHANTOM tag has at most 16 characters, got {keep_as!r}")
+        gas[keep_as] = gas[column].to_numpy(dtype=np.float64)
     if "mass" in gas.columns and ("itype" in gas.columns or "apr_level" in gas.columns):
         gas = gas.drop(columns="mass")  # made by sarracen from massoftype; not a dump array
     gas[column] = t
