@@ -169,3 +169,42 @@ def test_atomic_write_renames_on_success_and_removes_on_failure(tmp_path):
                 raise exc("interrupted")
         assert target.read_bytes() == b"new"
         assert [q.name for q in tmp_path.iterdir()] == ["out.bin"]
+
+
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM"])
+def test_atomic_write_removes_temporaries_of_killed_writers(tmp_path, sig):
+    """A writer killed mid-write leaves .NAME.PID.tmp behind; the next write to the same target removes the
+    temporaries of dead processes, and only those (a live writer's, and other targets', stay)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from sphtau.io.atomic import atomic_write
+
+    target = tmp_path / "out.h5"
+    code = ("import os, sys, time; from sphtau.io.atomic import atomic_write\n"
+            "with atomic_write(sys.argv[1]) as tmp:\n"
+            "    tmp.write_bytes(b'half'); print(tmp, flush=True); time.sleep(60)\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in [os.path.dirname(os.path.dirname(
+        os.path.abspath(__import__("sphtau").__file__))), os.environ.get("PYTHONPATH", "")] if p))
+    killed = subprocess.Popen([sys.executable, "-c", code, str(target)], stdout=subprocess.PIPE, text=True, env=env)
+    stale = killed.stdout.readline().strip()
+    assert stale.endswith(f".out.h5.{killed.pid}.tmp")
+    killed.send_signal(getattr(signal, sig))
+    killed.wait(timeout=60)
+    killed.stdout.close()
+    assert os.path.exists(stale)                            # what the kill leaves
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        live_tmp = tmp_path / f".out.h5.{live.pid}.tmp"
+        live_tmp.write_bytes(b"being written")
+        other = tmp_path / f".other.h5.{killed.pid}.tmp"
+        other.write_bytes(b"another target")
+        with atomic_write(target) as tmp:
+            tmp.write_bytes(b"new")
+        assert target.read_bytes() == b"new"
+        assert not os.path.exists(stale) and live_tmp.exists() and other.exists()
+    finally:
+        live.kill()
+        live.wait()
