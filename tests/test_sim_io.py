@@ -195,3 +195,45 @@ def test_kepler_setup_from_config_with_units(tmp_path):
     assert res["time"] == 1.0 and (tmp_path / "snap_final.h5").exists()
     sep = np.linalg.norm(sim.sinks.x[0] - sim.sinks.x[1])
     assert sep == pytest.approx(4.0, rel=1e-4)
+
+
+# ------------------------------------------------------------------ snapshots that cannot be continued
+def _sod_toml(path, tmax, dt_output, n_cells_left=8, name="sod"):
+    path.write_text(f'[run]\ntmax = {tmax!r}\ndt_output = {dt_output!r}\noutput_dir = "out"\nname = "{name}"\n'
+                    f'[setup]\nkind = "sod"\nn_cells_left = {n_cells_left}\n')
+    return path
+
+
+def _damaged(tmp_path, edit):
+    sim = sod_tube(8, 4)
+    sim.initialise()
+    sim.gas.h[:5] = -sim.gas.h[:5]          # five dead particles
+    p = write_snapshot(sim, tmp_path / "bad.h5")
+    with h5py.File(p, "a") as f:
+        for k, fn in edit.items():
+            a = f["gas"][k][()]
+            fn(a)
+            f["gas"][k][...] = a
+    return p
+
+
+@pytest.mark.parametrize("edit, match", [
+    ({"x": lambda a: a.__setitem__((7, 1), np.nan)}, "gas/x is not finite at index 7"),
+    ({"x": lambda a: a.__setitem__((2, 0), np.nan)}, "gas/x is not finite at index 2"),     # a dead particle
+    ({"v": lambda a: a.__setitem__((9, 2), np.inf)}, "gas/v is not finite at index 9"),
+    ({"u": lambda a: a.__setitem__(11, np.nan)}, "gas/u is not finite at index 11"),
+    ({"m": lambda a: a.__setitem__(3, np.nan)}, "gas/m is not finite at index 3"),
+    ({"m": lambda a: a.__setitem__(13, 0.0)}, "gas/m must be > 0; 0.0 at index 13"),
+    ({"m": lambda a: a.__setitem__(1, -1.0)}, "gas/m must be > 0; -1.0 at index 1"),
+    ({"h": lambda a: a.__setitem__(slice(None), -1.0)}, "gas/h: none of the .* gas particles is live"),
+])
+def test_a_snapshot_with_an_impossible_state_is_refused(tmp_path, capsys, edit, match):
+    p = _damaged(tmp_path, edit)
+    with pytest.raises(InputError, match=f"^{p}: {match}"):
+        read_snapshot(p)
+    toml = _sod_toml(tmp_path / "c.toml", 1.0, 0.0)
+    capsys.readouterr()
+    assert cli.main(["sim", "run", str(toml), "--no-progress", "--restart", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(p) in err
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").glob("sod_*"))

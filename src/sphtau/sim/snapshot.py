@@ -15,6 +15,8 @@ root attributes    format, version, sphtau_version, time, nstep, dt_hydro, dt_ex
                    udist [cm], umass [g], utime [s], and JSON strings params (HydroParams), box, setup, config,
                    accretion (version 2: the accretion criteria and f_acc, see sphtau.sim.gravity.accrete),
                    cycle (with individual timesteps: the open block-step cycle, :mod:`sphtau.sim.blocksteps`).
+Files are written in the HDF5 >= 1.10 format with checksummed metadata and a Fletcher-32 checksum per dataset (older
+files without them are read as before); :func:`read_snapshot` turns any damaged or foreign file into one InputError.
 Everything the integrator needs is stored bit for bit (float64), so a run restarted from a snapshot continues
 exactly as the uninterrupted run. External forces and hooks are code, not state: pass them again on restart.
 Version-1 files (no ``/aux``) are read with an empty aux (apart from setup and config); a hook that needs its
@@ -42,6 +44,10 @@ GAS_FIELDS = ("x", "v", "u", "m", "h", "alpha", "ids") + GasState.DERIVED
 SINK_FIELDS = SinkState.FIELDS
 SCALARS = ("time", "nstep", "dt_hydro", "dt_ext", "dt_last", "epot")
 AUX_GROUP = "aux"
+# HDF5 file-format versions of the written snapshots: "v110" (HDF5 >= 1.10) checksums the metadata (and every dataset
+# carries a Fletcher-32 checksum), so that a damaged file is an error of the library, not a crash or a wrong value
+SNAPSHOT_LIBVER = ("v110", "latest")
+VECTOR_FIELDS = ("x", "v", "curlv", "a_sph", "a_ext", "spin", "a")   # (N, 3) arrays of /gas and /sinks
 
 
 def per_particle_aux(sim: Simulation) -> dict:
@@ -50,6 +56,16 @@ def per_particle_aux(sim: Simulation) -> dict:
     n = sim.gas.n
     return {k: v for k, v in sim.aux.items()
             if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == n and v.dtype.kind in "biuf"}
+
+
+def _dataset(group, name: str, data) -> None:
+    """A dataset with a Fletcher-32 checksum (HDF5 then refuses to read damaged data instead of returning it);
+    empty arrays cannot be chunked and are stored plainly."""
+    data = np.asarray(data)
+    if data.size:
+        group.create_dataset(name, data=data, chunks=data.shape, fletcher32=True)
+    else:
+        group.create_dataset(name, data=data)
 
 
 def write_snapshot(sim: Simulation, path, *, config: dict | None = None, overwrite: bool = True) -> Path:
@@ -63,7 +79,7 @@ def write_snapshot(sim: Simulation, path, *, config: dict | None = None, overwri
         raise FileExistsError(f"{path} exists; refusing to overwrite it")
     g, s, p = sim.gas, sim.sinks, sim.params
     with atomic_write(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", libver=SNAPSHOT_LIBVER) as f:
             f.attrs["format"] = FORMAT_NAME
             f.attrs["version"] = FORMAT_VERSION
             f.attrs["sphtau_version"] = __version__
@@ -81,52 +97,188 @@ def write_snapshot(sim: Simulation, path, *, config: dict | None = None, overwri
                 f.attrs["cycle"] = json.dumps(sim.cycle.to_dict())
             gg = f.create_group("gas")
             for k in GAS_FIELDS:
-                gg.create_dataset(k, data=getattr(g, k))
-            gg.create_dataset("pressure", data=sim.pressure())
-            gg.create_dataset("temperature", data=temperature(g.u, sim.units, p.gamma, p.mu))
+                _dataset(gg, k, getattr(g, k))
+            _dataset(gg, "pressure", sim.pressure())
+            _dataset(gg, "temperature", temperature(g.u, sim.units, p.gamma, p.mu))
             sg = f.create_group("sinks")
             for k in SINK_FIELDS:
-                sg.create_dataset(k, data=getattr(s, k))
+                _dataset(sg, k, getattr(s, k))
             ag = f.create_group(AUX_GROUP)
             for k, v in per_particle_aux(sim).items():
-                ag.create_dataset(k, data=v)
+                _dataset(ag, k, v)
     return path
+
+
+# what h5py, json and numpy raise on a damaged or foreign file (truncated: OSError; flipped bytes: IndexError,
+# KeyError, ValueError, TypeError, UnicodeDecodeError; a corrupted shape: MemoryError, OverflowError)
+READ_ERRORS = (OSError, KeyError, IndexError, ValueError, TypeError, AttributeError, RuntimeError, MemoryError,
+               OverflowError)
+
+
+def _unreadable(path: Path, reason: str) -> InputError:
+    reason = " ".join(str(reason).split()) or "unknown reason"
+    return InputError(f"{path}: not a readable sphtau snapshot ({reason})")
+
+
+def _reason(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+UNDEFINED_ADDRESS = 0xFFFFFFFFFFFFFFFF
+
+
+def hdf5_end_of_file(path: Path) -> int | None:
+    """The end-of-file address that the HDF5 superblock at offset 0 of ``path`` records (base address included),
+    or None where the file has no such superblock or it leaves the address undefined. A complete file is exactly
+    that long: HDF5 finds a shorter (truncated) file itself, and this tells a longer one (trailing bytes)."""
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if len(head) < 12 or not head.startswith(HDF5_SIGNATURE):
+        return None
+    version = head[8]
+    if version in (0, 1):
+        size_off, base_at = head[13], 24 if version == 0 else 28
+    elif version in (2, 3):
+        size_off, base_at = head[9], 12
+    else:
+        return None
+    if size_off not in (2, 4, 8) or len(head) < base_at + 3 * size_off:
+        return None
+    base = int.from_bytes(head[base_at:base_at + size_off], "little")
+    eof_at = base_at + 2 * size_off
+    eof = int.from_bytes(head[eof_at:eof_at + size_off], "little")
+    if eof == UNDEFINED_ADDRESS or base == UNDEFINED_ADDRESS:
+        return None
+    return base + eof
+
+
+def _read_file(path: Path) -> tuple:
+    """The raw content of a sphtau snapshot: (gas, sinks, aux, attrs) dicts of arrays and attributes."""
+    import h5py
+
+    size = path.stat().st_size
+    if not h5py.is_hdf5(path):
+        raise _unreadable(path, "empty file" if size == 0 else "not an HDF5 file")
+    eof = hdf5_end_of_file(path)
+    if eof is not None and size > eof:
+        raise _unreadable(path, f"{size - eof} bytes after the end of the HDF5 data at byte {eof}")
+    with h5py.File(path, "r") as f:
+        fmt = f.attrs.get("format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode("utf-8", "replace")
+        if fmt != FORMAT_NAME:
+            raise _unreadable(path, f"format attribute {fmt!r}, expected {FORMAT_NAME!r}")
+        version = int(f.attrs["version"])
+        if version > FORMAT_VERSION:
+            raise InputError(f"{path}: snapshot version {version} is newer than this sphtau reads")
+        for grp in ("gas", "sinks"):
+            if grp not in f or not isinstance(f[grp], h5py.Group):
+                raise _unreadable(path, f"no group /{grp}")
+        missing = [f"{grp}/{k}" for grp, keys in (("gas", GAS_FIELDS), ("sinks", SINK_FIELDS)) for k in keys
+                   if k not in f[grp]]
+        if missing:
+            raise _unreadable(path, f"missing dataset {missing[0]}")
+        gas_d = {k: np.asarray(f["gas"][k][()]) for k in GAS_FIELDS}
+        sink_d = {k: np.asarray(f["sinks"][k][()]) for k in SINK_FIELDS}
+        aux_d = {k: np.asarray(f[AUX_GROUP][k][()]) for k in f[AUX_GROUP]} if AUX_GROUP in f else {}
+        attrs = {k: f.attrs[k] for k in f.attrs}
+    missing = [k for k in SCALARS + ("udist", "umass", "utime", "params", "box", "setup", "config") if k not in attrs]
+    if missing:
+        raise _unreadable(path, f"missing attribute {missing[0]}")
+    return gas_d, sink_d, aux_d, attrs
+
+
+def _check_shapes(path: Path, gas_d: dict, sink_d: dict) -> None:
+    """Every gas (sink) array has the gas (sink) length and its field's trailing shape."""
+    for grp, d, key in (("gas", gas_d, "x"), ("sinks", sink_d, "x")):
+        x = d[key]
+        if x.ndim != 2 or x.shape[1] != 3:
+            raise _unreadable(path, f"{grp}/x has shape {x.shape}, expected (N, 3)")
+        n = x.shape[0]
+        for k, v in d.items():
+            want = (n, 3) if k in VECTOR_FIELDS else (n,)
+            if v.shape != want or v.dtype.kind not in "biuf":
+                raise _unreadable(path, f"{grp}/{k} has shape {v.shape} ({v.dtype}), expected {want}")
+
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+def check_gas_state(path: Path, gas_d: dict) -> None:
+    """A state the engine can continue: finite x, v, u, m and h, masses > 0 and, unless the file holds no gas at
+    all, at least one live particle (h > 0). InputError naming the file, the field and the first bad index."""
+    for k in ("x", "v", "u", "m", "h"):
+        bad = ~np.isfinite(gas_d[k])
+        if bad.ndim > 1:
+            bad = bad.any(axis=1)
+        if bad.any():
+            i = _first(bad)
+            raise InputError(f"{path}: gas/{k} is not finite at index {i} ({gas_d[k][i]!r})")
+    if (gas_d["m"] <= 0).any():
+        i = _first(gas_d["m"] <= 0)
+        raise InputError(f"{path}: gas/m must be > 0; {float(gas_d['m'][i])!r} at index {i}")
+    if (gas_d["h"] == 0).any():
+        raise InputError(f"{path}: gas/h must not be 0 (< 0 marks dead particles); 0 at index {_first(gas_d['h'] == 0)}")
+    n = gas_d["x"].shape[0]
+    if n and not (gas_d["h"] > 0).any():
+        raise InputError(f"{path}: gas/h: none of the {n} gas particles is live (h > 0 at none of them)")
 
 
 def read_snapshot(path, *, external=(), hooks=()) -> Simulation:
     """Rebuild the Simulation stored by :func:`write_snapshot` (ready to step: no re-initialisation needed).
-    ``external`` and ``hooks`` as for :class:`Simulation`."""
-    import h5py
+    ``external`` and ``hooks`` as for :class:`Simulation`.
 
+    The file is checked on the way in: FileNotFoundError if it does not exist; InputError ``"<path>: not a
+    readable sphtau snapshot (<reason>)"`` for anything that is not an intact sphtau snapshot (empty, truncated or
+    damaged files, other formats, missing datasets or attributes, unreadable parameters); InputError naming the
+    file, the field and the first bad index for a state that cannot be continued (see :func:`check_gas_state`)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such snapshot")
-    with h5py.File(path, "r") as f:
-        if f.attrs.get("format") != FORMAT_NAME:
-            raise InputError(f"{path}: not a sphtau simulation snapshot (format {f.attrs.get('format')!r})")
-        if int(f.attrs["version"]) > FORMAT_VERSION:
-            raise InputError(f"{path}: snapshot version {int(f.attrs['version'])} is newer than this sphtau reads")
-        gas_d = {k: f["gas"][k][()] for k in GAS_FIELDS}
-        sink_d = {k: f["sinks"][k][()] for k in SINK_FIELDS}
-        aux_d = {k: f[AUX_GROUP][k][()] for k in f[AUX_GROUP]} if AUX_GROUP in f else {}
-        attrs = {k: f.attrs[k] for k in f.attrs}
+    if path.is_dir():
+        raise _unreadable(path, "a directory")
+    try:
+        gas_d, sink_d, aux_d, attrs = _read_file(path)
+        _check_shapes(path, gas_d, sink_d)
+    except InputError:
+        raise
+    except READ_ERRORS as exc:
+        raise _unreadable(path, _reason(exc)) from None
+    check_gas_state(path, gas_d)
+    try:
+        return _build(path, gas_d, sink_d, aux_d, attrs, external, hooks)
+    except InputError as exc:
+        msg = str(exc)
+        if msg.startswith(str(path)):
+            raise
+        raise _unreadable(path, msg) from None
+    except READ_ERRORS as exc:
+        raise _unreadable(path, _reason(exc)) from None
+
+
+def _build(path: Path, gas_d: dict, sink_d: dict, aux_d: dict, attrs: dict, external, hooks) -> Simulation:
     params = HydroParams.from_dict(json.loads(attrs["params"]))
     bd = json.loads(attrs["box"])
     box = Box(bd["lo"], bd["hi"], bd["periodic"])
     units = UnitSystem(float(attrs["udist"]), float(attrs["umass"]), float(attrs["utime"]))
     gas = GasState(gas_d["x"], gas_d["v"], gas_d["u"], gas_d["m"], gas_d["h"], gas_d["alpha"], gas_d["ids"])
     for k in GasState.DERIVED:
-        setattr(gas, k, np.ascontiguousarray(gas_d[k]))
+        setattr(gas, k, np.ascontiguousarray(gas_d[k], dtype=np.float64))
     sinks = SinkState(sink_d["x"], sink_d["v"], sink_d["m"], sink_d["racc"], sink_d["hsoft"], sink_d["luminosity"])
-    sinks.macc = np.ascontiguousarray(sink_d["macc"])
-    sinks.spin = np.ascontiguousarray(sink_d["spin"])
-    sinks.a = np.ascontiguousarray(sink_d["a"])
+    sinks.macc = np.ascontiguousarray(sink_d["macc"], dtype=np.float64)
+    sinks.spin = np.ascontiguousarray(sink_d["spin"], dtype=np.float64)
+    sinks.a = np.ascontiguousarray(sink_d["a"], dtype=np.float64)
     sim = Simulation(gas, sinks, params, box, units, external=external, hooks=hooks, time=float(attrs["time"]))
     sim.nstep = int(attrs["nstep"])
     for k in ("dt_hydro", "dt_ext", "dt_last", "epot"):
         setattr(sim, k, float(attrs[k]))
-    sim.aux["setup"] = json.loads(attrs["setup"])
-    sim.aux["config"] = json.loads(attrs["config"])
+    if not (math.isfinite(sim.time) and sim.nstep >= 0):
+        raise InputError(f"{path}: not a readable sphtau snapshot (time {sim.time!r}, step {sim.nstep})")
+    sim.aux["setup"] = _json_dict(path, attrs, "setup")
+    sim.aux["config"] = _json_dict(path, attrs, "config")
     if "accretion" in attrs:                         # absent in version 1: the engine default ("bound") stays
         acc = json.loads(attrs["accretion"])
         sim.accretion_criteria = acc["criteria"]
@@ -141,6 +293,13 @@ def read_snapshot(path, *, external=(), hooks=()) -> Simulation:
             raise InputError(f"{path}: aux/{k} has shape {v.shape}, expected first axis {gas.n} (the gas length)")
         sim.aux[k] = np.ascontiguousarray(v)
     return sim
+
+
+def _json_dict(path: Path, attrs: dict, key: str) -> dict:
+    d = json.loads(attrs[key])
+    if not isinstance(d, dict):
+        raise InputError(f"{path}: not a readable sphtau snapshot (attribute {key} is not a JSON object)")
+    return d
 
 
 def write_phantom_dump(sim: Simulation, path, *, overwrite: bool = True) -> Path:
