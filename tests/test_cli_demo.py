@@ -29,3 +29,25 @@ def test_demo_refuses_bad_sizes_in_one_line(capsys):
     assert main(["demo", "--particles", "10", "--no-figure"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("sphtau: error: --particles") and err.count("\n") == 1
+
+
+def test_demo_refuses_to_overwrite_its_figure_without_force(tmp_path, capsys):
+    """An existing DIR/demo_slices.png is refused before any work (one line, exit 2); --force overwrites it."""
+    import time
+
+    fig = tmp_path / "demo_slices.png"
+    fig.write_bytes(b"my figure")
+    t0 = time.perf_counter()
+    assert main(["demo", "--particles", "1000", "--order", "1", "--sample", "20", "--output", str(tmp_path)]) == 2
+    assert time.perf_counter() - t0 < 5.0                   # refused before the model is built
+    captured = capsys.readouterr()
+    assert captured.err.startswith("sphtau: error: ") and captured.err.count("\n") == 1
+    assert str(fig) in captured.err and "--force" in captured.err and captured.out == ""
+    assert fig.read_bytes() == b"my figure"
+    # --no-figure writes nothing, so it runs
+    assert main(["demo", "--particles", "1000", "--order", "1", "--sample", "20", "--output", str(tmp_path),
+                 "--no-figure"]) == 0
+    assert fig.read_bytes() == b"my figure"
+    assert main(["demo", "--particles", "1000", "--order", "1", "--sample", "20", "--output", str(tmp_path),
+                 "--force"]) == 0
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -4,8 +4,8 @@ from __future__ import annotations
 import os
 import sys
 
-from .common import (MODEL_PARTICLES, Status, add_interpolation_options, add_order_option, add_threads_option, check_model_particles,
-                     check_order, set_threads)
+from .common import (MODEL_PARTICLES, Status, add_force_option, add_interpolation_options, add_order_option,
+                     add_threads_option, check_model_particles, check_order, set_threads)
 
 DEMO_METHOD = "exact"  # the demo's default ray integrator
 
@@ -13,6 +13,7 @@ import numpy as np
 
 DEMO_EXTENT_SEPARATIONS = 2.0   # half-width of the demo figure's slices, in binary separations
 DEMO_EXTENT = 10.0              # ... without a companion [code length]
+DEMO_FIGURE = "demo_slices.png"  # the figure's file name in --output
 
 
 def register(sub) -> None:
@@ -33,12 +34,16 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the model and of the subsample (default 0)")
     p.add_argument("--output", default="sphtau-demo", help="directory for the figure (default ./sphtau-demo)")
     p.add_argument("--no-figure", action="store_true", help="skip the figure")
+    add_force_option(p, help=f"overwrite an existing {DEMO_FIGURE} in --output")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     check_model_particles(args.particles)
     check_order(args)
+    figure = os.path.join(args.output, DEMO_FIGURE)
+    if not args.no_figure and os.path.exists(figure) and not args.force:    # refused before any work
+        raise FileExistsError(f"{figure} exists; pass --force to overwrite it or choose another --output")
     set_threads(args.threads)
     from .. import api
     from ..models import binary_wind
@@ -100,7 +105,7 @@ def run(args) -> int:
         comp = None if model.companion is None else model.companion.position
         extent = DEMO_EXTENT if comp is None else DEMO_EXTENT_SEPARATIONS * float(np.linalg.norm(comp - model.star.position))
         path = structure_figure(p, tree, {"rho": None, "kappa": p.kappa, "tau": tau_for_display(tau, p.alive)},
-                                os.path.join(args.output, "demo_slices.png"), source_position=model.star.position,
+                                figure, source_position=model.star.position,
                                 companion_position=comp, extent=extent, frame="world", profile=False,
                                 mask_radius=model.star.radius, title="sphtau demo: the built-in binary wind model")
         status.done()
