@@ -197,6 +197,31 @@ def test_kepler_setup_from_config_with_units(tmp_path):
     assert sep == pytest.approx(4.0, rel=1e-4)
 
 
+# ------------------------------------------------------------------ the end state on disk
+@pytest.mark.parametrize("tmax, dt_output", [(0.3, 0.1), (0.6, 0.2), (0.7, 0.1), (0.35, 0.1)])
+def test_the_end_state_is_on_disk_whatever_the_float_arithmetic(tmp_path, tmax, dt_output):
+    """tmax = 0.3 is output 3 of dt_output = 0.1 although 3 * 0.1 > 0.3 in floating point; 0.35 ends in a final."""
+    from sphtau.sim.run import output_index
+
+    cfg = parse_config({"run": {"tmax": tmax, "dt_output": dt_output, "output_dir": str(tmp_path)},
+                        "setup": {"kind": "kepler", "m1": 1.0, "m2": 0.5, "separation": 1.0},
+                        "hydro": {"dtmax": 0.03}})
+    sim = build_simulation(cfg)
+    res = run_simulation(sim, cfg, progress=False)
+    k = output_index(tmax, dt_output)
+    names = sorted(p.name for p in tmp_path.glob("snap_*.h5"))
+    assert names[:k + 1] == [f"snap_{i:05d}.h5" for i in range(k + 1)]
+    assert len(res["files"]) == len(names)
+    last = read_snapshot(tmp_path / names[-1])
+    assert last.time == pytest.approx(tmax, rel=1e-12) and last.time == res["time"] and last.nstep == sim.nstep
+    if abs(tmax - round(tmax / dt_output) * dt_output) < 1e-9:
+        assert names[-1] == f"snap_{k:05d}.h5" and k == round(tmax / dt_output)
+    else:
+        assert names[-1] == "snap_final.h5"
+    for i in range(k + 1):
+        assert read_snapshot(tmp_path / f"snap_{i:05d}.h5").time == pytest.approx(i * dt_output, rel=1e-12)
+
+
 # ------------------------------------------------------------------ snapshots that cannot be continued
 def _sod_toml(path, tmax, dt_output, n_cells_left=8, name="sod"):
     path.write_text(f'[run]\ntmax = {tmax!r}\ndt_output = {dt_output!r}\noutput_dir = "out"\nname = "{name}"\n'

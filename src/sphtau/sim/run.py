@@ -94,9 +94,20 @@ def _log_row(sim: Simulation) -> list:
             tm["force"], tm["ext"], tm["step"]]
 
 
+def on_time(a: float, b: float) -> bool:
+    """Whether times ``a`` and ``b`` are the same within TIME_RTOL (relative, absolute below 1)."""
+    return abs(a - b) <= TIME_RTOL * max(1.0, abs(a), abs(b))
+
+
 def output_index(t: float, dt_output: float) -> int:
-    """Index k of the last output time k * dt_output <= t (within TIME_RTOL)."""
-    return int(math.floor(t / dt_output * (1 + TIME_RTOL) + TIME_RTOL))
+    """Index k of the last output time k * dt_output <= t (within TIME_RTOL: t = 0.3 is output 3 of
+    dt_output = 0.1 although 3 * 0.1 = 0.30000000000000004)."""
+    k = max(int(math.floor(t / dt_output)), 0)
+    if on_time((k + 1) * dt_output, t):
+        k += 1
+    while k > 0 and k * dt_output > t and not on_time(k * dt_output, t):
+        k -= 1
+    return k
 
 
 def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, stream=sys.stderr) -> dict:
@@ -114,11 +125,18 @@ def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, strea
         if cfg.phantom_dumps and sim.gas.n:
             files.append(write_phantom_dump(sim, out / f"{name}_{label}"))
 
+    def output_file(t: float):
+        """The output snapshot of time t, or None when t is not an output time."""
+        if dto <= 0:
+            return None
+        k = output_index(t, dto)
+        return out / f"{name}_{k:05d}.h5" if on_time(t, k * dto) else None
+
     t_start = sim.time
     dto = cfg.dt_output
     if dto > 0:
         k = output_index(sim.time, dto)
-        if abs(sim.time - k * dto) <= TIME_RTOL * max(1.0, abs(sim.time)) and not (out / f"{name}_{k:05d}.h5").exists():
+        if output_file(sim.time) is not None and not output_file(sim.time).exists():
             snap(f"{k:05d}")
         next_k = k + 1
     log_path = out / f"{name}_log.tsv"
@@ -140,8 +158,11 @@ def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, strea
         try:
             while sim.time < cfg.tmax * (1 - TIME_RTOL) and nsteps < cfg.max_steps:
                 target = cfg.tmax
+                t_out = None
                 if dto > 0:
-                    target = min(target, next_k * dto)
+                    t_out = next_k * dto
+                    if t_out < target or on_time(t_out, target):
+                        target = t_out          # the output at tmax lands on k * dt_output, as in a longer run
                 t_before = sim.time
                 if sim.params.individual_timesteps:     # block steps: one cycle per output interval
                     if sim.cycle_done():
@@ -160,7 +181,7 @@ def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, strea
                 nsteps += 1
                 log.write("\t".join(repr(float(v)) if isinstance(v, float) else str(v) for v in _log_row(sim))
                           + "\n")  # float(): numpy 2 reprs np.float64 as "np.float64(...)"
-                if dto > 0 and land and target == next_k * dto:
+                if t_out is not None and land and on_time(target, t_out):
                     snap(f"{next_k:05d}")
                     next_k += 1
                 if bar is not None:
@@ -176,7 +197,9 @@ def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, strea
                 bar.close()
     if interrupted:
         snap("interrupted")
-    elif dto <= 0 or abs(sim.time - output_index(sim.time, dto) * dto) > TIME_RTOL * max(1.0, abs(sim.time)):
-        snap("final")
+    else:                               # the end state is always on disk: as an output or as <name>_final.h5
+        f_end = output_file(sim.time)
+        if f_end is None or not f_end.exists():
+            snap("final")
     return {"steps": nsteps, "wall": _time.perf_counter() - wall0, "files": [str(f) for f in files],
             "interrupted": interrupted, "time": sim.time, "log": str(log_path)}
