@@ -197,7 +197,73 @@ def test_kepler_setup_from_config_with_units(tmp_path):
     assert sep == pytest.approx(4.0, rel=1e-4)
 
 
-# ------------------------------------------------------------------ the end state on disk
+# ------------------------------------------------------------------ output folders, end state, log, bad snapshots
+def sod_cfg(tmp, tmax, dt_output):
+    """A small Sod tube run (built by build_simulation) into ``tmp``."""
+    return parse_config({"run": {"tmax": tmax, "dt_output": dt_output, "output_dir": str(tmp), "name": "run"},
+                         "setup": {"kind": "sod", "n_cells_left": 8}})
+
+
+def _sod_toml(path, tmax, dt_output, n_cells_left=8, name="sod"):
+    path.write_text(f'[run]\ntmax = {tmax!r}\ndt_output = {dt_output!r}\noutput_dir = "out"\nname = "{name}"\n'
+                    f'[setup]\nkind = "sod"\nn_cells_left = {n_cells_left}\n')
+    return path
+
+
+def _log_rows(path):
+    rows = path.read_text().splitlines()
+    assert rows[0].split("\t") == list(LOG_COLUMNS)
+    assert all(r.split("\t") != list(LOG_COLUMNS) for r in rows[1:]), "a second header"
+    return [r.split("\t") for r in rows[1:]]
+
+
+def test_run_into_a_folder_holding_an_earlier_run_is_refused(tmp_path, capsys):
+    """A second run into the folder of the first would overwrite its snapshots and mix two runs in the log: it is
+    refused unless --force (start clean: only that run's files go) or --restart of the same configuration."""
+    first = _sod_toml(tmp_path / "a.toml", 0.04, 0.01)
+    assert cli.main(["sim", "run", str(first), "--no-progress"]) == 0
+    out = tmp_path / "out"
+    (out / "notes.txt").write_text("mine")
+    (out / "other_00001.h5").write_bytes(b"another run's file")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {"sod_00000.h5", "sod_00004.h5", "sod_log.tsv"} <= set(before)
+    second = _sod_toml(tmp_path / "b.toml", 0.01, 0.01, n_cells_left=6)
+    capsys.readouterr()
+    assert cli.main(["sim", "run", str(second), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(out) in err and "--force" in err and "--restart" in err, err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before          # nothing touched
+    # a restart with another configuration is refused too
+    assert cli.main(["sim", "run", str(second), "--no-progress", "--restart", str(out / "sod_00001.h5")]) == 2
+    assert "another configuration" in capsys.readouterr().err
+    # --force: the earlier run's snapshots and log are removed first, nothing else
+    assert cli.main(["sim", "run", str(second), "--no-progress", "--force"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert names == {"sod_00000.h5", "sod_00001.h5", "sod_log.tsv", "notes.txt", "other_00001.h5"}
+    assert (out / "notes.txt").read_text() == "mine"
+    steps = [int(r[0]) for r in _log_rows(out / "sod_log.tsv")]
+    assert steps == list(range(1, len(steps) + 1))
+    # --restart of the same configuration continues the run and its log
+    longer = _sod_toml(tmp_path / "c.toml", 0.02, 0.01, n_cells_left=6)
+    assert cli.main(["sim", "run", str(longer), "--no-progress", "--restart", str(out / "sod_00001.h5")]) == 0
+    steps = [int(r[0]) for r in _log_rows(out / "sod_log.tsv")]
+    assert steps == list(range(1, len(steps) + 1)) and steps[-1] == read_snapshot(out / "sod_00002.h5").nstep
+
+
+def test_run_simulation_refuses_an_earlier_run_unless_forced(tmp_path):
+    cfg = cfg_for(tmp_path, 0.02, 0.01)
+    sim = sod_tube(8, 4)
+    sim.initialise()
+    run_simulation(sim, cfg, progress=False)
+    fresh = sod_tube(8, 4)
+    fresh.initialise()
+    with pytest.raises(InputError, match="holds an earlier run 'run'"):
+        run_simulation(fresh, cfg_for(tmp_path, 0.01, 0.01), progress=False)
+    res = run_simulation(fresh, cfg_for(tmp_path, 0.01, 0.01), progress=False, force=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run_00000.h5", "run_00001.h5", "run_log.tsv"]
+    assert len(_log_rows(tmp_path / "run_log.tsv")) == res["steps"]
+
+
 @pytest.mark.parametrize("tmax, dt_output", [(0.3, 0.1), (0.6, 0.2), (0.7, 0.1), (0.35, 0.1)])
 def test_the_end_state_is_on_disk_whatever_the_float_arithmetic(tmp_path, tmax, dt_output):
     """tmax = 0.3 is output 3 of dt_output = 0.1 although 3 * 0.1 > 0.3 in floating point; 0.35 ends in a final."""
@@ -222,11 +288,76 @@ def test_the_end_state_is_on_disk_whatever_the_float_arithmetic(tmp_path, tmax, 
         assert read_snapshot(tmp_path / f"snap_{i:05d}.h5").time == pytest.approx(i * dt_output, rel=1e-12)
 
 
-# ------------------------------------------------------------------ snapshots that cannot be continued
-def _sod_toml(path, tmax, dt_output, n_cells_left=8, name="sod"):
-    path.write_text(f'[run]\ntmax = {tmax!r}\ndt_output = {dt_output!r}\noutput_dir = "out"\nname = "{name}"\n'
-                    f'[setup]\nkind = "sod"\nn_cells_left = {n_cells_left}\n')
-    return path
+KILLED_RUN = """
+import os, signal, sys
+from sphtau.io.atomic import atomic_write
+from sphtau.sim.config import parse_config
+import sphtau.sim.run as R
+out, mode, at = sys.argv[1], sys.argv[2], int(sys.argv[3])
+cfg = parse_config({"run": {"tmax": %(tmax)r, "dt_output": %(dt)r, "output_dir": out, "name": "run"},
+                    "setup": {"kind": "sod", "n_cells_left": 8}})
+sim = R.build_simulation(cfg)
+if mode == "step":                     # SIGKILL in the middle of step `at`
+    def hook(sim, tree):
+        if sim.nstep == at - 1:
+            os.kill(os.getpid(), signal.SIGKILL)
+    sim.hooks.append(hook)
+else:                                  # SIGKILL while the snapshot `at` is being written
+    write = R.write_snapshot
+    def killed_write(sim, path, **kw):
+        if path.name == f"run_{at:05d}.h5":
+            with atomic_write(path) as tmp:
+                tmp.write_bytes(b"half a snapshot")
+                os.kill(os.getpid(), signal.SIGKILL)
+        return write(sim, path, **kw)
+    R.write_snapshot = killed_write
+R.run_simulation(sim, cfg, progress=False)
+"""
+
+
+@pytest.mark.parametrize("mode, at", [("step", 6), ("snapshot", 2)])
+def test_the_log_survives_sigkill_and_a_restart_continues_it(tmp_path, mode, at):
+    """A run killed (SIGKILL) mid-step or mid-snapshot keeps every logged row and the header; restarting from
+    run_00001.h5 cuts the log back to that snapshot's step and continues it: the log is then the log of an
+    uninterrupted run (conserved quantities bit for bit), and the killed write's temporary file is gone."""
+    import subprocess
+    import sys
+
+    tmax, dt = 0.16, 0.04
+    ref = tmp_path / "ref"
+    cfg = sod_cfg(ref, tmax, dt)
+    run_simulation(build_simulation(cfg), cfg, progress=False)
+    ref_rows = _log_rows(ref / "run_log.tsv")
+    snap1 = read_snapshot(ref / "run_00001.h5").nstep
+    assert 1 < snap1 < 5 and read_snapshot(ref / "run_00002.h5").nstep < len(ref_rows)   # kills after output 1
+    out = tmp_path / "killed"
+    script = tmp_path / "killed_run.py"
+    script.write_text(KILLED_RUN % {"tmax": tmax, "dt": dt})
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in [os.path.dirname(os.path.dirname(
+        os.path.abspath(__import__("sphtau").__file__))), os.environ.get("PYTHONPATH", "")] if p))
+    proc = subprocess.run([sys.executable, str(script), str(out), mode, str(at)], env=env, timeout=600,
+                          capture_output=True, text=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    rows = _log_rows(out / "run_log.tsv")
+    logged = at - 1 if mode == "step" else read_snapshot(ref / f"run_{at:05d}.h5").nstep   # every row before the kill
+    assert [r[:15] for r in rows] == [r[:15] for r in ref_rows[:logged]]
+    stale = list(out.glob(".run_*.tmp"))
+    assert len(stale) == (mode == "snapshot")
+    run_simulation(read_snapshot(out / "run_00001.h5"), sod_cfg(out, tmax, dt), progress=False)
+    rows = _log_rows(out / "run_log.tsv")
+    assert [r[:15] for r in rows] == [r[:15] for r in ref_rows]
+    assert not list(out.glob(".run_*.tmp"))
+    same_state(ref / "run_00004.h5", out / "run_00004.h5")
+
+
+def test_a_restart_appends_a_header_to_an_empty_log(tmp_path):
+    cfg = sod_cfg(tmp_path, 0.02, 0.01)
+    run_simulation(build_simulation(cfg), cfg, progress=False)
+    n = len(_log_rows(tmp_path / "run_log.tsv"))
+    (tmp_path / "run_log.tsv").write_text("")
+    run_simulation(read_snapshot(tmp_path / "run_00001.h5"), cfg, progress=False)
+    rows = _log_rows(tmp_path / "run_log.tsv")
+    assert int(rows[0][0]) == read_snapshot(tmp_path / "run_00001.h5").nstep + 1 and int(rows[-1][0]) == n
 
 
 def _damaged(tmp_path, edit):
@@ -262,3 +393,19 @@ def test_a_snapshot_with_an_impossible_state_is_refused(tmp_path, capsys, edit, 
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and str(p) in err
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").glob("sod_*"))
+
+
+def test_continue_log_keeps_the_rows_up_to_the_restart_step(tmp_path):
+    """Rows after the snapshot's step and a row cut short by a kill are dropped; a missing header is restored."""
+    from sphtau.sim.run import continue_log
+
+    def row(i):
+        return "\t".join([str(i)] + ["0.5"] * (len(LOG_COLUMNS) - 1))
+
+    log = tmp_path / "run_log.tsv"
+    log.write_text("\n".join(row(i) for i in range(1, 8)) + "\n" + row(8)[:-3])
+    continue_log(log, 5)
+    assert log.read_text() == "\t".join(LOG_COLUMNS) + "\n" + "".join(row(i) + "\n" for i in range(1, 6))
+    before = log.stat().st_mtime_ns
+    continue_log(log, 9)                      # nothing to cut: untouched
+    assert log.stat().st_mtime_ns == before and not list(tmp_path.glob(".*.tmp"))

@@ -18,10 +18,16 @@ def register(sub) -> None:
     s = p.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
     r = s.add_parser("run", help="run a simulation from a TOML configuration",
                      description="Run the simulation described by CONFIG (see sphtau.sim.config for the keys). "
-                                 "Ctrl-C stops after the current step and writes <name>_interrupted.h5.")
+                                 "Ctrl-C stops after the current step and writes <name>_interrupted.h5. An output "
+                                 "folder holding an earlier run of the same name is refused unless --force (start "
+                                 "afresh) or --restart (continue it).")
     r.add_argument("config", help="TOML configuration file")
     r.add_argument("--restart", metavar="SNAPSHOT", default=None,
-                   help="continue from this sphtau snapshot (.h5) instead of the configured setup")
+                   help="continue from this sphtau snapshot (.h5) of the same configuration instead of the "
+                        "configured setup (the log keeps its rows up to the snapshot's step)")
+    add_force_option(r, help="start afresh in an output folder that holds an earlier run of the same name (its "
+                             "snapshots and log are removed first; without --force or --restart such a folder is "
+                             "refused)")
     add_threads_option(r, help="numba threads (overrides [run] threads)")
     add_no_progress_option(r)
     r.set_defaults(func=run)
@@ -77,7 +83,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from .. import wind  # noqa: F401  (registers [setup] kind = "wind" with the engine's setup registry)
     from ..sim.config import load_config
-    from ..sim.run import build_simulation, restart_simulation, run_simulation
+    from ..sim.run import build_simulation, prepare_output, restart_simulation, run_simulation
 
     cfg = load_config(args.config)
     if args.threads is not None:
@@ -85,13 +91,17 @@ def run(args) -> int:
         cfg.threads = args.threads      # overrides [run] threads (run_simulation sets it again)
     else:
         set_threads(cfg.threads)        # [run] threads, checked by load_config
+    resume = bool(args.restart) or cfg.setup.get("kind") == "snapshot"     # continuing a snapshot
+    if not args.force:                  # refuse a folder holding another run before anything is built
+        prepare_output(None, cfg, resume=resume, check_config=False)
     if args.restart:
         sim = restart_simulation(args.restart)
     else:
         sim = build_simulation(cfg)
     print(f"sphtau sim: {sim.gas.n_live} gas particles, {sim.sinks.n} sinks, t = {sim.time:.6g} -> {cfg.tmax:.6g}, "
           f"output in {cfg.output_dir}", file=sys.stderr)
-    res = run_simulation(sim, cfg, progress=not args.no_progress)
+    res = run_simulation(sim, cfg, progress=not args.no_progress, force=args.force,
+                         resume=resume)
     state = "interrupted" if res["interrupted"] else "done"
     print(f"sphtau sim: {state} at t = {res['time']:.6g} after {res['steps']} steps in {res['wall']:.1f} s; "
           f"wrote {len(res['files'])} files, log {res['log']}", file=sys.stderr)

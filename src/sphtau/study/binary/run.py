@@ -321,7 +321,9 @@ def run_case(plan: Plan, case: Case, out_dir: Path, *, progress: bool = True) ->
         else:
             sim = build_simulation(rc)
             t_from = 0.0
-        res = run_simulation(sim, rc, progress=progress)
+        # continued from its latest snapshot (setup checked above), or started clean: a folder with no
+        # readable snapshot holds at most the log of a run killed before its first one
+        res = run_simulation(sim, rc, progress=progress, force=not snaps, check_config=False)
         timing.append({"t_from": t_from, "t_to": res["time"], "steps": res["steps"],
                        "wall_s": _time.perf_counter() - wall0, "n_live_end": int(sim.gas.n_live)})
         timing_path.write_text(json.dumps(timing, indent=1))
