@@ -5,7 +5,8 @@
 Cases (each run with the global step and with ``individual_timesteps = true``, alternating, min and median of
 the repeats): a Sedov blast (12^3 cells, t = 0.05: cold ambient gas whose Courant step is ~100x the blast's) and
 a warm gas ball falling onto a tight binary (the conservation test's setup at 10^3 cells, t = 0.2: the tidal and
-force limits near the sinks). Prints wall time, hydro (sub)steps, particle evaluations (the sum of active
+force limits near the sinks); the binary wind preset (thesis Table 4.1, attenuated, tau order 3) at q = 3 in a
+domain filled to 10 au over a quarter orbit (tau at the active particles only with individual steps). Prints wall time, hydro (sub)steps, particle evaluations (the sum of active
 particles over steps: the work of density and forces), the energy error and the wall ratio global / individual.
 """
 from __future__ import annotations
@@ -43,13 +44,24 @@ def infall(block: bool):
     return sim, 0.2
 
 
-CASES = {"sedov 12^3": sedov, "infall onto a binary": infall}
+def binary_wind(block: bool):
+    import math
+
+    from sphtau.sim import HydroParams
+    from sphtau.wind.presets import build_wind, preset_config
+
+    cfg = preset_config("binary", resolution=3, n_boundary=3, r_out_au=10.0, fill_au=10.0, tau_order=3)
+    period = 2 * math.pi * math.sqrt(cfg.separation_au ** 3 / (cfg.mass_msun + cfg.companion_mass_msun))
+    return build_wind(cfg, HydroParams(individual_timesteps=block)), 0.25 * period
+
+
+CASES = {"sedov 12^3": sedov, "infall onto a binary": infall, "binary wind q=3 10 au": binary_wind}
 
 
 def run(make, block: bool) -> dict:
     sim, t_end = make(block)
     sim.initialise()
-    e0 = sim.conserved()["etot"]
+    e0 = sim.conserved()["etot"]    # (the wind is an open system: its dE/E is not a conservation check)
     evals = [0]
 
     def count(s):
