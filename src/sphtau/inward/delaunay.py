@@ -22,6 +22,7 @@ from numba import njit, prange
 from ..errors import InputError
 from ..integrate.walk import STEP_EPS, first_kernel_ahead, kappa_rho_and_next
 from ..kernel import RADKERN
+from .irs import inward_segment
 
 DEFAULT_MAX_PARTICLES = 300_000  # live particles at most: the 3D triangulation of 3e5 points takes ~1 min, ~0.3 GB
 QUERY_BUFFER = 256                # initial scatter-query buffer per ray (grows on demand)
@@ -101,15 +102,10 @@ def _delaunay_all(tree, pos, h, mass, kappa, column, indptr, indices, local_of, 
                   targets, tau_max, out):
     for k in prange(targets.size):
         i = targets[k]
-        dx = sx - pos[i, 0]
-        dy = sy - pos[i, 1]
-        dz = sz - pos[i, 2]
-        r = np.sqrt(dx * dx + dy * dy + dz * dz)
-        length = r - r_start
+        ux, uy, uz, length = inward_segment(pos, i, sx, sy, sz, r_start)
         if length <= 0.0:
             out[k] = 0.0
             continue
-        ux, uy, uz = dx / r, dy / r, dz / r
         ox, oy, oz = pos[i, 0], pos[i, 1], pos[i, 2]
         buf = np.empty(QUERY_BUFFER, dtype=np.int64)
         s = 0.0

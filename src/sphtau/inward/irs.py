@@ -14,23 +14,30 @@ from ..integrate.walk import walk_ray
 from ..kernel import RADKERN
 
 
+@njit(cache=True)
+def inward_segment(pos, i, sx, sy, sz, r_start):
+    """(ux, uy, uz, length): the unit vector from particle i towards the source and the path length to the
+    source's surface r_start (<= 0: the particle is inside it). Shared by the per-particle references."""
+    dx = sx - pos[i, 0]
+    dy = sy - pos[i, 1]
+    dz = sz - pos[i, 2]
+    r = np.sqrt(dx * dx + dy * dy + dz * dz)
+    return dx / r, dy / r, dz / r, r - r_start
+
+
 @njit(parallel=True, cache=True)
 def _inward_all(tree, pos, h, mass, kappa, column, sx, sy, sz, r_start, targets, tau_max, out):
     dummy_d = np.empty(0)
     dummy_t = np.empty(0)
     for k in prange(targets.size):
         i = targets[k]
-        dx = sx - pos[i, 0]
-        dy = sy - pos[i, 1]
-        dz = sz - pos[i, 2]
-        r = np.sqrt(dx * dx + dy * dy + dz * dz)
-        length = r - r_start
+        ux, uy, uz, length = inward_segment(pos, i, sx, sy, sz, r_start)
         if length <= 0.0:
             out[k] = 0.0
-            continue
-        _, tau, _ = walk_ray(tree, pos, h, mass, kappa, column, pos[i, 0], pos[i, 1], pos[i, 2],
-                             dx / r, dy / r, dz / r, 0.0, length, tau_max, RADKERN * h[i], i, dummy_d, dummy_t)
-        out[k] = tau
+        else:
+            _, tau, _ = walk_ray(tree, pos, h, mass, kappa, column, pos[i, 0], pos[i, 1], pos[i, 2],
+                                 ux, uy, uz, 0.0, length, tau_max, RADKERN * h[i], i, dummy_d, dummy_t)
+            out[k] = tau
 
 
 def inward_tau(particles, tree, source_position, r_start, targets, tau_max=np.inf) -> np.ndarray:
