@@ -85,8 +85,10 @@ def test_sedov_with_individual_steps():
     assert (bins > 0).sum() >= 3                                   # cold ambient gas in long steps, the blast short
     rs = shock_radius(np.linalg.norm(sim.gas.x, axis=1), sim.gas.rho)
     assert abs(rs / sedov_radius(T_END, SEDOV_ENERGY, SEDOV_RHO, sim.params.gamma) - 1) < 0.02
-    # measured 7.7e-3 (the global step: 1.4e-3): inactive neighbours enter with stale rho, Omega, h
-    assert abs(c1["etot"] / c0["etot"] - 1) < 1e-2
+    # the global-step test's tolerance (tests/test_sim_sedov.py); measured 1.3e-3 (the global step 1.4e-3). Before
+    # conductivity-coupled neighbours shared a bin (blocksteps.U_RATIO) it was 7.7e-3: the hot blast heats its cold
+    # neighbours on a timescale far below their steps, and with unequal steps the pair's exchange is not antisymmetric
+    assert abs(c1["etot"] / c0["etot"] - 1) < 3e-3
     pscale = np.sum(sim.gas.m * np.abs(sim.gas.v).sum(1))
     assert max(abs(c1[k]) for k in ("px", "py", "pz")) < 1e-12 * pscale
 
@@ -110,8 +112,8 @@ def test_energy_with_sinks_close_to_the_global_step_error():
     scale = g0["eint"] + abs(g0["epot"] - e_bin)
     err_global = abs(g1["etot"] - g0["etot"]) / scale
     err_block = abs(b1["etot"] - b0["etot"]) / scale
-    # measured 1.25e-3 against 4.8e-4 (2.6x): forces from inactive neighbours use their stale rho, Omega, h
-    assert err_block < 3 * err_global, (err_block, err_global)
+    # measured 3.1e-4 against 4.8e-4 (1.25e-3, 2.6x, before the conductivity coupling of blocksteps.U_RATIO)
+    assert err_block < 2 * err_global, (err_block, err_global)
 
 
 def test_restart_mid_cycle_continues_bit_for_bit(tmp_path):
@@ -172,17 +174,33 @@ def test_limiter_floors_and_wakes_exactly_the_kernel_neighbours():
     bins[centre] = 6
     active = np.zeros(g.n, bool)
     active[centre] = True
-    minbin_t, wake_t = blocks.limiter(t, sim.box, active[perm], bins[perm])
-    minbin = np.zeros(g.n, np.int64)
-    wake = np.zeros(g.n, np.int64)
-    minbin[perm] = minbin_t
-    wake[perm] = wake_t
     d = g.x - g.x[centre]
     d -= np.round(d / sim.box.length) * sim.box.length * np.array(sim.box.periodic)
     near = np.linalg.norm(d, axis=1) < 2 * np.maximum(g.h, g.h[centre])
     assert near.sum() > 20
+
+    def run(u, couple):
+        out = blocks.limiter(t, sim.box, active[perm], bins[perm], u[perm], couple)
+        back = [np.zeros(g.n, np.int64) for _ in out]
+        for b, o in zip(back, out):
+            b[perm] = o
+        return back
+
+    minbin, wake, waker = run(g.u, True)            # Sod's left state: u ratios below U_RATIO
     np.testing.assert_array_equal(wake, np.where(near, 6 - blocks.LIMIT_BINS, 0))
+    np.testing.assert_array_equal(waker, np.where(near & (wake > bins), 6, 0))     # (not the centre itself)
     assert minbin[centre] == 6 - blocks.LIMIT_BINS and np.all(np.delete(minbin, centre) == 0)
+    # with conductivity a neighbour much hotter or colder than the active particle shares its bin (lim 0)
+    u = g.u.copy()
+    hot = np.flatnonzero(near)[::3]
+    hot = hot[hot != centre]
+    u[hot] *= 2 * blocks.U_RATIO
+    _, wake, waker = run(u, True)
+    np.testing.assert_array_equal(wake, np.where(near, 6 - blocks.LIMIT_BINS, 0) + np.isin(np.arange(g.n), hot)
+                                  * blocks.LIMIT_BINS)
+    assert np.all(waker[hot] == 6)
+    _, wake, _ = run(u, False)                      # without conductivity: the plain limiter
+    np.testing.assert_array_equal(wake, np.where(near, 6 - blocks.LIMIT_BINS, 0))
 
 
 def test_config_key_and_refusals():

@@ -159,3 +159,31 @@ def test_every_setting_is_declared_with_a_doc_and_a_group():
     names = [f.name for f, s in declared(WindConfig)]
     assert names == [f.name for f in __import__("dataclasses").fields(WindConfig)]
     assert all(s.doc and s.group for _, s in declared(WindConfig))
+
+
+def test_wind_runs_take_individual_timesteps_and_an_order_from_a_tolerance_by_default(tmp_path):
+    """The wind setup's [hydro] default is individual timesteps (sim init writes it; a TOML without the key takes
+    it; `individual_timesteps = false` keeps the global step); other setups keep the global step. The ray order
+    follows tau_tolerance = 3e-3 unless it is set to 0. The progress line shows the bins and the order."""
+    import re
+
+    from sphtau.wind.presets import build_wind
+
+    text = preset_toml("spherical", tmax=0.25, dt_output=0.125, output_dir=str(tmp_path / "out"), resolution=2)
+    assert re.search(r"^individual_timesteps = true\s+#", text, flags=re.M)
+    d = __import__("tomllib").loads(text)
+    assert parse_config(d).hydro.individual_timesteps
+    del d["hydro"]["individual_timesteps"]
+    assert parse_config(d).hydro.individual_timesteps                 # the setup's default
+    d["hydro"]["individual_timesteps"] = False
+    assert not parse_config(d).hydro.individual_timesteps
+    sod = {"run": {"tmax": 0.1}, "setup": {"kind": "sod", "n_cells_left": 8}}
+    assert not parse_config(sod).hydro.individual_timesteps
+    assert WindConfig().tau_tolerance == 3e-3
+    sim = build_wind(preset_config("spherical", resolution=2, n_boundary=2, fill_au=4.0, r_out_au=4.0,
+                                   tau_order=2))
+    assert sim.params.individual_timesteps
+    sim.initialise()
+    sim.evolve(0.05)
+    line = sim.progress_text()
+    assert re.fullmatch(r"bins \d+-\d+ \(\d+ in \d+\), active \d+, tau order \d \(err \S+\)", line), line

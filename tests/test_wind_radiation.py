@@ -95,7 +95,7 @@ def _wind_sim(n=6000, companion=False, **rad_kw):
     sinks = SinkState(xs, None, ms, luminosity=[m.star.luminosity] + ([0.0] if companion else []))
     kw = dict(alpha=1.0, star_radius=m.star.radius, t_eff=3000.0, tau_order=3, predict_opacity=False,
               companion=1 if companion else None, companion_radius=m.companion.radius if companion else 0.0,
-              kappa_max=6.0)
+              kappa_max=6.0, tau_tolerance=0.0)      # a fixed order (the wind's default moves it to 3e-3)
     kw.update(rad_kw)
     rad = WindRadiation(RadiationParams(**kw))
     sim = Simulation(gas, sinks, units=p.units, external=[rad.force], hooks=[rad])

@@ -191,7 +191,7 @@ def test_ray_order_from_a_tolerance_moves_and_restarts_bit_for_bit(tmp_path):
     _steps(resumed, 6)
     assert_same(full, resumed)
     assert resumed.radiation.order == full.radiation.order
-    fixed = _steps(_new(keys=dict(SMALL, tau_order=0)), 3)    # tau_tolerance = 0: the order stays
+    fixed = _steps(_new(keys=dict(SMALL, tau_order=0, tau_tolerance=0.0)), 3)    # tau_tolerance = 0: it stays
     assert fixed.radiation.order == 0 and "radiation_state" not in fixed.aux["setup"]
 
 

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 RUN_OVERRIDES = {"tmax": "3.0", "dt_output": "1.5", "resolution": "2", "tau_order": "3", "r_out_au": "6.0",
-                 "phantom_dumps": "true", "output_dir": '"run"'}
+                 "phantom_dumps": "true", "output_dir": '"run"', "tau_tolerance": "0.0"}   # a fixed order: the
+# comparison below recomputes tau at the run's order
 TAU_RTOL = 1e-6
 
 

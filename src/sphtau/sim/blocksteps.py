@@ -27,7 +27,8 @@ from .neighbours import gather
 
 LEVELS = 40                  # ticks per cycle: 2^LEVELS (a step may be 2^-40 of the cycle)
 TICKS = 1 << LEVELS
-LIMIT_BINS = 2               # neighbours' steps differ by at most 2^LIMIT_BINS = 4 (Saitoh & Makino 2009)
+LIMIT_BINS = 2               # neighbours' steps differ by at most 2^LIMIT_BINS = 4 (Saitoh & Makino 2009; SWIFT)
+U_RATIO = 10.0                # with conductivity, neighbours whose u differ by more than this share one bin
 TS_KEYS = ("ts_start", "ts_end", "ts_bin", "ts_dt", "ts_minbin")
 
 
@@ -79,10 +80,12 @@ def aligned_bin(tick: int, n_want: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _limiter_pass(data, active, bins, box_lo, box_len, periodic, minbin, wake):
+def _limiter_pass(data, active, bins, u, couple, box_lo, box_len, periodic, minbin, wake, waker):
     """Serial scatter over the active particles (tree order): each active a and every b with
-    |r_ab| < 2 max(h_a, h_b) (the force neighbours) give minbin[a] = max_b bins[b] - LIMIT_BINS and
-    wake[b] = max(wake[b], bins[a] - LIMIT_BINS). Order-independent (maxima), hence deterministic."""
+    |r_ab| < 2 max(h_a, h_b) (the force neighbours), allowed a bin difference lim_ab (LIMIT_BINS, or 0 when
+    ``couple`` and their u differ by more than U_RATIO), give minbin[a] = max_b bins[b] - lim_ab and
+    wake[b] = max(wake[b], bins[a] - lim_ab); where that exceeds bins[b], waker[b] = max(waker[b], bins[a]) (the
+    finest waker, whose next tick ends b's cut step). Order-independent (maxima), hence deterministic."""
     pos = data[0]
     hs = data[1]
     idx = np.empty(256, np.int64)
@@ -103,21 +106,32 @@ def _limiter_pass(data, active, bins, box_lo, box_len, periodic, minbin, wake):
             ry = np.empty(2 * count)
             rz = np.empty(2 * count)
         floor = 0
-        w = bins[a] - LIMIT_BINS
+        ua = u[a]
         for k in range(count):
             b = idx[k]
-            if bins[b] - LIMIT_BINS > floor:
-                floor = bins[b] - LIMIT_BINS
+            lim = LIMIT_BINS
+            if couple:
+                ub = u[b]
+                if ua > U_RATIO * ub or ub > U_RATIO * ua:
+                    lim = 0
+            if bins[b] - lim > floor:
+                floor = bins[b] - lim
+            w = bins[a] - lim
             if w > wake[b]:
                 wake[b] = w
+            if w > bins[b] and bins[a] > waker[b]:
+                waker[b] = bins[a]
         minbin[a] = floor
 
 
-def limiter(tree, box, active_t: np.ndarray, bins_t: np.ndarray):
-    """(minbin, wake) in tree order for the active particles' new bins ``bins_t`` (see :func:`_limiter_pass`)."""
+def limiter(tree, box, active_t: np.ndarray, bins_t: np.ndarray, u_t: np.ndarray, couple: bool):
+    """(minbin, wake, waker) in tree order for the active particles' new bins ``bins_t`` and the internal energies
+    ``u_t`` (``couple``: conductivity is on; see :func:`_limiter_pass`)."""
     n = tree.n
     minbin = np.zeros(n, np.int64)
     wake = np.zeros(n, np.int64)
+    waker = np.zeros(n, np.int64)
     lo, length, per = box.numba_args()
-    _limiter_pass(tree.data, active_t, bins_t, lo, length, per, minbin, wake)
-    return minbin, wake
+    _limiter_pass(tree.data, active_t, bins_t, np.ascontiguousarray(u_t, dtype=np.float64), bool(couple), lo,
+                  length, per, minbin, wake, waker)
+    return minbin, wake, waker

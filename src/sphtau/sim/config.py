@@ -19,8 +19,8 @@ Example (all times in code units)::
     n_cells_left = 32     # further keys are the arguments of the setup function (sphtau.sim.setups)
     # kind = "snapshot" takes: file = "run_00004.h5"  (a sphtau snapshot: continue from it)
 
-    [hydro]               # sphtau.sim.HydroParams fields
-    gamma = 1.6666666666666667
+    [hydro]               # sphtau.sim.HydroParams fields (a setup may change defaults: the wind's
+    gamma = 1.6666666666666667   # runs take individual_timesteps = true unless set here)
 
     [units]               # optional: code units (cm, g); time follows from G = 1
     udist = 1.496e13
@@ -101,16 +101,19 @@ def parse_config(d: dict, base: Path = Path(".")) -> RunConfig:
     setup = dict(d.get("setup", {}))
     if "kind" not in setup:
         raise InputError("config [setup]: 'kind' is required (a registered setup, e.g. sod, sedov, wind; or snapshot)")
+    hydro_defaults = {}
     if setup["kind"] == "snapshot":
         if "file" in setup:
             f = setup["file"]
             setup["file"] = str((base / f).resolve()) if isinstance(f, str) and not Path(f).is_absolute() else f
     else:                    # the setup's keys are checked now, before anything is built or compiled
-        get_setup(setup["kind"]).check({k: v for k, v in setup.items() if k != "kind"})
+        chosen = get_setup(setup["kind"])
+        chosen.check({k: v for k, v in setup.items() if k != "kind"})
+        hydro_defaults = dict(chosen.hydro_defaults)
     hydro_d = d.get("hydro", {})
     if not isinstance(hydro_d, dict):
         raise InputError("config [hydro]: expected a table")
-    hydro = HydroParams.from_dict(hydro_d)
+    hydro = HydroParams.from_dict({**hydro_defaults, **hydro_d})    # the setup's defaults, then [hydro]
     units = None
     if "units" in d:
         ud = d["units"]

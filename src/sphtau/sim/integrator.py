@@ -317,7 +317,8 @@ class Simulation:
             bins[live] = blocks.bin_of(self.aux["ts_dt"][live], t_end - self.time)
             act_t = live[perm]
             for _ in range(blocks.LEVELS):
-                minbin_t, _wake = blocks.limiter(self.tree, self.box, act_t, bins[perm])
+                minbin_t, _wake, _waker = blocks.limiter(self.tree, self.box, act_t, bins[perm], self.gas.u[perm],
+                                                         self.params.alpha_u > 0)
                 floor = np.zeros(n, np.int64)
                 floor[perm] = minbin_t
                 if not (floor > bins).any():
@@ -386,7 +387,13 @@ class Simulation:
     def _default_cycle(self) -> float:
         """Cycle length without dtmax: the largest particle limit rounded up to a power of two [code time]."""
         live = self.gas.h > 0
-        dmax = float(self.dt_particle[live].max()) if live.any() else math.inf
+        lim = self.dt_particle
+        ts = self.aux.get("ts_dt")
+        if ts is not None and ts.shape == lim.shape:      # a restored state: the limits of its last evaluations
+            lim = np.minimum(lim, ts)
+        lim = lim[live]
+        lim = lim[np.isfinite(lim)]                      # particles without a limit do not set the cycle
+        dmax = float(lim.max()) if lim.size else math.inf
         if not math.isfinite(dmax):
             raise InputError("individual timesteps: no particle limits its step; set params.dtmax")
         return 2.0 ** math.ceil(math.log2(dmax))
@@ -402,16 +409,19 @@ class Simulation:
         bins_now = aux["ts_bin"].copy()
         want = blocks.bin_of(aux["ts_dt"][active], cyc.end - cyc.start)
         bins_now[active] = np.maximum(want, bins_now[active] - 1)
-        minbin_t, wake_t = blocks.limiter(tree, self.box, active[perm], bins_now[perm])
+        minbin_t, wake_t, waker_t = blocks.limiter(tree, self.box, active[perm], bins_now[perm], g.u[perm],
+                                                   self.params.alpha_u > 0)
         aux["ts_minbin"][perm[active[perm]]] = minbin_t[active[perm]]
         wake = np.zeros(g.n, np.int64)
         wake[perm] = wake_t
+        waker = np.zeros(g.n, np.int64)
+        waker[perm] = waker_t
         start, end, bins = aux["ts_start"], aux["ts_end"], aux["ts_bin"]
         woken = (g.h > 0) & ~active & (wake > bins) & (end > tick)
         if not woken.any():
             return
         nw = wake[woken]
-        step = np.left_shift(np.int64(1), blocks.LEVELS - np.minimum(nw + blocks.LIMIT_BINS, blocks.LEVELS))
+        step = np.left_shift(np.int64(1), blocks.LEVELS - np.minimum(waker[woken], blocks.LEVELS))
         new_end = (tick // step + 1) * step          # the waker's next tick (Saitoh & Makino: woken at once)
         new_end = np.minimum(new_end, end[woken])
         unit = cyc.unit
@@ -487,6 +497,17 @@ class Simulation:
         return None
 
     # ----------------------------------------------------------------------------------- diagnostics
+    def progress_text(self) -> str:
+        """A short state line for progress displays: with individual timesteps the occupied bins (their range
+        and the particles in the finest) and the number evaluated by the last substep."""
+        live = self.gas.h > 0
+        if not (self.params.individual_timesteps and "ts_bin" in self.aux and live.any()):
+            return ""
+        b = self.aux["ts_bin"][live]
+        lo, hi = int(b.min()), int(b.max())
+        act = int(np.count_nonzero(self.active & live)) if self.active is not None else int(live.sum())
+        return f"bins {lo}-{hi} ({int(np.count_nonzero(b == hi))} in {hi}), active {act}"
+
     def conserved(self) -> dict:
         """Energies [umass udist^2/utime^2], momentum and angular momentum (about the origin, sink spins included)
         of gas + sinks, and the total mass."""

@@ -8,7 +8,9 @@ registers its setups with :func:`register_setup` when it is imported. A setup is
 * ``check(keys)``: validates the keys without building (called when the configuration is parsed, before any
   compile or step; raises :class:`~sphtau.errors.InputError` naming the key);
 * ``restore(sim) -> Simulation`` (optional): the simulation that continues the plain :class:`Simulation` read
-  from one of its snapshots (setups whose state is all in the snapshot need none).
+  from one of its snapshots (setups whose state is all in the snapshot need none);
+* ``hydro_defaults`` (optional): [hydro] values the setup's runs take unless the configuration sets them (the
+  wind runs with individual timesteps by default, :data:`sphtau.wind.presets.WIND_HYDRO`).
 
 A setup's simulations name it in ``sim.aux["setup"]`` (``name``, and ``module``: the package that registers it,
 imported on demand when a snapshot is restored, so a snapshot names its own restorer).
@@ -32,6 +34,7 @@ class Setup:
     check: Callable
     restore: Callable | None = None
     module: str = ""
+    hydro_defaults: tuple = ()          # ((name, value), ...): see the module docstring
 
 
 SETUPS: dict[str, Setup] = {}
@@ -39,7 +42,7 @@ RESERVED = ("snapshot",)       # kind = "snapshot" continues a snapshot (sphtau.
 
 
 def register_setup(name: str, build: Callable, check: Callable, restore: Callable | None = None,
-                   module: str = "") -> Setup:
+                   module: str = "", hydro_defaults: dict | None = None) -> Setup:
     """Register the setup ``name`` (re-registering the same name replaces it: a module may be reloaded)."""
     if not isinstance(name, str) or not name or name in RESERVED:
         raise InputError(f"register_setup: invalid setup name {name!r}")
@@ -48,7 +51,9 @@ def register_setup(name: str, build: Callable, check: Callable, restore: Callabl
             raise InputError(f"register_setup: {what} of {name!r} is not callable")
     if restore is not None and not callable(restore):
         raise InputError(f"register_setup: restore of {name!r} is not callable")
-    SETUPS[name] = s = Setup(name, build, check, restore, module)
+    if hydro_defaults is not None and not isinstance(hydro_defaults, dict):
+        raise InputError(f"register_setup: hydro_defaults of {name!r} must be a dict")
+    SETUPS[name] = s = Setup(name, build, check, restore, module, tuple((hydro_defaults or {}).items()))
     return s
 
 

@@ -312,8 +312,10 @@ def run_simulation(sim: Simulation, cfg: RunConfig, progress: bool = True, strea
                     next_k += 1
                 if bar is not None:
                     bar.update(sim.time - t_before)
+                    extra = sim.progress_text()
                     bar.set_postfix_str(f"step {sim.nstep}, N {sim.gas.n_live}, dt {sim.dt_last:.3g}, "
-                                        f"wall {_time.perf_counter() - wall0:.1f}s", refresh=False)
+                                        + (extra + ", " if extra else "")
+                                        + f"wall {_time.perf_counter() - wall0:.1f}s", refresh=False)
                 if flag.stop:
                     interrupted = True
                     break

@@ -92,9 +92,10 @@ SETTINGS = [
                                 "or \"outward\" (thesis ray walk)", choices=TAU_METHODS, group=RADIATION, tags=TRACER)),
     ("tau_order", int, setting(api.DEFAULT_ORDER, "HEALPix order of the rays (12 x 4^order rays)", lo=0,
                                hi=MAX_ORDER, group=RADIATION, tags=TRACER)),
-    ("tau_tolerance", float, setting(0.0, "target mean relative error of tau (thesis eq. 3.13): the ray order moves "
-                                     "one step per traced step after a check against the exact integral on 256 "
-                                     "particles, starting at tau_order (0: the fixed tau_order)", lo=0.0,
+    ("tau_tolerance", float, setting(3e-3, "target mean relative error of tau (thesis eq. 3.13): the ray order "
+                                     "moves one step per check against the exact integral on 256 particles (each "
+                                     "step where all particles are evaluated: every output interval with individual "
+                                     "timesteps), starting at tau_order (0: the fixed tau_order)", lo=0.0,
                                      group=RADIATION, tags=TRACER)),
     ("tau_rays", int, setting(api.DEFAULT_RAYS, "rays used in the interpolation to a particle",
                               choices=ALLOWED_RAYS, group=RADIATION, tags=TRACER)),

@@ -326,6 +326,16 @@ class WindSimulation(Simulation):
             self.wind["shell_first"] = j
         self.wind["shell_last"] = j
 
+    def progress_text(self) -> str:
+        """The engine's state line with the ray order in use (and its last checked error) when tau is traced."""
+        base = super().progress_text()
+        rad = self.radiation
+        if rad is None or not rad.params.needs_tau:
+            return base
+        err = self.aux.get("tau_error")
+        extra = f"tau order {rad.order}" + (f" (err {float(err):.1e})" if err is not None else "")
+        return f"{base}, {extra}" if base else extra
+
     def ages(self) -> np.ndarray:
         """Age [utime] of every particle's shell at the current time."""
         return self.time - self.aux["wind_shell"] * self.injection.dt_shell

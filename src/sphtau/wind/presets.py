@@ -58,6 +58,15 @@ def wind_solution(cfg: WindConfig, params: HydroParams, *, attenuation: bool | N
     return solve_wind(**kw)
 
 
+WIND_HYDRO = {"individual_timesteps": True}   # [hydro] defaults of wind runs (issue 14: block steps pay 1.5-3x)
+
+
+def wind_params(**overrides) -> HydroParams:
+    """The HydroParams a wind run takes by default: HydroParams's own with :data:`WIND_HYDRO` (individual
+    timesteps), then ``overrides``."""
+    return HydroParams(**{**WIND_HYDRO, **overrides})
+
+
 def build_wind(cfg: WindConfig, params: HydroParams | None = None, units: UnitSystem | None = None):
     """The WindSimulation of ``cfg`` (not yet initialised): sinks in the centre-of-mass frame (a circular orbit in
     the xy plane, stars on the x axis, as PHANTOM's set_binary), injection, radiation, optional cooling."""
@@ -67,7 +76,7 @@ def build_wind(cfg: WindConfig, params: HydroParams | None = None, units: UnitSy
 
     if not isinstance(cfg, WindConfig):
         raise InputError(f"cfg: expected a WindConfig, got {type(cfg).__name__}")
-    params = params if params is not None else HydroParams()
+    params = params if params is not None else wind_params()
     units = units if units is not None else AU_MSUN
     au = AU_MSUN.udist / units.udist          # code lengths per au
     msun = MSUN / units.umass
@@ -133,7 +142,7 @@ def _check_keys(keys: dict) -> None:
     WindConfig.from_keys(keys)
 
 
-register_setup("wind", _build_from_keys, _check_keys, restore_wind, module=SETUP_MODULE)
+register_setup("wind", _build_from_keys, _check_keys, restore_wind, module=SETUP_MODULE, hydro_defaults=WIND_HYDRO)
 
 
 PRESETS = {
@@ -151,7 +160,7 @@ def crossing_time(cfg: WindConfig, params: HydroParams | None = None, units: Uni
     """Flow time from r_eff to r_out along the 1D solution [code time]."""
     from .inject import Trajectory
 
-    params = params if params is not None else HydroParams()
+    params = params if params is not None else wind_params()
     units = units if units is not None else AU_MSUN
     if not cfg.r_out_au > 0:
         raise InputError("crossing_time: needs r_out_au > 0")
@@ -180,7 +189,7 @@ def preset_toml(name: str, *, tmax: float | None = None, dt_output: float | None
                 **overrides) -> str:
     """Commented TOML of a wind preset for ``sphtau sim run`` (tmax default: CROSSINGS_DEFAULT crossing times)."""
     cfg = preset_config(name, **overrides)
-    params = HydroParams()
+    params = wind_params()
     t_cross = crossing_time(cfg, params)
     if tmax is None:
         tmax = round(CROSSINGS_DEFAULT * t_cross, 3)
@@ -203,7 +212,9 @@ def preset_toml(name: str, *, tmax: float | None = None, dt_output: float | None
         lines.append(f"# -- {title}")
         lines += [f"{k} = {_toml_value(d[k])}    # {notes[k]}" for k in keys]
     lines += ["", "[hydro]               # sphtau.sim.HydroParams", f"gamma = {params.gamma!r}    # polytropic index (thesis §2.5.2)",
-              f"mu = {params.mu!r}    # mean molecular weight", ""]
+              f"mu = {params.mu!r}    # mean molecular weight",
+              f"individual_timesteps = {_toml_value(params.individual_timesteps)}    # block timesteps as PHANTOM's "
+              "(false: one global step, the smallest particle limit)", ""]
     return "\n".join(lines)
 
 
