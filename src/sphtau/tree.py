@@ -250,11 +250,8 @@ def _node_hmax(hs, depth, start, end, hmax):
         for j in range(start[i], end[i]):
             m = max(m, hs[j])
         hmax[i] = m
-    for level in range(depth - 1, -1, -1):
-        first = (1 << level) - 1
-        for t in prange(1 << level):
-            i = first + t
-            hmax[i] = max(hmax[2 * i + 1], hmax[2 * i + 2])
+    for i in range(first - 1, -1, -1):      # the upper levels serially: one parallel region less per level
+        hmax[i] = max(hmax[2 * i + 1], hmax[2 * i + 2])
 
 
 def tree_depth(n: int, leaf_size: int) -> int:

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..kernel import RADKERN
 from .neighbours import gather
@@ -79,59 +79,108 @@ def aligned_bin(tick: int, n_want: np.ndarray) -> np.ndarray:
     return np.maximum(n, LEVELS - tz)
 
 
+LIMITER_CAP = 256             # neighbours kept per active particle between the two limiter passes
+LIMITER_BATCH = 16384         # active particles per batch (the kept lists: LIMITER_BATCH x LIMITER_CAP int64)
+LIMITER_CHUNK = 64            # active particles per parallel task (one set of gather buffers each)
+
+
 @njit(cache=True)
-def _limiter_pass(data, active, bins, u, couple, box_lo, box_len, periodic, minbin, wake, waker):
-    """Serial scatter over the active particles (tree order): each active a and every b with
-    |r_ab| < 2 max(h_a, h_b) (the force neighbours), allowed a bin difference lim_ab (LIMIT_BINS, or 0 when
-    ``couple`` and their u differ by more than U_RATIO), give minbin[a] = max_b bins[b] - lim_ab and
-    wake[b] = max(wake[b], bins[a] - lim_ab); where that exceeds bins[b], waker[b] = max(waker[b], bins[a]) (the
-    finest waker, whose next tick ends b's cut step). Order-independent (maxima), hence deterministic."""
+def _pair_limit(couple, ua, ub):
+    """The bin difference allowed between two neighbours: LIMIT_BINS, or 0 with conductivity (``couple``) when
+    their internal energies differ by more than U_RATIO."""
+    if couple and (ua > U_RATIO * ub or ub > U_RATIO * ua):
+        return 0
+    return LIMIT_BINS
+
+
+@njit(cache=True)
+def _gather_into(data, a, box_lo, box_len, periodic, idx, rx, ry, rz):
+    """The force neighbours of tree slot a (|r_ab| < 2 max(h_a, h_b)) into idx (grown as needed); returns
+    (count, idx, rx, ry, rz)."""
     pos = data[0]
-    hs = data[1]
-    idx = np.empty(256, np.int64)
-    rx = np.empty(256)
-    ry = np.empty(256)
-    rz = np.empty(256)
-    for a in range(active.size):
-        if not active[a]:
-            continue
-        radius = RADKERN * hs[a]
-        while True:
-            count = gather(data, pos[a, 0], pos[a, 1], pos[a, 2], radius, RADKERN, RADKERN * data[5][0], box_lo,
-                           box_len, periodic, idx, rx, ry, rz)
-            if count <= idx.size:
-                break
-            idx = np.empty(2 * count, np.int64)
-            rx = np.empty(2 * count)
-            ry = np.empty(2 * count)
-            rz = np.empty(2 * count)
-        floor = 0
+    radius = RADKERN * data[1][a]
+    while True:
+        count = gather(data, pos[a, 0], pos[a, 1], pos[a, 2], radius, RADKERN, RADKERN * data[5][0], box_lo,
+                       box_len, periodic, idx, rx, ry, rz)
+        if count <= idx.size:
+            return count, idx, rx, ry, rz
+        idx = np.empty(2 * count, np.int64)
+        rx = np.empty(2 * count)
+        ry = np.empty(2 * count)
+        rz = np.empty(2 * count)
+
+
+@njit(parallel=True, cache=True)
+def _limiter_gather(data, act, bins, u, couple, box_lo, box_len, periodic, kept, counts, minbin):
+    """Parallel over the active slots ``act``: each one's neighbour list (the first LIMITER_CAP into ``kept``,
+    the total into ``counts``) and its floor minbin[a] = max_b bins[b] - lim_ab."""
+    nact = act.size
+    nchunk = (nact + LIMITER_CHUNK - 1) // LIMITER_CHUNK
+    for c in prange(nchunk):
+        idx = np.empty(LIMITER_CAP, np.int64)
+        rx = np.empty(LIMITER_CAP)
+        ry = np.empty(LIMITER_CAP)
+        rz = np.empty(LIMITER_CAP)
+        for q in range(c * LIMITER_CHUNK, min(nact, (c + 1) * LIMITER_CHUNK)):
+            a = act[q]
+            count, idx, rx, ry, rz = _gather_into(data, a, box_lo, box_len, periodic, idx, rx, ry, rz)
+            floor = 0
+            ua = u[a]
+            for k in range(count):
+                b = idx[k]
+                f = bins[b] - _pair_limit(couple, ua, u[b])
+                if f > floor:
+                    floor = f
+                if k < LIMITER_CAP:
+                    kept[q, k] = b
+            counts[q] = count
+            minbin[a] = floor
+
+
+@njit(cache=True)
+def _limiter_scatter(data, act, bins, u, couple, box_lo, box_len, periodic, kept, counts, wake, waker):
+    """Serial over the active slots: wake[b] = max(wake[b], bins[a] - lim_ab) for every neighbour b, and where
+    that exceeds bins[b], waker[b] = max(waker[b], bins[a]). Lists longer than LIMITER_CAP are gathered again."""
+    idx = np.empty(LIMITER_CAP, np.int64)
+    rx = np.empty(LIMITER_CAP)
+    ry = np.empty(LIMITER_CAP)
+    rz = np.empty(LIMITER_CAP)
+    for q in range(act.size):
+        a = act[q]
+        count = counts[q]
+        full = count > LIMITER_CAP
+        if full:
+            count, idx, rx, ry, rz = _gather_into(data, a, box_lo, box_len, periodic, idx, rx, ry, rz)
         ua = u[a]
         for k in range(count):
-            b = idx[k]
-            lim = LIMIT_BINS
-            if couple:
-                ub = u[b]
-                if ua > U_RATIO * ub or ub > U_RATIO * ua:
-                    lim = 0
-            if bins[b] - lim > floor:
-                floor = bins[b] - lim
-            w = bins[a] - lim
+            b = idx[k] if full else kept[q, k]
+            w = bins[a] - _pair_limit(couple, ua, u[b])
             if w > wake[b]:
                 wake[b] = w
             if w > bins[b] and bins[a] > waker[b]:
                 waker[b] = bins[a]
-        minbin[a] = floor
 
 
 def limiter(tree, box, active_t: np.ndarray, bins_t: np.ndarray, u_t: np.ndarray, couple: bool):
     """(minbin, wake, waker) in tree order for the active particles' new bins ``bins_t`` and the internal energies
-    ``u_t`` (``couple``: conductivity is on; see :func:`_limiter_pass`)."""
+    ``u_t`` (``couple``: conductivity is on). Over the force neighbours b of each active a (|r_ab| < 2 max(h_a,
+    h_b)), with the allowed difference lim_ab (LIMIT_BINS, or 0 for conductivity-coupled pairs whose u differ by
+    more than U_RATIO): minbin[a] = max_b bins[b] - lim_ab, wake[b] = max_a bins[a] - lim_ab, and where that
+    exceeds bins[b] the finest such waker's bin in waker[b] (its next tick ends b's cut step). The neighbour
+    lists are gathered in parallel, the scatter is serial; all are maxima, so the result is independent of the
+    order and of the thread count."""
     n = tree.n
     minbin = np.zeros(n, np.int64)
     wake = np.zeros(n, np.int64)
     waker = np.zeros(n, np.int64)
     lo, length, per = box.numba_args()
-    _limiter_pass(tree.data, active_t, bins_t, np.ascontiguousarray(u_t, dtype=np.float64), bool(couple), lo,
-                  length, per, minbin, wake, waker)
+    u_t = np.ascontiguousarray(u_t, dtype=np.float64)
+    bins_t = np.ascontiguousarray(bins_t, dtype=np.int64)
+    act_all = np.flatnonzero(active_t).astype(np.int64)
+    for b0 in range(0, act_all.size, LIMITER_BATCH):
+        act = act_all[b0:b0 + LIMITER_BATCH]
+        kept = np.empty((act.size, LIMITER_CAP), np.int64)
+        counts = np.empty(act.size, np.int64)
+        _limiter_gather(tree.data, act, bins_t, u_t, bool(couple), lo, length, per, kept, counts, minbin)
+        _limiter_scatter(tree.data, act, bins_t, u_t, bool(couple), lo, length, per, kept, counts, wake, waker)
     return minbin, wake, waker
