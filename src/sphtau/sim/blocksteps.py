@@ -23,7 +23,9 @@ import numpy as np
 from numba import njit, prange
 
 from ..kernel import RADKERN
-from .neighbours import gather
+from ..tree import START
+from .neighbours import (NEIGH_CAP0, PAD_RTOL, active_leaves, cell_geometry, gather, gather_cell_grow,
+                         images_unique, leaf_nodes)
 
 LEVELS = 40                  # ticks per cycle: 2^LEVELS (a step may be 2^-40 of the cycle)
 TICKS = 1 << LEVELS
@@ -81,7 +83,6 @@ def aligned_bin(tick: int, n_want: np.ndarray) -> np.ndarray:
 
 LIMITER_CAP = 256             # neighbours kept per active particle between the two limiter passes
 LIMITER_BATCH = 16384         # active particles per batch (the kept lists: LIMITER_BATCH x LIMITER_CAP int64)
-LIMITER_CHUNK = 64            # active particles per parallel task (one set of gather buffers each)
 
 
 @njit(cache=True)
@@ -110,31 +111,72 @@ def _gather_into(data, a, box_lo, box_len, periodic, idx, rx, ry, rz):
         rz = np.empty(2 * count)
 
 
+@njit(cache=True)
+def _keep(data, a, q, count, idx, dx, dy, dz, offx, offy, offz, bins, u, couple, kept, counts, minbin):
+    """From the candidates b of a's cell (r_ab = off + d_b), a's force neighbours (|r_ab| < 2 max(h_a, h_b)):
+    the first LIMITER_CAP into kept[q], their number into counts[q], a's floor into minbin[a]."""
+    hs = data[1]
+    r2a = RADKERN * RADKERN * hs[a] * hs[a]
+    ua = u[a]
+    floor = 0
+    got = 0
+    for t in range(count):
+        b = idx[t]
+        rx = offx + dx[t]
+        ry = offy + dy[t]
+        rz = offz + dz[t]
+        r2 = rx * rx + ry * ry + rz * rz
+        if r2 >= r2a and r2 >= RADKERN * RADKERN * hs[b] * hs[b]:
+            continue
+        f = bins[b] - _pair_limit(couple, ua, u[b])
+        if f > floor:
+            floor = f
+        if got < LIMITER_CAP:
+            kept[q, got] = b
+        got += 1
+    counts[q] = got
+    minbin[a] = floor
+
+
 @njit(parallel=True, cache=True)
-def _limiter_gather(data, act, bins, u, couple, box_lo, box_len, periodic, kept, counts, minbin):
-    """Parallel over the active slots ``act``: each one's neighbour list (the first LIMITER_CAP into ``kept``,
-    the total into ``counts``) and its floor minbin[a] = max_b bins[b] - lim_ab."""
-    nact = act.size
-    nchunk = (nact + LIMITER_CHUNK - 1) // LIMITER_CHUNK
-    for c in prange(nchunk):
-        idx = np.empty(LIMITER_CAP, np.int64)
-        rx = np.empty(LIMITER_CAP)
-        ry = np.empty(LIMITER_CAP)
-        rz = np.empty(LIMITER_CAP)
-        for q in range(c * LIMITER_CHUNK, min(nact, (c + 1) * LIMITER_CHUNK)):
-            a = act[q]
-            count, idx, rx, ry, rz = _gather_into(data, a, box_lo, box_len, periodic, idx, rx, ry, rz)
-            floor = 0
-            ua = u[a]
-            for k in range(count):
-                b = idx[k]
-                f = bins[b] - _pair_limit(couple, ua, u[b])
-                if f > floor:
-                    floor = f
-                if k < LIMITER_CAP:
-                    kept[q, k] = b
-            counts[q] = count
-            minbin[a] = floor
+def _limiter_gather(data, leaves, qfirst, active, bins, u, couple, box_lo, box_len, periodic, kept, counts,
+                    minbin):
+    """Parallel over the leaves holding active particles (one cell query each, as the force pass): each active
+    slot's neighbour list and floor (see :func:`_keep`); ``qfirst[li]`` is the row of the leaf's first active
+    particle in ``kept``."""
+    pos = data[0]
+    hs = data[1]
+    hmax = data[5][0]
+    for li in prange(leaves.size):
+        leaf = leaves[li]
+        s = data[6][leaf]
+        e = data[7][leaf]
+        cx, cy, cz, rcell = cell_geometry(data, leaf)
+        hcell = 0.0
+        for a in range(s, e):
+            hcell = max(hcell, hs[a])
+        grow = 1.0 + PAD_RTOL
+        reach = (rcell + RADKERN * max(hcell, hmax)) * grow
+        idx = np.empty(NEIGH_CAP0, np.int64)
+        dx = np.empty(NEIGH_CAP0)
+        dy = np.empty(NEIGH_CAP0)
+        dz = np.empty(NEIGH_CAP0)
+        q = qfirst[li]
+        if images_unique(reach, box_len, periodic):
+            count, idx, dx, dy, dz = gather_cell_grow(data, cx, cy, cz, (rcell + RADKERN * hcell) * grow, RADKERN,
+                                                      rcell * grow, reach, box_lo, box_len, periodic,
+                                                      idx, dx, dy, dz)
+            for a in range(s, e):
+                if active[a]:
+                    _keep(data, a, q, count, idx, dx, dy, dz, pos[a, 0] - cx, pos[a, 1] - cy, pos[a, 2] - cz,
+                          bins, u, couple, kept, counts, minbin)
+                    q += 1
+        else:          # box too small for one cell-wide query per image: query per particle
+            for a in range(s, e):
+                if active[a]:
+                    count, idx, dx, dy, dz = _gather_into(data, a, box_lo, box_len, periodic, idx, dx, dy, dz)
+                    _keep(data, a, q, count, idx, dx, dy, dz, 0.0, 0.0, 0.0, bins, u, couple, kept, counts, minbin)
+                    q += 1
 
 
 @njit(cache=True)
@@ -176,11 +218,38 @@ def limiter(tree, box, active_t: np.ndarray, bins_t: np.ndarray, u_t: np.ndarray
     lo, length, per = box.numba_args()
     u_t = np.ascontiguousarray(u_t, dtype=np.float64)
     bins_t = np.ascontiguousarray(bins_t, dtype=np.int64)
-    act_all = np.flatnonzero(active_t).astype(np.int64)
-    for b0 in range(0, act_all.size, LIMITER_BATCH):
-        act = act_all[b0:b0 + LIMITER_BATCH]
-        kept = np.empty((act.size, LIMITER_CAP), np.int64)
-        counts = np.empty(act.size, np.int64)
-        _limiter_gather(tree.data, act, bins_t, u_t, bool(couple), lo, length, per, kept, counts, minbin)
+    active_t = np.ascontiguousarray(active_t, dtype=np.bool_)
+    leaves = active_leaves(tree, leaf_nodes(tree), active_t)
+    if not leaves.size:
+        return minbin, wake, waker
+    per_leaf = np.add.reduceat(active_t.astype(np.int64), tree.data[START][leaves]) if leaves.size > 1 else \
+        np.array([int(active_t.sum())])
+    first = np.concatenate([[0], np.cumsum(per_leaf)[:-1]]).astype(np.int64)
+    l0 = 0
+    while l0 < leaves.size:              # batches of leaves holding at most ~LIMITER_BATCH active particles
+        l1 = l0 + 1
+        while l1 < leaves.size and first[l1] + per_leaf[l1] - first[l0] <= LIMITER_BATCH:
+            l1 += 1
+        nq = int(first[l1 - 1] + per_leaf[l1 - 1] - first[l0])
+        kept = np.empty((nq, LIMITER_CAP), np.int64)
+        counts = np.empty(nq, np.int64)
+        sel = leaves[l0:l1]
+        _limiter_gather(tree.data, sel, first[l0:l1] - first[l0], active_t, bins_t, u_t, bool(couple), lo, length,
+                        per, kept, counts, minbin)
+        act = _active_slots(tree.data, sel, active_t, nq)
         _limiter_scatter(tree.data, act, bins_t, u_t, bool(couple), lo, length, per, kept, counts, wake, waker)
+        l0 = l1
     return minbin, wake, waker
+
+
+@njit(cache=True)
+def _active_slots(data, leaves, active, nq):
+    """The active tree slots of ``leaves``, in order (row q of the limiter's kept lists)."""
+    out = np.empty(nq, np.int64)
+    q = 0
+    for li in range(leaves.size):
+        for a in range(data[6][leaves[li]], data[7][leaves[li]]):
+            if active[a]:
+                out[q] = a
+                q += 1
+    return out
