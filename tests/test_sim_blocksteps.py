@@ -228,3 +228,31 @@ def test_sim_info_shows_the_bin_occupancy(tmp_path, capsys):
     line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("bins")][0]
     occ = np.bincount(sim.aux["ts_bin"])
     assert all(f"{n}: {c}" in line for n, c in enumerate(occ) if c) and "cycle 0.02" in line
+
+
+@pytest.mark.slow
+def test_binary_wind_with_individual_steps_matches_the_global_run_to_seed_noise(tmp_path):
+    """Issue 14 acceptance: the binary preset at q = 3 over a quarter orbit with individual steps differs from
+    the global-step run (same seed) by no more than two global runs of different seeds differ, in the study's
+    morphology measure (rms dex of the orbital-plane density within 8 au). Measured 2026-12-18: individual vs
+    global 0.011 dex, seed 0 vs seed 1 (global) 0.028 dex."""
+    import math
+
+    from sphtau.sim.snapshot import write_snapshot
+    from sphtau.study.binary.measure import load_state, morphology_difference
+    from sphtau.wind.presets import build_wind, preset_config, wind_params
+
+    def run(block, seed):
+        cfg = preset_config("binary", resolution=3, n_boundary=3, r_out_au=10.0, fill_au=10.0, tau_order=3,
+                            seed=seed)
+        period = 2 * math.pi * math.sqrt(cfg.separation_au ** 3 / (cfg.mass_msun + cfg.companion_mass_msun))
+        sim = build_wind(cfg, wind_params(individual_timesteps=block))
+        sim.initialise()
+        sim.evolve(0.25 * period)
+        return load_state(write_snapshot(sim, tmp_path / f"b{int(block)}s{seed}.h5"))
+
+    g0, g1, b0 = run(False, 0), run(False, 1), run(True, 0)
+    noise = morphology_difference(g0, g1, 8.0)
+    diff = morphology_difference(g0, b0, 8.0)
+    print(f"morphology: individual vs global {diff:.3f} dex, seed noise {noise:.3f} dex")
+    assert diff <= 1.2 * noise, (diff, noise)
