@@ -386,3 +386,24 @@ def optical_depth_of(particles: Particles, source, which, *, method: str = DEFAU
         trace = trace_rays(particles, source, method=method, order=order, tree=tree if needs_tree(method) else None,
                            **common)
     return tau_at_particles(sub, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)
+
+
+# ------------------------------------------------------------------------------------------ PHANTOM's own scheme
+def phantom_optical_depth(particles: Particles, source, *, companion=None, order: int = DEFAULT_ORDER,
+                          r_start=None, companion_radius=None) -> np.ndarray:
+    """tau as PHANTOM computes it in a run (``utils_raytracer.f90``: its walk, its 4-ray interpolation, 99 behind
+    the companion and as the walk's cap; ``sphtau.integrate.phantom``), to recompute a dump's ``tau`` column.
+
+    source : Sink (its radius is PHANTOM's Rinject, where rays start) or a (3,) position with ``r_start``;
+    companion : Sink or (3,) position with ``companion_radius`` (PHANTOM: sink 2 and its Reff), or None.
+    Returns (N,) aligned with the particles; dead particles get DEAD_TAU (NaN; PHANTOM writes -99)."""
+    from .integrate.phantom import phantom_tau
+
+    _check_particles(particles)
+    order = integer("order", order, lo=0, hi=10)
+    geometry = make_geometry(source, r_start, companion, companion_radius)
+    kw = {}
+    if geometry.has_companion:
+        kw = dict(companion_position=geometry.position + geometry.companion_rel,
+                  companion_radius=float(geometry.companion_radius))
+    return phantom_tau(particles, geometry.position, geometry.r_start, order=order, dead_value=DEAD_TAU, **kw).tau

@@ -314,6 +314,12 @@ def compute_tau(snap, geom: Geometry, args, tree=None):
     p = snap.particles
     timings = {}
     common = dict(companion=geom.companion, r_start=geom.r_start)
+    if getattr(args, "like_phantom", False):
+        t0 = time.perf_counter()
+        tau = api.phantom_optical_depth(p, geom.source, order=args.order, **common)
+        timings["trace_s"] = time.perf_counter() - t0
+        timings["tau_s"] = timings["trace_s"]
+        return tau, timings, tree
     if api.needs_tree(args.method) and tree is None:
         t0 = time.perf_counter()
         tree = build_tree(p.positions, p.h)

@@ -30,13 +30,14 @@ file's ``comparison`` attribute.
 """
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
 from pathlib import Path
 
 from ..errors import InputError
-from .common import (Geometry, HelpFormatter, adaptive_kwargs, add_force_option, add_input_options,
+from .common import (ADAPTIVE_OPTIONS, Geometry, HelpFormatter, adaptive_kwargs, add_force_option, add_input_options,
                      add_scheme_options, add_threads_option, check_scheme_args, compute_tau, load_snapshot,
                      resolve_geometry, set_threads)
 
@@ -45,12 +46,13 @@ DUMP_SUFFIX = "_tau"           # default --write-dump file: NAME + this
 LARGE_DIFFERENCE = 0.1         # |ours / theirs - 1| above this counts as a large difference in the comparison
 RADIUS_BINS = 5                # radius ranges of the comparison: quantiles of the lit particles' radii
 SHADOW_THEIRS = 99.0           # PHANTOM's tau in the companion's shadow (sphtau.io.SHADOW_TAU_FILL)
+PHANTOM_SHADOW = 99.0          # --like-phantom: PHANTOM's shadow value and the cap of its walk
 
 
 def tau_comparison(tau, reference, positions, source_position, alive) -> dict | None:
     """Compare ``tau`` (ours, (N,)) with ``reference`` (the input's tau column, (N,)) over the lit live particles:
     alive, ours finite, reference finite, > 0 and below SHADOW_THEIRS. Returns None when there are none, else a
-    dict: n (particles compared), median, p10, p90 of ours / reference, n_large (|ratio - 1| > LARGE_DIFFERENCE),
+    dict: n (particles compared), median, p10, p90 of ours / reference, median_abs (median |ratio - 1|), n_large (|ratio - 1| > LARGE_DIFFERENCE),
     bins: [r_lo, r_hi, n, n_large] over RADIUS_BINS radius ranges (quantiles of the compared particles' distance
     from the source, code units), n_shadow_mismatch (live particles shadowed in one and not the other)."""
     import numpy as np
@@ -60,7 +62,7 @@ def tau_comparison(tau, reference, positions, source_position, alive) -> dict | 
     alive = np.asarray(alive, dtype=bool)
     r = np.linalg.norm(np.asarray(positions, dtype=np.float64) - np.asarray(source_position, dtype=np.float64),
                        axis=1)
-    shadow_ours = np.isinf(tau)
+    shadow_ours = np.isinf(tau) | (tau >= SHADOW_THEIRS)
     shadow_theirs = ref >= SHADOW_THEIRS
     lit = alive & np.isfinite(tau) & np.isfinite(ref) & (ref > 0) & ~shadow_theirs
     if not lit.any():
@@ -76,7 +78,8 @@ def tau_comparison(tau, reference, positions, source_position, alive) -> dict | 
         hi = float(edges[j + 1]) if len(edges) > 1 else float(edges[0])
         bins.append([float(edges[j]), hi, int(sel.sum()), int((large & sel).sum())])
     p10, med, p90 = (float(v) for v in np.percentile(ratio, [10, 50, 90]))
-    return {"n": int(lit.sum()), "median": med, "p10": p10, "p90": p90, "n_large": int(large.sum()),
+    return {"n": int(lit.sum()), "median": med, "p10": p10, "p90": p90,
+            "median_abs": float(np.median(np.abs(ratio - 1.0))), "n_large": int(large.sum()),
             "large_difference": LARGE_DIFFERENCE, "bins": bins,
             "n_shadow_mismatch": int(np.count_nonzero(alive & (shadow_ours != shadow_theirs)))}
 
@@ -94,7 +97,8 @@ def reference_label(snap, sim_snapshot: bool) -> str:
 
 def format_comparison(c: dict, label: str) -> str:
     """The comparison of :func:`tau_comparison` as a few lines of text."""
-    lines = [f"  tau ours / {label}: median {c['median']:.4f}, 10-90% {c['p10']:.4f}-{c['p90']:.4f} over "
+    lines = [f"  tau ours / {label}: median {c['median']:.4f}, 10-90% {c['p10']:.4f}-{c['p90']:.4f}, median "
+             f"|ours/theirs - 1| {c.get('median_abs', float('nan')):.2e} over "
              f"{c['n']:,} lit particles; {c['n_large']:,} differ by more than {c['large_difference']:.0%}"
              f"; shadow mismatches {c['n_shadow_mismatch']:,}"]
     where = [f"r {lo:.3g}-{hi:.3g}: {nl:,} of {nb:,}" for lo, hi, nb, nl in c["bins"] if nl]
@@ -214,9 +218,33 @@ def register(sub) -> None:
     add_force_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary lines")
     add_scheme_options(p)
+    p.add_argument("--like-phantom", action="store_true",
+                   help="PHANTOM's own scheme (utils_raytracer.f90: its walk from sink 1's Reff, the 4 rays of its "
+                        "interpolation, 99 behind the companion and as the walk's cap) at --order (default 5), to "
+                        "recompute a dump's tau column; replaces --method, --rays, --weight-power, --shadow-value "
+                        "and --tau-max")
     add_input_options(p)
     add_threads_option(p)
     p.set_defaults(func=run)
+
+
+def apply_like_phantom(args) -> None:
+    """--like-phantom: the scheme options PHANTOM uses (the method label "like-phantom"); refuses the options it
+    replaces when they were given other values."""
+    if not getattr(args, "like_phantom", False):
+        return
+    from ..api import DEFAULT_METHOD, DEFAULT_RAYS, DEFAULT_WEIGHT_POWER
+
+    given = {"--method": args.method != DEFAULT_METHOD, "--rays": args.rays != DEFAULT_RAYS,
+             "--weight-power": args.weight_power != DEFAULT_WEIGHT_POWER,
+             "--shadow-value": args.shadow_value not in (math.inf, PHANTOM_SHADOW),
+             "--tau-max": args.tau_max not in (math.inf, PHANTOM_SHADOW)}
+    given.update({f"--{k.replace('_', '-')}": True for k in ADAPTIVE_OPTIONS if getattr(args, k, None) is not None})
+    for option, bad in given.items():
+        if bad:
+            raise InputError(f"{option}: --like-phantom uses PHANTOM's scheme (walk, 4 rays, 1/d^2, 99); drop {option}")
+    args.method, args.rays, args.weight_power = "like-phantom", 4, 2
+    args.shadow_value, args.tau_max = PHANTOM_SHADOW, PHANTOM_SHADOW
 
 
 def run(args) -> int:
@@ -228,6 +256,7 @@ def run(args) -> int:
     from ..sim.snapshot import is_sim_snapshot
 
     check_scheme_args(args)
+    apply_like_phantom(args)
     threads = set_threads(args.threads)
     dumps = [Path(d) for d in args.dumps]
     for d in dumps:
