@@ -11,6 +11,9 @@ and ``compare_error_time.png`` (Fig. 3.14) into ``--output``.
 ``criterion:min_order:max_order[:tolerance]``, e.g. ``error:3:8:1e-3,halving:4:6,overdense:4:5``; their rows
 follow the uniform schemes and ``compare_adaptive.png`` shows error against time and rays (Figs 3.8-3.9).
 
+``--against-column NAME`` takes the dump's own column NAME (``tau``: PHANTOM's) as the reference instead of
+``--reference`` (no reference time; our shadow value defaults to PHANTOM's 99 there).
+
 ``--sharp-edge`` (thesis §3.4.4): before the study, the live particles inside an artificial sphere get the
 opacity ``--sharp-edge-kappa`` x the largest opacity of the snapshot, so the sphere casts a sharp-edged shadow.
 Default sphere: centred half-way from the star to the companion (no companion: half the median particle
@@ -30,6 +33,7 @@ from . import common
 CSV_NAME = "compare.csv"
 DEFAULT_OUTPUT = "sphtau-compare"
 DEFAULT_MODEL_PARTICLES = 100_000
+PHANTOM_SHADOW = 99.0     # --against-column: the shadow value of ours by default (PHANTOM's convention)
 
 
 def register(sub) -> None:
@@ -55,6 +59,9 @@ def register(sub) -> None:
     p.add_argument("--particles", type=int, default=DEFAULT_MODEL_PARTICLES,
                    help="particles of --model ({:,} to {:,})".format(*common.MODEL_PARTICLES))
     p.add_argument("--reference", default=DEFAULT_REFERENCE, choices=REFERENCES, help="per-particle reference")
+    p.add_argument("--against-column", metavar="NAME",
+                   help="use the dump's own column NAME (e.g. tau: PHANTOM's) as the reference instead of "
+                        "--reference; the shadow value defaults to 99 there (PHANTOM's)")
     p.add_argument("--sample", type=int, default=DEFAULT_SAMPLE, help="particles in the reference subsample")
     p.add_argument("--seed", type=int, default=0, help="seed of the subsample (and of --model)")
     p.add_argument("--methods", default=csv(SCHEME_METHODS),
@@ -82,7 +89,7 @@ def register(sub) -> None:
 
 
 def _inputs(args):
-    """(particles, source, companion, r_start, description)."""
+    """(particles, source, companion, r_start, description, --against-column's values or None)."""
     if args.model:
         if args.dump is not None:
             raise InputError("give either DUMP or --model, not both")
@@ -93,15 +100,20 @@ def _inputs(args):
         from ..models import binary_wind
 
         model = binary_wind(args.particles, seed=args.seed, companion=args.companion is not False)
+        if args.against_column is not None:
+            raise InputError("--against-column: needs a DUMP (the built-in model has no tau column)")
         return (model.particles, model.star, model.companion, None,
-                f"built-in binary wind model ({model.particles.n:,} particles, seed {args.seed})")
+                f"built-in binary wind model ({model.particles.n:,} particles, seed {args.seed})", None)
     if args.dump is None:
         raise InputError("give a PHANTOM DUMP or --model")
     snap = common.load_snapshot(args.dump, args)
     geom = common.resolve_geometry(snap, args)
+    column = None
+    if args.against_column is not None:
+        column = snap.column(args.against_column)
     return (snap.particles, geom.source, geom.companion, geom.r_start,
             f"{snap.path.name} ({snap.particles.n_alive:,} live particles, t = {snap.time:g}; "
-            f"kappa {snap.kappa_source})")
+            f"kappa {snap.kappa_source})", column)
 
 
 def parse_adaptive(text: str) -> list:
@@ -142,6 +154,8 @@ def run(args) -> int:
     integer("--sample", args.sample, lo=1)
     integer("--seed", args.seed, lo=0)
     common.check_shadow_value(args.shadow_value)
+    if args.sharp_edge and args.against_column is not None:
+        raise InputError("--against-column: the dump's column does not know the --sharp-edge sphere; use one of them")
     if not args.sharp_edge and (args.sharp_edge_radius is not None or args.sharp_edge_centre is not None):
         raise InputError("--sharp-edge-radius/--sharp-edge-centre: only with --sharp-edge")
     centre = common.parse_vector(args.sharp_edge_centre, "--sharp-edge-centre") if args.sharp_edge_centre else None
@@ -162,8 +176,11 @@ def run(args) -> int:
 
     status = common.Status(sys.stderr)  # the current stderr (Status binds its default at import)
     status("reading the input")
-    particles, source, companion, r_start, what = _inputs(args)
+    particles, source, companion, r_start, what, column = _inputs(args)
     status.done()
+    shadow_value = args.shadow_value
+    if column is not None and args.shadow_value == float("inf"):
+        shadow_value = PHANTOM_SHADOW
     sphere = None
     if args.sharp_edge:
         src_pos = getattr(source, "position", source)
@@ -173,7 +190,9 @@ def run(args) -> int:
             radius=args.sharp_edge_radius, kappa_factor=args.sharp_edge_kappa, r_start=r0)
     comp = sweep_schemes(particles, source, companion=companion, r_start=r_start, reference=args.reference,
                          sample=args.sample, seed=args.seed, methods=methods, orders=orders, rays=rays,
-                         weight_powers=ks, shadow_value=args.shadow_value, status=status, adaptive=cases)
+                         weight_powers=ks, shadow_value=shadow_value, status=status, adaptive=cases,
+                         reference_tau=column, reference_label=None if column is None else
+                         f"column {args.against_column}")
     comp.sharp_edge = sphere
     out = sys.stdout
     out.write(f"\nsphtau compare: {what}\n\n")

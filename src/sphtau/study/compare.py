@@ -185,7 +185,9 @@ class Comparison:
         """The table as dicts (reference first, then the schemes); times in s."""
         ref = self.reference
         out = [{
-            "scheme": f"reference {ref.method} (time extrapolated from {ref.sample.size} particles)",
+            "scheme": (f"reference {ref.method} (time extrapolated from {ref.sample.size} particles)"
+                       if np.isfinite(ref.time_sample) else f"reference {ref.method} (given, on {ref.sample.size} "
+                                                            f"particles)"),
             "method": ref.method, "order": "", "rays_traced": "", "interp_rays": "", "weight_power": "",
             "time_s": ref.time_all, "time_trace_s": "", "time_interp_s": "", "speedup": 1.0,
             "rel_error": 0.0, "eta": "", "sharp_count": "", "att_mean": 0.0, "att_max": 0.0,
@@ -234,15 +236,16 @@ class Comparison:
                      f"{'-':>18}{'-':>17}")
         for r in self.results:
             eta = "-" if not np.isfinite(r.eta) else f"{r.eta:.2f}"
-            lines.append(f"{r.scheme.label:<26}{r.scheme.n_rays_traced:>12,}{r.time:>11.3g}{r.speedup:>10.3g}"
+            lines.append(f"{r.scheme.label:<26}{r.scheme.n_rays_traced:>12,}{r.time:>11.3g}{_speedup(r.speedup):>10}"
                          f"{r.rel_error:>12.3%}{eta:>7}{r.att_mean:>18.3e}{r.att_max:>17.3e}")
         for r in self.adaptive:
             eta = "-" if not np.isfinite(r.eta) else f"{r.eta:.2f}"
-            lines.append(f"{r.case.label:<26}{r.rays_traced:>12,}{r.time:>11.3g}{r.speedup:>10.3g}"
+            lines.append(f"{r.case.label:<26}{r.rays_traced:>12,}{r.time:>11.3g}{_speedup(r.speedup):>10}"
                          f"{r.rel_error:>12.3%}{eta:>7}{r.att_mean:>18.3e}{r.att_max:>17.3e}")
+        timing = (f"its time, {ref.time_sample:.3g} s measured, is extrapolated to all particles "
+                  f"({ref.time_all:.3g} s)" if np.isfinite(ref.time_sample) else "a given column: no time, no speed-up")
         note = (f"reference: {ref.method} on {ref.sample.size:,} of {self.n_alive:,} live particles "
-                f"(seed {self.seed}); its time, {ref.time_sample:.3g} s measured, is extrapolated to all particles "
-                f"({ref.time_all:.3g} s); times exclude the shared tree build ({self.tree_time:.3g} s); "
+                f"(seed {self.seed}); {timing}; times exclude the shared tree build ({self.tree_time:.3g} s); "
                 f"eta = count(error > {SHARP_EDGE_THRESHOLD:g}) / count for the 1-ray scheme")
         if self.adaptive:
             note += ("; adaptive rows: exact integrals, 4-ray k=2 interpolation, rays traced include refined "
@@ -378,6 +381,14 @@ def add_sharp_edge_sphere(particles: Particles, source_position, companion_posit
     return particles.with_kappa(kappa), SharpEdgeSphere(centre, radius, k_high, n_inside)
 
 
+def _speedup(v: float) -> str:
+    return f"{v:.3g}" if np.isfinite(v) else "-"
+
+
+class _GivenReference(Exception):
+    """Internal: the reference is given (``reference_tau``), not computed."""
+
+
 def _source_position(source):
     return source.position if isinstance(source, Sink) else np.asarray(source, dtype=np.float64)
 
@@ -386,7 +397,8 @@ def sweep_schemes(particles: Particles, source, *, companion=None, r_start=None,
                   reference: str = DEFAULT_REFERENCE, sample=DEFAULT_SAMPLE, seed: int = 0,
                   methods=("outward",), orders=DEFAULT_ORDERS, rays=DEFAULT_RAYS,
                   weight_powers=DEFAULT_WEIGHT_POWERS, shadow_value: float = np.inf, tau_max: float = np.inf,
-                  tree=None, status=None, warmup: bool = True, adaptive=()) -> Comparison:
+                  tree=None, status=None, warmup: bool = True, adaptive=(), reference_tau=None,
+                  reference_label: str = "") -> Comparison:
     """Run every scheme of ``build_schemes(methods, orders, rays, weight_powers)`` and the reference.
 
     particles, source, companion, r_start, companion_radius, shadow_value, tau_max : as for
@@ -394,12 +406,19 @@ def sweep_schemes(particles: Particles, source, *, companion=None, r_start=None,
     sample : number of live particles in the reference subsample (drawn with ``seed``) or indices.
     status : optional callable(text) -> object with ``done()`` (like ``sphtau.commands.demo.Status``) for
     progress lines. adaptive : AdaptiveCase specs (see ``build_adaptive_cases``); methods may then be empty
-    (no uniform schemes). Returns a Comparison (see the module docstring for times and metrics).
+    (no uniform schemes). reference_tau : an (N,) tau per particle (e.g. a dump's own tau column) used as the
+    reference instead of computing ``reference`` (then named ``reference_label``; no reference time, speed-ups NaN).
+    Returns a Comparison (see the module docstring for times and metrics).
     """
     from .. import api
     from ..tree import build_tree
 
-    if reference not in REFERENCES:
+    if reference_tau is not None:
+        reference_tau = np.asarray(reference_tau, dtype=np.float64)
+        if reference_tau.shape != (particles.n,):
+            raise InputError(f"reference_tau: expected one value per particle ({particles.n}), got shape "
+                             f"{reference_tau.shape}")
+    elif reference not in REFERENCES:
         raise InputError(f"reference: must be one of {REFERENCES}, got {reference!r}")
     cases = build_adaptive_cases(adaptive)
     schemes = build_schemes(methods, orders, rays, weight_powers) if (methods or not cases) else []
@@ -419,6 +438,8 @@ def sweep_schemes(particles: Particles, source, *, companion=None, r_start=None,
                                  tau_max=tau_max, tree=tree, **common)
 
     try:
+        if reference_tau is not None:
+            raise _GivenReference
         if warmup:
             run_reference(idx[:WARMUP_SAMPLE])
         status(f"reference {reference} on {idx.size:,} particles")
@@ -426,6 +447,8 @@ def sweep_schemes(particles: Particles, source, *, companion=None, r_start=None,
         ref_tau = run_reference(idx)[idx]
         t_ref = time.perf_counter() - t0
         status.done()
+    except _GivenReference:
+        reference, ref_tau, t_ref = reference_label or "given tau", reference_tau[idx], float("nan")
     except ImportError as exc:
         raise InputError(f"reference {reference!r}: its integrator is not available ({exc}); "
                          f"use reference 'inward'") from None

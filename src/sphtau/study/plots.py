@@ -230,7 +230,8 @@ def figure_rays(comparison, path) -> str:
             a1.plot(n, [r.rel_error for r in sel], **kw)
             a2.plot(n, [r.time for r in sel], **kw)
     ref = comparison.reference
-    a2.axhline(ref.time_all, color="k", ls=":", label=f"reference {ref.method} (extrapolated)")
+    if np.isfinite(ref.time_all):
+        a2.axhline(ref.time_all, color="k", ls=":", label=f"reference {ref.method} (extrapolated)")
     for ax in (a1, a2):
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -311,7 +312,8 @@ def figure_error_time(comparison, path) -> str:
                 ax.annotate(f"o={r.scheme.order}", (r.time, r.rel_error), fontsize=7, xytext=(3, 3),
                             textcoords="offset points")
     ref = comparison.reference
-    ax.axvline(ref.time_all, color="k", ls=":", label=f"reference {ref.method} (extrapolated)")
+    if np.isfinite(ref.time_all):
+        ax.axvline(ref.time_all, color="k", ls=":", label=f"reference {ref.method} (extrapolated)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("time [s]")
