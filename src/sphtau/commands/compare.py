@@ -174,6 +174,9 @@ def run(args) -> int:
             raise FileExistsError(f"{pth} exists; refusing to overwrite it (pass --force)")
     common.set_threads(args.threads)
 
+    from .warmup import compile_notice
+
+    compile_notice()
     status = common.Status(sys.stderr)  # the current stderr (Status binds its default at import)
     status("reading the input")
     particles, source, companion, r_start, what, column = _inputs(args)

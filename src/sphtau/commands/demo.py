@@ -51,6 +51,12 @@ def run(args) -> int:
     from ..tree import build_tree
 
     status = Status()
+    from .warmup import compile_notice, warm_tau
+
+    if compile_notice():        # compile first, so that the times below are those of warm kernels
+        status("compiling kernels")
+        warm_tau()
+        status.done()
     status(f"building the built-in binary wind model ({args.particles:,} particles)")
     model = binary_wind(args.particles, seed=args.seed)
     status.done()

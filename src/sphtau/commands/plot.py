@@ -89,7 +89,9 @@ def run(args) -> int:
     if not out.parent.exists():
         raise FileNotFoundError(f"-o/--output: directory {out.parent} does not exist")
     common.set_threads(args.threads)
+    from .warmup import compile_notice
 
+    compile_notice()
     status = common.Status(sys.stderr)  # the current stderr (Status binds its default at import)
     status(f"reading {dump.name}")
     if args.kappa is None and not {"kappa", "tau"} & set(quantities):

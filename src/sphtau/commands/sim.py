@@ -100,6 +100,9 @@ def run(args) -> int:
         sim = build_simulation(cfg)
     print(f"sphtau sim: {sim.gas.n_live} gas particles, {sim.sinks.n} sinks, t = {sim.time:.6g} -> {cfg.tmax:.6g}, "
           f"output in {cfg.output_dir}", file=sys.stderr)
+    from .warmup import compile_notice
+
+    compile_notice(("tau", "sim"))
     res = run_simulation(sim, cfg, progress=not args.no_progress, force=args.force,
                          resume=resume)
     state = "interrupted" if res["interrupted"] else "done"

@@ -280,6 +280,9 @@ def run(args) -> int:
         for pth in groups.get(option, []):
             _make_parent(pth, option, out_arg)
 
+    from .warmup import compile_notice
+
+    compile_notice()
     bar = tqdm(total=len(dumps), unit="dump", desc="sphtau tau", disable=args.quiet, file=sys.stderr)
     try:
         for i, dump in enumerate(dumps):
