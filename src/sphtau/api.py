@@ -18,6 +18,7 @@ from .integrate.base import RayTau
 from .interpolate import check_interpolation, interpolate_to_points
 from .particles import DEAD_TAU, Particles
 from .rays import RaySet, uniform_rays
+from .units import strip_quantity
 from .validate import integer, number
 
 UNIFORM_METHODS = ("outward", "exact")  # ray integrators on a uniform HEALPix ray set (of a given order)
@@ -225,7 +226,52 @@ def sample_indices(particles: Particles, sample, seed: int = 0) -> np.ndarray:
     return np.sort(idx)
 
 
-def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER,
+def as_inputs(particles, source=None, companion=None, r_start=None, companion_radius=None):
+    """What ``optical_depth`` computes on, from what a user may hand it: (Particles, source, companion, r_start,
+    companion_radius).
+
+    particles : sphtau.Particles; a sphtau Snapshot (``read_phantom``, ``read_sim_snapshot``); a sarracen frame
+        (``sdf``) with its sinks as ``source`` (``optical_depth(sdf, sdf_sinks)``) or as the pair
+        ``(sdf, sdf_sinks)`` that ``sarracen.read_phantom`` returns (the frame's rules: ``io.snapshot_from_frames``).
+    For a Snapshot or a frame, ``source`` None means sink 1 and ``companion`` None means sink 2 (``False``: no
+    companion). astropy Quantities for r_start and companion_radius (and positions given as source or companion)
+    are converted to the code units of the particles.
+    """
+    from .io import Snapshot, is_sarracen_frame, snapshot_from_frames
+    from .units import strip_quantity
+
+    snap = None
+    if isinstance(particles, (tuple, list)) and len(particles) == 2 and is_sarracen_frame(particles[0]):
+        snap = snapshot_from_frames(particles[0], particles[1])
+    elif is_sarracen_frame(particles):
+        sinks = source if is_sarracen_frame(source) else None
+        snap = snapshot_from_frames(particles, sinks)
+        if sinks is not None:
+            source = None
+    elif isinstance(particles, Snapshot):
+        snap = particles
+    if snap is not None:
+        particles = snap.particles
+        if source is None:
+            if snap.source is None:
+                raise InputError("source: the snapshot has no sinks; give source= (a Sink, or a position with r_start)")
+            source = snap.source
+        if companion is None:
+            companion = snap.companion
+    if companion is False:
+        companion = None
+    _check_particles(particles)
+    if source is None:
+        raise InputError("source: required (a Sink, or a (3,) position with r_start) for sphtau.Particles")
+    units = particles.units
+    source = strip_quantity("source", source, "length", units)
+    companion = strip_quantity("companion", companion, "length", units)
+    r_start = strip_quantity("r_start", r_start, "length", units)
+    companion_radius = strip_quantity("companion_radius", companion_radius, "length", units)
+    return particles, source, companion, r_start, companion_radius
+
+
+def optical_depth(particles, source=None, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER,
                   rays: int = DEFAULT_RAYS, weight_power: int = DEFAULT_WEIGHT_POWER, companion=None, r_start=None,
                   companion_radius=None,
                   shadow_value: float = SHADOW_TAU, tau_max: float = np.inf, sample=None, seed: int = 0,
@@ -233,7 +279,8 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
                   delaunay_max_particles=None) -> np.ndarray:
     """Optical depth (dimensionless) from the source's surface to every particle.
 
-    particles : sphtau.Particles (code units; kappa in cm^2/g).
+    particles : sphtau.Particles (code units; kappa in cm^2/g), or a Snapshot or sarracen frame(s) (``as_inputs``:
+        then the source and companion default to its sinks 1 and 2; the result is aligned with the frame's rows).
     source : sphtau.Sink (its radius is r_start) or a (3,) position in code units with ``r_start``.
     method : "outward" (thesis walk on 12*4**order HEALPix rays + interpolation), "exact" (exact SPH kernel
         line integrals on the rays + interpolation), "inward" (thesis IRS: one walk per particle) or
@@ -252,12 +299,14 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     Returns an (N,) array aligned with the particles: dead particles (h < 0) get DEAD_TAU (NaN), particles inside
     r_start get 0.
     """
-    _check_particles(particles)
+    particles, source, companion, r_start, companion_radius = as_inputs(particles, source, companion, r_start,
+                                                                        companion_radius)
     if method not in METHODS:
         raise InputError(f"method: must be one of {METHODS}, got {method!r}")
     check_interpolation(rays, weight_power)
-    tau_max = number("tau_max", tau_max, lo=0.0, lo_open=True, finite=False)
-    shadow_value = check_shadow_value(shadow_value)
+    tau_max = number("tau_max", strip_quantity("tau_max", tau_max, "dimensionless"), lo=0.0, lo_open=True,
+                     finite=False)
+    shadow_value = check_shadow_value(strip_quantity("shadow_value", shadow_value, "dimensionless"))
     if method in OUTWARD_METHODS:
         if sample is not None:
             raise InputError("sample: only the inward methods evaluate a subsample; outward methods give every particle")

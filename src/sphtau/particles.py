@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .units import CGS, UnitSystem
+from .units import CGS, UnitSystem, strip_quantity
 from .validate import number
 
 DEAD_TAU = np.nan  # optical depth reported for dead/accreted particles (h < 0)
@@ -69,9 +69,17 @@ class Particles:
     masses : scalar or (N,) particle masses, code mass units (unequal masses are supported).
     kappa : scalar or (N,) opacity in cm^2/g (>= 0).
     units : UnitSystem of the arrays (default cgs).
+    astropy Quantities are converted (lengths and masses to the code units of ``units``, kappa to cm^2/g); a unit
+    of the wrong kind is an InputError.
     """
 
     def __init__(self, positions, h, masses, kappa, units: UnitSystem = CGS):
+        if not isinstance(units, UnitSystem):
+            raise InputError(f"units: expected a sphtau.UnitSystem, got {type(units).__name__}")
+        positions = strip_quantity("positions", positions, "length", units)
+        h = strip_quantity("h", h, "length", units)
+        masses = strip_quantity("masses", masses, "mass", units)
+        kappa = strip_quantity("kappa", kappa, "opacity", units)
         pos = as_float_array("positions", positions)
         if pos.ndim != 2 or pos.shape[1] != 3:
             raise InputError(f"positions: expected shape (N, 3), got {pos.shape}")
@@ -137,6 +145,8 @@ class Sink:
 
     position : (3,) code length units; mass : code mass units; radius : code length units
     (the stellar surface for the source, the opaque sphere for a companion); luminosity : erg/s.
+    astropy Quantities: the luminosity is converted to erg/s; position, mass and radius to the code units of
+    ``units`` (needed for them).
     """
 
     position: np.ndarray
@@ -144,8 +154,13 @@ class Sink:
     radius: float = 0.0
     luminosity: float = 0.0
     name: str = field(default="sink")
+    units: UnitSystem | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
+        for attr, kind in (("position", "length"), ("mass", "mass"), ("radius", "length"),
+                           ("luminosity", "luminosity")):
+            object.__setattr__(self, attr, strip_quantity(f"{self.name}.{attr}", getattr(self, attr), kind,
+                                                          self.units))
         pos = as_float_array(f"{self.name}.position", self.position, (3,))
         check_finite(f"{self.name}.position", pos[None, :])
         object.__setattr__(self, "position", pos)

@@ -63,3 +63,39 @@ class UnitSystem:
 
 CGS = UnitSystem(1.0, 1.0)
 AU_MSUN = UnitSystem(PHANTOM_AU, MSUN)  # PHANTOM's au/Msun/G=1 wind units
+
+
+# ------------------------------------------------------------------------------------------ astropy Quantities
+# what sphtau expects for each kind of input, and the unit-system attribute that turns it into code units
+QUANTITY_KINDS = {"length": ("cm", "udist"), "mass": ("g", "umass"), "opacity": ("cm2 / g", None),
+                  "luminosity": ("erg / s", None), "dimensionless": ("", None)}
+
+
+def is_quantity(value) -> bool:
+    """Whether ``value`` looks like an astropy Quantity (duck typing: a ``unit`` and a ``to`` method), without
+    importing astropy (an optional dependency)."""
+    return hasattr(value, "unit") and callable(getattr(value, "to", None)) and hasattr(value, "value")
+
+
+def strip_quantity(name: str, value, kind: str, units: "UnitSystem | None" = None):
+    """``value`` unchanged unless it is an astropy Quantity; a Quantity is converted to what sphtau expects for
+    ``kind`` (``QUANTITY_KINDS``: lengths and masses to the code units of ``units``, opacities to cm^2/g,
+    luminosities to erg/s) and returned as a plain number or array. A unit of the wrong kind, or a length or mass
+    without a unit system, is an InputError naming ``name``."""
+    if not is_quantity(value):
+        return value
+    from .errors import InputError
+
+    target, scale = QUANTITY_KINDS[kind]
+    try:
+        v = value.to(target).value
+    except Exception as exc:  # astropy's UnitConversionError (or a foreign object): one clear message
+        want = target or "a dimensionless number"
+        raise InputError(f"{name}: got a quantity in {value.unit}, which cannot be converted to {want} "
+                         f"({kind}; {type(exc).__name__})") from None
+    if scale is not None:
+        if units is None:
+            raise InputError(f"{name}: a {kind} with units ({value.unit}) needs the unit system to convert to code "
+                             f"units (give units=UnitSystem(...), or plain numbers in code units)")
+        v = v / getattr(units, scale)
+    return v

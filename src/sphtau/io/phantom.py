@@ -335,3 +335,40 @@ def write_phantom_with_tau(src_path, out_path, tau, *, column: str = "tau", over
     with atomic_write(out_path) as tmp:
         sarracen.write_phantom(str(tmp), gas, sf if sf is not None and len(sf) else None)
     return out_path
+
+
+def is_sarracen_frame(obj) -> bool:
+    """Whether ``obj`` looks like a sarracen data frame (a pandas frame with PHANTOM's ``params``), by duck typing
+    (no import of sarracen)."""
+    return hasattr(obj, "params") and hasattr(obj, "columns") and hasattr(obj, "to_numpy")
+
+
+def snapshot_from_frames(gas, sinks=None, *, kappa=None, gamma=None, mu=None, bowen: dict | None = None,
+                         companion_radius=None, name: str = "sarracen frame") -> Snapshot:
+    """A Snapshot of sarracen frames (``sdf, sdf_sinks = sarracen.read_phantom(path)``), aligned row for row with
+    ``gas`` (sarracen drops dead particles by default; with ``ignore_inactive=False`` they stay, h < 0). The rules
+    of :func:`read_phantom` (units from ``gas.params``, masses, opacity, sinks); ``name`` stands for the file in
+    messages."""
+    path = Path(name)
+    params = dict(gas.params) if getattr(gas, "params", None) is not None else {}
+    n = len(gas)
+    if n == 0:
+        raise InputError(f"{name}: the frame holds no gas particles")
+    missing = [c for c in ("x", "y", "z", "h") if c not in gas.columns]
+    if missing:
+        raise InputError(f"{name}: gas column(s) {missing} missing (columns found: {', '.join(map(str, gas.columns))})")
+    units = UnitSystem(_header_float(params, "udist", path), _header_float(params, "umass", path),
+                       _header_float(params, "utime", path))
+    masses, _ = _masses(gas, params, path)
+    pos = np.column_stack([gas[c].to_numpy(dtype=np.float64) for c in ("x", "y", "z")])
+    h = gas["h"].to_numpy(dtype=np.float64)
+    k, kappa_source = _opacity(gas, n, units, params, path, kappa=kappa, gamma=gamma, mu=mu, bowen=bowen)
+    particles = Particles(pos, h, np.broadcast_to(np.asarray(masses, dtype=np.float64), (n,)),
+                          np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)), units)
+    ids = gas["iorig"].to_numpy(dtype=np.int64) if "iorig" in gas.columns else np.arange(1, n + 1, dtype=np.int64)
+    time = float(params.get("time", 0.0))
+    return Snapshot(particles=particles, sinks=_sinks(sinks, units, companion_radius, path), time=time,
+                    time_s=time * units.utime, ids=ids, n_dead=int(np.count_nonzero(h < 0)),
+                    columns=[str(c) for c in gas.columns], params=params, path=path, kappa_source=kappa_source,
+                    sink_columns=[] if sinks is None else [str(c) for c in sinks.columns], frame=gas,
+                    sink_frame=sinks)
