@@ -12,7 +12,7 @@ import sys
 
 from .errors import InputError
 
-COMMANDS = ["demo", "tau", "compare", "plot", "sim", "warmup"]  # modules in sphtau.commands, in the order shown by --help
+COMMANDS = ["demo", "tau", "compare", "plot", "series", "sim", "warmup"]  # modules in sphtau.commands, in the order shown by --help
 
 
 def build_parser() -> argparse.ArgumentParser:

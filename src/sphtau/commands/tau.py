@@ -217,6 +217,18 @@ def register(sub) -> None:
                    help="also write each dump with a tau column (file, directory or {stem} pattern)")
     add_force_option(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary lines")
+    b = p.add_argument_group("many dumps")
+    b.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="dumps computed at once in N worker processes (numba threads per worker: cores / N unless "
+                        "--threads); the results do not depend on N")
+    b.add_argument("--skip-existing", action="store_true",
+                   help="leave out the dumps whose outputs exist (a rerun of a batch continues it)")
+    b.add_argument("--keep-going", action="store_true",
+                   help="a dump that fails does not stop the others; a summary of the failures at the end and exit "
+                        "status 2 (bad input) or 1 if any failed")
+    b.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the dumps on the Dask cluster at ADDRESS (e.g. tcp://host:8786; needs "
+                        "dask.distributed: pip install \"sphtau[dask]\")")
     add_scheme_options(p)
     p.add_argument("--like-phantom", action="store_true",
                    help="PHANTOM's own scheme (utils_raytracer.f90: its walk from sink 1's Reff, the 4 rays of its "
@@ -247,103 +259,168 @@ def apply_like_phantom(args) -> None:
     args.shadow_value, args.tau_max = PHANTOM_SHADOW, PHANTOM_SHADOW
 
 
-def run(args) -> int:
-    from tqdm import tqdm
-
+def process_dump(dump, *, h5_path, dump_path, args, threads: int) -> dict:
+    """One dump: read, tau, the results file (and the dump with tau); returns the lines to print (``msg``,
+    ``comparison``). A top-level function: the workers of ``--jobs`` run it."""
     from .. import __version__
     from ..io import file_sha256, write_phantom_with_tau, write_result
     from ..io.phantom import PHANTOM_TAU_COLUMN
     from ..sim.snapshot import is_sim_snapshot
 
+    dump = Path(dump)
+    t_start = time.perf_counter()
+    t0 = time.perf_counter()
+    snap = load_snapshot(dump, args)
+    t_read = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sha = file_sha256(dump)
+    t_hash = time.perf_counter() - t0
+    geom = resolve_geometry(snap, args)
+    tau, timings, _ = compute_tau(snap, geom, args)
+    p = snap.particles
+    timings.update({"read_s": t_read, "hash_s": t_hash})
+    attrs = {
+        "sphtau_version": __version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "method": args.method,
+        "params": scheme_params(args, geom, threads),
+        "input": {"name": dump.name, "path": str(dump.resolve()), "sha256": sha, "n_particles": p.n,
+                  "n_alive": p.n_alive, "n_dead": snap.n_dead, "time_code": snap.time,
+                  "time_s": snap.time_s, "udist_cm": p.units.udist, "umass_g": p.units.umass,
+                  "utime_s": p.units.utime},
+        "kappa_source": snap.kappa_source,
+        "n_shadowed": n_shadowed(p, geom),
+        "timings": dict(timings),
+    }
+    comparison, label = None, None
+    if PHANTOM_TAU_COLUMN in snap.columns:
+        comparison = tau_comparison(tau, snap.column(PHANTOM_TAU_COLUMN), p.positions, geom.source_position,
+                                    p.alive)
+        label = reference_label(snap, is_sim_snapshot(dump))
+        if comparison is not None:      # the attributes take flat lists: one per bin column
+            flat = {k: v for k, v in comparison.items() if k != "bins"}
+            for j, name in enumerate(("bin_r_lo", "bin_r_hi", "bin_n", "bin_n_large")):
+                flat[name] = [b[j] for b in comparison["bins"]]
+            attrs["comparison"] = {"against": label, **flat}
+    t0 = time.perf_counter()
+    write_result(h5_path, tau=tau, kappa=p.kappa, ids=snap.ids, attrs=attrs, overwrite=args.force)
+    t_write = time.perf_counter() - t0
+    scheme = f"o={args.order}"
+    if args.method == "adaptive":
+        scheme = (f"{attrs['params']['adaptive']['criterion']} {timings['n_rays']:,} rays "
+                  f"({timings['n_rays_traced']:,} traced)")
+    msg = (f"{dump.name}: {p.n_alive:,} particles, {args.method} {scheme} -> {h5_path} "
+           f"(read {t_read:.2f} s, tau {timings['tau_s']:.2f} s, write {t_write:.2f} s)")
+    if dump_path is not None:
+        t0 = time.perf_counter()
+        write_phantom_with_tau(dump, dump_path, tau, overwrite=args.force)
+        msg += f"; dump with tau -> {dump_path} ({time.perf_counter() - t0:.2f} s)"
+        if PHANTOM_TAU_COLUMN in snap.columns:
+            msg += " (its own tau kept as tau_phantom)"
+    msg += f"; total {time.perf_counter() - t_start:.2f} s"
+    text = None
+    if comparison is not None:
+        text = format_comparison(comparison, label)
+    elif label is not None:
+        text = f"  tau column present, but no lit live particle to compare with {label}"
+    return {"msg": msg, "comparison": text}
+
+
+INPUT_ERRORS = (InputError, FileNotFoundError, FileExistsError, IsADirectoryError)  # exit 2 (the CLI's rule)
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from ..sim.snapshot import is_sim_snapshot
+    from ..validate import integer
+
     check_scheme_args(args)
     apply_like_phantom(args)
+    jobs = integer("--jobs", args.jobs, lo=1)
+    if args.skip_existing and args.force:
+        raise InputError("--skip-existing: with --force every output is rewritten; give one of them")
+    if args.scheduler is not None and jobs != 1:
+        raise InputError("--jobs: the Dask cluster at --scheduler decides the parallelism; drop --jobs")
     threads = set_threads(args.threads)
     dumps = [Path(d) for d in args.dumps]
     for d in dumps:
-        if not d.exists():
-            raise FileNotFoundError(f"PHANTOM dump not found: {d}")
         if d.is_dir():
             raise InputError(f"{d}: is a directory, not a PHANTOM dump")
+        if not d.exists() and not args.keep_going:
+            raise FileNotFoundError(f"PHANTOM dump not found: {d}")
     h5_paths = output_paths(dumps, args.output, HDF5_SUFFIX, "-o/--output")
     groups = {"-o/--output": h5_paths}
     dump_paths = None
     if args.write_dump is not None:
         dump_paths = output_paths(dumps, args.write_dump, DUMP_SUFFIX, "--write-dump")
         groups["--write-dump"] = dump_paths
+    skipped = []
+    if args.skip_existing:      # a dump whose every output exists is done: left out before the checks
+        done = [all(groups[o][i].exists() for o in groups) for i in range(len(dumps))]
+        skipped = [d for d, x in zip(dumps, done) if x]
+        keep = [i for i, x in enumerate(done) if not x]
+        dumps = [dumps[i] for i in keep]
+        groups = {o: [groups[o][i] for i in keep] for o in groups}
+        h5_paths = groups["-o/--output"]
+        dump_paths = groups.get("--write-dump")
     check_outputs(groups, dumps, args.force)
     if dump_paths is not None:
         for d in dumps:
-            if is_sim_snapshot(d):
+            if d.exists() and is_sim_snapshot(d):
                 raise InputError(f"--write-dump: {d} is a sphtau simulation snapshot, not a PHANTOM dump; the run "
                                  f"writes its dumps itself with [run] phantom_dumps = true")
     for option, out_arg in (("-o/--output", args.output), ("--write-dump", args.write_dump)):
         for pth in groups.get(option, []):
             _make_parent(pth, option, out_arg)
+    if skipped and not args.quiet:
+        print(f"sphtau tau: skipping {len(skipped)} dump(s) whose outputs exist: "
+              f"{', '.join(d.name for d in skipped)}")
 
+    from ..study.batch import map_files
     from .warmup import compile_notice
 
     compile_notice()
     bar = tqdm(total=len(dumps), unit="dump", desc="sphtau tau", disable=args.quiet, file=sys.stderr)
+
+    def report(i, res):
+        bar.update(1)
+        if isinstance(res, Exception) or args.quiet:
+            return
+        tqdm.write(res["msg"], file=sys.stdout)
+        if res["comparison"]:
+            tqdm.write(res["comparison"], file=sys.stdout)
+
+    def one(i):
+        return process_dump(dumps[i], h5_path=h5_paths[i], dump_path=None if dump_paths is None else dump_paths[i],
+                            args=args, threads=threads)
+
+    worker_threads = args.threads if args.threads is not None else None
     try:
-        for i, dump in enumerate(dumps):
-            bar.set_postfix_str(dump.name)
-            t_start = time.perf_counter()
-            t0 = time.perf_counter()
-            snap = load_snapshot(dump, args)
-            t_read = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            sha = file_sha256(dump)
-            t_hash = time.perf_counter() - t0
-            geom = resolve_geometry(snap, args)
-            tau, timings, _ = compute_tau(snap, geom, args)
-            p = snap.particles
-            timings.update({"read_s": t_read, "hash_s": t_hash})
-            attrs = {
-                "sphtau_version": __version__,
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                "method": args.method,
-                "params": scheme_params(args, geom, threads),
-                "input": {"name": dump.name, "path": str(dump.resolve()), "sha256": sha, "n_particles": p.n,
-                          "n_alive": p.n_alive, "n_dead": snap.n_dead, "time_code": snap.time,
-                          "time_s": snap.time_s, "udist_cm": p.units.udist, "umass_g": p.units.umass,
-                          "utime_s": p.units.utime},
-                "kappa_source": snap.kappa_source,
-                "n_shadowed": n_shadowed(p, geom),
-                "timings": dict(timings),
-            }
-            comparison, label = None, None
-            if PHANTOM_TAU_COLUMN in snap.columns:
-                comparison = tau_comparison(tau, snap.column(PHANTOM_TAU_COLUMN), p.positions,
-                                            geom.source_position, p.alive)
-                label = reference_label(snap, is_sim_snapshot(dump))
-                if comparison is not None:      # the attributes take flat lists: one per bin column
-                    flat = {k: v for k, v in comparison.items() if k != "bins"}
-                    for j, name in enumerate(("bin_r_lo", "bin_r_hi", "bin_n", "bin_n_large")):
-                        flat[name] = [b[j] for b in comparison["bins"]]
-                    attrs["comparison"] = {"against": label, **flat}
-            t0 = time.perf_counter()
-            write_result(h5_paths[i], tau=tau, kappa=p.kappa, ids=snap.ids, attrs=attrs, overwrite=args.force)
-            t_write = time.perf_counter() - t0
-            scheme = f"o={args.order}"
-            if args.method == "adaptive":
-                scheme = (f"{attrs['params']['adaptive']['criterion']} {timings['n_rays']:,} rays "
-                          f"({timings['n_rays_traced']:,} traced)")
-            msg = (f"{dump.name}: {p.n_alive:,} particles, {args.method} {scheme} -> {h5_paths[i]} "
-                   f"(read {t_read:.2f} s, tau {timings['tau_s']:.2f} s, write {t_write:.2f} s)")
-            if dump_paths is not None:
-                t0 = time.perf_counter()
-                write_phantom_with_tau(dump, dump_paths[i], tau, overwrite=args.force)
-                msg += f"; dump with tau -> {dump_paths[i]} ({time.perf_counter() - t0:.2f} s)"
-                if PHANTOM_TAU_COLUMN in snap.columns:
-                    msg += " (its own tau kept as tau_phantom)"
-            if not args.quiet:
-                tqdm.write(msg + f"; total {time.perf_counter() - t_start:.2f} s", file=sys.stdout)
-                if comparison is not None:
-                    tqdm.write(format_comparison(comparison, label), file=sys.stdout)
-                elif label is not None:
-                    tqdm.write(f"  tau column present, but no lit live particle to compare with {label}",
-                               file=sys.stdout)
-            bar.update(1)
+        if jobs == 1 and args.scheduler is None:
+            results = map_files(lambda i: one(i), range(len(dumps)), keep_going=args.keep_going, on_done=report)
+        else:
+            from ..study.batch import default_threads
+
+            worker_threads = worker_threads or default_threads(jobs)
+            results = map_files(_process_indexed, [(d, h, None if dump_paths is None else dump_paths[i])
+                                                   for i, (d, h) in enumerate(zip(dumps, h5_paths))],
+                                jobs=jobs, threads=worker_threads, scheduler=args.scheduler,
+                                keep_going=args.keep_going, on_done=report, args=args, threads_used=worker_threads)
     finally:
         bar.close()
-    return 0
+    failed = [(d, r) for d, r in zip(dumps, results) if isinstance(r, Exception)]
+    if not failed:
+        return 0
+    sys.stderr.write(f"sphtau tau: {len(failed)} of {len(dumps)} dump(s) failed:\n")
+    for d, exc in failed:
+        kind = "" if isinstance(exc, INPUT_ERRORS) else f"internal error: {type(exc).__name__}: "
+        where = "" if d.name in str(exc) else f"{d}: "
+        sys.stderr.write(f"  {where}{kind}{exc}\n")
+    return 2 if all(isinstance(e, INPUT_ERRORS) for _, e in failed) else 1
+
+
+def _process_indexed(item, *, args, threads_used):
+    """``process_dump`` for a (dump, h5 path, dump path) item (what the pool's workers receive)."""
+    dump, h5_path, dump_path = item
+    return process_dump(dump, h5_path=h5_path, dump_path=dump_path, args=args, threads=threads_used)
