@@ -135,8 +135,10 @@ def test_plot_needs_opacity_only_for_what_it_draws(tmp_path, capsys):
     _need(HYDRO)
     rc, _, err = _run(capsys, "plot", HYDRO, "--quantity", "kappa", "-o", tmp_path / "h.png")
     assert rc == 2 and "no opacity information" in err
-    rc, _, err = _run(capsys, "plot", HYDRO, "--quantity", "rho", "-o", tmp_path / "h.png")
-    assert rc == 2 and "no sinks" in err
+    rc, _, _ = _run(capsys, "plot", HYDRO, "--quantity", "rho", "--pixels", PIX, "-o", tmp_path / "c.png")
+    assert rc == 0 and (tmp_path / "c.png").stat().st_size > 0   # a box without sinks: in one go, its centre
+    rc, _, err = _run(capsys, "plot", HYDRO, "--quantity", "rho,tau", "--kappa", "1", "-o", tmp_path / "t.png")
+    assert rc == 2 and "no sinks" in err                          # tau needs a source
     rc, _, _ = _run(capsys, "plot", HYDRO, "--quantity", "rho", "--source", "0.5,0.5,0.5", "--r-start", "0.05",
                     "--pixels", PIX, "-o", tmp_path / "h.png")
     assert rc == 0 and (tmp_path / "h.png").stat().st_size > 0

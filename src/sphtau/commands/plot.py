@@ -66,6 +66,13 @@ def _tau_from_file(path, snap):
     return tau
 
 
+def time_label(seconds: float) -> str:
+    """A snapshot time in yr (s below a day)."""
+    from ..units import YEAR
+
+    return f"{seconds / YEAR:.4g} yr" if abs(seconds) >= 86400 else f"{seconds:.4g} s"
+
+
 def run(args) -> int:
     import numpy as np
 
@@ -98,8 +105,13 @@ def run(args) -> int:
         args.kappa = 0.0  # no opacity needed: do not insist that the dump can provide one
     snap = common.load_snapshot(dump, args)
     status.done()
-    geom = common.resolve_geometry(snap, args)
     p = snap.particles
+    centred = snap.source is None and args.source is None and "tau" not in quantities
+    if centred:                 # a box without sinks: slices through the centre of the particles, no star
+        centre = np.median(p.positions[p.alive], axis=0)
+        geom = common.Geometry(tuple(float(x) for x in centre), 0.0, None, "centre")
+    else:
+        geom = common.resolve_geometry(snap, args)
     columns = {q: snap.column(q) for q in quantities if q not in QUANTITIES}  # InputError for unknown names
     status("building the tree")
     tree = build_tree(p.positions, p.h)
@@ -121,13 +133,17 @@ def run(args) -> int:
                 status.done()
             fields[q] = tau_for_display(tau, p.alive)
     comp_pos = None if geom.companion is None else geom.companion.position
-    extent = args.extent if args.extent is not None else default_extent(geom.source_position, comp_pos,
-                                                                       p.positions, p.alive)
+    if args.extent is not None:
+        extent = args.extent
+    elif centred:               # the box's half-width
+        extent = float(np.max(np.abs(p.positions[p.alive] - geom.source_position)))
+    else:
+        extent = default_extent(geom.source_position, comp_pos, p.positions, p.alive)
     status("drawing")
     path = structure_figure(p, tree, fields, out, source_position=geom.source_position, companion_position=comp_pos,
                             planes=PLANE_CHOICES[args.plane], extent=extent, npix=args.pixels, frame=args.frame,
-                            title=f"{dump.name}, t = {snap.time:g} code units", profile=not args.no_profile,
-                            mask_radius=geom.r_start_value)
+                            title=f"{dump.name}, t = {time_label(snap.time_s)}", profile=not args.no_profile,
+                            mask_radius=geom.r_start_value, mark_source=not centred)
     status.done()
     sys.stdout.write(f"wrote {path}\n")
     return 0
