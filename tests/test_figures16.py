@@ -95,3 +95,20 @@ def test_compare_figures_legends_and_empty_panels(tmp_path):
                keys["interpolation"].legend_handles]
     assert len(colours) == 9 and len(colours) == len(set(colours))    # 1 + 2 x 4 interpolations, no repeats
     assert len(keys["method"].get_texts()) == 3                   # outward, exact, the reference
+
+
+def test_sim_info_on_phantom_dumps(tmp_path, capsys):
+    from sphtau.cli import main
+
+    assert main(["sim", "info", str(DATA / "windbin_00004")]) == 0
+    out = capsys.readouterr().out
+    for text in ("PHANTOM dump", "t = 2.547 yr", "Mdot", "Msun/yr", "v_term", "km/s", "tau       median", "Tdust",
+                 " K", "radius 1.27 au", "L 4300 Lsun"):
+        assert text in out, text
+    assert main(["sim", "info", str(DATA / "hydro32_00020")]) == 0
+    assert "no sinks" in capsys.readouterr().out
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not a dump\n")
+    assert main(["sim", "info", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "neither a sphtau snapshot nor a readable PHANTOM dump" in err

@@ -114,8 +114,29 @@ def run(args) -> int:
 def info(args) -> int:
     import numpy as np
 
-    from ..sim.snapshot import read_snapshot
+    from ..errors import InputError
+    from ..sim.snapshot import is_sim_snapshot, read_snapshot, read_sim_snapshot
+    from ..study.series import summary_lines
 
+    from pathlib import Path
+
+    path = Path(args.snapshot)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if not is_sim_snapshot(path):           # a PHANTOM dump: its physical summary, or one clean error
+        from ..io import read_phantom
+
+        try:
+            snap = read_phantom(path, kappa=0.0)
+        except InputError as exc:
+            why = str(exc).replace(f"{path}: ", "").replace(f"{path.name}: ", "")
+            raise InputError(f"{path}: neither a sphtau snapshot nor a readable PHANTOM dump ({why})") from None
+        print(f"file      {path.name}: PHANTOM dump ({snap.params.get('file_identifier', '').strip()})")
+        print(f"units     udist {snap.units.udist:.6g} cm, umass {snap.units.umass:.6g} g, utime "
+              f"{snap.units.utime:.6g} s; t = {snap.time:.6g} code units")
+        print(f"gas       {snap.n:,} particles ({snap.particles.n_alive:,} live); sinks {len(snap.sinks)}")
+        print("\n".join(summary_lines(snap)))
+        return 0
     sim = read_snapshot(args.snapshot)
     c = sim.conserved()
     print(f"time      {sim.time:.10g} (step {sim.nstep}, next dt {sim.next_dt():.4g})")
@@ -130,6 +151,12 @@ def info(args) -> int:
         span = sim.cycle.end - sim.cycle.start if sim.cycle is not None else float("nan")
         print("bins      " + ", ".join(f"{n}: {c}" for n, c in enumerate(occ) if c)
               + f"  (bin n: dt = cycle / 2^n, cycle {span:.4g})")
+    try:
+        snap = read_sim_snapshot(path, kappa=0.0)
+    except InputError as exc:     # the engine's state was read: say why the physical lines are missing
+        print(f"physical  not available ({exc})")
+        return 0
+    print("\n".join(summary_lines(snap)))
     return 0
 
 

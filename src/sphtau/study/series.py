@@ -202,3 +202,38 @@ def series_figure(rows, path) -> str:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return str(path)
+
+
+def summary_lines(snap, row: dict | None = None) -> list:
+    """A few lines of physical numbers of a snapshot (``sphtau sim info``): time [yr], sinks [Msun, au, Lsun],
+    the wind's Mdot at R_out [Msun/yr] and v_term [km/s], the tau range and the temperature ranges [K]."""
+    from ..units import LSUN
+
+    row = wind_summary(snap) if row is None else row
+    u = snap.units
+    lines = [f"physical  t = {row['time_yr']:.6g} yr; {row['n_alive']:,} live gas particles"]
+    for i, s in enumerate(snap.sinks):
+        lines.append(f"sink {i + 1}    {s.mass * u.umass / MSUN:.4g} Msun at ({', '.join(f'{x * u.udist / AU_CM:.4g}' for x in s.position)}) au, "
+                     f"radius {s.radius * u.udist / AU_CM:.4g} au, L {s.luminosity / LSUN:.4g} Lsun")
+
+    def fmt(v, spec=".3g"):
+        return "n/a" if not np.isfinite(v) else format(v, spec)
+
+    if snap.sinks:
+        lines.append(f"wind      Mdot {fmt(row['mdot_msun_yr'])} Msun/yr through R_out = {fmt(row['r_out_au'])} au; "
+                     f"v_term {fmt(row['v_term_km_s'])} km/s; median v_r {fmt(row['vr_median_km_s'])} km/s")
+    else:
+        lines.append("wind      no sinks: no source, so no mass-loss rate or terminal velocity")
+    if row["tau_source"] != "none":
+        lines.append(f"tau       median {fmt(row['tau_median'])}, 90% {fmt(row['tau_p90'])}, max {fmt(row['tau_max'])} "
+                     f"(lit particles; {row['tau_source']})")
+    else:
+        lines.append("tau       not stored (sphtau tau computes it)")
+    temps = []
+    if np.isfinite(row["tdust_median_K"]):
+        temps.append(f"Tdust {fmt(row['tdust_min_K'], '.4g')}-{fmt(row['tdust_max_K'], '.4g')} K (median "
+                     f"{fmt(row['tdust_median_K'], '.4g')})")
+    if np.isfinite(row["temperature_median_K"]):
+        temps.append(f"gas median {fmt(row['temperature_median_K'], '.4g')} K")
+    lines.append("T         " + ("; ".join(temps) if temps else "no temperature in the file (isothermal?)"))
+    return lines
