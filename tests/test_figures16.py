@@ -102,7 +102,7 @@ def test_sim_info_on_phantom_dumps(tmp_path, capsys):
 
     assert main(["sim", "info", str(DATA / "windbin_00004")]) == 0
     out = capsys.readouterr().out
-    for text in ("PHANTOM dump", "t = 2.547 yr", "Mdot", "Msun/yr", "v_term", "km/s", "tau       median", "Tdust",
+    for text in ("PHANTOM dump", "t = 2.54663 yr", "Mdot", "Msun/yr", "v_term", "km/s", "tau       median", "Tdust",
                  " K", "radius 1.27 au", "L 4300 Lsun"):
         assert text in out, text
     assert main(["sim", "info", str(DATA / "hydro32_00020")]) == 0
