@@ -10,9 +10,10 @@ from sphtau.cli import main
 from sphtau.integrate.phantom import PHANTOM_TAU_MAX, phantom_tau
 
 WIND = Path(__file__).resolve().parent / "data" / "windbin_00004"
-# what the PHANTOM rules reach on windbin_00004 with sphtau's tree (PHANTOM's neighbour lists are the leaves of its
-# own kd-tree; docs/benchmarks.md): median |ours / PHANTOM - 1| = 0.0154, median ratio 0.9992
-MEDIAN_REL_BOUND = 0.02
+# the issue's acceptance: median |ours / PHANTOM - 1| <= 1e-3 on windbin_00004 (reached: 1.1e-4, max 3.8e-3 with
+# PHANTOM's own tree rebuilt; docs/benchmarks.md)
+MEDIAN_REL_BOUND = 1e-3
+MAX_REL_BOUND = 1e-2
 
 
 @pytest.fixture(scope="module")
@@ -27,21 +28,42 @@ def test_reproduces_phantoms_column_to_the_documented_level(wind):
     ref = snap.column("tau")
     ok = snap.particles.alive & (ref > 0)
     rel = np.abs(tau[ok] - ref[ok]) / ref[ok]
-    assert np.median(rel) < MEDIAN_REL_BOUND
-    assert abs(np.median(tau[ok] / ref[ok]) - 1) < 0.005
+    assert np.median(rel) <= MEDIAN_REL_BOUND
+    assert rel.max() < MAX_REL_BOUND
+    assert abs(np.median(tau[ok] / ref[ok]) - 1) < 1e-4
     assert np.isnan(tau[~snap.particles.alive]).all()          # the dead particle: NaN, one row per dump row
     assert np.isfinite(tau[snap.particles.alive]).all()
 
 
 def test_exact_gather_is_further_from_phantom(wind):
-    """The leaf superset of PHANTOM's getneigh_pos matters: exact neighbour lists are ~2x further off."""
+    """The leaf superset of PHANTOM's getneigh_pos matters: exact neighbour lists are ~300x further off."""
     snap, tau = wind
     p, s, c = snap.particles, snap.source, snap.companion
     gather = phantom_tau(p, s.position, s.radius, companion_position=c.position, companion_radius=c.radius,
                          leaf_size=0).tau
     ref = snap.column("tau")
     ok = p.alive & (ref > 0)
-    assert np.median(np.abs(gather[ok] / ref[ok] - 1)) > np.median(np.abs(tau[ok] / ref[ok] - 1))
+    assert np.median(np.abs(gather[ok] / ref[ok] - 1)) > 10 * np.median(np.abs(tau[ok] / ref[ok] - 1))
+
+
+def test_phantom_tree_rules():
+    from sphtau.integrate.phantom import phantom_tree
+
+    rng = np.random.default_rng(3)
+    pos = rng.normal(size=(500, 3)) * [3.0, 1.0, 0.5]
+    nodes, perm = phantom_tree(pos)
+    assert sorted(perm) == list(range(500))
+    root = nodes[0]
+    np.testing.assert_allclose(root[:3], pos.mean(axis=0))
+    left, right = int(root[4]), int(root[5])
+    assert np.all(pos[perm[int(nodes[left, 6]):int(nodes[left, 7])], 0] <= root[0])     # longest axis x, at the mean
+    assert np.all(pos[perm[int(nodes[right, 6]):int(nodes[right, 7])], 0] > root[0])
+    leaves = nodes[nodes[:, 4] < 0]
+    assert np.all(leaves[:, 7] - leaves[:, 6] <= 10) and (leaves[:, 7] - leaves[:, 6]).sum() == 500
+    again, perm2 = phantom_tree(pos[::-1])                        # the leaves do not depend on the order
+    members = {frozenset(perm[int(a):int(b)]) for a, b in leaves[:, 6:8]}
+    members2 = {frozenset(499 - perm2[int(a):int(b)]) for a, b in again[again[:, 4] < 0][:, 6:8]}
+    assert members == members2
 
 
 def _wind_inputs():

@@ -22,10 +22,10 @@ danieljprice/phantom ``utils_raytracer.f90``) so that a dump's ``tau`` column ca
 PHANTOM keeps at most 200 points per ray (``ndim``) in a fixed array (no bound check); here the arrays grow, and
 ``PhantomTau.n_over_cap`` counts the rays that went past 200 points (where PHANTOM's own result is undefined).
 The neighbour list of ``find_next`` is PHANTOM's ``getneigh_pos``: not the particles within the search radius but
-every particle of the tree leaves (at most 10 particles, ``minpart``) whose bounding sphere meets the search
-sphere, a superset that depends on the tree. Here the leaves are those of sphtau's kd-tree built with 10 particles
-per leaf (``leaf_size``; 0: exactly the particles within the radius): the same rule on a different tree, so the
-result is close to PHANTOM's but not equal (numbers in docs/benchmarks.md). Units: code units; kappa in cm^2/g.
+every particle of the tree leaves (at most 10 particles, ``minpart``) reached by opening the nodes whose sphere
+meets the search sphere, a superset that depends on the tree. So PHANTOM's tree is rebuilt here
+(``phantom_tree``: its split rule, whose leaves do not depend on the particles' order); ``leaf_size=0`` takes
+exactly the particles within the radius instead (numbers in docs/benchmarks.md). Units: code units; kappa in cm^2/g.
 """
 from __future__ import annotations
 
@@ -33,56 +33,61 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import carray, njit, prange
+from numba import njit, prange
 
 from ..healpix import neighbours_nest, pix2vec_nest, vec2pix_nest
 from ..kernel import C_NORM, RADKERN, kernel_f
-from ..tree import (CHILD, END, PERM, POS, STACK_DEPTH, START, build_tree, next_leaf_near, query_ball, stack_buffer,
-                    traversal_start)
+from ..tree import build_tree, query_ball
 
 PHANTOM_TAU_MAX = 99.0   # utils_raytracer.f90: a ray stops once tau >= 99; the companion's surface point gets 99
 PHANTOM_NDIM = 200       # PHANTOM's points per ray (array size)
 PHANTOM_DEAD_TAU = -99.0  # what PHANTOM writes for dead particles
 START_FRACTION = 0.01    # the first h = Rinject * START_FRACTION, doubled before each search
 PHANTOM_MINPART = 10     # particles per leaf of PHANTOM's kd-tree (config.F90 minpart)
+TREE_STACK = 512         # traversal stack of PHANTOM's tree (its depth stays far below: ~log2(N / 10) + a few)
 CAPACITY = 256           # points per ray reserved first (grown and redone when a ray is longer)
 
 
 @njit(cache=True)
-def _neighbours(data, cen, size, pad, px, py, pz, radius, out):
-    """PHANTOM's getneigh_pos: every particle of the leaves whose sphere (centre of its particles, radius to the
-    farthest) comes within ``radius`` of p (``cen`` empty: exactly the particles within ``radius``). Writes
-    original indices to ``out`` (up to its size) and returns the count."""
-    if cen.shape[0] == 0:
+def _neighbours(data, tnode, tperm, px, py, pz, radius, out):
+    """PHANTOM's getneigh_pos on PHANTOM's tree (``phantom_tree``): every particle of the leaves reached by
+    opening each node whose sphere (centre of mass, radius to its farthest particle) comes within ``radius`` of
+    p (``tnode`` empty: exactly the particles within ``radius``, from sphtau's tree ``data``). Writes the
+    particles' indices to ``out`` (up to its size) and returns the count."""
+    if tnode.shape[0] == 0:
         return query_ball(data, px, py, pz, radius, 0.0, out)
-    perm = data[PERM]
-    start = data[START]
-    end = data[END]
-    stack = carray(stack_buffer(), STACK_DEPTH)
-    sp = traversal_start(stack)
+    stack = np.empty(TREE_STACK, dtype=np.int64)
+    stack[0] = 0
+    sp = 1
     n = 0
-    while True:
-        leaf, sp = next_leaf_near(data, stack, sp, px, py, pz, radius + pad, 0.0, 0.0)
-        if leaf < 0:
-            break
-        dx = cen[leaf, 0] - px
-        dy = cen[leaf, 1] - py
-        dz = cen[leaf, 2] - pz
-        if dx * dx + dy * dy + dz * dz < (size[leaf] + radius) ** 2:
-            for k in range(start[leaf], end[leaf]):
-                if n < out.size:
-                    out[n] = perm[k]
-                n += 1
+    while sp > 0:
+        sp -= 1
+        i = stack[sp]
+        dx = px - tnode[i, 0]
+        dy = py - tnode[i, 1]
+        dz = pz - tnode[i, 2]
+        reach = tnode[i, 3] + radius
+        if dx * dx + dy * dy + dz * dz < reach * reach:
+            left = int(tnode[i, 4])
+            if left < 0:
+                for k in range(int(tnode[i, 6]), int(tnode[i, 7])):
+                    if n < out.size:
+                        out[n] = tperm[k]
+                    n += 1
+            else:
+                stack[sp] = left
+                stack[sp + 1] = int(tnode[i, 5])
+                sp += 2
     return n
 
 
 @njit(cache=True)
-def _find_next(data, cen, size, pad, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, buf):
+def _find_next(data, tnode, tperm, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, buf):
     """PHANTOM's find_next: (kappa*rho at p, next index or -1, projected distance to it, buf)."""
-    count = _neighbours(data, cen, size, pad, px, py, pz, radius, buf)
+    count = _neighbours(data, tnode, tperm, px, py, pz, radius, buf)
     while count > buf.size:
         buf = np.empty(2 * count, dtype=np.int64)
-        count = _neighbours(data, cen, size, pad, px, py, pz, radius, buf)
+        count = _neighbours(data, tnode, tperm, px, py, pz, radius, buf)
     kr = 0.0
     dmin = np.inf
     nxt = -1
@@ -107,7 +112,7 @@ def _find_next(data, cen, size, pad, pos, h, mass, kappa, px, py, pz, ux, uy, uz
 
 
 @njit(cache=True)
-def _ray(data, cen, size, pad, pos, h, mass, kappa, column, sx, sy, sz, ux, uy, uz, r_inject, max_distance, out_d, out_t):
+def _ray(data, tnode, tperm, pos, h, mass, kappa, column, sx, sy, sz, ux, uy, uz, r_inject, max_distance, out_d, out_t):
     """PHANTOM's ray_tracer for one ray; writes up to out_d.size points, returns the number of points."""
     cap = out_d.size
     buf = np.empty(256, dtype=np.int64)
@@ -120,7 +125,7 @@ def _ray(data, cen, size, pad, pos, h, mass, kappa, column, sx, sy, sz, ux, uy, 
     dr = 0.0
     for _ in range(200):  # h doubles: 2**200 x the start reaches any cloud
         hs *= 2.0
-        prev_kr, nxt, dr, buf = _find_next(data, cen, size, pad, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, RADKERN * hs, -1, buf)
+        prev_kr, nxt, dr, buf = _find_next(data, tnode, tperm, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, RADKERN * hs, -1, buf)
         if nxt >= 0:
             break
     tau = 0.0
@@ -132,7 +137,7 @@ def _ray(data, cen, size, pad, pos, h, mass, kappa, column, sx, sy, sz, ux, uy, 
     while nxt >= 0 and tau < PHANTOM_TAU_MAX and distance < max_distance:
         distance += dr
         cur = nxt
-        kr, nxt, next_dr, buf = _find_next(data, cen, size, pad, pos, h, mass, kappa, sx + distance * ux, sy + distance * uy,
+        kr, nxt, next_dr, buf = _find_next(data, tnode, tperm, pos, h, mass, kappa, sx + distance * ux, sy + distance * uy,
                                            sz + distance * uz, ux, uy, uz, RADKERN * h[cur], cur, buf)
         tau += dr * 0.5 * (kr + prev_kr) * column
         prev_kr = kr
@@ -150,7 +155,7 @@ def _ray(data, cen, size, pad, pos, h, mass, kappa, column, sx, sy, sz, ux, uy, 
 
 
 @njit(parallel=True, cache=True)
-def _rays(data, cen, size, pad, pos, h, mass, kappa, column, sx, sy, sz, nside, cphi, sphi, cx, cy, cz, cnorm, rcomp, r_inject,
+def _rays(data, tnode, tperm, pos, h, mass, kappa, column, sx, sy, sz, nside, cphi, sphi, cx, cy, cz, cnorm, rcomp, r_inject,
           rays, out_d, out_t, n_out):
     theta0 = math.asin(min(rcomp / cnorm, 1.0)) if cnorm > 0.0 else -1.0
     for b in prange(rays.size):
@@ -166,7 +171,7 @@ def _rays(data, cen, size, pad, pos, h, mass, kappa, column, sx, sy, sz, nside, 
             if theta < theta0:
                 root = math.sqrt(max(rcomp * rcomp - cnorm * cnorm * math.sin(theta) ** 2, 0.0))
                 max_distance = cnorm * math.cos(theta) - root
-        n_out[b] = _ray(data, cen, size, pad, pos, h, mass, kappa, column, sx, sy, sz, ux, uy, uz, r_inject, max_distance,
+        n_out[b] = _ray(data, tnode, tperm, pos, h, mass, kappa, column, sx, sy, sz, ux, uy, uz, r_inject, max_distance,
                         out_d[b], out_t[b])
 
 
@@ -252,19 +257,40 @@ class PhantomTau:
     n_over_cap: int          # rays longer than PHANTOM's 200 points
 
 
-def leaf_spheres(tree):
-    """(centre (nnode, 3), radius (nnode,), largest radius) of each leaf's particles, as PHANTOM's tree nodes
-    (``xcen``: the centre of mass, equal masses; ``size``: distance to the farthest particle); 0 for inner nodes."""
-    pos, start, end, child = tree.data[POS], tree.data[START], tree.data[END], tree.data[CHILD]
-    nnode = child.shape[0]
-    cen = np.zeros((nnode, 3))
-    size = np.zeros(nnode)
-    for i in np.flatnonzero(child[:, 0] < 0):
-        pts = pos[start[i]:end[i]]
-        if len(pts):
-            cen[i] = pts.mean(axis=0)
-            size[i] = np.sqrt(((pts - cen[i]) ** 2).sum(axis=1).max())
-    return cen, size, float(size.max()) if nnode else 0.0
+def phantom_tree(pos, minpart: int = PHANTOM_MINPART):
+    """PHANTOM's kd-tree (kdtree.F90 ``construct_node``) over positions (n, 3): a node of more than ``minpart``
+    particles is split along the longest side of its particles' bounding box at their centre of mass (equal
+    masses: the mean; left: coordinate <= pivot; a split leaving one side empty halves the node instead); a node
+    is a sphere about its centre of mass with radius the distance to its farthest particle (+ epsilon). The leaves'
+    members do not depend on the particles' order. Returns (nodes (nnode, 8): cx, cy, cz, size, left, right,
+    start, end (left = right = -1 for a leaf), perm: particle index of tree slot k)."""
+    pos = np.asarray(pos, dtype=np.float64)
+    perm = np.arange(pos.shape[0], dtype=np.int64)
+    rows = []
+    todo = [(0, pos.shape[0], -1, 0)]     # (start, end, parent row, 0 left / 1 right)
+    eps = np.finfo(np.float64).eps
+    while todo:
+        s0, e0, parent, side = todo.pop()
+        idx = perm[s0:e0]
+        p = pos[idx]
+        cen = p.mean(axis=0)
+        size = math.sqrt(float(((p - cen) ** 2).sum(axis=1).max())) + eps
+        me = len(rows)
+        rows.append([cen[0], cen[1], cen[2], size, -1, -1, s0, e0])
+        if parent >= 0:
+            rows[parent][4 + side] = me
+        npnode = e0 - s0
+        if npnode > minpart:
+            axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+            below = p[:, axis] <= cen[axis]
+            nl = int(below.sum())
+            if nl == 0 or nl == npnode:
+                nl = npnode // 2
+            else:
+                perm[s0:e0] = np.concatenate([idx[below], idx[~below]])
+            todo.append((s0 + nl, e0, me, 1))
+            todo.append((s0, s0 + nl, me, 0))
+    return np.array(rows, dtype=np.float64), perm
 
 
 def phantom_tau(particles, source_position, r_inject, *, order: int = 5, companion_position=None,
@@ -275,8 +301,8 @@ def phantom_tau(particles, source_position, r_inject, *, order: int = 5, compani
     particles : sphtau.Particles (code units, kappa cm^2/g); source_position : the primary's (3,) position;
     r_inject : the primary's Reff (rays start there); companion_position / companion_radius : sink 2 and its Reff
     (None: a single star, rays not turned); order : HEALPix order (PHANTOM's ``iray_resolution``, default 5);
-    leaf_size : particles per tree leaf of the neighbour lists (PHANTOM's 10; 0: exactly the particles within the
-    search radius).
+    leaf_size : PHANTOM's ``minpart`` of the tree behind the neighbour lists (``phantom_tree``, 10; 0: exactly the
+    particles within the search radius).
     """
     alive = particles.alive
     idx = np.flatnonzero(alive)
@@ -284,12 +310,11 @@ def phantom_tau(particles, source_position, r_inject, *, order: int = 5, compani
     h = np.ascontiguousarray(particles.h[idx], dtype=np.float64)
     mass = np.ascontiguousarray(particles.masses[idx], dtype=np.float64)
     kappa = np.ascontiguousarray(particles.kappa[idx], dtype=np.float64)
+    tree = build_tree(pos, h)
     if leaf_size:
-        tree = build_tree(pos, h, leaf_size=int(leaf_size))
-        cen, size, pad = leaf_spheres(tree)
+        tnode, tperm = phantom_tree(pos, int(leaf_size))
     else:
-        tree = build_tree(pos, h)
-        cen, size, pad = np.zeros((0, 3)), np.zeros(0), 0.0
+        tnode, tperm = np.zeros((0, 8)), np.zeros(0, dtype=np.int64)
     src = np.asarray(source_position, dtype=np.float64)
     nside = 2 ** int(order)
     nray = 12 * nside * nside
@@ -302,7 +327,7 @@ def phantom_tau(particles, source_position, r_inject, *, order: int = 5, compani
         cnorm, uc, phi = 0.0, np.zeros(3), 0.0
     cphi, sphi = math.cos(phi), math.sin(phi)
     column = particles.units.column_to_cgs
-    args = (tree.data, cen, size, pad, pos, h, mass, kappa, column, src[0], src[1], src[2], nside, cphi, sphi, uc[0], uc[1], uc[2],
+    args = (tree.data, tnode, tperm, pos, h, mass, kappa, column, src[0], src[1], src[2], nside, cphi, sphi, uc[0], uc[1], uc[2],
             cnorm, float(companion_radius), float(r_inject))
     cap = CAPACITY
     todo = np.arange(nray, dtype=np.int64)
