@@ -112,7 +112,10 @@ def test_phantom_dump_given_as_snapshot(capsys):
 
     dump = Path(__file__).parent / "data" / "hydro32_00020"
     assert dump.exists()
-    assert "not an HDF5 file" in _check(dump, capsys)
+    with pytest.raises(InputError, match="not an HDF5 file"):
+        read_snapshot(dump)
+    assert cli.main(["sim", "info", str(dump)]) == 0           # sim info summarises a PHANTOM dump (issue 16)
+    assert "PHANTOM dump" in capsys.readouterr().out
 
 
 def test_directory_given_as_snapshot(tmp_path, capsys):

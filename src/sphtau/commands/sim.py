@@ -111,11 +111,23 @@ def run(args) -> int:
     return 130 if res["interrupted"] else 0
 
 
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"   # the first bytes of an HDF5 file (sphtau snapshots have no user block)
+
+
+def _looks_hdf5(path) -> bool:
+    """A sphtau snapshot candidate: an .h5/.hdf5 name or the HDF5 signature (a damaged one then gets
+    read_snapshot's clean error); anything else is read as a PHANTOM dump."""
+    if path.suffix.lower() in (".h5", ".hdf5") or path.is_dir():
+        return True
+    with open(path, "rb") as f:
+        return f.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE
+
+
 def info(args) -> int:
     import numpy as np
 
     from ..errors import InputError
-    from ..sim.snapshot import is_sim_snapshot, read_snapshot, read_sim_snapshot
+    from ..sim.snapshot import read_snapshot, read_sim_snapshot
     from ..study.series import summary_lines
 
     from pathlib import Path
@@ -123,7 +135,7 @@ def info(args) -> int:
     path = Path(args.snapshot)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
-    if not is_sim_snapshot(path):           # a PHANTOM dump: its physical summary, or one clean error
+    if not _looks_hdf5(path):               # a PHANTOM dump: its physical summary, or one clean error
         from ..io import read_phantom
 
         try:
@@ -153,8 +165,8 @@ def info(args) -> int:
               + f"  (bin n: dt = cycle / 2^n, cycle {span:.4g})")
     try:
         snap = read_sim_snapshot(path, kappa=0.0)
-    except InputError as exc:     # the engine's state was read: say why the physical lines are missing
-        print(f"physical  not available ({exc})")
+    except Exception as exc:      # the engine's state was read and shown: the physical lines are an addition
+        print(f"physical  not available ({type(exc).__name__}: {exc})")
         return 0
     print("\n".join(summary_lines(snap)))
     return 0
