@@ -100,6 +100,9 @@ def run(args) -> int:
         sim = build_simulation(cfg)
     print(f"sphtau sim: {sim.gas.n_live} gas particles, {sim.sinks.n} sinks, t = {sim.time:.6g} -> {cfg.tmax:.6g}, "
           f"output in {cfg.output_dir}", file=sys.stderr)
+    from .warmup import compile_notice
+
+    compile_notice(("tau", "sim"))
     res = run_simulation(sim, cfg, progress=not args.no_progress, force=args.force,
                          resume=resume)
     state = "interrupted" if res["interrupted"] else "done"
@@ -108,11 +111,44 @@ def run(args) -> int:
     return 130 if res["interrupted"] else 0
 
 
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"   # the first bytes of an HDF5 file (sphtau snapshots have no user block)
+
+
+def _looks_hdf5(path) -> bool:
+    """A sphtau snapshot candidate: an .h5/.hdf5 name or the HDF5 signature (a damaged one then gets
+    read_snapshot's clean error); anything else is read as a PHANTOM dump."""
+    if path.suffix.lower() in (".h5", ".hdf5") or path.is_dir():
+        return True
+    with open(path, "rb") as f:
+        return f.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE
+
+
 def info(args) -> int:
     import numpy as np
 
-    from ..sim.snapshot import read_snapshot
+    from ..errors import InputError
+    from ..sim.snapshot import read_snapshot, read_sim_snapshot
+    from ..study.series import summary_lines
 
+    from pathlib import Path
+
+    path = Path(args.snapshot)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if not _looks_hdf5(path):               # a PHANTOM dump: its physical summary, or one clean error
+        from ..io import read_phantom
+
+        try:
+            snap = read_phantom(path, kappa=0.0)
+        except InputError as exc:
+            why = str(exc).replace(f"{path}: ", "").replace(f"{path.name}: ", "")
+            raise InputError(f"{path}: neither a sphtau snapshot nor a readable PHANTOM dump ({why})") from None
+        print(f"file      {path.name}: PHANTOM dump ({snap.params.get('file_identifier', '').strip()})")
+        print(f"units     udist {snap.units.udist:.6g} cm, umass {snap.units.umass:.6g} g, utime "
+              f"{snap.units.utime:.6g} s; t = {snap.time:.6g} code units")
+        print(f"gas       {snap.n:,} particles ({snap.particles.n_alive:,} live); sinks {len(snap.sinks)}")
+        print("\n".join(summary_lines(snap)))
+        return 0
     sim = read_snapshot(args.snapshot)
     c = sim.conserved()
     print(f"time      {sim.time:.10g} (step {sim.nstep}, next dt {sim.next_dt():.4g})")
@@ -127,6 +163,12 @@ def info(args) -> int:
         span = sim.cycle.end - sim.cycle.start if sim.cycle is not None else float("nan")
         print("bins      " + ", ".join(f"{n}: {c}" for n, c in enumerate(occ) if c)
               + f"  (bin n: dt = cycle / 2^n, cycle {span:.4g})")
+    try:
+        snap = read_sim_snapshot(path, kappa=0.0)
+    except Exception as exc:      # the engine's state was read and shown: the physical lines are an addition
+        print(f"physical  not available ({type(exc).__name__}: {exc})")
+        return 0
+    print("\n".join(summary_lines(snap)))
     return 0
 
 
