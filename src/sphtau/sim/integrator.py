@@ -313,17 +313,18 @@ class Simulation:
         live = self.gas.h > 0
         if live.any() and self.tree is not None:   # the limiter on the starting bins, to a fixed point
             perm = self.tree.perm
-            bins = np.zeros(n, np.int64)
-            bins[live] = blocks.bin_of(self.aux["ts_dt"][live], t_end - self.time)
-            act_t = live[perm]
-            for _ in range(blocks.LEVELS):
-                minbin_t, _wake, _waker = blocks.limiter(self.tree, self.box, act_t, bins[perm], self.gas.u[perm],
+            bins_t = blocks.bin_of(self.aux["ts_dt"][perm], t_end - self.time)
+            u_t = self.gas.u[perm]
+            changed = np.ones(perm.size, bool)       # the floor a neighbour's bin sets travels one ring per pass:
+            for _ in range(blocks.LEVELS + 1):       # each pass scatters from the particles raised by the last
+                _minbin, wake_t, _waker = blocks.limiter(self.tree, self.box, changed, bins_t, u_t,
                                                          self.params.alpha_u > 0)
-                floor = np.zeros(n, np.int64)
-                floor[perm] = minbin_t
-                if not (floor > bins).any():
+                changed = wake_t > bins_t
+                if not changed.any():
                     break
-                bins = np.maximum(bins, floor)
+                bins_t = np.maximum(bins_t, wake_t)
+            bins = np.zeros(n, np.int64)
+            bins[perm] = bins_t
             self.aux["ts_minbin"][:] = bins
 
     def _block_step(self) -> float:
