@@ -187,3 +187,19 @@ def test_wind_runs_take_individual_timesteps_and_an_order_from_a_tolerance_by_de
     sim.evolve(0.05)
     line = sim.progress_text()
     assert re.fullmatch(r"bins \d+-\d+ \(\d+ in \d+\), active \d+, tau order \d \(err \S+\)", line), line
+
+
+def test_sim_info_shows_the_bins_and_the_ray_order(tmp_path, capsys):
+    from sphtau.sim.snapshot import write_snapshot
+    from sphtau.wind.presets import build_wind
+
+    sim = build_wind(preset_config("spherical", resolution=2, n_boundary=2, fill_au=4.0, r_out_au=4.0, tau_order=2))
+    sim.initialise()
+    sim.evolve(0.05)
+    path = write_snapshot(sim, tmp_path / "w.h5")
+    capsys.readouterr()
+    assert main(["sim", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "bins      " in out
+    order = sim.aux["setup"]["radiation_state"]["order"]
+    assert f"tau       order {order} (chosen for a mean error <= 0.003; started at 2), method exact" in out

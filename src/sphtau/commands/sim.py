@@ -163,6 +163,13 @@ def info(args) -> int:
         span = sim.cycle.end - sim.cycle.start if sim.cycle is not None else float("nan")
         print("bins      " + ", ".join(f"{n}: {c}" for n, c in enumerate(occ) if c)
               + f"  (bin n: dt = cycle / 2^n, cycle {span:.4g})")
+    setup = sim.aux.get("setup", {})
+    if setup.get("attenuation") and "tau_order" in setup:       # a wind that traces tau: the ray order in use
+        state = setup.get("radiation_state", {})
+        tol = float(setup.get("tau_tolerance", 0.0))
+        print(f"tau       order {state.get('order', setup['tau_order'])} "
+              + (f"(chosen for a mean error <= {tol:g}; started at {setup['tau_order']})" if tol > 0
+                 else "(fixed)") + f", method {setup.get('tau_method', '?')}")
     try:
         snap = read_sim_snapshot(path, kappa=0.0)
     except Exception as exc:      # the engine's state was read and shown: the physical lines are an addition
