@@ -36,6 +36,34 @@ def test_rate_is_the_spitzer_cen_formula(T, rho):
     assert C.electron_fraction(T) == pytest.approx(_palla(T), rel=1e-12)
 
 
+# Hand-computed (2026-12-18, the formulas above evaluated by hand in double precision, m_H = 1.6735575e-24 g) at
+# rho = 1e-14 g/cm^3: n_H = 4.2680e9 cm^-3; Palla eps_e = 2.584e-12 (3e3 K), 1.7524e-3 (1e4 K), 210.76 (3e4 K),
+# 3.3345e4 (1e5 K): above 2e4 K the network alone gives more electrons than H atoms, capped at 1.
+@pytest.mark.parametrize("T, t_max, cen, expected", [
+    (3.0e3, C.T_MAX, True, 0.0),                  # the window starts above 3000 K
+    (3.5e3, C.T_MAX, True, 2.76797e-24),
+    (1.0e4, C.T_MAX, True, 1.27653e-7),
+    (1.0e4, C.T_MAX, False, 1.27653e-7 * (1 + math.sqrt(0.1))),   # without the Cen factor
+    (3.0e4, C.T_MAX, True, 0.0),                  # above PHANTOM's 1.2e4 K cut-off
+    (3.0e4, math.inf, True, 0.165988),            # capped: uncapped it would be 210.76x this
+    (1.0e5, math.inf, True, 2.03494),             # capped: uncapped 3.3e4x
+])
+def test_rate_against_hand_computed_values(T, t_max, cen, expected):
+    lam = C.hi_cooling_rate(T, 1e-14, t_max=t_max, cen=cen)
+    assert lam == pytest.approx(expected, rel=1e-5, abs=0.0)
+
+
+def test_electron_fraction_is_capped_at_full_ionisation_and_the_cen_factor_is_checked():
+    assert C.electron_fraction(1e4) == pytest.approx(_palla(1e4), rel=1e-12) and _palla(1e4) < 1
+    assert C.electron_fraction(np.array([2e4, 3e4, 1e5])).tolist() == [1.0, 1.0, 1.0]
+    assert _palla(2e4) > 9 and _palla(3e4) > 200          # what the uncapped network gives
+    with pytest.raises(InputError, match="cen"):
+        C.hi_cooling_rate(1e4, 1e-14, cen="yes")
+    with pytest.raises(InputError, match="cen"):
+        C.HICooling(cen=1)
+    assert C.HICooling(cen=False).to_dict()["cen"] is False
+
+
 def test_rate_window_and_vectorisation():
     T = np.array([100.0, 2999.0, 3000.0, 3001.0, 1.19e4, 1.2e4, 5e4])
     lam = C.hi_cooling_rate(T, 1e-14)

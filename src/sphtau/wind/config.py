@@ -116,8 +116,11 @@ SETTINGS = [
     ("shadow", bool, setting(True, "cast the companion's shadow in tau", group=COMPANION)),
     ("cooling", bool, setting(False, "HI cooling (electron excitation of H, 3000 K < T < cooling_t_max), "
                               "implicit", group=COOLING)),
-    ("cooling_t_max", float, setting(1.2e4, "upper end of the HI cooling window", "K", lo=T_MIN, lo_open=True,
-                                     allow_inf=True, group=COOLING)),
+    ("cooling_t_max", float, setting(1.2e4, "upper end of the HI cooling window (PHANTOM's; inf: none, as the "
+                                     "PHANTOM of the thesis)", "K", lo=T_MIN, lo_open=True, allow_inf=True,
+                                     group=COOLING)),
+    ("cooling_cen", bool, setting(True, "the Cen (1992) factor 1 / (1 + sqrt(T / 1e5 K)) in the HI rate (PHANTOM's; "
+                                  "false: without, as the PHANTOM of the thesis)", group=COOLING)),
 ]
 
 

@@ -5,20 +5,27 @@ The volumetric cooling rate (Spitzer 1978, with the high-temperature factor of C
     Lambda = LAMBDA_HI n_e n_H exp(-T_HI / T) / (1 + sqrt(T / T_CEN))   [erg cm^-3 s^-1],  T_MIN < T < T_MAX
 
 and 0 outside that window (LAMBDA_HI = 7.3e-19 erg cm^3 s^-1, T_HI = 118400 K, T_CEN = 1e5 K, T_MIN = 3000 K,
-T_MAX = 1.2e4 K by default). The specific internal energy obeys du/dt = -Lambda / rho at fixed density.
+T_MAX = 1.2e4 K by default). The specific internal energy obeys du/dt = -Lambda / rho at fixed density. The Cen
+(1992) factor 1 / (1 + sqrt(T / T_CEN)) is a parameter (``cen``, default on; off: the factor is 1, as PHANTOM's
+older ``excitation_HI`` that the thesis ran).
 
 How n_H and n_e are modelled (as PHANTOM's ``cooling_neutral_hydrogen``): all hydrogen is atomic and
 n_H = rho / (MASS_PER_H m_H) with MASS_PER_H = 1.4 (the gas mass per hydrogen nucleus of a solar H/He mixture);
-the electron density is n_e = eps_e(T) n_H with the equilibrium electron abundance eps_e(T) of Palla, Salpeter &
-Stahler (1983, the network of PHANTOM's ``calc_eps_e``: radiative recombination k1, H- formation k2, associative
-detachment k3, collisional ionisation k8 and its electron-catalysed channel k9 = 1.7e-4 k8), which does not depend
-on density. The temperature is T = (gamma - 1) mu m_H u / k_B (as in :mod:`sphtau.sim.eos`). Deviation from PHANTOM:
-PHANTOM omits the Cen (1992) factor and the upper cut-off T_MAX; both are parameters here (t_max = inf removes the
-cut-off).
+the electron density is n_e = min(eps_e(T), 1) n_H with the equilibrium electron abundance eps_e(T) of Palla,
+Salpeter & Stahler (1983, the network of PHANTOM's ``calc_eps_e``: radiative recombination k1, H- formation k2,
+associative detachment k3, collisional ionisation k8 and its electron-catalysed channel k9 = 1.7e-4 k8), which does
+not depend on density, capped at full ionisation of hydrogen (the network alone gives eps_e = 9.5 at 2e4 K, 210 at
+3e4 K and 3.3e4 at 1e5 K, i.e. more electrons than hydrogen atoms: cooling overestimated by up to 1e4 where the
+window reaches that far). The temperature is T = (gamma - 1) mu m_H u / k_B (as in :mod:`sphtau.sim.eos`).
+As PHANTOM's current ``cooling_neutral_hydrogen`` (cooling_functions.f90: the cap ``min(calc_eps_e(T), 1)``, the
+Cen factor, 3000 K < T < 1.2e4 K). Older PHANTOM (the thesis's runs) had neither the cap, nor the Cen factor, nor
+the upper cut-off: ``t_max = inf`` and ``cen = False`` give that window and rate, but the cap stays (it is
+physics: hydrogen cannot give more than one electron per atom).
 
 Integration (:func:`cool_implicit`): backward Euler over the whole step at fixed rho,
 u_new = u_old - dt Lambda(u_new) / rho, solved per particle by bisection on [u(T_MIN), u_old]. Lambda grows
-monotonically with T inside the window, so the root is unique; the result never falls below u(T_MIN) (nor below
+monotonically with T inside the default window, so the root is unique (with t_max = inf and the Cen factor the
+rate falls slowly above ~3e5 K; bisection still returns a root of the bracket); the result never falls below u(T_MIN) (nor below
 0) and never exceeds u_old, for any dt, so the scheme is unconditionally stable. For dt -> 0 it reduces to the
 explicit rate; for dt -> inf the gas relaxes to T_MIN.
 """
@@ -52,7 +59,8 @@ BISECT_MAX_ITER = 200
 
 @njit(cache=True)
 def electron_fraction_scalar(T):
-    """Equilibrium n_e / n_H at temperature T [K] (Palla et al. 1983; 0 for T <= 0)."""
+    """Equilibrium n_e / n_H at temperature T [K] (Palla et al. 1983), capped at 1 (full ionisation of H);
+    0 for T <= 0."""
     if not T > 0.0:
         return 0.0
     k1 = PALLA_K1 / T ** PALLA_K1_EXP
@@ -64,23 +72,24 @@ def electron_fraction_scalar(T):
         return 0.0
     p = 0.5 * k8 / k9
     q = k1 * (k2 + k3) / (k3 * k9)
-    return (p + math.sqrt(q + p * p)) / q
+    return min((p + math.sqrt(q + p * p)) / q, 1.0)
 
 
 @njit(cache=True)
-def cooling_rate_scalar(T, rho_cgs, t_min, t_max):
-    """Lambda [erg cm^-3 s^-1] at temperature T [K] and density rho_cgs [g cm^-3] (0 outside (t_min, t_max))."""
+def cooling_rate_scalar(T, rho_cgs, t_min, t_max, t_cen):
+    """Lambda [erg cm^-3 s^-1] at temperature T [K] and density rho_cgs [g cm^-3] (0 outside (t_min, t_max));
+    ``t_cen``: the Cen factor's temperature (inf: no factor)."""
     if not (T > t_min and T < t_max):
         return 0.0
     n_h = rho_cgs / (MASS_PER_H * M_HYDROGEN)
     n_e = electron_fraction_scalar(T) * n_h
-    return LAMBDA_HI * n_e * n_h * math.exp(-T_HI / T) / (1.0 + math.sqrt(T / T_CEN))
+    return LAMBDA_HI * n_e * n_h * math.exp(-T_HI / T) / (1.0 + math.sqrt(T / t_cen))
 
 
 @njit(parallel=True, cache=True)
-def _rates(T, rho, t_min, t_max, out):
+def _rates(T, rho, t_min, t_max, t_cen, out):
     for i in prange(T.size):
-        out[i] = cooling_rate_scalar(T[i], rho[i], t_min, t_max)
+        out[i] = cooling_rate_scalar(T[i], rho[i], t_min, t_max, t_cen)
 
 
 @njit(parallel=True, cache=True)
@@ -90,25 +99,26 @@ def _fractions(T, out):
 
 
 def electron_fraction(T):
-    """Equilibrium electron abundance n_e / n_H (dimensionless) at temperature T [K] (scalar or array)."""
+    """Equilibrium electron abundance n_e / n_H (dimensionless, <= 1) at temperature T [K] (scalar or array)."""
     t = np.ascontiguousarray(np.atleast_1d(np.asarray(T, dtype=np.float64)))
     out = np.empty_like(t)
     _fractions(t.ravel(), out.ravel())
     return out.reshape(np.shape(T)) if np.ndim(T) else float(out[0])
 
 
-def hi_cooling_rate(T, rho, *, t_min: float = T_MIN, t_max: float = T_MAX):
-    """HI cooling rate Lambda [erg cm^-3 s^-1] at temperature T [K] and density rho [g cm^-3] (broadcast)."""
+def hi_cooling_rate(T, rho, *, t_min: float = T_MIN, t_max: float = T_MAX, cen: bool = True):
+    """HI cooling rate Lambda [erg cm^-3 s^-1] at temperature T [K] and density rho [g cm^-3] (broadcast);
+    ``cen``: with the Cen (1992) factor."""
     t, r = np.broadcast_arrays(np.asarray(T, dtype=np.float64), np.asarray(rho, dtype=np.float64))
     tt = np.ascontiguousarray(t).ravel()
     rr = np.ascontiguousarray(r).ravel()
     out = np.empty_like(tt)
-    _rates(tt, rr, float(t_min), float(t_max), out)
+    _rates(tt, rr, float(t_min), float(t_max), _t_cen(cen), out)
     return out.reshape(t.shape) if t.ndim else float(out[0])
 
 
 @njit(parallel=True, cache=True)
-def _cool_implicit(u, rho, active, dt, u_to_t, rho_to_cgs, dudt_fac, t_min, t_max, out):
+def _cool_implicit(u, rho, active, dt, u_to_t, rho_to_cgs, dudt_fac, t_min, t_max, t_cen, out):
     """Backward-Euler cooling per particle (see the module docstring); u in code units, out = u_new."""
     for i in prange(u.size):
         ui = u[i]
@@ -122,19 +132,25 @@ def _cool_implicit(u, rho, active, dt, u_to_t, rho_to_cgs, dudt_fac, t_min, t_ma
         # g(u') = u' - ui + dt * Lambda(T(u'), rho) / rho   (code units; dudt_fac converts erg/g/s)
         lo = t_min / u_to_t
         hi = ui
-        g_hi = dt * dudt_fac * cooling_rate_scalar(T, rc, t_min, t_max) / rc
+        g_hi = dt * dudt_fac * cooling_rate_scalar(T, rc, t_min, t_max, t_cen) / rc
         if not g_hi > 0.0:
             continue
         for _ in range(BISECT_MAX_ITER):
             if hi - lo <= BISECT_RTOL * ui:
                 break
             mid = 0.5 * (lo + hi)
-            g = mid - ui + dt * dudt_fac * cooling_rate_scalar(mid * u_to_t, rc, t_min, t_max) / rc
+            g = mid - ui + dt * dudt_fac * cooling_rate_scalar(mid * u_to_t, rc, t_min, t_max, t_cen) / rc
             if g > 0.0:
                 hi = mid
             else:
                 lo = mid
         out[i] = hi
+
+
+def _t_cen(cen) -> float:
+    if not isinstance(cen, (bool, np.bool_)):
+        raise InputError(f"cen: expected true or false (the Cen 1992 factor), got {cen!r}")
+    return T_CEN if cen else math.inf
 
 
 def _check_window(t_min, t_max):
@@ -148,7 +164,7 @@ def _check_window(t_min, t_max):
 
 
 def cool_implicit(u, rho, dt: float, *, units: UnitSystem, gamma: float, mu: float, active=None,
-                  t_min: float = T_MIN, t_max: float = T_MAX) -> np.ndarray:
+                  t_min: float = T_MIN, t_max: float = T_MAX, cen: bool = True) -> np.ndarray:
     """Specific internal energies [code units] after cooling for ``dt`` [code time] at fixed density.
 
     u (N,) [udist^2/utime^2], rho (N,) [umass/udist^3]; active (N,) bool: which particles cool (default all).
@@ -167,7 +183,7 @@ def cool_implicit(u, rho, dt: float, *, units: UnitSystem, gamma: float, mu: flo
     u_to_t = (gamma - 1.0) * mu * M_HYDROGEN * units.energy_per_mass / K_BOLTZMANN
     dudt_fac = units.utime / units.energy_per_mass      # (erg/g/s) * this = code du/dt times code time
     out = np.empty_like(u)
-    _cool_implicit(u, rho, act, float(dt), u_to_t, units.density, dudt_fac, t_min, t_max, out)
+    _cool_implicit(u, rho, act, float(dt), u_to_t, units.density, dudt_fac, t_min, t_max, _t_cen(cen), out)
     return out
 
 
@@ -175,14 +191,16 @@ class HICooling:
     """HI cooling applied to a simulation after each step (operator split): ``cooling.apply(sim, dt, active)``
     replaces ``sim.gas.u`` of the active live particles by :func:`cool_implicit` over dt. Temperatures in K."""
 
-    def __init__(self, t_min: float = T_MIN, t_max: float = T_MAX):
+    def __init__(self, t_min: float = T_MIN, t_max: float = T_MAX, cen: bool = True):
         self.t_min, self.t_max = _check_window(t_min, t_max)
+        _t_cen(cen)
+        self.cen = bool(cen)
 
     def apply(self, sim, dt: float, active=None) -> None:
         g = sim.gas
         act = g.h > 0 if active is None else (np.asarray(active, dtype=bool) & (g.h > 0))
         g.u[:] = cool_implicit(g.u, g.rho, dt, units=sim.units, gamma=sim.params.gamma, mu=sim.params.mu,
-                               active=act, t_min=self.t_min, t_max=self.t_max)
+                               active=act, t_min=self.t_min, t_max=self.t_max, cen=self.cen)
 
     def to_dict(self) -> dict:
-        return {"t_min": self.t_min, "t_max": self.t_max}
+        return {"t_min": self.t_min, "t_max": self.t_max, "cen": self.cen}

@@ -111,7 +111,7 @@ def build_wind(cfg: WindConfig, params: HydroParams | None = None, units: UnitSy
             **{k: getattr(cfg, k) for k in RADIATION_KEYS}, star_radius=cfg.r_eff_au * au, source=0,
             companion=1 if (cfg.has_companion and cfg.shadow and cfg.companion_radius_au > 0) else None,
             companion_radius=cfg.companion_radius_au * au))
-    cool = HICooling(t_max=cfg.cooling_t_max) if cfg.cooling else None
+    cool = HICooling(t_max=cfg.cooling_t_max, cen=cfg.cooling_cen) if cfg.cooling else None
     sim = WindSimulation(sinks, params, units, injection=inj, trajectory=traj, radiation=rad, cooling=cool)
     sim.aux["setup"] = {"name": "wind", "module": SETUP_MODULE, **cfg.to_dict()}
     return sim
