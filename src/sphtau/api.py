@@ -18,6 +18,7 @@ from .integrate.base import RayTau
 from .interpolate import check_interpolation, interpolate_to_points
 from .particles import DEAD_TAU, Particles
 from .rays import RaySet, uniform_rays
+from .rays.uniform import MAX_ORDER, check_order
 from .validate import integer, number
 
 UNIFORM_METHODS = ("outward", "exact")  # ray integrators on a uniform HEALPix ray set (of a given order)
@@ -35,6 +36,12 @@ SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM 
 # SPH neighbour number), a sampled ray one per active kernel at each of its nodes, so reads win while a ray has
 # few readers (the crossover, measured with bench_tau.py: docs/benchmarks.md, "tau only where it is read")
 MAX_READS_PER_RAY = 64
+# a source outside the cloud sees it in a cone: the interpolation between rays needs the cone to hold at least this
+# many rays of a uniform set (below ~100 the mean error of a uniform sphere seen from outside exceeds ~5%:
+# docs/benchmarks.md, "a source outside the cloud"); method "adaptive" needs MIN_SEED_RAYS at its min_order to find
+# the cloud at all (it refines only where its first rays saw something) and MIN_RAYS_ON_CLOUD at its max_order
+MIN_RAYS_ON_CLOUD = 100
+MIN_SEED_RAYS = 2
 
 
 def reads_pay_off(particles: Particles, order: int, rays: int = 4) -> bool:
@@ -99,6 +106,43 @@ def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry) -
                          "source (code length units); check the source position and the units of r_start")
 
 
+def rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int) -> float:
+    """About how many of the 12 * 4**order uniform rays from the source can meet the live particles' kernels: the
+    rays in the narrowest cone about their mean direction that holds every kernel (an upper bound); inf when the
+    cone is a hemisphere or more (a source inside or beside the cloud)."""
+    rel = particles.positions[particles.alive] - geometry.position
+    r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    reach = 2.0 * particles.h[particles.alive]
+    if r.size == 0 or np.any(r <= reach):
+        return np.inf
+    u = rel / r[:, None]
+    axis = u.sum(axis=0)
+    norm = np.sqrt(axis @ axis)
+    if not np.isfinite(norm) or norm <= 0.5 * r.size:
+        return np.inf
+    half = np.arccos(np.clip(u @ (axis / norm), -1.0, 1.0)) + np.arcsin(np.minimum(1.0, reach / r))
+    half = float(half.max())
+    if half >= 0.5 * np.pi:
+        return np.inf
+    return 12.0 * 4.0 ** order * 0.5 * (1.0 - np.cos(half))
+
+
+def check_rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int, needed: int = MIN_RAYS_ON_CLOUD,
+                        what: str = "order") -> None:
+    """Refuse an outward trace whose rays would mostly miss a cloud seen from outside (a distant source): fewer
+    than ``needed`` rays of ``order`` can meet it, and tau interpolated between them is wrong (zero where no ray
+    meets it)."""
+    hits = rays_on_cloud(particles, geometry, order)
+    if hits >= needed:
+        return
+    better = order + max(1, int(np.ceil(0.5 * np.log2(needed / max(hits, 1e-300)))))
+    why = "to interpolate between rays" if needed >= MIN_RAYS_ON_CLOUD else "for the refinement to find the cloud"
+    advice = f"use {what} >= {better} or" if better <= MAX_ORDER else f"no order up to {MAX_ORDER} suffices: use"
+    raise InputError(f"{what}: from this source the cloud subtends about {hits:.3g} of the {12 * 4 ** order} rays of "
+                     f"HEALPix order {order} (at least {needed} needed {why}); {advice} "
+                     "method 'exact-inward'")
+
+
 def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER, companion=None,
                r_start=None, companion_radius=None, tau_max: float = np.inf, rayset: RaySet | None = None,
                tree=None, min_order=None, max_order=None, criterion=None, tolerance=None, read_by=None,
@@ -135,6 +179,9 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     given = [k for k, v in adaptive_opts.items() if v is not None]
     if given:
         raise InputError(f"{given[0]}: only used with method 'adaptive', not {method!r}")
+    if rayset is None:
+        order = check_order(order)
+        check_rays_on_cloud(particles, geometry, order)
     rays = uniform_rays(order, geometry.frame()) if rayset is None else rayset
     ends = ray_ends(rays.directions, geometry)
     if method == "outward":
@@ -181,6 +228,9 @@ def _trace_adaptive(particles, geometry, rayset, tau_max, opts) -> RayTrace:
     defaults = dict(min_order=adaptive.DEFAULT_MIN_ORDER, max_order=adaptive.DEFAULT_MAX_ORDER,
                     criterion=adaptive.DEFAULT_CRITERION, tolerance=adaptive.DEFAULT_TOLERANCE)
     kw = {k: (defaults[k] if v is None else v) for k, v in opts.items()}
+    if isinstance(kw["min_order"], (int, np.integer)) and isinstance(kw["max_order"], (int, np.integer)):
+        check_rays_on_cloud(particles, geometry, int(kw["max_order"]), what="max_order")
+        check_rays_on_cloud(particles, geometry, int(kw["min_order"]), MIN_SEED_RAYS, what="min_order")
     result = adaptive.adaptive_trace(particles, geometry, **kw)
     return RayTrace(geometry, result.rays, result.tau, "adaptive", result)
 

@@ -67,11 +67,19 @@ def kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius
 
 @njit(cache=True)
 def first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s_min, exclude):
+    """The particle ahead whose kernel the ray enters first: (original index or -1, its projection t); see
+    ``first_kernel_entry``, which also returns where the ray enters that kernel."""
+    best, best_t, _ = first_kernel_entry(tree, ox, oy, oz, ux, uy, uz, s_min, exclude)
+    return best, best_t
+
+
+@njit(cache=True)
+def first_kernel_entry(tree, ox, oy, oz, ux, uy, uz, s_min, exclude):
     """The particle ahead of ``s_min`` (projection t > s_min, not ``exclude``) whose kernel the ray enters first.
 
     A tree traversal pruned by the slab test of each node box widened by 2 hmax, beyond the best entry found so
     far (``sphtau.tree.next_leaf_on_segment``): cheap, and exact. Returns (original index or -1, projection t of
-    that particle)."""
+    that particle, distance along the ray where the ray enters its kernel)."""
     pos, hs, perm, lo, hi, hmax, start, end, child = tree
     best = -1
     best_entry = np.inf
@@ -101,20 +109,52 @@ def first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s_min, exclude):
                 best_entry = entry
                 best = j
                 best_t = t
-    return best, best_t
+    return best, best_t, best_entry
 
 
 @njit(cache=True)
 def _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s, radius, prev, buf):
     """kappa*rho at origin + s u and the next particle: the one ahead closest to the ray within ``radius``,
-    or, across a gap, the particle whose kernel the ray enters next (-1 when the ray has left the cloud)."""
+    or, across a gap, the particle whose kernel the ray enters next (-1 when the ray has left the cloud).
+    Returns (kappa_rho, next, projected step to it, gap_exit, gap_entry, buf): across a true gap (no kernel
+    covers the ray between them) ``gap_exit`` < ``gap_entry`` are the distances from s where the kernels
+    covering the point end and where the next kernel begins (kappa*rho = 0 between them); both -1 otherwise."""
     dr_min = STEP_EPS * (abs(s) + radius)
-    kr, nxt, dr, buf = kappa_rho_and_next(tree, pos, h, mass, kappa, ox + s * ux, oy + s * uy, oz + s * uz,
-                                           ux, uy, uz, radius, prev, dr_min, buf)
+    px, py, pz = ox + s * ux, oy + s * uy, oz + s * uz
+    kr, nxt, dr, buf = kappa_rho_and_next(tree, pos, h, mass, kappa, px, py, pz, ux, uy, uz, radius, prev, dr_min,
+                                           buf)
+    gap_exit = -1.0
+    gap_entry = -1.0
     if nxt < 0:
-        nxt, t = first_kernel_ahead(tree, ox, oy, oz, ux, uy, uz, s + dr_min, prev)
+        nxt, t, entry = first_kernel_entry(tree, ox, oy, oz, ux, uy, uz, s + dr_min, prev)
         dr = t - s
-    return kr, nxt, dr, buf
+        if nxt >= 0:
+            exit_ = support_end(tree, pos, h, px, py, pz, ux, uy, uz, buf)
+            if exit_ < entry - s:
+                gap_exit = exit_
+                gap_entry = entry - s
+    return kr, nxt, dr, gap_exit, gap_entry, buf
+
+
+@njit(cache=True)
+def support_end(tree, pos, h, px, py, pz, ux, uy, uz, buf):
+    """How far along the ray (from p, direction u) the kernels covering p reach: kappa*rho is 0 beyond until
+    the ray enters another kernel. 0 when no kernel covers p."""
+    count, buf = _query(tree, px, py, pz, 0.0, RADKERN, buf)
+    end = 0.0
+    for k in range(count):
+        j = buf[k]
+        dx = pos[j, 0] - px
+        dy = pos[j, 1] - py
+        dz = pos[j, 2] - pz
+        t = dx * ux + dy * uy + dz * uz
+        b2 = dx * dx + dy * dy + dz * dz - t * t
+        r2 = (RADKERN * h[j]) ** 2
+        if b2 < r2:
+            e = t + np.sqrt(r2 - b2)
+            if e > end:
+                end = e
+    return end
 
 
 @njit(cache=True)
@@ -128,7 +168,8 @@ def walk_ray(tree, pos, h, mass, kappa, column, ox, oy, oz, ux, uy, uz, s0, s_ma
     cap = out_d.size
     buf = np.empty(QUERY_BUFFER, dtype=np.int64)
     s = s0
-    kr_prev, nxt, dr, buf = _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s, radius0, prev0, buf)
+    kr_prev, nxt, dr, g_exit, g_entry, buf = _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s,
+                                                         radius0, prev0, buf)
     tau = 0.0
     n = 0
     if cap > 0:
@@ -143,12 +184,30 @@ def walk_ray(tree, pos, h, mass, kappa, column, ox, oy, oz, ux, uy, uz, s0, s_ma
         if s >= s_max:
             end_kind = END_SHADOW
             break
+        if g_entry > 0.0:
+            # a gap: kappa*rho falls to 0 where the kernels around s end and is 0 until the next kernel begins;
+            # sample both ends, so the trapezoid never spreads density over the empty stretch (a source
+            # outside the cloud: the whole way from r_start to the cloud's edge)
+            s_exit = min(s + g_exit, s_max)
+            tau += 0.5 * kr_prev * (s_exit - s) * column
+            s_gap = min(s + g_entry, s_max)
+            for d_new in (s_exit, s_gap):
+                if n < cap:
+                    out_d[n] = d_new
+                    out_t[n] = tau
+                n += 1
+            dr -= s_gap - s
+            s = s_gap
+            kr_prev = 0.0
+            if s >= s_max:
+                end_kind = END_SHADOW
+                break
         s_new = s + dr
         if s_new > s_max:
             s_new = s_max
         cur = nxt
-        kr, nxt, dr, buf = _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s_new, RADKERN * h[cur],
-                                       cur, buf)
+        kr, nxt, dr, g_exit, g_entry, buf = _next_ahead(tree, pos, h, mass, kappa, ox, oy, oz, ux, uy, uz, s_new,
+                                                         RADKERN * h[cur], cur, buf)
         tau += 0.5 * (kr_prev + kr) * (s_new - s) * column
         s = s_new
         kr_prev = kr
