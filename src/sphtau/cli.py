@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from .errors import InputError
@@ -15,10 +16,18 @@ from .errors import InputError
 COMMANDS = ["demo", "tau", "compare", "plot", "sim"]  # modules in sphtau.commands, in the order shown by --help
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line (``sphtau: error: ...`` and where to find help), exit 2;
+    its subparsers are of this class too (argparse makes them of the parent's type)."""
+
+    def error(self, message):
+        self.exit(2, f"sphtau: error: {self.prog}: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = argparse.ArgumentParser(prog="sphtau", description="Optical depth through SPH particle clouds from a point source.")
+    parser = OneLineParser(prog="sphtau", description="Optical depth through SPH particle clouds from a point source.")
     parser.add_argument("--version", action="version", version=f"sphtau {__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -28,13 +37,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run the command line ``argv`` (default: sys.argv). Ctrl-C gives exit 130 with one line wherever it lands;
+    run as the process itself (argv None), an interrupt after the command has finished (its outputs complete) is
+    ignored, so the exit status is the command's."""
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print("sphtau: interrupted", file=sys.stderr)
+        return 130
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        if argv is None:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return rc
     except (InputError, FileNotFoundError, FileExistsError, IsADirectoryError) as exc:
         if args.debug:
             raise

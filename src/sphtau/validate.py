@@ -77,6 +77,32 @@ def choice(where: str, v, allowed):
     return v
 
 
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation now (``MemAvailable`` of /proc/meminfo, else the free
+    physical pages from os.sysconf); None where neither can be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import os
+
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def check_memory(where: str, need: float, what: str) -> None:
+    """Refuse, before allocating, work that needs about ``need`` bytes when the machine has less available."""
+    have = available_memory()
+    if have is not None and need > have:
+        raise InputError(f"{where}: {what} need about {need / 2**30:.1f} GiB of memory, {have / 2**30:.1f} GiB is "
+                         "available; use a lower order")
+
+
 # ------------------------------------------------------------------------------------------ declared settings
 @dataclass(frozen=True)
 class Setting:

@@ -69,7 +69,7 @@ def _tau_from_file(path, snap):
 def run(args) -> int:
     import numpy as np
 
-    from ..study.plots import QUANTITIES, default_extent, structure_figure, tau_for_display
+    from ..study.plots import QUANTITIES, check_extent, default_extent, structure_figure, tau_for_display
     from ..tree import build_tree
 
     quantities = tuple(dict.fromkeys(q for q in args.quantity.replace(" ", "").split(",") if q))
@@ -98,6 +98,8 @@ def run(args) -> int:
     status.done()
     geom = common.resolve_geometry(snap, args)
     p = snap.particles
+    if args.extent is not None:
+        check_extent(args.extent, p, geom.source_position)  # before tau is computed
     columns = {q: snap.column(q) for q in quantities if q not in QUANTITIES}  # InputError for unknown names
     status("building the tree")
     tree = build_tree(p.positions, p.h)

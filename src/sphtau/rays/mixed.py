@@ -35,11 +35,12 @@ from numba import njit, prange
 from ..errors import InputError
 from ..healpix import max_pixel_radius, neighbours, pix2vec_nest, vec2pix
 from .base import RaySet
+from .uniform import MAX_ORDER as UNIFORM_MAX_ORDER
 
 THESIS_CRITERIA = ("halving", "overdense")
 DEFAULT_MIN_ORDER = 3
 DEFAULT_MAX_ORDER = 8
-MAX_ORDER = 10                # o_max at most 10: a lookup table of 12 * 4**10 = 12.6 million entries (100 MB)
+MAX_ORDER = UNIFORM_MAX_ORDER  # o_max: the one bound on an order (a lookup table of 12 * 4**10 = 12.6 million entries)
 RIM_MARGIN = 1e-9             # rad added to the pixel radius in the rim test (rounding never drops a rim pixel)
 
 

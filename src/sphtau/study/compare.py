@@ -38,6 +38,7 @@ from ..api import UNIFORM_METHODS
 from ..errors import InputError
 from ..interpolate import ALLOWED_RAYS, ALLOWED_WEIGHT_POWERS
 from ..particles import Particles, Sink
+from ..rays.uniform import MAX_ORDER
 from ..validate import integer, number
 from .metrics import attenuation_error, relative_error, sharp_edge_count
 
@@ -48,7 +49,6 @@ DEFAULT_ORDERS = (3, 4, 5)
 DEFAULT_RAYS = ALLOWED_RAYS                  # by default every interpolation ...
 DEFAULT_WEIGHT_POWERS = ALLOWED_WEIGHT_POWERS  # ... and every weight power
 DEFAULT_SAMPLE = 1000
-MAX_ORDER = 10                               # 12 * 4**10 = 12.6 million rays: the largest order accepted
 SHARP_EDGE_THRESHOLD = 1.0                   # eq.-3.13 error above which a particle counts for eta (thesis)
 WARMUP_ORDER = 0                             # HEALPix order of the warm-up trace (compiles the kernels)
 WARMUP_SAMPLE = 2                            # particles in the warm-up reference evaluation

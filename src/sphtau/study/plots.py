@@ -14,6 +14,8 @@ import numpy as np
 
 from ..units import AU
 from ..fields import sph_density, sph_interpolate
+from ..errors import InputError
+from ..validate import number
 
 # --- structure plots ---------------------------------------------------------------------------------------
 SLICE_PIXELS = 200           # default pixels per side of a slice image
@@ -123,6 +125,24 @@ def _norm(data, decades):
     return mcolors.LogNorm(vmin=max(float(fin.min()), vmax * 10.0 ** (-decades)), vmax=vmax), True
 
 
+EXTENT_MIN_H = 1e-6     # a slice narrower than this x the smallest smoothing length shows nothing SPH resolves
+EXTENT_MIN_REL = 1e-9   # ... or than this x the source's distance from the origin (its pixels would coincide)
+
+
+def check_extent(extent, particles, source_position) -> float:
+    """``extent`` (half-width of a slice, code length units) as a float that a figure can resolve: finite, > 0,
+    at least EXTENT_MIN_H x the smallest live h and EXTENT_MIN_REL x |source position|."""
+    extent = number("extent", extent, lo=0.0, lo_open=True)
+    h = particles.h[particles.alive]
+    lo = max(EXTENT_MIN_H * float(h.min()) if h.size else 0.0,
+             EXTENT_MIN_REL * float(np.max(np.abs(np.asarray(source_position, dtype=np.float64)))))
+    if extent < lo:
+        raise InputError(f"extent: {extent:g} code lengths is below what a slice can resolve here ({lo:g}: "
+                         f"{EXTENT_MIN_H:g} x the smallest smoothing length or {EXTENT_MIN_REL:g} x the source's "
+                         "distance from the origin)")
+    return extent
+
+
 def structure_figure(particles, tree, fields: dict, path, *, source_position, companion_position=None,
                      planes=("xy", "xz"), extent: float, npix: int = SLICE_PIXELS, frame: str = "binary",
                      title: str = "", profile: bool = True, mask_radius: float = 0.0) -> str:
@@ -134,6 +154,7 @@ def structure_figure(particles, tree, fields: dict, path, *, source_position, co
     profile, code length units. Points within ``mask_radius`` of the source (the star's interior, where rays
     start) are left blank. Log colour and y scales; units in the labels. Returns the path written.
     """
+    extent = check_extent(extent, particles, source_position)
     plt = _pyplot()
     src = np.asarray(source_position, dtype=np.float64)
     axes3 = binary_frame(src, companion_position, frame)
