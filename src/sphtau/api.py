@@ -106,14 +106,62 @@ def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry) -
                          "source (code length units); check the source position and the units of r_start")
 
 
+LENGTH_SCALE_LIMIT = 2.0 ** 128  # a median live h outside [1/this, this] code lengths: optical_depth computes in a
+                                 # frame scaled by a power of two (exact), where h^3 and 1/h^3 stay representable
+
+
+def length_scale(particles: Particles) -> float:
+    """1.0, or for particles whose median live h lies outside [1/LENGTH_SCALE_LIMIT, LENGTH_SCALE_LIMIT] code
+    lengths the power of two nearest to it: lengths divided by it stay near 1 (squares and cubes neither overflow
+    nor underflow); a power of two, so the scaling itself is exact."""
+    h = particles.h[particles.alive]
+    if h.size == 0:
+        return 1.0
+    m = float(np.median(h))
+    if 1.0 / LENGTH_SCALE_LIMIT <= m <= LENGTH_SCALE_LIMIT:
+        return 1.0
+    return float(2.0 ** round(np.log2(m)))
+
+
+def _check_length_scale(particles: Particles, what: str) -> None:
+    if length_scale(particles) != 1.0:
+        raise InputError(f"positions: smoothing lengths of about {float(np.median(particles.h[particles.alive])):g} "
+                         f"code lengths overflow the kernel sums of {what}; use optical_depth (which computes in a "
+                         "scaled frame) or choose code units nearer the particles' size")
+
+
+def _scaled_frame(particles: Particles, geometry: SourceGeometry, scale: float):
+    """The particles and geometry in code lengths of ``scale`` x the old one (the same tau), or an InputError where
+    tau's column factor (umass / udist^2) cannot be represented even there."""
+    from .units import UnitSystem
+
+    with np.errstate(all="ignore"):
+        udist = np.float64(particles.units.udist) * scale
+        column = np.float64(particles.units.umass) / (udist * udist)
+    if not (0.0 < udist < np.inf and 0.0 < column < np.inf):
+        raise InputError(f"positions: smoothing lengths of about {scale:.3g} code lengths of {particles.units.udist:g} "
+                         "cm put tau's column factor umass / udist^2 beyond floating point even in a scaled frame; "
+                         "rescale the code units")
+    udist = float(udist)
+    units = UnitSystem(udist=udist, umass=particles.units.umass, utime=particles.units.utime)
+    scaled = Particles(particles.positions / scale, particles.h / scale, particles.masses, particles.kappa, units)
+    comp = None if not geometry.has_companion else geometry.companion_position / scale
+    crad = None if comp is None else geometry.companion_radius / scale
+    return scaled, geometry.position / scale, geometry.r_start / scale, comp, crad
+
+
 def rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int) -> float:
     """About how many of the 12 * 4**order uniform rays from the source can meet the live particles' kernels: the
     rays in the narrowest cone about their mean direction that holds every kernel (an upper bound); inf when the
     cone is a hemisphere or more (a source inside or beside the cloud)."""
     rel = particles.positions[particles.alive] - geometry.position
+    scale = float(np.max(np.abs(rel))) if rel.size else 0.0
+    if not 0.0 < scale < np.inf:
+        return np.inf
+    rel = rel / scale    # squares neither overflow nor underflow
     r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-    reach = 2.0 * particles.h[particles.alive]
-    if r.size == 0 or np.any(r <= reach):
+    reach = 2.0 * particles.h[particles.alive] / scale
+    if np.any(r <= reach):
         return np.inf
     u = rel / r[:, None]
     axis = u.sum(axis=0)
@@ -168,6 +216,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     _check_particles(particles)
     if method not in OUTWARD_METHODS:
         raise InputError(f"method: ray tracing needs one of {OUTWARD_METHODS}, got {method!r}")
+    _check_length_scale(particles, "trace_rays")
     tau_max = number("tau_max", tau_max, lo=0.0, lo_open=True, finite=False)   # inf: full rays
     if read_by is not None and (method != "exact" or np.isfinite(tau_max) or rayset is not None):
         raise InputError("read_by: needs method 'exact' on its own uniform rays with tau_max = inf")
@@ -254,17 +303,21 @@ def sample_indices(particles: Particles, sample, seed: int = 0) -> np.ndarray:
     """Indices of the particles to evaluate: ``sample`` an int (that many live particles drawn without
     replacement with numpy.random.default_rng(seed)), an index array, or None (all live particles); sorted."""
     live = np.flatnonzero(particles.alive)
+    seed = integer("seed", seed, lo=0)
     if sample is None:
         return live
     if np.isscalar(sample):
-        k = int(sample)
-        if k <= 0:
-            raise InputError(f"sample: must be a positive number of particles, got {sample!r}")
+        k = integer("sample", sample, lo=1)
         if k >= live.size:
             return live
         return np.sort(np.random.default_rng(seed).choice(live, size=k, replace=False))
     idx = np.asarray(sample)
+    if idx.ndim != 1 or not (idx.dtype == bool or np.issubdtype(idx.dtype, np.integer) or idx.size == 0):
+        raise InputError(f"sample: expected a number of particles or a 1-D array of indices (or a mask), got an "
+                         f"array of shape {idx.shape} and dtype {idx.dtype}")
     if idx.dtype == bool:
+        if idx.shape != (particles.n,):
+            raise InputError(f"sample: a mask needs one entry per particle ({particles.n}), got {idx.size}")
         idx = np.flatnonzero(idx)
     idx = idx.astype(np.int64, copy=False)
     if idx.size and (idx.min() < 0 or idx.max() >= particles.n):
@@ -308,6 +361,14 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     check_interpolation(rays, weight_power)
     tau_max = number("tau_max", tau_max, lo=0.0, lo_open=True, finite=False)
     shadow_value = check_shadow_value(shadow_value)
+    scale = length_scale(particles)
+    if scale != 1.0:  # extreme code lengths: the same tau in a frame where lengths are near 1 (tree rebuilt there)
+        scaled, src, r0, comp, crad = _scaled_frame(particles, make_geometry(source, r_start, companion,
+                                                                             companion_radius), scale)
+        return optical_depth(scaled, src, method=method, order=order, rays=rays, weight_power=weight_power,
+                             companion=comp, r_start=r0, companion_radius=crad, shadow_value=shadow_value,
+                             tau_max=tau_max, sample=sample, seed=seed, min_order=min_order, max_order=max_order,
+                             criterion=criterion, tolerance=tolerance, delaunay_max_particles=delaunay_max_particles)
     if method in OUTWARD_METHODS:
         if sample is not None:
             raise InputError("sample: only the inward methods evaluate a subsample; outward methods give every particle")
@@ -368,6 +429,7 @@ def tau_at_points(particles: Particles, source, points, *, r_start=None, tree=No
     from .inward.exact import exact_tau_points
 
     _check_particles(particles)
+    _check_length_scale(particles, "tau_at_points")
     geometry = make_geometry(source, r_start)
     return exact_tau_points(particles, geometry.position, geometry.r_start, points, tree=tree)
 

@@ -69,8 +69,9 @@ def make_geometry(source, r_start=None, companion=None, companion_radius=None) -
         cpos = as_float_array("companion", companion, (3,))
         check_finite("companion", cpos[None, :])
         crad = companion_radius
-    if crad is None or not np.isfinite(crad) or crad <= 0:
-        raise InputError(f"companion radius: must be > 0 (code length units) to cast a shadow, got {crad!r}")
+    if crad is None:
+        raise InputError("companion_radius: must be > 0 (code length units) to cast a shadow, got None")
+    crad = number("companion_radius [code length]", crad, lo=0.0, lo_open=True)
     sep = float(np.linalg.norm(cpos - pos))
     if sep <= crad:
         raise InputError(f"companion: the source lies inside the companion sphere (separation {sep:g} <= radius {crad:g})")

@@ -77,6 +77,27 @@ def choice(where: str, v, allowed):
     return v
 
 
+def regular_file(path, what: str = "file"):
+    """``path`` (a pathlib.Path) if it names a regular file: FileNotFoundError if nothing is there, InputError for a
+    directory, FIFO, socket or device (reading a FIFO would block until a writer comes, a device may never end)."""
+    import os
+    import stat
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} not found: {path}") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read it: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(mode):
+        raise InputError(f"{path}: is a directory, not a {what}")
+    if not stat.S_ISREG(mode):
+        raise InputError(f"{path}: not a regular file (a FIFO, socket or device); give the {what} itself")
+    return path
+
+
 def available_memory() -> int | None:
     """Bytes of memory available to a new allocation now (``MemAvailable`` of /proc/meminfo, else the free
     physical pages from os.sysconf); None where neither can be read."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import sys
 
+from ..errors import InputError
 from .common import (MODEL_PARTICLES, Status, add_force_option, add_interpolation_options, add_order_option,
                      add_threads_option, check_model_particles, check_order, set_threads)
 
@@ -42,6 +43,8 @@ def run(args) -> int:
     check_model_particles(args.particles)
     check_order(args)
     figure = os.path.join(args.output, DEMO_FIGURE)
+    if not args.no_figure and os.path.exists(args.output) and not os.path.isdir(args.output):
+        raise InputError(f"--output: {args.output} exists and is not a directory (the figure goes inside a directory)")
     if not args.no_figure and os.path.exists(figure) and not args.force:    # refused before any work
         raise FileExistsError(f"{figure} exists; pass --force to overwrite it or choose another --output")
     set_threads(args.threads)

@@ -22,6 +22,8 @@ def inward_segment(pos, i, sx, sy, sz, r_start):
     dy = sy - pos[i, 1]
     dz = sz - pos[i, 2]
     r = np.sqrt(dx * dx + dy * dy + dz * dz)
+    if r <= r_start or r == 0.0:  # inside the surface (or at the source itself: no direction, and numba would
+        return 0.0, 0.0, 0.0, min(r - r_start, 0.0)  # raise ZeroDivisionError inside a prange, leaving junk)
     return dx / r, dy / r, dz / r, r - r_start
 
 

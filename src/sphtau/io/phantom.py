@@ -27,7 +27,7 @@ from .atomic import atomic_write
 from ..opacity import BOWEN_DELTA, BOWEN_KAPPA_MAX, BOWEN_T_COND, KAPPA_GAS, bowen_kappa
 from ..particles import Particles, Sink
 from ..units import K_BOLTZMANN, M_HYDROGEN, UnitSystem
-from ..validate import number
+from ..validate import number, regular_file
 
 DEFAULT_MU = 2.381          # mean molecular weight used for T from u when none is given (PHANTOM's AGB wind gmw)
 DEAD_TAU_FILL = -99.0       # tau written to a dump for dead particles whose tau is NaN (what PHANTOM itself writes)
@@ -112,10 +112,7 @@ def _sarracen():
 
 def _read_frames(path: Path):
     """(gas frame, sink frame or None), with every row (dead included); errors as InputError."""
-    if not path.exists():
-        raise FileNotFoundError(f"PHANTOM dump not found: {path}")
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory, not a PHANTOM dump")
+    regular_file(path, "PHANTOM dump")
     sarracen = _sarracen()
     try:
         out = sarracen.read_phantom(str(path), separate_types="sinks", ignore_inactive=False)

@@ -359,6 +359,9 @@ def binary_wind(n_particles: int = DEFAULT_N_PARTICLES, *, seed: int = 0, spiral
     masses = m0 * f
     density = rho0 * f
     h = HFACT * (masses / density) ** (1.0 / 3.0)
+    if not (np.all(np.isfinite(masses)) and np.all(np.isfinite(h)) and np.all(masses > 0)):
+        raise InputError(f"mdot_msun_yr, v_wind_km_s: the particle masses (Mdot dt / shell) or smoothing lengths "
+                         f"over- or underflow in code units (Mdot = {mdot_yr:g} Msun/yr, v = {v_kms:g} km/s)")
 
     comp_pos = np.array([a_orb * math.cos(phase), a_orb * math.sin(phase), 0.0])
     keep = np.ones(len(pos), dtype=bool)

@@ -43,6 +43,7 @@ from ..errors import InputError
 from ..io.atomic import atomic_write
 from ..io.phantom import DEAD_TAU_FILL, SHADOW_TAU_FILL, Snapshot
 from ..particles import Particles, Sink
+from ..validate import regular_file
 from ..units import AU_MSUN, UnitSystem
 from .eos import temperature
 from .integrator import Simulation
@@ -257,6 +258,7 @@ def read_snapshot(path, *, external=(), hooks=()) -> Simulation:
         raise FileNotFoundError(f"{path}: no such snapshot")
     if path.is_dir():
         raise _unreadable(path, "a directory")
+    regular_file(path, "snapshot")
     try:
         gas_d, sink_d, aux_d, attrs = _read_file(path)
         _check_shapes(path, gas_d, sink_d)
@@ -316,6 +318,8 @@ def is_sim_snapshot(path) -> bool:
     """Whether ``path`` is a sphtau simulation snapshot (an HDF5 file whose ``format`` attribute is
     FORMAT_NAME), told by its content, not its name; False for anything else (a PHANTOM dump, a missing file)."""
     path = Path(path)
+    if not path.is_file():  # a FIFO would block the read below
+        return False
     try:
         with open(path, "rb") as f:
             if f.read(len(HDF5_SIGNATURE)) != HDF5_SIGNATURE:

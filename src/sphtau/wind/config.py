@@ -57,7 +57,7 @@ SETTINGS = [
                              "(W e^-tau)^1/4)", "K", lo=0.0, lo_open=True, group=STAR)),
     ("racc_au", float, setting(DUMP_PRIMARY_RACC_AU, "its accretion radius (<= r_eff_au)", "au", lo=0.0,
                                group=STAR)),
-    ("mdot_msun_yr", float, setting(TABLE_4_1["mdot_msun_yr"], "mass-loss rate", "Msun/yr", lo=0.0, lo_open=True,
+    ("mdot_msun_yr", float, setting(TABLE_4_1["mdot_msun_yr"], "mass-loss rate", "Msun/yr", lo=0.0, lo_open=True, hi=1e3,
                                     group=INJECTION)),
     ("v_ini_km_s", float, setting(TABLE_4_1["v_ini_km_s"], "launch velocity at r_eff", "km/s", lo=0.0,
                                   lo_open=True, group=INJECTION)),

@@ -28,7 +28,7 @@ from ..sim.state import SinkState
 from ..units import AU_MSUN, KM_S, LSUN, MSUN, YEAR, UnitSystem
 from ..validate import declared
 from .config import RADIATION_KEYS, WindConfig, groups
-from .wind1d import R_OUT_FACTOR, TABLE_4_1, solve_wind
+from .wind1d import R_OUT_FACTOR, TABLE_4_1, WindSolveError, solve_wind
 
 BENCHMARK_MDOT_MSUN_YR = 5e-6   # spherical benchmark: 10 x Table 4.1, so that attenuation matters
 SOLUTION_MARGIN = 1.05          # the 1D solution is computed to this factor beyond max(r_out, fill radius)
@@ -55,7 +55,11 @@ def wind_solution(cfg: WindConfig, params: HydroParams, *, attenuation: bool | N
     law = get_law(cfg.opacity, "[setup] opacity")
     kw["opacity"] = law.name
     kw["opacity_params"] = {k: getattr(cfg, k) for k in law.parameters}
-    return solve_wind(**kw)
+    try:
+        return solve_wind(**kw)
+    except WindSolveError as exc:  # the settings admit no 1D wind: bad input, not an internal error
+        raise InputError(f"[setup]: no 1D wind solves these settings (alpha = {cfg.alpha:g}, mdot_msun_yr = "
+                         f"{cfg.mdot_msun_yr:g}, v_ini_km_s = {cfg.v_ini_km_s:g}): {exc}") from None
 
 
 def build_wind(cfg: WindConfig, params: HydroParams | None = None, units: UnitSystem | None = None):
