@@ -13,6 +13,15 @@ Conventions
   per-particle ``mass`` column, which is used).
 * Arrays are in the dump's code units ``UnitSystem(udist, umass, utime)`` from the header; opacities in cm^2/g;
   sink luminosities in erg/s.
+
+What is checked on reading (``read_phantom``; each failure one InputError naming the file): the Fortran record
+structure of the whole file (every record's start and end markers agree, the last record ends at the end of the
+file: truncations, appended bytes, damaged markers), a second dump header inside the file (two dumps concatenated),
+the header's particle count against the rows read, and values no live particle can have (non-finite positions,
+h = 0 or non-finite, negative or non-finite Tdust, temperature or u, non-finite or non-positive masses).
+What cannot be checked: bytes changed inside the float data that leave finite, physically possible values (a
+position moved within the cloud, a slightly different h or u): PHANTOM dumps carry no checksum, so such a dump
+reads as a valid one.
 """
 from __future__ import annotations
 
@@ -110,9 +119,53 @@ def _sarracen():
     return sarracen
 
 
+RECORD_MARKER = 4  # bytes of a Fortran sequential record's length marker (PHANTOM writes int32 markers)
+
+
+def check_records(path: Path) -> int:
+    """Walk the Fortran records of ``path`` without reading their data: every record's end marker must equal its
+    start marker and the last record must end at the end of the file; a later record shaped like the first (the
+    dump's identification record, same length and first and last words) means two dumps in one file. Returns
+    the number of records; InputError naming the byte offset otherwise."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(RECORD_MARKER)
+        if len(head) < RECORD_MARKER:
+            raise InputError(f"{path}: not a readable PHANTOM dump ({size} bytes: no Fortran record)")
+        first = None
+        pos, n = 0, 0
+        while pos < size:
+            f.seek(pos)
+            start = f.read(RECORD_MARKER)
+            length = int.from_bytes(start, "little", signed=True) if len(start) == RECORD_MARKER else -1
+            end_at = pos + RECORD_MARKER + length
+            if length < 0 or end_at + RECORD_MARKER > size:
+                what = "trailing bytes after the last record" if n > 0 else "no Fortran record structure"
+                raise InputError(f"{path}: not a readable PHANTOM dump: {size - pos} bytes at offset {pos} are not a "
+                                 f"complete Fortran record ({what}, or a truncated or damaged record)")
+            f.seek(end_at)
+            if f.read(RECORD_MARKER) != start:
+                raise InputError(f"{path}: not a readable PHANTOM dump: record {n} at offset {pos} ends with a "
+                                 "different length marker than it starts with (damaged bytes?)")
+            if length >= 8:
+                f.seek(pos + RECORD_MARKER)
+                w0 = f.read(4)
+                f.seek(end_at - 4)
+                shape = (length, w0, f.read(4))
+                if first is None:
+                    first = shape
+                elif shape == first:
+                    raise InputError(f"{path}: a second dump header at offset {pos}: two dumps concatenated in "
+                                     "one file?")
+            pos = end_at + RECORD_MARKER
+            n += 1
+    return n
+
+
 def _read_frames(path: Path):
     """(gas frame, sink frame or None), with every row (dead included); errors as InputError."""
     regular_file(path, "PHANTOM dump")
+    check_records(path)
     sarracen = _sarracen()
     try:
         out = sarracen.read_phantom(str(path), separate_types="sinks", ignore_inactive=False)
@@ -231,6 +284,33 @@ def _sinks(sf, units: UnitSystem, companion_radius, path: Path) -> list:
     return [Sink(pos[i], float(mass[i]), float(radius[i]), float(lum[i]), name=f"sink{i + 1}") for i in range(ns)]
 
 
+def _check_values(path: Path, gas, pos, h, masses) -> None:
+    """Values no particle can have (module docstring: what is checked): InputError naming the column and index."""
+    def first(bad):
+        return int(np.flatnonzero(bad)[0])
+
+    bad = ~np.isfinite(h) | (h == 0)
+    if bad.any():
+        i = first(bad)
+        raise InputError(f"{path.name}: h = {float(h[i]):g} at index {i} (neither live, h > 0, nor dead, h < 0): corrupt dump?")
+    live = h > 0
+    bad = live & ~np.all(np.isfinite(pos), axis=1)
+    if bad.any():
+        raise InputError(f"{path.name}: non-finite position of live particle {first(bad)}: corrupt dump?")
+    m = np.broadcast_to(np.asarray(masses, dtype=np.float64), h.shape)
+    bad = live & ~(np.isfinite(m) & (m > 0))
+    if bad.any():
+        raise InputError(f"{path.name}: particle mass {float(m[first(bad)]):g} at index {first(bad)}: corrupt dump?")
+    for col in (TDUST_COLUMN, TEMPERATURE_COLUMN, U_COLUMN):
+        if col in gas.columns:
+            v = gas[col].to_numpy(dtype=np.float64)
+            bad = live & ~(np.isfinite(v) & (v >= 0))
+            if bad.any():
+                i = first(bad)
+                raise InputError(f"{path.name}: {col} = {float(v[i]):g} at live particle {i} (must be finite and >= 0): "
+                                 "corrupt dump?")
+
+
 def read_phantom(path, *, kappa=None, gamma=None, mu=None, bowen: dict | None = None,
                  companion_radius=None) -> Snapshot:
     """Read a PHANTOM dump into a Snapshot (code units of the dump; kappa in cm^2/g; luminosity in erg/s).
@@ -264,6 +344,7 @@ def read_phantom(path, *, kappa=None, gamma=None, mu=None, bowen: dict | None = 
     for j, c in enumerate(("x", "y", "z")):
         pos[:, j] = gas[c].to_numpy()
     h = gas["h"].to_numpy(dtype=np.float64)
+    _check_values(path, gas, pos, h, masses)
     k, kappa_source = _opacity(gas, n, units, params, path, kappa=kappa, gamma=gamma, mu=mu, bowen=bowen)
     # Particles takes scalars too, but broadcasting here keeps the arrays explicit (and sidesteps
     # np.ascontiguousarray turning a 0-d value into shape (1,))
