@@ -4,6 +4,11 @@ For each target particle a ray is walked from the particle towards the source un
 stellar surface ``r_start``; the walk is the thesis walk of ``sphtau.integrate.walk`` (tree neighbours).
 Expensive (each particle pays a full ray) but free of the interpolation between outward rays, so it is the
 thesis's reference. Units as in the walk: code lengths/masses, kappa in cm^2/g, tau dimensionless.
+
+Behaviour of the method (thesis §3.3; kept on purpose, documented in the README): the trapezoid rule runs between
+the particles the walk visits, so a particle with no neighbour towards the source (a lone particle) gets tau = 0,
+and particles on one radial line walk different chains of neighbours: tau along the line is not monotone, at the
+level of the walk's error (a few per cent in a uniform medium). ``exact-inward`` is the accuracy reference.
 """
 from __future__ import annotations
 
