@@ -359,6 +359,7 @@ def optical_depth(particles: Particles, source, *, method: str = DEFAULT_METHOD,
     if method not in METHODS:
         raise InputError(f"method: must be one of {METHODS}, got {method!r}")
     check_interpolation(rays, weight_power)
+    integer("order", order, 0, MAX_ORDER)   # checked for every method (the inward ones do not use it)
     tau_max = number("tau_max", tau_max, lo=0.0, lo_open=True, finite=False)
     shadow_value = check_shadow_value(shadow_value)
     scale = length_scale(particles)

@@ -11,8 +11,7 @@ depth from ``s0`` to ``s`` (``sphtau.kernel.partial_column_kernel``, closed form
    Hermite interpolants between nodes differ by less than ``rtol * tau + atol`` and it spans at most
    ``MAX_STEP_H`` smoothing lengths of any kernel it crosses. Between nodes samples follow the quintic
    interpolant, spaced so that linear interpolation between them stays within ``rtol * tau + atol``
-   pointwise (``atol`` a fraction of the ray's whole column, so the samples, and tau/kappa, do not depend on
-   the scale of kappa or the masses). Gaps between kernels get one sample at each end (tau is constant there). No cap on samples.
+   pointwise. Gaps between kernels get one sample at each end (tau is constant there). No cap on samples.
 
 Units: positions, h in code length units, masses in code mass units, kappa in cm^2/g; the factor
 ``particles.units.column_to_cgs`` makes tau dimensionless. Results do not depend on the number of threads.
@@ -34,8 +33,7 @@ from .overlaps import find_overlaps_and_members
 
 # --- accuracy of the stored samples (linear interpolation along a ray) -----------------------------------
 DEFAULT_RTOL = 1e-3   # target error of tau read off the samples by linear interpolation: rtol * tau + atol
-DEFAULT_ATOL = 1e-9   # floor of that tolerance as a fraction of the ray's whole column (scale-free: the same samples
-                      # for kappa x c): below it no sample is worth storing
+DEFAULT_ATOL = 1e-9   # absolute floor of that tolerance (tau units): below it no sample is worth storing
 INITIAL_STEP_H = 0.5  # first trial node step after the ray start or a gap, in units of the smallest active h
 MAX_STEP_H = 2.0      # no node step longer than this many h of any kernel it crosses (resolves every kernel)
 MIN_STEP_H = 1e-6     # a step this short (in smallest-active-h) is accepted whatever the error estimate
@@ -216,12 +214,6 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
     m, t, hh, ih, q, A, ent, ext, za, zb, pin, pout, half, g0, full, s_last = _ray_kernels(
         ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
     s_end = s1 if s1 < np.inf else s_last
-    # the absolute floor is a fraction of the ray's own column (every kernel it meets, from s0 on): the tolerance
-    # scales with kappa and the masses, so the nodes and samples are the same for kappa x c (tau linear in kappa)
-    column = 0.0
-    for k in range(m):
-        column += A[k] * (full[k] - g0[k])
-    atol = atol * column
     cap = out_d.size
     win = np.empty(m, np.int64)
     nw = 0
@@ -426,8 +418,7 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     ``frame`` and ``lookup_order`` locate a ray by HEALPix pixel); ray_end : (nray,) distance where each ray
     stops (a companion surface, code length units) or inf (default: all inf).
     tau_max : stop a ray once tau reaches it (END_TAU_MAX). rtol, atol : accuracy of linear interpolation
-    between the stored samples (rtol relative to tau; atol a fraction of the ray's whole column, so scale-free).
-    Samples hold the exact column sum.
+    between the stored samples (relative to tau, absolute in tau). Samples hold the exact column sum.
     Free rays end at the last kernel exit (END_FREE); finite ``ray_end`` gives END_SHADOW, end = ray_end.
     """
     src, r_start, rel, h, weight = column_inputs(particles, source_position, r_start)
