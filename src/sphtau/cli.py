@@ -21,7 +21,7 @@ class OneLineParser(argparse.ArgumentParser):
     its subparsers are of this class too (argparse makes them of the parent's type)."""
 
     def error(self, message):
-        self.exit(2, f"sphtau: error: {self.prog}: {message} (see '{self.prog} --help')\n")
+        self.exit(2, f"sphtau: error: {self.prog}: {message} (usage: see '{self.prog} --help')\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
