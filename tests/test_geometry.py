@@ -61,7 +61,7 @@ def test_geometry_errors():
         make_geometry([0, 0, 0])
     with pytest.raises(InputError, match="inside the companion"):
         make_geometry(Sink([0, 0, 0], radius=0.1), companion=Sink([0.1, 0, 0], radius=0.5))
-    with pytest.raises(InputError, match="companion radius"):
+    with pytest.raises(InputError, match="companion.radius"):
         make_geometry(Sink([0, 0, 0], radius=0.1), companion=Sink([3, 0, 0], radius=0.0))
     with pytest.raises(InputError, match="source"):
         make_geometry([0, np.nan, 0], r_start=1.0)
