@@ -77,6 +77,53 @@ def choice(where: str, v, allowed):
     return v
 
 
+def regular_file(path, what: str = "file"):
+    """``path`` (a pathlib.Path) if it names a regular file: FileNotFoundError if nothing is there, InputError for a
+    directory, FIFO, socket or device (reading a FIFO would block until a writer comes, a device may never end)."""
+    import os
+    import stat
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} not found: {path}") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read it: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(mode):
+        raise InputError(f"{path}: is a directory, not a {what}")
+    if not stat.S_ISREG(mode):
+        raise InputError(f"{path}: not a regular file (a FIFO, socket or device); give the {what} itself")
+    return path
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation now (``MemAvailable`` of /proc/meminfo, else the free
+    physical pages from os.sysconf); None where neither can be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import os
+
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def check_memory(where: str, need: float, what: str) -> None:
+    """Refuse, before allocating, work that needs about ``need`` bytes when the machine has less available."""
+    have = available_memory()
+    if have is not None and need > have:
+        raise InputError(f"{where}: {what} need about {need / 2**30:.1f} GiB of memory, {have / 2**30:.1f} GiB is "
+                         "available; use a lower order")
+
+
 # ------------------------------------------------------------------------------------------ declared settings
 @dataclass(frozen=True)
 class Setting:

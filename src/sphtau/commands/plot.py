@@ -76,7 +76,7 @@ def time_label(seconds: float) -> str:
 def run(args) -> int:
     import numpy as np
 
-    from ..study.plots import QUANTITIES, default_extent, structure_figure, tau_for_display
+    from ..study.plots import QUANTITIES, check_extent, default_extent, structure_figure, tau_for_display
     from ..tree import build_tree
 
     quantities = tuple(dict.fromkeys(q for q in args.quantity.replace(" ", "").split(",") if q))
@@ -112,6 +112,8 @@ def run(args) -> int:
         geom = common.Geometry(tuple(float(x) for x in centre), 0.0, None, "centre")
     else:
         geom = common.resolve_geometry(snap, args)
+    if args.extent is not None:
+        check_extent(args.extent, p, geom.source_position)  # before tau is computed
     columns = {q: snap.column(q) for q in quantities if q not in QUANTITIES}  # InputError for unknown names
     status("building the tree")
     tree = build_tree(p.positions, p.h)
