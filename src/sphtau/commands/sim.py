@@ -128,6 +128,7 @@ def info(args) -> int:
 
     from ..errors import InputError
     from ..sim.snapshot import read_snapshot, read_sim_snapshot
+    from ..validate import regular_file
     from ..study.series import summary_lines
 
     from pathlib import Path
@@ -135,6 +136,8 @@ def info(args) -> int:
     path = Path(args.snapshot)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
+    if not path.is_dir():
+        regular_file(path, "snapshot")      # a FIFO or device would block the signature read below
     if not _looks_hdf5(path):               # a PHANTOM dump: its physical summary, or one clean error
         from ..io import read_phantom
 
