@@ -62,7 +62,8 @@ def test_optical_depth_exact_equals_the_sampled_trace_read_the_same_way(n_rays):
     p = random_cloud(700, 11, spread=(0.15, 0.6), box=3.0)
     star = Sink([0.1, -0.2, 0.05], 1.0, 0.3, 1.0)
     comp = Sink([1.2, 0.4, -0.3], 1.0, 0.35, 0.0)
-    fast = optical_depth(p, star, method="exact", order=2, rays=n_rays, companion=comp)
+    fast = tau_at_particles(p, trace_rays(p, star, method="exact", order=2, companion=comp, read_by=p,
+                                          read_rays=n_rays), rays=n_rays)  # the read path of optical_depth
     tr = trace_rays(p, star, method="exact", order=2, companion=comp)
     # a tight sampling tolerance makes the sampled trace a near-exact oracle of the same interpolation
     from sphtau.integrate.sweep import trace_exact
@@ -150,8 +151,9 @@ def test_optical_depth_reads_radii_only_while_reads_per_ray_are_few(monkeypatch)
     from sphtau import api
 
     p = random_cloud(600, 13, spread=(0.15, 0.6), box=3.0)
-    assert api.reads_pay_off(p, 2, 4) and not api.reads_pay_off(p, 0, 4)
-    assert not api.reads_pay_off(p, -1, 4) and not api.reads_pay_off(p, "5", 4)
+    o = np.zeros(3)
+    assert api.reads_pay_off(p, 4, 4, source=o) and not api.reads_pay_off(p, 2, 4, source=o)  # ~14 crossings/ray
+    assert not api.reads_pay_off(p, -1, 4, source=o) and not api.reads_pay_off(p, "5", 4, source=o)
     seen = []
     real = api.trace_rays
 
@@ -161,8 +163,8 @@ def test_optical_depth_reads_radii_only_while_reads_per_ray_are_few(monkeypatch)
 
     monkeypatch.setattr(api, "trace_rays", spy)
     star = Sink(np.zeros(3), 1.0, 0.3, 1.0)
-    api.optical_depth(p, star, method="exact", order=2)   # 2400 reads over 192 rays
-    api.optical_depth(p, star, method="exact", order=0)   # 2400 reads over 12 rays: sampled rays
+    api.optical_depth(p, star, method="exact", order=4)   # 2400 reads over 3072 rays
+    api.optical_depth(p, star, method="exact", order=2)   # 2400 reads over 192 rays: sampled rays
     assert seen == [True, False]
 
 
@@ -191,10 +193,11 @@ def test_scheme_decisions_are_the_apis():
     assert {m for m in api.METHODS if api.needs_tree(m)} == {"outward", "inward", "inward-delaunay", "exact-inward"}
     p = random_cloud(600, 13, spread=(0.15, 0.6), box=3.0)
     star = Sink(np.zeros(3), 1.0, 0.3, 1.0)
-    assert api.uses_reads(p, "exact", 2, 4) and not api.uses_reads(p, "exact", 0, 4)
-    assert not api.uses_reads(p, "exact", 2, 4, tau_max=1.0) and not api.uses_reads(p, "outward", 2, 4)
-    assert api.trace_for_particles(p, star, method="exact", order=2, rays=4).sparse
-    assert not api.trace_for_particles(p, star, method="exact", order=0, rays=4).sparse
+    assert api.uses_reads(p, "exact", 4, 4, source=star) and not api.uses_reads(p, "exact", 2, 4, source=star)
+    assert not api.uses_reads(p, "exact", 4, 4, tau_max=1.0, source=star)
+    assert not api.uses_reads(p, "outward", 4, 4, source=star)
+    assert api.trace_for_particles(p, star, method="exact", order=4, rays=4).sparse
+    assert not api.trace_for_particles(p, star, method="exact", order=2, rays=4).sparse
     pts = np.random.default_rng(2).normal(size=(50, 3))
     want = exact_tau_points(p, star.position, star.radius, pts)
     assert np.array_equal(api.tau_at_points(p, star, pts), want)
@@ -202,3 +205,29 @@ def test_scheme_decisions_are_the_apis():
     assert np.array_equal(got, want)
     with pytest.raises(InputError, match="r_start"):
         api.tau_at_points(p, star.position, pts)
+
+
+def test_reads_crossover_scales_with_the_kernels_a_ray_crosses():
+    """reads_pay_off compares the reads per ray with READS_PER_CROSSING x ray_crossings (issue 18: the crossover in
+    reads per ray measured 58 at 2x10^4 particles and ~215 at 10^6, both ~0.16 crossings): the estimate is the mean
+    number of kernel supports a ray crosses (brute force over the rays of order 3), and the readers of
+    optical_depth_of are weighed against the crossings of the whole field."""
+    from sphtau import api
+    from sphtau.particles import Particles
+
+    p = random_cloud(600, 13, spread=(0.15, 0.6), box=3.0)
+    src = np.zeros(3)
+    dirs = uniform_rays(3, np.eye(3)).directions
+    rel = p.positions - src
+    t = rel @ dirs.T                                                   # (N, nray) projections
+    b2 = np.einsum("ij,ij->i", rel, rel)[:, None] - t * t
+    R2 = (2.0 * p.h[:, None]) ** 2
+    crosses = (b2 < R2) & (t + np.sqrt(np.maximum(R2 - b2, 0.0)) > 0.0)
+    brute = crosses.sum() / dirs.shape[0]
+    est = api.ray_crossings(p, src)
+    assert 0.75 < est / brute < 1.25, (est, brute)
+    for order in range(5):
+        reads = 4 * p.n_alive / (12 * 4**order)
+        assert api.reads_pay_off(p, order, 4, source=src) == (reads <= api.READS_PER_CROSSING * est)
+    few = Particles(p.positions[:10], p.h[:10], p.masses[:10], p.kappa[:10])
+    assert api.reads_pay_off(p, 1, 4, source=src, read_by=few) and not api.reads_pay_off(p, 1, 4, source=src)

@@ -16,7 +16,7 @@ from .errors import InputError
 from .geometry import SourceGeometry, in_shadow, make_geometry, ray_ends
 from .integrate.base import RayTau
 from .interpolate import check_interpolation, interpolate_to_points
-from .particles import DEAD_TAU, Particles
+from .particles import DEAD_TAU, Particles, Sink
 from .rays import RaySet, uniform_rays
 from .units import strip_quantity
 from .validate import integer, number
@@ -31,28 +31,48 @@ DEFAULT_ORDER = 5  # HEALPix order of the rays (12 * 4^5 = 12,288): the thesis's
 DEFAULT_RAYS = 4  # rays in the interpolation to a particle (thesis §3.4.3)
 DEFAULT_WEIGHT_POWER = 2  # k of the 1/d^k interpolation weights
 SHADOW_TAU = np.inf  # default tau behind the companion: exp(-tau) = 0 (PHANTOM uses 99)
-# method "exact" evaluates tau only at the radii the interpolation reads while the reads per ray stay below this;
-# above it sampling whole rays is cheaper: a read costs one partial column per kernel covering the read point (the
-# SPH neighbour number), a sampled ray one per active kernel at each of its nodes, so reads win while a ray has
-# few readers (the crossover, measured with bench_tau.py: docs/benchmarks.md, "tau only where it is read")
-MAX_READS_PER_RAY = 64
+# method "exact" evaluates tau only at the radii the interpolation reads while the reads per ray stay below
+# READS_PER_CROSSING x the kernels a ray crosses (``ray_crossings``); above it sampling whole rays is cheaper. A read
+# costs one partial column per kernel covering the read point (the SPH neighbour number, about constant), a sampled
+# ray a few nodes per kernel it crosses, so the crossover in reads per ray grows with the crossings per ray, i.e. with
+# N^(1/3) at a fixed order (measured with bench_tau.py --smooth-wind: docs/benchmarks.md, "tau only where it is read")
+READS_PER_CROSSING = 0.16
 
 
-def reads_pay_off(particles: Particles, order: int, rays: int = 4) -> bool:
+def _source_position(source) -> np.ndarray:
+    return np.asarray(source.position if isinstance(source, Sink) else source, dtype=np.float64)
+
+
+def ray_crossings(particles: Particles, source) -> float:
+    """Estimated number of kernel supports (radius 2h) one ray from ``source`` (Sink or (3,) position, code units)
+    crosses, averaged over directions: the sum over live particles of the fraction of the sky their support covers,
+    pi (2h/r)^2 / (4 pi) = (h/r)^2 (at most 1)."""
+    rel = particles.positions[particles.alive] - _source_position(source)
+    r2 = np.einsum("ij,ij->i", rel, rel)
+    h2 = particles.h[particles.alive] ** 2
+    with np.errstate(divide="ignore"):
+        return float(np.sum(np.minimum(np.where(r2 > 0.0, h2 / r2, 1.0), 1.0)))
+
+
+def reads_pay_off(particles: Particles, order: int, rays: int = 4, *, source, read_by: Particles | None = None) -> bool:
     """Whether method "exact" should evaluate tau at the read radii (``trace_rays(read_by=...)``) rather than
-    sample whole rays, for these particles, HEALPix order and interpolation rays: reads per ray <= MAX_READS_PER_RAY."""
+    sample whole rays through the field of ``particles``, for the readers ``read_by`` (default: the particles
+    themselves), HEALPix order, interpolation rays and source (Sink or (3,) position): reads per ray
+    (rays x live readers / rays traced) <= READS_PER_CROSSING x ``ray_crossings(particles, source)``."""
     try:
         order = integer("order", order, lo=0)
     except InputError:
         return False  # trace_rays reports the bad order
-    return rays * particles.n_alive <= MAX_READS_PER_RAY * 12 * 4 ** order
+    readers = particles if read_by is None else read_by
+    return rays * readers.n_alive <= READS_PER_CROSSING * ray_crossings(particles, source) * 12 * 4 ** order
 
 
-def uses_reads(particles: Particles, method: str, order: int, rays: int = 4, tau_max: float = np.inf) -> bool:
+def uses_reads(particles: Particles, method: str, order: int, rays: int = 4, tau_max: float = np.inf, *,
+               source) -> bool:
     """Whether the trace behind the ``rays``-ray interpolation of ``particles`` themselves evaluates tau only at the
     radii they read (``trace_rays(read_by=particles)``) rather than sampling whole rays: method "exact" on full rays
-    (tau_max = inf) while ``reads_pay_off``."""
-    return method == "exact" and not np.isfinite(tau_max) and reads_pay_off(particles, order, rays)
+    (tau_max = inf) while ``reads_pay_off`` (``source``: Sink or (3,) position, code units)."""
+    return method == "exact" and not np.isfinite(tau_max) and reads_pay_off(particles, order, rays, source=source)
 
 
 def needs_tree(method: str) -> bool:
@@ -119,7 +139,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         ``read_rays`` rays (``tau_at_particles``) this trace will serve. Each ray then holds the exact column sum
         at the radii of the live, unshadowed particles that read it (and at r_start and its companion end), not
         samples along its length: ``tau_at_particles(read_by, trace, rays=read_rays)`` is then exact on every
-        ray it reads (no sampling error) and cheaper while few particles read each ray (``MAX_READS_PER_RAY``),
+        ray it reads (no sampling error) and cheaper while few particles read each ray (``reads_pay_off``),
         but the trace is no use for tau between those radii (``RayTrace.sparse``).
     """
     _check_particles(particles)
@@ -167,7 +187,7 @@ def trace_for_particles(particles: Particles, source, *, method: str = DEFAULT_M
     tau only at the radii they read where that pays off (``uses_reads``), samples along whole rays otherwise.
     ``options``: the other keywords of ``trace_rays`` (companion, r_start, companion_radius, tree, adaptive
     options); interpolate with ``tau_at_particles(particles, trace, rays=rays)``."""
-    read_by = particles if uses_reads(particles, method, order, rays, tau_max) else None
+    read_by = particles if uses_reads(particles, method, order, rays, tau_max, source=source) else None
     return trace_rays(particles, source, method=method, order=order, tau_max=tau_max, read_by=read_by,
                       read_rays=rays, **options)
 
@@ -429,7 +449,7 @@ def optical_depth_of(particles: Particles, source, which, *, method: str = DEFAU
     sub = Particles(particles.positions[idx], particles.h[idx], particles.masses[idx], particles.kappa[idx],
                     particles.units)
     common = dict(companion=companion, r_start=r_start, companion_radius=companion_radius)
-    if method == "exact" and reads_pay_off(sub, order, rays):
+    if method == "exact" and reads_pay_off(particles, order, rays, source=source, read_by=sub):
         trace = trace_rays(particles, source, method="exact", order=order, read_by=sub, read_rays=rays, **common)
     else:
         trace = trace_rays(particles, source, method=method, order=order, tree=tree if needs_tree(method) else None,
