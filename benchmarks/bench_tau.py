@@ -4,8 +4,15 @@ For N in --sizes and HEALPix orders in --orders, prints: rays, trace time, inter
 (mean/max), memory of the ray data, process peak RSS, and the error against the IRS and the exact line-integral
 reference on a random subsample. Times are after JIT warm-up; compare ratios across rows, not seconds across
 machines. Methods: outward (the thesis walk), exact (exact columns sampled along the whole rays), exact-pts (exact
-columns only at the radii the interpolation reads: what optical_depth(method="exact") does).
+columns only at the radii the interpolation reads), exact-auto (what optical_depth(method="exact") does: exact-pts
+while ``api.uses_reads``, exact otherwise).
+
+--smooth-wind N adds the issue-18 large case: a smooth r^-2 shell wind of ~N particles to 20 au (``smooth_wind``:
+binary_wind shells of 12,252 particles, no spiral, Mdot 5e-7 Msun/yr, 7 km/s, kappa = Bowen of the optically thin
+diluted-flux dust temperature, companion 0.1 au at 4 au). --threads 1 --clock cpu measures process CPU time on one
+thread (the honest number on a shared machine).
 Run:  python benchmarks/bench_tau.py [--sizes 1e4,1e5,1e6] [--orders 3,4,5,6,7] [--methods outward,exact,exact-pts]
+      python benchmarks/bench_tau.py --sizes "" --smooth-wind 1e6 --orders 3,4,5 --methods exact-auto --threads 1 --clock cpu
 """
 from __future__ import annotations
 
@@ -17,14 +24,32 @@ import numpy as np
 
 from sphtau import api
 from sphtau.models import binary_wind
+from sphtau.opacity import bowen_kappa
+from sphtau.particles import Particles
+from sphtau.wind.dust import dust_temperature
 from sphtau.study.metrics import attenuation_error, relative_error
 from sphtau.tree import build_tree
 
 
+CLOCK = time.perf_counter
+SMOOTH_SHELL = 12_252     # particles per shell of the smooth wind (10 (2q - 1)^2 + 2 nearest 12,000)
+SMOOTH_R_OUT = 20.0       # au
+
+
 def timed(f, *a, **k):
-    t0 = time.perf_counter()
+    t0 = CLOCK()
     out = f(*a, **k)
-    return out, time.perf_counter() - t0
+    return out, CLOCK() - t0
+
+
+def smooth_wind(n):
+    """The issue-18 smooth r^-2 wind of ~n particles to 20 au: (label, model) with kappa = Bowen(T_d(r, tau=0))."""
+    m = binary_wind(n, spiral=False, r_out=SMOOTH_R_OUT, n_shell_particles=SMOOTH_SHELL)
+    p = m.particles
+    r = np.sqrt(np.einsum("ij,ij->i", p.positions, p.positions))
+    kappa = bowen_kappa(dust_temperature(r, 0.0, m.params["r_star"], m.params["t_eff_k"]))
+    m.particles = Particles(p.positions, p.h, p.masses, kappa, p.units)
+    return m
 
 
 def main(argv=None):
@@ -34,8 +59,19 @@ def main(argv=None):
     ap.add_argument("--methods", default="outward,exact,exact-pts")
     ap.add_argument("--sample", type=int, default=1000)
     ap.add_argument("--repeat", type=int, default=1, help="best of this many timings")
+    ap.add_argument("--smooth-wind", type=float, default=None, metavar="N",
+                    help="also the smooth r^-2 shell wind of ~N particles to 20 au (issue 18's 1e6 case)")
+    ap.add_argument("--threads", type=int, default=None, help="numba threads (default: numba's)")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="wall (perf_counter) or process CPU time (use with --threads 1 on a shared machine)")
     args = ap.parse_args(argv)
-    sizes = [int(float(s)) for s in args.sizes.split(",")]
+    global CLOCK
+    CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
+    if args.threads is not None:
+        from sphtau.threads import set_threads
+
+        set_threads(args.threads)
+    sizes = [int(float(s)) for s in args.sizes.split(",") if s.strip()]
     orders = [int(o) for o in args.orders.split(",")]
     methods = args.methods.split(",")
     warm = binary_wind(10_000)  # JIT warm-up of every kernel used below
@@ -45,12 +81,13 @@ def main(argv=None):
                                                         companion=warm.companion))
     api.optical_depth(warm.particles, warm.star, method="inward", sample=10, companion=warm.companion)
     api.optical_depth(warm.particles, warm.star, method="exact-inward", sample=10, companion=warm.companion)
-    hdr = (f"{'N':>9} {'method':>9} {'order':>5} {'rays':>8} {'tree s':>7} {'trace s':>8} {'interp s':>8} "
+    hdr = (f"{'N':>9} {'method':>13} {'order':>5} {'rays':>8} {'tree s':>7} {'trace s':>8} {'interp s':>8} "
            f"{'pts/ray':>8} {'max':>6} {'ray MB':>7} {'RSS MB':>7} {'err IRS':>8} {'err exact':>9} {'max dE':>8} "
            f"{'IRS/all s':>9} {'speed-up':>8}")
     print(hdr)
-    for n in sizes:
-        model = binary_wind(n)
+    cases = [("binwind", n) for n in sizes] + ([("smooth", int(args.smooth_wind))] if args.smooth_wind else [])
+    for kind, n in cases:
+        model = binary_wind(n) if kind == "binwind" else smooth_wind(n)
         p = model.particles
         tree, t_tree = timed(build_tree, p.positions, p.h)
         sample = api.sample_indices(p, args.sample, 0)
@@ -62,9 +99,11 @@ def main(argv=None):
             for order in orders:
                 best = None
                 for _ in range(args.repeat):
-                    trace, t_trace = timed(api.trace_rays, p, model.star, method=method.removesuffix("-pts"),
+                    reads = method == "exact-pts" or (method == "exact-auto" and api.uses_reads(p, "exact", order, source=model.star))
+                    trace, t_trace = timed(api.trace_rays, p, model.star,
+                                           method=method.removesuffix("-pts").removesuffix("-auto"),
                                            order=order, companion=model.companion, tree=tree,
-                                           read_by=p if method == "exact-pts" else None)
+                                           read_by=p if reads else None)
                     tau, t_int = timed(api.tau_at_particles, p, trace)
                     if best is None or t_trace + t_int < best[0] + best[1]:
                         best = (t_trace, t_int)
@@ -77,11 +116,13 @@ def main(argv=None):
                 e_irs = relative_error(tau[sample], irs[sample])
                 e_ex = relative_error(tau[sample], exact_ref[sample])
                 _, dmax = attenuation_error(tau[sample], exact_ref[sample])
-                print(f"{p.n:>9,} {method:>9} {order:>5} {trace.rays.nray:>8,} {t_tree:>7.3f} {t_trace:>8.3f} "
+                label = "sm-" + method if kind == "smooth" else method
+                print(f"{p.n:>9,} {label:>13} {order:>5} {trace.rays.nray:>8,} {t_tree:>7.3f} {t_trace:>8.3f} "
                       f"{t_int:>8.3f} {ppr.mean():>8.1f} {ppr.max():>6} {mb:>7.1f} {rss:>7.0f} {e_irs:>8.2%} "
                       f"{e_ex:>9.3%} {dmax:>8.1e} {t_irs_all:>9.1f} {t_irs_all / (t_trace + t_int):>8.0f}",
                       flush=True)
-    print("\ntrace s includes the tree build for the walk; speed-up = IRS time extrapolated to all particles / "
+    print(f"\ntimes: {args.clock} clock, threads {args.threads or 'default'}; sm-: the smooth wind (--smooth-wind).")
+    print("trace s includes the tree build for the walk; speed-up = IRS time extrapolated to all particles / "
           "(trace + interp); err = thesis eq. 3.13 on the subsample; max dE = max |exp(-tau) - exp(-tau_exact)|.")
 
 
