@@ -231,3 +231,19 @@ def test_reads_crossover_scales_with_the_kernels_a_ray_crosses():
         assert api.reads_pay_off(p, order, 4, source=src) == (reads <= api.READS_PER_CROSSING * est)
     few = Particles(p.positions[:10], p.h[:10], p.masses[:10], p.kappa[:10])
     assert api.reads_pay_off(p, 1, 4, source=src, read_by=few) and not api.reads_pay_off(p, 1, 4, source=src)
+
+
+def test_the_crossover_keeps_the_choices_on_the_real_dump():
+    """On windbin_00004 (21,038 particles, ~390 crossings per ray) the crossings rule picks what the fixed
+    64 reads per ray picked at orders 0-7 (sampled up to order 3, reads from order 4), so optical_depth's results
+    there are bitwise those before it."""
+    from pathlib import Path
+
+    from sphtau import api
+    from sphtau.io import read_phantom
+
+    snap = read_phantom(Path(__file__).resolve().parent / "data" / "windbin_00004")
+    p = snap.particles
+    for order in range(8):
+        old = 4 * p.n_alive <= 64 * 12 * 4**order
+        assert api.reads_pay_off(p, order, 4, source=snap.source) == old == (order >= 4), order
