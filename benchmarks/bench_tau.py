@@ -10,19 +10,22 @@ while ``api.uses_reads``, exact otherwise).
 --smooth-wind N adds the issue-18 large case: a smooth r^-2 shell wind of ~N particles to 20 au (``smooth_wind``:
 binary_wind shells of 12,252 particles, no spiral, Mdot 5e-7 Msun/yr, 7 km/s, kappa = Bowen of the optically thin
 diluted-flux dust temperature, companion 0.1 au at 4 au). --threads 1 --clock cpu measures process CPU time on one
-thread (the honest number on a shared machine).
+thread (the honest number on a shared machine). --dump PATH adds a PHANTOM dump (sinks 1 and 2: star, companion).
 Run:  python benchmarks/bench_tau.py [--sizes 1e4,1e5,1e6] [--orders 3,4,5,6,7] [--methods outward,exact,exact-pts]
-      python benchmarks/bench_tau.py --sizes "" --smooth-wind 1e6 --orders 3,4,5 --methods exact-auto --threads 1 --clock cpu
+      python benchmarks/bench_tau.py --sizes "" --smooth-wind 1e6 --dump tests/data/windbin_00004 --orders 3,4,5,6 \
+          --methods exact-auto --threads 1 --clock cpu --repeat 3
 """
 from __future__ import annotations
 
 import argparse
 import resource
 import time
+from types import SimpleNamespace
 
 import numpy as np
 
 from sphtau import api
+from sphtau.io import read_phantom
 from sphtau.models import binary_wind
 from sphtau.opacity import bowen_kappa
 from sphtau.particles import Particles
@@ -61,6 +64,8 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=1, help="best of this many timings")
     ap.add_argument("--smooth-wind", type=float, default=None, metavar="N",
                     help="also the smooth r^-2 shell wind of ~N particles to 20 au (issue 18's 1e6 case)")
+    ap.add_argument("--dump", default=None, metavar="PATH",
+                    help="also a PHANTOM dump (e.g. tests/data/windbin_00004), its sinks 1 and 2 as star and companion")
     ap.add_argument("--threads", type=int, default=None, help="numba threads (default: numba's)")
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="wall (perf_counter) or process CPU time (use with --threads 1 on a shared machine)")
@@ -86,8 +91,13 @@ def main(argv=None):
            f"{'IRS/all s':>9} {'speed-up':>8}")
     print(hdr)
     cases = [("binwind", n) for n in sizes] + ([("smooth", int(args.smooth_wind))] if args.smooth_wind else [])
+    cases += [("dump", args.dump)] if args.dump else []
     for kind, n in cases:
-        model = binary_wind(n) if kind == "binwind" else smooth_wind(n)
+        if kind == "dump":
+            snap = read_phantom(n)
+            model = SimpleNamespace(particles=snap.particles, star=snap.source, companion=snap.companion)
+        else:
+            model = binary_wind(n) if kind == "binwind" else smooth_wind(n)
         p = model.particles
         tree, t_tree = timed(build_tree, p.positions, p.h)
         sample = api.sample_indices(p, args.sample, 0)
@@ -116,12 +126,12 @@ def main(argv=None):
                 e_irs = relative_error(tau[sample], irs[sample])
                 e_ex = relative_error(tau[sample], exact_ref[sample])
                 _, dmax = attenuation_error(tau[sample], exact_ref[sample])
-                label = "sm-" + method if kind == "smooth" else method
+                label = {"smooth": "sm-", "dump": "dump-"}.get(kind, "") + method
                 print(f"{p.n:>9,} {label:>13} {order:>5} {trace.rays.nray:>8,} {t_tree:>7.3f} {t_trace:>8.3f} "
                       f"{t_int:>8.3f} {ppr.mean():>8.1f} {ppr.max():>6} {mb:>7.1f} {rss:>7.0f} {e_irs:>8.2%} "
                       f"{e_ex:>9.3%} {dmax:>8.1e} {t_irs_all:>9.1f} {t_irs_all / (t_trace + t_int):>8.0f}",
                       flush=True)
-    print(f"\ntimes: {args.clock} clock, threads {args.threads or 'default'}; sm-: the smooth wind (--smooth-wind).")
+    print(f"\ntimes: {args.clock} clock, threads {args.threads or 'default'}; sm-: the smooth wind (--smooth-wind); dump-: --dump.")
     print("trace s includes the tree build for the walk; speed-up = IRS time extrapolated to all particles / "
           "(trace + interp); err = thesis eq. 3.13 on the subsample; max dE = max |exp(-tau) - exp(-tau_exact)|.")
 
