@@ -8,7 +8,11 @@ a particle may move to a smaller bin at once, to a larger one only where that bi
 per step. The timestep limiter keeps every particle within LIMIT_BINS bins of its neighbours (a factor
 2^LIMIT_BINS in dt): a particle takes no bin coarser than its neighbours' finest minus LIMIT_BINS, and an inactive
 particle whose neighbour has just taken a much smaller step is woken: its current step is cut to end at the next
-tick of the allowed bin, with its first half kick (and the drift it has made since) corrected to the shorter step.
+tick of its finest waker (where that particle is evaluated next), with its first half kick (and the drift it has made since) corrected to the shorter step.
+With artificial conductivity on, neighbours whose internal energies differ by more than U_RATIO are held to the
+same bin (lim = 0): conduction heats a cold particle beside hot gas on the hot gas's timescale, and with unequal
+steps the pair's exchange is not antisymmetric (Sedov's energy error grew from 1.4e-3 to 7.7e-3 without this; with
+it, 1.3e-3). LIMIT_BINS = 2 follows Saitoh & Makino (2009) and SWIFT; PHANTOM's ibin_wake keeps a factor 2.
 
 State per particle (``sim.aux``, stored in snapshots): ``ts_start``, ``ts_end`` (ticks of the current step),
 ``ts_bin``, ``ts_dt`` (the particle's own limit at its last force evaluation [code time]) and ``ts_minbin`` (the
