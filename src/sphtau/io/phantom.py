@@ -327,46 +327,8 @@ def read_phantom(path, *, kappa=None, gamma=None, mu=None, bowen: dict | None = 
     """
     path = Path(path)
     gas, sf = _read_frames(path)
-    params = dict(gas.params) if gas.params is not None else {}
-    n = len(gas)
-    if n == 0:
-        raise InputError(f"{path.name}: the dump holds no gas particles")
-    missing = [c for c in ("x", "y", "z", "h") if c not in gas.columns]
-    if missing:
-        raise InputError(f"{path.name}: gas column(s) {missing} missing (columns found: {', '.join(gas.columns)})")
-    ntot = params.get("nparttot")
-    if ntot is not None and int(ntot) != n:
-        raise InputError(f"{path.name}: header says {int(ntot)} particles but {n} were read (truncated or corrupt?)")
-    units = UnitSystem(_header_float(params, "udist", path), _header_float(params, "umass", path),
-                       _header_float(params, "utime", path))
-    masses, _ = _masses(gas, params, path)
-    pos = np.empty((n, 3), dtype=np.float64)
-    for j, c in enumerate(("x", "y", "z")):
-        pos[:, j] = gas[c].to_numpy()
-    h = gas["h"].to_numpy(dtype=np.float64)
-    _check_values(path, gas, pos, h, masses)
-    k, kappa_source = _opacity(gas, n, units, params, path, kappa=kappa, gamma=gamma, mu=mu, bowen=bowen)
-    # Particles takes scalars too, but broadcasting here keeps the arrays explicit (and sidesteps
-    # np.ascontiguousarray turning a 0-d value into shape (1,))
-    particles = Particles(pos, h, np.broadcast_to(np.asarray(masses, dtype=np.float64), (n,)),
-                          np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)), units)
-    ids = gas["iorig"].to_numpy(dtype=np.int64) if "iorig" in gas.columns else np.arange(1, n + 1, dtype=np.int64)
-    time = float(params.get("time", 0.0))
-    return Snapshot(
-        particles=particles,
-        sinks=_sinks(sf, units, companion_radius, path),
-        time=time,
-        time_s=time * units.utime,
-        ids=ids,
-        n_dead=int(np.count_nonzero(h < 0)),
-        columns=[str(c) for c in gas.columns],
-        params=params,
-        path=path,
-        kappa_source=kappa_source,
-        sink_columns=[] if sf is None else [str(c) for c in sf.columns],
-        frame=gas,
-        sink_frame=sf,
-    )
+    return snapshot_from_frames(gas, sf, kappa=kappa, gamma=gamma, mu=mu, bowen=bowen,
+                                companion_radius=companion_radius, path=path)
 
 
 def write_phantom_with_tau(src_path, out_path, tau, *, column: str = "tau", overwrite: bool = False,
@@ -422,25 +384,34 @@ def is_sarracen_frame(obj) -> bool:
 
 
 def snapshot_from_frames(gas, sinks=None, *, kappa=None, gamma=None, mu=None, bowen: dict | None = None,
-                         companion_radius=None, name: str = "sarracen frame") -> Snapshot:
+                         companion_radius=None, name: str = "sarracen frame", path=None) -> Snapshot:
     """A Snapshot of sarracen frames (``sdf, sdf_sinks = sarracen.read_phantom(path)``), aligned row for row with
     ``gas`` (sarracen drops dead particles by default; with ``ignore_inactive=False`` they stay, h < 0). The rules
-    of :func:`read_phantom` (units from ``gas.params``, masses, opacity, sinks); ``name`` stands for the file in
-    messages."""
-    path = Path(name)
+    of :func:`read_phantom` (units from ``gas.params``, masses, opacity, sinks, values no live particle can have);
+    ``name`` stands for the file in messages, ``path`` is the dump the frames were read from (then its name is used,
+    and the header's particle count is checked against the rows)."""
+    what = "dump" if path is not None else "frame"
+    path = Path(path) if path is not None else Path(name)
+    name = path.name
     params = dict(gas.params) if getattr(gas, "params", None) is not None else {}
     n = len(gas)
     if n == 0:
-        raise InputError(f"{name}: the frame holds no gas particles")
+        raise InputError(f"{name}: the {what} holds no gas particles")
     missing = [c for c in ("x", "y", "z", "h") if c not in gas.columns]
     if missing:
         raise InputError(f"{name}: gas column(s) {missing} missing (columns found: {', '.join(map(str, gas.columns))})")
+    ntot = params.get("nparttot")
+    if what == "dump" and ntot is not None and int(ntot) != n:
+        raise InputError(f"{name}: header says {int(ntot)} particles but {n} were read (truncated or corrupt?)")
     units = UnitSystem(_header_float(params, "udist", path), _header_float(params, "umass", path),
                        _header_float(params, "utime", path))
     masses, _ = _masses(gas, params, path)
     pos = np.column_stack([gas[c].to_numpy(dtype=np.float64) for c in ("x", "y", "z")])
     h = gas["h"].to_numpy(dtype=np.float64)
+    _check_values(path, gas, pos, h, masses)
     k, kappa_source = _opacity(gas, n, units, params, path, kappa=kappa, gamma=gamma, mu=mu, bowen=bowen)
+    # Particles takes scalars too, but broadcasting here keeps the arrays explicit (and sidesteps
+    # np.ascontiguousarray turning a 0-d value into shape (1,))
     particles = Particles(pos, h, np.broadcast_to(np.asarray(masses, dtype=np.float64), (n,)),
                           np.broadcast_to(np.asarray(k, dtype=np.float64), (n,)), units)
     ids = gas["iorig"].to_numpy(dtype=np.int64) if "iorig" in gas.columns else np.arange(1, n + 1, dtype=np.int64)
