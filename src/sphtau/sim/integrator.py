@@ -186,29 +186,31 @@ class Simulation:
         u_t = u[perm]
         dens = density_tree_order(tree, v_t, acc_prev, m_t, u_t, self.box, p, act_t)
         if act_t is not None:            # the inactive particles keep their h, rho, Omega, velocity gradients
-            keep = ~act_t
-            for name in ("h", "rho", "omega", "divv", "alpha_loc"):
-                getattr(dens, name)[keep] = getattr(g, name)[perm][keep]
-            dens.curlv[keep] = g.curlv[perm][keep]
+            inact = np.flatnonzero(~act_t)
+            src = perm[inact]
+            for name in ("h", "rho", "omega", "divv", "alpha_loc", "curlv"):
+                getattr(dens, name)[inact] = getattr(g, name)[src]
+            sel_t = np.flatnonzero(act_t)            # what changes below: the active particles' entries only
+        else:
+            sel_t = slice(None)
         refit_h(tree.data, dens.h)
         check_box(self.box, float(dens.h.max()))
         cs = np.sqrt(p.gamma * (p.gamma - 1.0) * u_t)
         alpha = g.alpha[perm]
-        aloc = dens.alpha_loc
-        dts = np.broadcast_to(np.asarray(dt_since, dtype=np.float64), g.h.shape)[perm]
+        aloc = dens.alpha_loc[sel_t]
+        old = alpha[sel_t]
+        dts = np.broadcast_to(np.asarray(dt_since, dtype=np.float64), g.h.shape)[perm][sel_t]
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            decay = np.where(dts > 0, np.exp(-dts * p.sigma_decay * cs / dens.h), 1.0)
-        new_alpha = np.where(aloc > alpha, aloc, aloc + (alpha - aloc) * decay)
-        alpha = new_alpha if act_t is None else np.where(act_t, new_alpha, alpha)
-        h_all = g.h.copy()
-        h_all[perm] = dens.h
-        g.h[:] = h_all
-        g.rho[perm] = dens.rho
-        g.omega[perm] = dens.omega
-        g.divv[perm] = dens.divv
-        g.curlv[perm] = dens.curlv
-        g.alpha_loc[perm] = aloc
-        g.alpha[perm] = alpha
+            decay = np.where(dts > 0, np.exp(-dts * p.sigma_decay * cs[sel_t] / dens.h[sel_t]), 1.0)
+        alpha[sel_t] = np.where(aloc > old, aloc, aloc + (old - aloc) * decay)
+        dst = perm[sel_t]
+        g.h[dst] = dens.h[sel_t]
+        g.rho[dst] = dens.rho[sel_t]
+        g.omega[dst] = dens.omega[sel_t]
+        g.divv[dst] = dens.divv[sel_t]
+        g.curlv[dst] = dens.curlv[sel_t]
+        g.alpha_loc[dst] = aloc
+        g.alpha[dst] = alpha[sel_t]
         self.tree = tree
         t2 = _time.perf_counter()
         for hk in self.hooks:
@@ -368,14 +370,14 @@ class Simulation:
         span = (end - start) * unit                              # the closing particles' step lengths
         growth = np.clip(span[active] * g.divv[active] / 3.0, -H_GUESS_LOG, H_GUESS_LOG)
         g.h[active] *= np.exp(growth)          # the initial guess of the h iteration (a long step is bounded)
-        a_old = g.a_sph.copy()
-        du_old = g.du_sph.copy()
+        a_old = g.a_sph[active]                # (copies: only the active particles' change)
+        du_old = g.du_sph[active]
         cyc.tick = nxt
         self.time = cyc.time_at(nxt)
         self._hydro(v_star, u_star, span, active)
         half = 0.5 * span[active]
-        g.v[active] = v_star[active] + half[:, None] * (g.a_sph[active] - a_old[active])
-        g.u[active] = u_star[active] + half * (g.du_sph[active] - du_old[active])
+        g.v[active] = v_star[active] + half[:, None] * (g.a_sph[active] - a_old)
+        g.u[active] = u_star[active] + half * (g.du_sph[active] - du_old)
         aux["ts_dt"][active] = self.dt_particle[active]
         if nxt < blocks.TICKS and active.any():
             self._limit_neighbours(active, nxt)
