@@ -28,8 +28,7 @@ from numba import njit, prange
 
 from ..kernel import RADKERN
 from ..tree import START
-from .neighbours import (NEIGH_CAP0, PAD_RTOL, active_leaves, cell_geometry, gather, gather_cell_grow,
-                         images_unique, leaf_nodes)
+from .neighbours import NEIGH_CAP0, active_leaves, gather_sym, leaf_nodes, leaf_sym_candidates
 
 LEVELS = 40                  # ticks per cycle: 2^LEVELS (a step may be 2^-40 of the cycle)
 TICKS = 1 << LEVELS
@@ -100,19 +99,10 @@ def _pair_limit(couple, ua, ub):
 
 @njit(cache=True)
 def _gather_into(data, a, box_lo, box_len, periodic, idx, rx, ry, rz):
-    """The force neighbours of tree slot a (|r_ab| < 2 max(h_a, h_b)) into idx (grown as needed); returns
-    (count, idx, rx, ry, rz)."""
+    """The force neighbours of tree slot a (|r_ab| < 2 max(h_a, h_b)); returns (count, idx, rx, ry, rz)."""
     pos = data[0]
-    radius = RADKERN * data[1][a]
-    while True:
-        count = gather(data, pos[a, 0], pos[a, 1], pos[a, 2], radius, RADKERN, RADKERN * data[5][0], box_lo,
-                       box_len, periodic, idx, rx, ry, rz)
-        if count <= idx.size:
-            return count, idx, rx, ry, rz
-        idx = np.empty(2 * count, np.int64)
-        rx = np.empty(2 * count)
-        ry = np.empty(2 * count)
-        rz = np.empty(2 * count)
+    return gather_sym(data, pos[a, 0], pos[a, 1], pos[a, 2], RADKERN * data[1][a], RADKERN * data[5][0], box_lo,
+                      box_len, periodic, idx, rx, ry, rz)
 
 
 @njit(cache=True)
@@ -149,38 +139,26 @@ def _limiter_gather(data, leaves, qfirst, active, bins, u, couple, box_lo, box_l
     slot's neighbour list and floor (see :func:`_keep`); ``qfirst[li]`` is the row of the leaf's first active
     particle in ``kept``."""
     pos = data[0]
-    hs = data[1]
     hmax = data[5][0]
     for li in prange(leaves.size):
         leaf = leaves[li]
-        s = data[6][leaf]
-        e = data[7][leaf]
-        cx, cy, cz, rcell = cell_geometry(data, leaf)
-        hcell = 0.0
-        for a in range(s, e):
-            hcell = max(hcell, hs[a])
-        grow = 1.0 + PAD_RTOL
-        reach = (rcell + RADKERN * max(hcell, hmax)) * grow
         idx = np.empty(NEIGH_CAP0, np.int64)
         dx = np.empty(NEIGH_CAP0)
         dy = np.empty(NEIGH_CAP0)
         dz = np.empty(NEIGH_CAP0)
+        use_cell, count, idx, dx, dy, dz, cx, cy, cz = leaf_sym_candidates(data, leaf, hmax, box_lo, box_len,
+                                                                           periodic, idx, dx, dy, dz)
         q = qfirst[li]
-        if images_unique(reach, box_len, periodic):
-            count, idx, dx, dy, dz = gather_cell_grow(data, cx, cy, cz, (rcell + RADKERN * hcell) * grow, RADKERN,
-                                                      rcell * grow, reach, box_lo, box_len, periodic,
-                                                      idx, dx, dy, dz)
-            for a in range(s, e):
-                if active[a]:
-                    _keep(data, a, q, count, idx, dx, dy, dz, pos[a, 0] - cx, pos[a, 1] - cy, pos[a, 2] - cz,
-                          bins, u, couple, kept, counts, minbin)
-                    q += 1
-        else:          # box too small for one cell-wide query per image: query per particle
-            for a in range(s, e):
-                if active[a]:
-                    count, idx, dx, dy, dz = _gather_into(data, a, box_lo, box_len, periodic, idx, dx, dy, dz)
-                    _keep(data, a, q, count, idx, dx, dy, dz, 0.0, 0.0, 0.0, bins, u, couple, kept, counts, minbin)
-                    q += 1
+        for a in range(data[6][leaf], data[7][leaf]):
+            if not active[a]:
+                continue
+            if use_cell:
+                _keep(data, a, q, count, idx, dx, dy, dz, pos[a, 0] - cx, pos[a, 1] - cy, pos[a, 2] - cz,
+                      bins, u, couple, kept, counts, minbin)
+            else:      # box too small for one cell-wide query per image: per particle (separations are r_ab)
+                n, idx, dx, dy, dz = _gather_into(data, a, box_lo, box_len, periodic, idx, dx, dy, dz)
+                _keep(data, a, q, n, idx, dx, dy, dz, 0.0, 0.0, 0.0, bins, u, couple, kept, counts, minbin)
+            q += 1
 
 
 @njit(cache=True)

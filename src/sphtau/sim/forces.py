@@ -25,21 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..kernel import C_NORM, RADKERN, kernel_df
-from .neighbours import (NEIGH_CAP0, PAD_RTOL, active_leaves, cell_geometry, gather, gather_cell_grow,
-                         images_unique, leaf_nodes)
-
-
-@njit(cache=True)
-def _gather_sym(data, px, py, pz, radius, reach, box_lo, box_len, periodic, idx, rx, ry, rz):
-    while True:
-        count = gather(data, px, py, pz, radius, RADKERN, reach, box_lo, box_len, periodic, idx, rx, ry, rz)
-        if count <= idx.size:
-            return count, idx, rx, ry, rz
-        cap = 2 * count
-        idx = np.empty(cap, np.int64)
-        rx = np.empty(cap)
-        ry = np.empty(cap)
-        rz = np.empty(cap)
+from .neighbours import NEIGH_CAP0, active_leaves, gather_sym, leaf_nodes, leaf_sym_candidates
 
 
 @njit(cache=True)
@@ -140,21 +126,13 @@ def _force_pass(data, leaves, active, hmax, vel, mass, u, rho, omega, pres, cs, 
         leaf = leaves[li]
         s = lstart[leaf]
         e = lend[leaf]
-        cx, cy, cz, rcell = cell_geometry(data, leaf)
-        hcell = 0.0
-        for a in range(s, e):
-            hcell = max(hcell, hs[a])
-        # candidates of the whole cell: |x_b - c| < max(rcell + 2 h_cell, 2 h_b + rcell)
-        grow = 1.0 + PAD_RTOL
-        reach = (rcell + RADKERN * max(hcell, hmax)) * grow
         idx = np.empty(NEIGH_CAP0, np.int64)
         dx = np.empty(NEIGH_CAP0)
         dy = np.empty(NEIGH_CAP0)
         dz = np.empty(NEIGH_CAP0)
-        if images_unique(reach, box_len, periodic):
-            count, idx, dx, dy, dz = gather_cell_grow(data, cx, cy, cz, (rcell + RADKERN * hcell) * grow, RADKERN,
-                                                      rcell * grow, reach, box_lo, box_len, periodic,
-                                                      idx, dx, dy, dz)
+        use_cell, count, idx, dx, dy, dz, cx, cy, cz = leaf_sym_candidates(data, leaf, hmax, box_lo, box_len,
+                                                                           periodic, idx, dx, dy, dz)
+        if use_cell:
             for a in range(s, e):
                 if active[a]:
                     _force_one(a, count, idx, dx, dy, dz, pos[a, 0] - cx, pos[a, 1] - cy, pos[a, 2] - cz, hs,
@@ -164,9 +142,9 @@ def _force_pass(data, leaves, active, hmax, vel, mass, u, rho, omega, pres, cs, 
             for a in range(s, e):
                 if active[a]:
                     ha = hs[a]
-                    count, idx, dx, dy, dz = _gather_sym(data, pos[a, 0], pos[a, 1], pos[a, 2], RADKERN * ha,
-                                                         RADKERN * max(ha, hmax), box_lo, box_len, periodic,
-                                                         idx, dx, dy, dz)
+                    count, idx, dx, dy, dz = gather_sym(data, pos[a, 0], pos[a, 1], pos[a, 2], RADKERN * ha,
+                                                        RADKERN * max(ha, hmax), box_lo, box_len, periodic,
+                                                        idx, dx, dy, dz)
                     _force_one(a, count, idx, dx, dy, dz, 0.0, 0.0, 0.0, hs, vel, mass, u, rho, omega, pres, cs,
                                alpha, beta, alpha_u, c_cour, c_force, acc_out, du_out, dt_out, vsig_out)
 

@@ -203,3 +203,39 @@ def active_leaves(tree, leaves: np.ndarray, active: np.ndarray) -> np.ndarray:
         return leaves
     counts = np.add.reduceat(active.astype(np.int64), d[START][leaves]) if active.size else np.zeros(0, np.int64)
     return leaves[counts > 0]
+
+
+@njit(cache=True)
+def gather_sym(data, px, py, pz, radius, reach, box_lo, box_len, periodic, idx, rx, ry, rz):
+    """:func:`gather` with ``hfac = RADKERN`` (|x_b - p| < max(radius, 2 h_b): with radius = 2 h_a the force
+    neighbours), growing the buffers until every hit fits; returns (count, idx, rx, ry, rz)."""
+    while True:
+        count = gather(data, px, py, pz, radius, RADKERN, reach, box_lo, box_len, periodic, idx, rx, ry, rz)
+        if count <= idx.size:
+            return count, idx, rx, ry, rz
+        cap = 2 * count
+        idx = np.empty(cap, np.int64)
+        rx = np.empty(cap)
+        ry = np.empty(cap)
+        rz = np.empty(cap)
+
+
+@njit(cache=True)
+def leaf_sym_candidates(data, leaf, hmax, box_lo, box_len, periodic, idx, dx, dy, dz):
+    """The candidates of every force neighbour (|r_ab| < 2 max(h_a, h_b)) of the particles of a leaf, from one
+    cell query: every b with |x_b - c| < max(rcell + 2 h_cell, 2 h_b + rcell) (padded by PAD_RTOL); separations
+    c' - x_b, so that r_ab = (x_a - c) + (c' - x_b). Returns (use_cell, count, idx, dx, dy, dz, cx, cy, cz);
+    use_cell False (count 0) when the periodic box is too small for one cell-wide query per image: the caller
+    then queries per particle (:func:`gather_sym`)."""
+    hs = data[1]
+    cx, cy, cz, rcell = cell_geometry(data, leaf)
+    hcell = 0.0
+    for a in range(data[START][leaf], data[END][leaf]):
+        hcell = max(hcell, hs[a])
+    grow = 1.0 + PAD_RTOL
+    reach = (rcell + RADKERN * max(hcell, hmax)) * grow
+    if not images_unique(reach, box_len, periodic):
+        return False, 0, idx, dx, dy, dz, cx, cy, cz
+    count, idx, dx, dy, dz = gather_cell_grow(data, cx, cy, cz, (rcell + RADKERN * hcell) * grow, RADKERN,
+                                              rcell * grow, reach, box_lo, box_len, periodic, idx, dx, dy, dz)
+    return True, count, idx, dx, dy, dz, cx, cy, cz
