@@ -291,3 +291,29 @@ def test_tau_of_a_subset_is_the_full_tau_there(method):
         np.testing.assert_allclose(sub[lit], full[which][lit], rtol=2e-3, atol=1e-12)
     with pytest.raises(InputError, match="which"):
         optical_depth_of(p, m.star, [p.n], method=method)
+
+
+def test_tau_of_a_few_particles_with_the_field_checked_once():
+    """optical_depth_of(checked=check_field(...)): the field checks and ray crossings of one evaluation reused
+    (a simulation's substeps); the same tau bitwise, for a few readers near the star as for many; the check of
+    another order is refused, and check_field refuses what trace_rays refuses."""
+    from sphtau.api import check_field, optical_depth_of
+    from sphtau.models import binary_wind
+
+    m = binary_wind(20_000, seed=2)
+    p = m.particles
+    chk = check_field(p, m.star, 3, companion=m.companion)
+    r = np.linalg.norm(p.positions - m.star.position, axis=1)
+    near = np.flatnonzero(p.alive & (r < np.quantile(r[p.alive], 0.02)))   # reads close to the star only
+    for which in (near, np.flatnonzero(p.alive)[::7]):
+        a = optical_depth_of(p, m.star, which, order=3, companion=m.companion)
+        b = optical_depth_of(p, m.star, which, order=3, companion=m.companion, checked=chk)
+        np.testing.assert_array_equal(a, b)
+    full = optical_depth(p, m.star, order=3, companion=m.companion)
+    lit = np.isfinite(full[near])
+    np.testing.assert_allclose(optical_depth_of(p, m.star, near, order=3, companion=m.companion)[lit],
+                               full[near][lit], rtol=2e-3, atol=1e-12)
+    with pytest.raises(InputError, match="checked"):
+        optical_depth_of(p, m.star, near, order=4, companion=m.companion, checked=chk)
+    with pytest.raises(InputError, match="r_start"):
+        check_field(p, m.star.position, 3, r_start=1e3 * float(r.max()))

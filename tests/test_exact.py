@@ -157,7 +157,7 @@ def _mixed_order_rays(frame):
                   np.r_[fine, coarse].astype(np.int64))
 
 
-@pytest.mark.parametrize("case", ["uniform", "rotated", "mixed", "shadow", "no-buffer", "fine-rays"])
+@pytest.mark.parametrize("case", ["uniform", "rotated", "mixed", "shadow", "no-buffer", "fine-rays", "few-rays"])
 def test_overlaps_equal_brute_force(case):
     p = random_cloud(300, 11, spread=(0.02, 2.5), box=3.0)
     src = np.array([0.1, 0.2, -0.1])
@@ -168,6 +168,10 @@ def test_overlaps_equal_brute_force(case):
         pix = np.sort(np.random.default_rng(3).choice(12 * 4**fine, 6000, replace=False))
         rays = RaySet(np.ascontiguousarray(pix2vec(fine, pix) @ frame), frame, fine, np.zeros(1, np.int64),
                       np.full(pix.size, fine, np.int8), pix)
+    if case == "few-rays":  # a handful of rays (a trace for a few readers): most particles are pruned by direction
+        pix = np.array([3, 200, 201, 640])
+        rays = RaySet(np.ascontiguousarray(pix2vec(3, pix) @ frame), frame, 3, np.zeros(1, np.int64),
+                      np.full(pix.size, 3, np.int8), pix)
     r_start = 0.5
     ends = np.full(rays.nray, np.inf)
     if case == "shadow":
@@ -188,6 +192,27 @@ def test_overlaps_equal_brute_force(case):
     assert len(want) > 10 * rays.nray ** 0.5  # plenty of pairs to compare
     assert got == want
     assert len(got) == ray_off[-1]  # no duplicates
+    if case == "few-rays":           # the direction prefilter left out particles that meet none of the rays
+        assert members.size < 0.5 * p.n_alive
+
+
+def test_ray_gaps_bound_the_angle_to_the_nearest_ray():
+    """ray_gaps: a lower bound on the angle from any direction of a pixel to the nearest ray (checked on random
+    directions), 0 where a ray lies in the pixel, all zeros when the table would be too large."""
+    from sphtau.healpix import vec2pix
+    from sphtau.integrate.overlaps import GAP_TABLE_ENTRIES, ray_gaps
+
+    frame = _random_frame(7)
+    dirs = np.ascontiguousarray(pix2vec(2, np.array([0, 17, 100])) @ frame)
+    gap = ray_gaps(3, frame, dirs)
+    v = np.random.default_rng(4).normal(size=(20000, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    ang = np.arccos(np.clip(np.max(v @ dirs.T, axis=1), -1, 1))
+    pix = vec2pix(3, v @ frame.T)
+    assert np.all(gap[pix] <= ang) and gap.max() > 1.0
+    assert np.all(gap[vec2pix(3, dirs @ frame.T)] == 0.0)
+    many = np.ascontiguousarray(np.tile(dirs, (GAP_TABLE_ENTRIES // 768 + 1, 1)))
+    assert not ray_gaps(3, frame, many).any()
 
 
 # ----------------------------------------------------------------------------------------------- (c) rays vs inward

@@ -287,3 +287,27 @@ def test_parameter_validation():
         RadiationParams(companion=0)
     with pytest.raises(InputError, match="opacity"):
         RadiationParams(opacity="grey")
+
+
+def test_a_fresh_run_searches_its_ray_order_once():
+    """tau_tolerance > 0: the first evaluation of a run searches the order with next_order's rule (down while the
+    error predicted one order lower stays within the margin, up while above the tolerance, the finer one where
+    they alternate), tracing at every order it visits; later evaluations move one order per check."""
+    from sphtau.wind.radiation import _search_order
+
+    def run(start, errors, tol=3e-3):
+        seen = []
+
+        def full(order):
+            seen.append(order)
+            return f"tau{order}"
+
+        order, tau, err = _search_order(start, f"tau{start}", errors[start], tol, full, lambda t: errors[int(t[3:])])
+        assert tau == f"tau{order}" and err == errors[order]
+        return order, seen
+
+    down = {5: 2e-4, 4: 5e-4, 3: 1.2e-3, 2: 4e-3}
+    assert run(5, down) == (3, [4, 3])                   # 3: 1.2e-3 x 2.5 > 0.8 x tol, stays
+    assert run(0, {0: 0.1, 1: 0.02, 2: 2e-3}) == (2, [1, 2])
+    assert run(4, {4: 9e-4, 3: 4e-3}) == (4, [3])        # 3 predicted fine, measured too coarse: back to 4
+    assert run(3, down) == (3, [])

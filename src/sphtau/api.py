@@ -61,17 +61,21 @@ def ray_crossings(particles: Particles, source) -> float:
         return float(np.sum(np.minimum(np.where(r2 > 0.0, h2 / r2, 1.0), 1.0)))
 
 
-def reads_pay_off(particles: Particles, order: int, rays: int = 4, *, source, read_by: Particles | None = None) -> bool:
+def reads_pay_off(particles: Particles, order: int, rays: int = 4, *, source, read_by: Particles | None = None,
+                  crossings: float | None = None) -> bool:
     """Whether method "exact" should evaluate tau at the read radii (``trace_rays(read_by=...)``) rather than
     sample whole rays through the field of ``particles``, for the readers ``read_by`` (default: the particles
     themselves), HEALPix order, interpolation rays and source (Sink or (3,) position): reads per ray
-    (rays x live readers / rays traced) <= READS_PER_CROSSING x ``ray_crossings(particles, source)``."""
+    (rays x live readers / rays traced) <= READS_PER_CROSSING x ``ray_crossings(particles, source)`` (or the
+    ``crossings`` given)."""
     try:
         order = integer("order", order, lo=0)
     except InputError:
         return False  # trace_rays reports the bad order
     readers = particles if read_by is None else read_by
-    return rays * readers.n_alive <= READS_PER_CROSSING * ray_crossings(particles, source) * 12 * 4 ** order
+    if crossings is None:
+        crossings = ray_crossings(particles, source)
+    return rays * readers.n_alive <= READS_PER_CROSSING * crossings * 12 * 4 ** order
 
 
 def uses_reads(particles: Particles, method: str, order: int, rays: int = 4, tau_max: float = np.inf, *,
@@ -212,10 +216,34 @@ def check_rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: i
                      "method 'exact-inward'")
 
 
+@dataclass(frozen=True)
+class FieldCheck:
+    """The O(N) checks ``trace_rays`` runs on a field at every call, done once (``check_field``): they passed for
+    these particles seen from this source at HEALPix ``order``; ``crossings`` is ``ray_crossings`` (the choice
+    between read radii and sampled rays). Hand it to ``optical_depth_of(checked=...)`` while the particles only
+    move by timesteps (a simulation's substeps between full evaluations) to skip those passes."""
+
+    order: int
+    crossings: float
+
+
+def check_field(particles: Particles, source, order: int, *, companion=None, r_start=None,
+                companion_radius=None) -> FieldCheck:
+    """Run the field checks of ``trace_rays`` (length scale, source outside the cloud, enough uniform rays of
+    ``order`` on it) once; InputError as ``trace_rays`` raises it. Returns the FieldCheck."""
+    _check_particles(particles)
+    order = check_order(order)
+    _check_length_scale(particles, "trace_rays")
+    geometry = make_geometry(source, r_start, companion, companion_radius)
+    check_source_outside_cloud(particles, geometry)
+    check_rays_on_cloud(particles, geometry, order)
+    return FieldCheck(order, ray_crossings(particles, source))
+
+
 def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER, companion=None,
                r_start=None, companion_radius=None, tau_max: float = np.inf, rayset: RaySet | None = None,
                tree=None, min_order=None, max_order=None, criterion=None, tolerance=None, read_by=None,
-               read_rays: int = DEFAULT_RAYS) -> RayTrace:
+               read_rays: int = DEFAULT_RAYS, field_checked: bool = False) -> RayTrace:
     """Cast rays from the source and compute tau along each (stages 2-3).
 
     method : "outward" (the thesis walk), "exact" (exact kernel line integrals) or "adaptive" (exact integrals on
@@ -233,16 +261,20 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         samples along its length: ``tau_at_particles(read_by, trace, rays=read_rays)`` is then exact on every
         ray it reads (no sampling error) and cheaper while few particles read each ray (``reads_pay_off``),
         but the trace is no use for tau between those radii (``RayTrace.sparse``).
+    field_checked : True when ``check_field`` passed for these particles at this order (``optical_depth_of``'s
+        ``checked``): the O(N) field checks are skipped.
     """
     _check_particles(particles)
     if method not in OUTWARD_METHODS:
         raise InputError(f"method: ray tracing needs one of {OUTWARD_METHODS}, got {method!r}")
-    _check_length_scale(particles, "trace_rays")
+    if not field_checked:
+        _check_length_scale(particles, "trace_rays")
     tau_max = number("tau_max", tau_max, lo=0.0, lo_open=True, finite=False)   # inf: full rays
     if read_by is not None and (method != "exact" or np.isfinite(tau_max) or rayset is not None):
         raise InputError("read_by: needs method 'exact' on its own uniform rays with tau_max = inf")
     geometry = make_geometry(source, r_start, companion, companion_radius)
-    check_source_outside_cloud(particles, geometry)
+    if not field_checked:
+        check_source_outside_cloud(particles, geometry)
     adaptive_opts = dict(min_order=min_order, max_order=max_order, criterion=criterion, tolerance=tolerance)
     if method == "adaptive":
         return _trace_adaptive(particles, geometry, rayset, tau_max, adaptive_opts)
@@ -251,7 +283,8 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         raise InputError(f"{given[0]}: only used with method 'adaptive', not {method!r}")
     if rayset is None:
         order = check_order(order)
-        check_rays_on_cloud(particles, geometry, order)
+        if not field_checked:
+            check_rays_on_cloud(particles, geometry, order)
     rays = uniform_rays(order, geometry.frame()) if rayset is None else rayset
     ends = ray_ends(rays.directions, geometry)
     if method == "outward":
@@ -545,12 +578,15 @@ def next_order(order: int, error: float, tolerance: float) -> int:
 
 def optical_depth_of(particles: Particles, source, which, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER,
                      rays: int = DEFAULT_RAYS, weight_power: int = DEFAULT_WEIGHT_POWER, companion=None,
-                     r_start=None, companion_radius=None, shadow_value: float = SHADOW_TAU, tree=None) -> np.ndarray:
+                     r_start=None, companion_radius=None, shadow_value: float = SHADOW_TAU, tree=None,
+                     checked: FieldCheck | None = None) -> np.ndarray:
     """tau (len(which),) of the live particles ``which`` (indices) through the field of all ``particles``: the
     rays and their columns come from every particle, the reads and the interpolation only at these (method
     "exact" evaluates the columns at their read radii alone while that pays off, so the cost scales with the
     readers; "outward" walks every ray and interpolates to these). Equal to ``optical_depth(...)[which]`` up to
-    the sampling tolerance of whole rays (bitwise where both read the same radii)."""
+    the sampling tolerance of whole rays (bitwise where both read the same radii). ``checked``: a
+    ``check_field`` of this field at this order, reused while the particles only drift (its checks and ray
+    crossings are not recomputed; the simulation passes one per block-step cycle)."""
     if method not in UNIFORM_METHODS:
         raise InputError(f"method: must be one of {UNIFORM_METHODS} for a subset, got {method!r}")
     _check_particles(particles)
@@ -561,8 +597,12 @@ def optical_depth_of(particles: Particles, source, which, *, method: str = DEFAU
         raise InputError("which: dead particles (h < 0) have no tau")
     sub = Particles(particles.positions[idx], particles.h[idx], particles.masses[idx], particles.kappa[idx],
                     particles.units)
-    common = dict(companion=companion, r_start=r_start, companion_radius=companion_radius)
-    if method == "exact" and reads_pay_off(particles, order, rays, source=source, read_by=sub):
+    if checked is not None and (not isinstance(checked, FieldCheck) or checked.order != order):
+        raise InputError(f"checked: expected the FieldCheck of order {order} (check_field), got {checked!r}")
+    common = dict(companion=companion, r_start=r_start, companion_radius=companion_radius,
+                  field_checked=checked is not None)
+    crossings = None if checked is None else checked.crossings
+    if method == "exact" and reads_pay_off(particles, order, rays, source=source, read_by=sub, crossings=crossings):
         trace = trace_rays(particles, source, method="exact", order=order, read_by=sub, read_rays=rays, **common)
     else:
         trace = trace_rays(particles, source, method=method, order=order, tree=tree if needs_tree(method) else None,

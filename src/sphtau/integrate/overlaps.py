@@ -33,6 +33,11 @@ BUFFER_EXTRA = 8
 SORT_ORDER = 8                # particles are ordered by their HEALPix pixel at min(lookup_order, this)
 DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, this) (tables: 25 MB at order 8)
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
+_COS_MARGIN_ANGLE = math.cos(ANGLE_MARGIN)
+_SIN_MARGIN_ANGLE = math.sin(ANGLE_MARGIN)
+GAP_ORDER = 3                 # particles whose cap is narrower than the angle from their pixel at this order to the
+GAP_TABLE_ENTRIES = 1 << 22   #   nearest ray take no part (a few rays: a trace for a few readers); table cost
+                              #   pixels * rays, skipped above this
 
 
 @njit(cache=True)
@@ -48,8 +53,9 @@ def _cap(r, h, s0):
     if r > R:
         st = math.sqrt(r * r - R2)  # tangent distance: the widest direction
         if s0 <= st:
-            theta = math.asin(R / r)
-            return math.cos(min(math.pi, theta + ANGLE_MARGIN))
+            # cos(asin(x) + ANGLE_MARGIN), x = R / r, without the two transcendentals (theta <= pi / 2)
+            x = R / r
+            return math.sqrt(max(0.0, 1.0 - x * x)) * _COS_MARGIN_ANGLE - x * _SIN_MARGIN_ANGLE
         s = s0
     else:
         if s0 <= 0.0:
@@ -251,7 +257,9 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     n_all = rel.shape[0]
     r2 = np.empty(n_all)
     cosc_all = np.empty(n_all)
-    _select(rel, h, weight, float(r_start), far, r2, cosc_all)
+    gap_order = min(int(lookup_order), GAP_ORDER)
+    _select(rel, h, weight, float(r_start), far, r2, cosc_all, np.ascontiguousarray(frame, dtype=np.float64),
+            np.int64(2 ** gap_order), _gap_cosines(ray_gaps(gap_order, frame, dirs)))
     members = np.flatnonzero(cosc_all <= 1.0).astype(np.int64)
     sort_order = min(int(lookup_order), SORT_ORDER)
     key = np.empty(members.size, dtype=np.int64)
@@ -302,10 +310,31 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     return ray_off, parts, members, (m_rel, m_r2, m_h, m_w)
 
 
+def ray_gaps(order: int, frame: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Per nested pixel at ``order`` (in the HEALPix ``frame``), a lower bound [rad] on the angle from any direction
+    in it to the nearest of the rays ``dirs`` (world frame): angle(centre, nearest ray) - pixel radius, >= 0. A
+    particle in that pixel whose cap is narrower meets no ray. All zeros (no pruning) when the table would cost
+    more than GAP_TABLE_ENTRIES pixel-ray pairs."""
+    npix = 12 * 4 ** order
+    nray = dirs.shape[0]
+    if nray == 0 or npix * nray > GAP_TABLE_ENTRIES:
+        return np.zeros(npix)
+    local = dirs @ np.asarray(frame, dtype=np.float64).T       # ray directions in the HEALPix frame
+    best = np.max(pixel_centres(order) @ local.T, axis=1)      # cosine to the nearest ray
+    ang = np.arccos(np.clip(best, -1.0, 1.0)) - max_pixel_radius(order) - ANGLE_MARGIN
+    return np.ascontiguousarray(np.maximum(ang, 0.0))
+
+
+def _gap_cosines(gap: np.ndarray) -> np.ndarray:
+    """cos(gap) where gap > 0, and 2 (no pruning) where it is 0: a cap cosine above it is narrower than the gap."""
+    return np.ascontiguousarray(np.where(gap > 0.0, np.cos(gap), 2.0))
+
+
 @njit(parallel=True, cache=True)
-def _select(rel, h, weight, s0, far, r2, cosc):
+def _select(rel, h, weight, s0, far, r2, cosc, frame, nside, cos_gap):
     """|rel|^2 and the cap cosine of every particle; cosc = 2 (> 1) for those taking no part: dead, zero
-    weight, support inside the start sphere or beyond every ray's end."""
+    weight, support inside the start sphere or beyond every ray's end, or a cap narrower than the angle from
+    the particle's pixel (at ``nside``, in ``frame``) to the nearest ray (its cosine ``cos_gap``, 2 where 0)."""
     for j in prange(h.size):
         x = rel[j, 0]
         y = rel[j, 1]
@@ -320,7 +349,14 @@ def _select(rel, h, weight, s0, far, r2, cosc):
         if r - RADKERN * hj >= far:
             cosc[j] = 2.0
             continue
-        cosc[j] = _cap(r, hj, s0)
+        c = _cap(r, hj, s0)
+        if -1.0 < c <= 1.0 and rr > 0.0:
+            lx = frame[0, 0] * x + frame[0, 1] * y + frame[0, 2] * z
+            ly = frame[1, 0] * x + frame[1, 1] * y + frame[1, 2] * z
+            lz = frame[2, 0] * x + frame[2, 1] * y + frame[2, 2] * z
+            if c > cos_gap[vec2pix_nest(nside, lx, ly, lz)]:
+                c = 2.0
+        cosc[j] = c
 
 
 @njit(parallel=True, cache=True)

@@ -146,6 +146,9 @@ def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h,
             if end_sample:
                 dist[a + 1 + nq] = s1
             nr = nq + 1 if end_sample else nq
+            if nr == 0:  # a free ray nobody reads: no samples beyond s0, no kernels (its group may be unsearched)
+                ends[i] = s0
+                continue
             g = group_of[i]
             s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel, r2,
                                   h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
@@ -156,13 +159,14 @@ def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h,
                 ends[i] = max(s_last, dist[a + nr]) if nr else max(s_last, s0)
 
 
-def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GROUP_LEVELS):
+def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GROUP_LEVELS, need=None):
     """Candidate particles per group of rays (the rays of one nested HEALPix pixel ``levels`` orders above the
     uniform ``rayset``'s): every particle whose support may meet the segment [r_start, ray_end] of any ray of the
     group. The group's centre ray meets the support inflated by (r + 2h) * rho (rho: the largest angle between a
     group centre and its rays) whenever one of its rays meets the support, so ``find_overlaps_and_members`` on the centre
     rays with h -> h + (r + 2h) rho / 2 lists them all: ~3x fewer pairs than the rays' own at levels = 1
-    (4x fewer groups, ~1.4x more candidates per ray than overlaps in the benchmark wind).
+    (4x fewer groups, ~1.4x more candidates per ray than overlaps in the benchmark wind). ``need`` (bool, nray):
+    only these rays take part (the others' segments are empty; groups without one are not searched at all).
     Returns (group_of (nray,), g_off, gparts, members, (rel, r2, h, 1/h, weight) of the members); code lengths."""
     order = int(rayset.lookup_order)
     go = max(0, order - int(levels))
@@ -173,13 +177,19 @@ def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GR
     dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
     cos_off = np.einsum("ij,ij->i", dirs, gdir[group_of]) if dirs.shape[0] else np.ones(1)
     rho = float(np.arccos(np.clip(cos_off.min(), -1.0, 1.0))) + ANGLE_MARGIN
+    need = np.ones(dirs.shape[0], dtype=bool) if need is None else np.asarray(need, dtype=bool)
     g_end = np.full(ngroup, -np.inf)
-    np.maximum.at(g_end, group_of, ray_end)
-    g_end = np.maximum(g_end, r_start)  # groups without rays: an empty segment
+    np.maximum.at(g_end, group_of[need], np.asarray(ray_end, dtype=np.float64)[need])
+    searched = np.flatnonzero(g_end > -np.inf)   # groups with a ray taking part
+    g_end = np.maximum(g_end[searched], r_start)
     r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
     h_wide = np.where(h > 0.0, h + 0.5 * (r + RADKERN * h) * rho, h)
-    g_off, gparts, members, (m_rel, m_r2, _, m_w) = find_overlaps_and_members(rel, h_wide, weight, gdir, frame, go, r_start,
-                                                                     g_end)
+    s_off, gparts, members, (m_rel, m_r2, _, m_w) = find_overlaps_and_members(
+        rel, h_wide, weight, np.ascontiguousarray(gdir[searched]), frame, go, r_start, g_end)
+    counts = np.zeros(ngroup, dtype=np.int64)     # CSR over all groups (the unsearched ones empty)
+    counts[searched] = np.diff(s_off)
+    g_off = np.zeros(ngroup + 1, dtype=np.int64)
+    np.cumsum(counts, out=g_off[1:])
     m_h = np.ascontiguousarray(h[members])
     return group_of, g_off, gparts, members, (m_rel, m_r2, m_h, 1.0 / m_h, m_w)
 
@@ -194,8 +204,10 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     ``trace_exact`` (full rays: no tau_max). The RayTau holds, per ray, a sample at r_start (tau 0), one at every
     query radius and, for rays stopped at the companion (finite ray_end, END_SHADOW), one at ray_end; each value is
     the exact column sum, so reading tau at a query radius is exact, while linear interpolation between these
-    sparse samples is not (use ``trace_exact`` for tau anywhere along the rays). Free rays end at
-    max(last kernel exit, last query) (END_FREE).
+    sparse samples is not (use ``trace_exact`` for tau anywhere along the rays). Only the kernels that reach a
+    ray's last query radius (shadowed rays: its end) are listed, so a trace for a few readers near the source costs
+    little however far the field extends; free rays end at max(last query, the last exit of those kernels)
+    (END_FREE: beyond the last sample the last value, as for every trace).
     """
     src, r_start, rel, h, weight = column_inputs(particles, source_position, r_start)
     dirs, ray_end = check_rays(rayset, ray_end, r_start)
@@ -215,8 +227,15 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
                              f"bad value {q_r[k]!r} at index {k} (ray {ray_of[k]})")
     if not rayset.is_uniform:
         raise InputError("rayset: tau at query radii needs a uniform ray set (one ray per pixel at lookup_order)")
-    group_of, g_off, gparts, _, (rel, r2, h, ih, weight) = read_groups(rel, h, weight, rayset, r_start, ray_end)
     shadowed = ray_end < np.inf
+    # how far each ray must know tau: its last query radius, or its end where it stops at the companion (the end
+    # sample, read when every candidate of a point is shadowed); kernels beyond that reach add nothing there
+    n_q = np.diff(q_off)
+    last_q = np.where(n_q > 0, q_r[np.maximum(q_off[1:] - 1, 0)] if q_r.size else r_start, r_start)
+    reach = np.where(shadowed, ray_end, last_q)
+    need = (n_q > 0) | (shadowed & (ray_end > r_start))
+    group_of, g_off, gparts, _, (rel, r2, h, ih, weight) = read_groups(rel, h, weight, rayset, r_start, reach,
+                                                                       need=need)
     counts = 1 + np.diff(q_off) + (shadowed & (ray_end > r_start))  # shadowed rays: a sample at the end
     offsets = np.zeros(nray + 1, dtype=np.int64)
     np.cumsum(counts, out=offsets[1:])

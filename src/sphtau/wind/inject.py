@@ -391,8 +391,13 @@ class WindSimulation(Simulation):
                               "continues closely but not bit for bit", UserWarning, stacklevel=2)
             self.radiation.ensure_arrays(self)
             state = other.aux.get("setup", {}).get("radiation_state")
-            if state is not None:            # the ray order chosen from tau_tolerance
+            if state is not None:            # the ray order chosen from tau_tolerance, the cycle's field check
                 self.radiation.order = int(state["order"])
+                self.radiation.order_settled = True
+                if "crossings" in state:
+                    from ..api import FieldCheck
+
+                    self.radiation._field_check = FieldCheck(int(state["order"]), float(state["crossings"]))
                 self.aux["setup"]["radiation_state"] = dict(state)
         self._sync_state()
 

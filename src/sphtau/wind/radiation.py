@@ -170,6 +170,8 @@ class WindRadiation:
         self.params = params
         self.force = RadiationForce(self)
         self.order = params.tau_order      # the HEALPix order in use (moves with tau_tolerance > 0)
+        self._field_check = None           # api.check_field of the last full evaluation (reused on substeps)
+        self.order_settled = False         # tau_tolerance > 0: the first evaluation searches the order
 
     # per-particle storage ----------------------------------------------------------------------------------
     def ensure_arrays(self, sim) -> None:
@@ -295,7 +297,7 @@ class WindRadiation:
     # the hook -------------------------------------------------------------------------------------------------
     def __call__(self, sim, tree) -> None:
         """Step hook: tau (if attenuated), T_d and kappa for every live particle, into sim.aux."""
-        from ..api import needs_tree, next_order, optical_depth, optical_depth_of, tau_error
+        from ..api import check_field, needs_tree, next_order, optical_depth, optical_depth_of, tau_error
         from ..particles import Particles
 
         t0 = _time.perf_counter()
@@ -333,34 +335,80 @@ class WindRadiation:
                     new_tau = np.where(live, tau, np.nan)
                     which = np.flatnonzero(act & live)
                     if which.size:
+                        chk = self._field_check   # the field checks of the cycle's full evaluation
+                        if chk is None or chk.order != self.order:    # (a run started before sphtau kept them)
+                            chk = self._field_check = check_field(parts, src, self.order, companion=comp)
                         new_tau[which] = optical_depth_of(parts, src, which, method=p.tau_method, order=self.order,
                                                           rays=p.tau_rays, weight_power=p.tau_weight_power,
-                                                          companion=comp, tree=tree)
+                                                          companion=comp, tree=tree, checked=chk)
                 else:
-                    new_tau = optical_depth(parts, src, method=p.tau_method, order=self.order, rays=p.tau_rays,
-                                            weight_power=p.tau_weight_power, companion=comp,
-                                            tree=tree if needs_tree(p.tau_method) else None)
-                if p.tau_tolerance > 0 and not part_only:   # the a-posteriori check sets the next traced order
-                    err = tau_error(parts, src, new_tau, companion=comp, seed=sim.nstep, tree=tree)
-                    sim.aux["tau_order_used"] = self.order
-                    sim.aux["tau_error"] = err
-                    self.order = next_order(self.order, err, p.tau_tolerance)
-                    sim.aux.setdefault("setup", {})["radiation_state"] = {"order": self.order}
+                    def full(order):
+                        return optical_depth(parts, src, method=p.tau_method, order=order, rays=p.tau_rays,
+                                             weight_power=p.tau_weight_power, companion=comp,
+                                             tree=tree if needs_tree(p.tau_method) else None)
+
+                    new_tau = full(self.order)
+                    if p.tau_tolerance > 0:      # the a-posteriori check sets the next traced order
+                        def check(t):
+                            return tau_error(parts, src, t, companion=comp, seed=sim.nstep, tree=tree)
+
+                        err = check(new_tau)
+                        used = self.order
+                        if not self.order_settled:   # a run's first evaluation: search, then one step per cycle
+                            used, new_tau, err = _search_order(self.order, new_tau, err, p.tau_tolerance, full,
+                                                               check)
+                            self.order = used
+                            self.order_settled = True
+                        else:
+                            self.order = next_order(self.order, err, p.tau_tolerance)
+                        sim.aux["tau_order_used"] = used
+                        sim.aux["tau_error"] = err
+                    state = {"order": self.order}
+                    if act is not None:   # block steps: the field checks (and ray crossings) this cycle's substeps
+                        self._field_check = check_field(parts, src, self.order, companion=comp)   # reuse; kept in
+                        state["crossings"] = self._field_check.crossings   # the snapshot: a restart mid-cycle
+                    if act is not None or p.tau_tolerance > 0:              # makes the same reads/sampling choices
+                        sim.aux.setdefault("setup", {})["radiation_state"] = state
                 t_tau = _time.perf_counter() - ta
             tau[:] = new_tau
         elif live.any():
             tau[:] = np.where(live, 0.0, np.nan)
-        tg = self.gas_temperature(sim) if p.dust_temperature == "gas" else None
-        td, kap = self.opacity(r, np.where(np.isfinite(tau) | np.isinf(tau), tau, 0.0), tg)
         upd = live if not part_only else live & (act | fresh)    # the others keep their last active step's
-        sim.aux["T_dust"][:] = np.where(upd, td, np.where(live, sim.aux["T_dust"], np.nan))
-        kappa[:] = np.where(upd, kap, np.where(live, kappa, np.nan))
-        sim.aux["r_tau"][:] = np.where(upd, r, np.where(live, sim.aux["r_tau"], np.nan))
+        tg = self.gas_temperature(sim, upd) if p.dust_temperature == "gas" else None
+        tau_u = tau[upd]
+        td, kap = self.opacity(r[upd], np.where(np.isnan(tau_u), 0.0, tau_u), tg)
+        for key, new in (("T_dust", td), ("kappa", kap), ("r_tau", r[upd])):
+            arr = sim.aux[key]
+            arr[~live] = np.nan
+            arr[upd] = new
         sim.aux["t_tau"] = sim.aux.get("t_tau", 0.0) + t_tau
         sim.aux["t_radiation"] = sim.aux.get("t_radiation", 0.0) + (_time.perf_counter() - t0)
 
     def to_dict(self) -> dict:
         return self.params.to_dict()
+
+
+def _search_order(order: int, tau, err: float, tolerance: float, full, check):
+    """The lowest HEALPix order whose measured error stays within ``tolerance``, searched from ``order`` (tau and
+    err measured there) with ``api.next_order``'s rule, tracing at each order it moves to (``full(order)`` ->
+    tau, ``check(tau)`` -> error). Returns (order, its tau, its error): a fresh run starts at the order the
+    per-cycle checks would otherwise reach one step per cycle."""
+    from ..api import AUTO_MAX_ORDER, next_order
+
+    tried = {order: (tau, err)}
+    for _ in range(AUTO_MAX_ORDER + 1):
+        nxt = next_order(order, err, tolerance)
+        if nxt == order:
+            break
+        if nxt in tried:       # between an order too coarse and one fine enough: keep the fine one
+            order = max(order, nxt)
+            break
+        order = nxt
+        tau = full(order)
+        err = check(tau)
+        tried[order] = (tau, err)
+    tau, err = tried[order]
+    return order, tau, err
 
 
 class RadiationForce(ExternalForce):
