@@ -3,7 +3,8 @@
 latest snapshot instead of restarting), and the measurements on synthetic states (beam vs shadow, spiral contrast).
 
 Reduced pipeline: the quick level (q = 2, r_out = 6 au, tau order 3) for 0.2 orbits, alphas (1, 0) without the
-edge alpha: four SPH runs (reference, attenuated, cooling, seed twin), well under a minute once compiled.
+edge alpha: eight SPH runs (the reproduction set with T_dust = T_gas and its reference's seed twin, the extension set
+with the radiative T_dust, the sweep's seed twin), about a minute once compiled.
 """
 import json
 import math
@@ -18,9 +19,12 @@ from sphtau.study.binary import run as bs
 from sphtau.study.binary import measure as sm
 
 ORBITS = 0.2
-FIGURES = ["slices_reference", "slices_attenuated", "slices_cooling", "zoom_reference", "zoom_attenuated",
-           "zoom_cooling", "profiles_reference", "profiles_attenuated", "profiles_cooling", "profiles_models",
-           "models_side_by_side", "sweep_density", "beam"]
+SET_FIGURES = ["slices_reference", "slices_attenuated", "slices_cooling", "zoom_reference", "zoom_attenuated",
+               "zoom_cooling", "profiles_reference", "profiles_attenuated", "profiles_cooling", "profiles_models",
+               "models_side_by_side"]
+FIGURES = SET_FIGURES + ["ext_" + f for f in SET_FIGURES] + ["sweep_density", "beam"]
+REPRO = ("a1.00_thin_tgas", "a1.00_att_tgas", "a1.00_att_cool_tgas", "a1.00_thin_seed1_tgas")
+EXT = ("a1.00_thin", "a1.00_att", "a1.00_att_cool", "a1.00_thin_seed1")
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +44,9 @@ def test_every_figure_and_table_exists(study):
     assert d["level"] == "quick" and d["plan"]["orbits"] == ORBITS
     tables = (out / "study_tables.md").read_text()
     assert "## Alpha sweep" in tables and "no wind" in tables and "**Answer:**" in tables
-    for case in ("a1.00_thin", "a1.00_att", "a1.00_att_cool", "a1.00_thin_seed1", "a1.00_att_tgas"):
+    assert "reproduction (thesis prescriptions" in tables and "extension (radiative" in tables
+    assert set(d["runs"]) == set(REPRO + EXT)
+    for case in REPRO + EXT:
         run_dir = out / "runs" / case
         assert (run_dir / "config.toml").exists() and (run_dir / "timing.json").exists()
         assert d["runs"][case]["wall_s"] > 0 and d["runs"][case]["steps"] > 0
@@ -49,25 +55,33 @@ def test_every_figure_and_table_exists(study):
 def test_measurements_are_finite(study):
     res, _ = study
     s = res.summary
-    for key in ("reference", "attenuated", "cooling"):
-        m = s["models"][key]
-        for q in ("v_term_km_s", "v_term_1d_km_s", "mdot_band_msun_yr", "mdot_out_msun_yr",
-                  "mdot_acc_companion_msun_yr", "spiral_contrast", "tau_max"):
-            assert m[q] is not None and math.isfinite(m[q]), (key, q, m[q])
-        assert m["launched_sph"] and 5.0 < m["v_term_km_s"] < 60.0
-        assert m["spiral_contrast"] >= 1.0
-    for key in ("attenuated", "cooling"):
-        for beam in ("beam", "beam_gas_T"):
-            b = s["models"][key][beam]
-            for q in ("tau_core", "tau_ref", "contrast", "width_deg", "theta0_deg"):
-                assert math.isfinite(b[q]), (key, beam, q)
-            assert b["kind"] in ("beam", "shadow", "none")
-    assert s["models"]["attenuated"]["tau_max"] > 0 and s["models"]["reference"]["tau_max"] == 0
-    g = s["gas_tdust"]                         # the attenuated model with PHANTOM's T_dust = T_gas
-    assert g["launched_sph"] and math.isfinite(g["v_term_km_s"]) and g["beam"]["kind"] in ("beam", "shadow", "none")
-    assert 'dust_temperature = "gas"' in (res.out_dir / "runs" / "a1.00_att_tgas" / "config.toml").read_text()
-    assert math.isfinite(s["noise_morph_diff_dex"]) and s["noise_morph_diff_dex"] > 0   # another seed differs
-    assert all(math.isfinite(v) for v in s["model_morph_diff_dex"].values())
+    for set_name in ("reproduction", "extension"):
+        models = s["sets"][set_name]["models"]
+        for key in ("reference", "attenuated", "cooling"):
+            m = models[key]
+            for q in ("v_term_km_s", "v_term_1d_km_s", "mdot_band_msun_yr", "mdot_out_msun_yr",
+                      "mdot_acc_companion_msun_yr", "spiral_contrast", "tau_max"):
+                assert m[q] is not None and math.isfinite(m[q]), (set_name, key, q, m[q])
+            assert m["launched_sph"] and 5.0 < m["v_term_km_s"] < 60.0
+            assert m["spiral_contrast"] >= 1.0
+        for key in ("attenuated", "cooling"):
+            for beam in ("beam", "beam_gas_T"):
+                b = models[key][beam]
+                for q in ("tau_core", "tau_ref", "contrast", "width_deg", "theta0_deg"):
+                    assert math.isfinite(b[q]), (set_name, key, beam, q)
+                assert b["kind"] in ("beam", "shadow", "none")
+        assert models["attenuated"]["tau_max"] > 0 and models["reference"]["tau_max"] == 0
+        assert all(math.isfinite(v) for v in s["sets"][set_name]["morph_diff_dex"].values())
+    runs = res.out_dir / "runs"
+    for case in REPRO[:3]:                       # the thesis's prescriptions in the runs' configurations
+        text = (runs / case / "config.toml").read_text()
+        assert 'dust_temperature = "gas"' in text and "individual_timesteps = true" in text
+    cool = (runs / "a1.00_att_cool_tgas" / "config.toml").read_text()
+    assert "cooling_cen = false" in cool and "cooling_t_max = inf" in cool
+    assert 'dust_temperature = "radiative"' in (runs / "a1.00_att" / "config.toml").read_text()
+    twins = s["sets"]["reproduction"]["noise_dex"]
+    assert list(twins) == ["reference"] and twins["reference"] > 0            # another seed differs
+    assert math.isfinite(s["noise_morph_diff_dex"]) and s["noise_morph_diff_dex"] > 0
     scan = s["mdot_scan_1d"]                   # 1D: attenuation matters more at higher Mdot (larger tau)
     assert [r["mdot_msun_yr"] for r in scan] == [5e-7, 5e-6]
     assert 0.0 < scan[0]["v_term_drop"] < 0.1 < scan[1]["v_term_drop"]
@@ -89,12 +103,12 @@ def test_rerun_continues_instead_of_restarting(study):
     res, out = study
     before = {k: r["steps"] for k, r in res.summary["runs"].items()}
     longer = bs.make_plan("quick", orbits=ORBITS * 1.1)
-    rec = bs.run_case(longer, bs.MODELS["reference"], out, progress=False)
-    timing = json.loads((out / "runs" / "a1.00_thin" / "timing.json").read_text())
+    rec = bs.run_case(longer, bs.REPRODUCTION["reference"], out, progress=False)
+    timing = json.loads((out / "runs" / "a1.00_thin_tgas" / "timing.json").read_text())
     assert len(timing) == 2
     assert timing[1]["t_from"] == pytest.approx(res.plan.t_end, rel=1e-9)     # from the latest snapshot
-    assert rec["steps"] > before["a1.00_thin"] and rec["time"] == pytest.approx(longer.t_end, rel=1e-6)
-    again = bs.run_case(longer, bs.MODELS["reference"], out, progress=False)   # done: nothing to run
+    assert rec["steps"] > before["a1.00_thin_tgas"] and rec["time"] == pytest.approx(longer.t_end, rel=1e-6)
+    again = bs.run_case(longer, bs.REPRODUCTION["reference"], out, progress=False)   # done: nothing to run
     assert again["steps"] == rec["steps"] and again["segments"] == 2
 
 
@@ -195,8 +209,23 @@ def test_case_names_and_configs():
     assert plan.mdot_pairs == bs.MDOT_PAIRS and bs.make_plan("quick").mdot_pairs == ()
     hi = bs.Case(1.0, True, mdot_msun_yr=5e-6)
     assert hi.name == "a1.00_att_mdot5e-06" and plan.config(hi).mdot_msun_yr == 5e-6
-    cool = bs.MODELS["cooling"]
-    assert cool.name == "a1.00_att_cool" and math.isinf(plan.config(cool).cooling_t_max)
+    cool = bs.REPRODUCTION["cooling"]
+    assert cool.name == "a1.00_att_cool_tgas" and math.isinf(plan.config(cool).cooling_t_max)
+    assert plan.config(cool).cooling_cen is False and plan.config(cool).dust_temperature == "gas"
+    assert bs.EXTENSION["cooling"].name == "a1.00_att_cool" and plan.config(bs.EXTENSION["cooling"]).cooling_cen is False
     assert bs.Case(1.0, True, True, cooling_t_max=1.2e4).name == "a1.00_att_cool_tmax12000"
-    assert plan.config(bs.MODELS["reference"]).cooling is False
+    assert bs.Case(1.0, True, True, cooling_cen=True).name == "a1.00_att_cool_cen"
+    assert plan.config(bs.REPRODUCTION["reference"]).cooling is False
+    assert bs.twin(bs.REPRODUCTION["reference"]).name == "a1.00_thin_seed1_tgas"
     assert plan.t_end == pytest.approx(2.0 * math.pi * math.sqrt(4.0 ** 3 / 2.5))
+
+
+def test_the_default_level_is_the_issue_15_resolution():
+    """default: PHANTOM's q = 5 with its 5 boundary shells, r_out = 30 au filled at t = 0, 3 orbits, the reproduction
+    set with a twin of every model and the extension set, no sweep unless asked; every run on individual timesteps."""
+    plan = bs.make_plan("default")
+    b = plan.base
+    assert (b.resolution, b.n_boundary, b.r_out_au, b.fill_au, plan.orbits) == (5, 5, 30.0, 30.0, 3.0)
+    assert plan.twins == bs.MODEL_KEYS and plan.alphas == () and plan.mdot_pairs == ()
+    raw = bs.run_config_dict(plan, bs.REPRODUCTION["attenuated"])
+    assert raw["hydro"]["individual_timesteps"] is True and raw["setup"]["tau_tolerance"] > 0

@@ -118,6 +118,17 @@ class Particles:
         self.units = units
         self.alive = alive
 
+    @classmethod
+    def unchecked(cls, positions: np.ndarray, h: np.ndarray, masses: np.ndarray, kappa: np.ndarray,
+                  units: UnitSystem) -> "Particles":
+        """A container around arrays an engine keeps valid (float64, C-contiguous, (N, 3) and (N,) each, finite,
+        h != 0, masses > 0, kappa >= 0, some alive) without the O(N) checks of the constructor: for the simulation's
+        substeps, whose state the checked constructor sees at every full evaluation. Nothing is copied."""
+        self = cls.__new__(cls)
+        self.positions, self.h, self.masses, self.kappa, self.units = positions, h, masses, kappa, units
+        self.alive = h > 0
+        return self
+
     @property
     def n(self) -> int:
         """Number of particles, dead ones included."""

@@ -57,21 +57,24 @@ def register(sub) -> None:
                    help="skip the scan of the tau cost fraction vs particle number (full benchmark only)")
     b.set_defaults(func=benchmark)
     st = s.add_parser("study", help="run a science study (binary: the AGB binary wind of thesis chapter 4)",
-                      description="binary: the three thesis models (reference, + ray tracer, + HI cooling), an alpha "
-                                  "sweep with and without attenuation, and the companion's low-tau beam/shadow; "
+                      description="binary: the three thesis models (reference, + ray tracer, + HI cooling) as the "
+                                  "thesis ran them (T_dust = T_gas, with seed twins) and with the radiative T_dust, "
+                                  "an alpha sweep with and without attenuation (quick and medium levels, or "
+                                  "--alphas), and the companion's low-tau beam/shadow; "
                                   "figures, tables (study.json, study_tables.md), configurations and run times in "
                                   "--out. Running it again continues every run from its latest snapshot.")
     st.add_argument("case", choices=["binary"], help="study to run")
     st.add_argument("--level", choices=STUDY_LEVEL_CHOICES, default="default", metavar="LEVEL",
-                    help="study level (%(choices)s): quick: CI (q = 2, 0.2 orbits); medium: q = 3, tau order 4, 1 "
-                         "orbit; default: q = 4, tau order 5, 1 orbit; run times in docs/benchmarks.md "
-                         "(default: %(default)s)")
+                    help="study level (%(choices)s): quick: CI (q = 2, 0.2 orbits); medium: q = 3, r_out = 12 au, "
+                         "1 orbit; default: q = 5, r_out = 30 au, 3 orbits, no sweep; run times in "
+                         "docs/binary_study.md (default: %(default)s)")
     st.add_argument("--resolution", type=int, default=None, help="shell resolution q (10 (2q-1)^2 + 2 particles "
                                                                  "per shell), overriding the level's")
     st.add_argument("--orbits", type=float, default=None, help="run length in orbital periods (overrides the level)")
     st.add_argument("--tau-method", choices=TAU_METHOD_CHOICES, default=None, metavar="METHOD",
                     help="tau method of the attenuated runs (%(choices)s; default: the binary preset's)")
-    st.add_argument("--alphas", default=None, help="comma-separated alpha values of the sweep (default: 1,0.5,0.2,0)")
+    st.add_argument("--alphas", default=None, help="comma-separated alpha values of the sweep (default: the level's: "
+                                                   "1,0.5,0.2,0 at quick and medium, none at default)")
     st.add_argument("--no-edge", action="store_true", help="do not add the lowest launching alpha to the sweep")
     st.add_argument("--out", default="binary_study", help="output folder (default: %(default)s)")
     add_threads_option(st, help="numba threads (default: all)")
@@ -223,11 +226,11 @@ def benchmark(args) -> int:
 
 def study(args) -> int:
     from ..errors import InputError
-    from ..study.binary.run import SWEEP_ALPHAS, StudyInterrupted, run_study
+    from ..study.binary.run import StudyInterrupted, run_study
     from ..study.binary.tables import format_summary
 
     set_threads(args.threads)
-    alphas = SWEEP_ALPHAS
+    alphas = None                       # the level's sweep
     if args.alphas is not None:
         try:
             alphas = tuple(float(a) for a in args.alphas.split(",") if a.strip())

@@ -258,8 +258,9 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     r2 = np.empty(n_all)
     cosc_all = np.empty(n_all)
     gap_order = min(int(lookup_order), GAP_ORDER)
+    gap = ray_gaps(gap_order, frame, dirs)
     _select(rel, h, weight, float(r_start), far, r2, cosc_all, np.ascontiguousarray(frame, dtype=np.float64),
-            np.int64(2 ** gap_order), _gap_cosines(ray_gaps(gap_order, frame, dirs)))
+            np.int64(2 ** gap_order if gap.any() else 0), _gap_cosines(gap))   # nside 0: nothing to prune
     members = np.flatnonzero(cosc_all <= 1.0).astype(np.int64)
     sort_order = min(int(lookup_order), SORT_ORDER)
     key = np.empty(members.size, dtype=np.int64)
@@ -334,7 +335,8 @@ def _gap_cosines(gap: np.ndarray) -> np.ndarray:
 def _select(rel, h, weight, s0, far, r2, cosc, frame, nside, cos_gap):
     """|rel|^2 and the cap cosine of every particle; cosc = 2 (> 1) for those taking no part: dead, zero
     weight, support inside the start sphere or beyond every ray's end, or a cap narrower than the angle from
-    the particle's pixel (at ``nside``, in ``frame``) to the nearest ray (its cosine ``cos_gap``, 2 where 0)."""
+    the particle's pixel (at ``nside``, in ``frame``; 0: no such test) to the nearest ray (its cosine ``cos_gap``, 2
+    where 0)."""
     for j in prange(h.size):
         x = rel[j, 0]
         y = rel[j, 1]
@@ -350,7 +352,7 @@ def _select(rel, h, weight, s0, far, r2, cosc, frame, nside, cos_gap):
             cosc[j] = 2.0
             continue
         c = _cap(r, hj, s0)
-        if -1.0 < c <= 1.0 and rr > 0.0:
+        if nside > 0 and -1.0 < c <= 1.0 and rr > 0.0:
             lx = frame[0, 0] * x + frame[0, 1] * y + frame[0, 2] * z
             ly = frame[1, 0] * x + frame[1, 1] * y + frame[1, 2] * z
             lz = frame[2, 0] * x + frame[2, 1] * y + frame[2, 2] * z

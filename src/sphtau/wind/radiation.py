@@ -328,7 +328,9 @@ class WindRadiation:
             else:
                 kap = np.where(live, self._tracer_opacity(sim, r), 0.0)
                 kappa_tau[:] = np.where(live, kap, np.nan)
-                parts = Particles(g.x, g.h, g.m, kap, sim.units)
+                # substeps: the engine's own arrays, checked by the constructor at every full evaluation
+                parts = (Particles.unchecked(g.x, g.h, g.m, kap, sim.units) if part_only
+                         else Particles(g.x, g.h, g.m, kap, sim.units))
                 src, comp = self._light_sinks(sim)
                 ta = _time.perf_counter()
                 if part_only:                # block steps: tau at the active particles, the others keep theirs

@@ -250,28 +250,37 @@ def beam_figure(states: dict, meas: dict, path, r_out: float) -> str:
     return str(path)
 
 
-def all_figures(plan, states: dict, meas: dict, out: Path, models: dict, sweep: list, pairs: list = (), *,
-                titles: dict, zoom_fraction: float) -> dict:
-    """Every figure of the study into ``out``; returns {figure name: path}. ``titles``: {model key: title};
-    ``zoom_fraction``: half-width of the companion zooms in units of the separation."""
-
+def model_figures(plan, states: dict, out: Path, models: dict, *, prefix: str = "", titles: dict,
+                  zoom_fraction: float) -> dict:
+    """The figures of one model set (``models``: {key: Case}) into ``out``, named ``<prefix><figure>_<key>``:
+    slices, companion zooms and profiles per model, the profiles together and the models side by side.
+    ``titles``: {model key: title}; ``zoom_fraction``: half-width of the zooms in units of the separation."""
     out = Path(out)
     figs = {}
     r_out = plan.r_out
     npix = plan.pixels
     present = {k: states[c.name] for k, c in models.items() if c.name in states}
     for k, st in present.items():
-        figs[f"slices_{k}"] = slices_figure(st, out / f"slices_{k}.png", r_out, npix, titles[k])
+        figs[f"{prefix}slices_{k}"] = slices_figure(st, out / f"{prefix}slices_{k}.png", r_out, npix, titles[k])
         zoom = zoom_fraction * st.separation
-        figs[f"zoom_{k}"] = slices_figure(st, out / f"zoom_{k}.png", zoom, npix, titles[k] + ", companion zoom",
-                                          centre=tuple(st.companion))
-        figs[f"profiles_{k}"] = profiles_figure({k: st}, out / f"profiles_{k}.png", r_out, titles[k])
+        figs[f"{prefix}zoom_{k}"] = slices_figure(st, out / f"{prefix}zoom_{k}.png", zoom, npix,
+                                                  titles[k] + ", companion zoom", centre=tuple(st.companion))
+        figs[f"{prefix}profiles_{k}"] = profiles_figure({k: st}, out / f"{prefix}profiles_{k}.png", r_out, titles[k])
     if present:
-        figs["profiles_models"] = profiles_figure(present, out / "profiles_models.png", r_out,
-                                                  "the three models along the x axis")
-        figs["models_side_by_side"] = side_by_side_figure(present, out / "models_side_by_side.png", r_out, npix)
-    figs["sweep_density"] = sweep_figure(states, sweep, out / "sweep_density.png", r_out, npix)
+        figs[f"{prefix}profiles_models"] = profiles_figure(present, out / f"{prefix}profiles_models.png", r_out,
+                                                           "the three models along the x axis")
+        figs[f"{prefix}models_side_by_side"] = side_by_side_figure(present, out / f"{prefix}models_side_by_side.png",
+                                                                   r_out, npix)
+    return figs
+
+
+def study_figures(plan, states: dict, meas: dict, out: Path, sweep: list, pairs: list = ()) -> dict:
+    """The alpha sweep (when run), the higher-Mdot pairs and the beam/shadow of every attenuated run."""
+    out = Path(out)
+    figs = {}
+    if sweep:
+        figs["sweep_density"] = sweep_figure(states, sweep, out / "sweep_density.png", plan.r_out, plan.pixels)
     if pairs:
-        figs["mdot_density"] = sweep_figure(states, list(pairs), out / "mdot_density.png", r_out, npix)
-    figs["beam"] = beam_figure(states, meas, out / "beam.png", r_out)
+        figs["mdot_density"] = sweep_figure(states, list(pairs), out / "mdot_density.png", plan.r_out, plan.pixels)
+    figs["beam"] = beam_figure(states, meas, out / "beam.png", plan.r_out)
     return figs

@@ -1,29 +1,42 @@
-"""The binary AGB wind study of thesis chapter 4 (``sphtau sim study binary``): the three thesis models, an alpha
+"""The binary AGB wind study of thesis chapter 4 (``sphtau sim study binary``): the three thesis models as the thesis
+ran them (the reproduction set), the same three with the radiative dust temperature (the extension set), an alpha
 sweep with and without attenuation, and the companion's low-tau beam or shadow.
 
-Models (thesis §4.1-4.3; the ``binary`` preset = Table 4.1, companion 1 Msun at 4 au):
+Models (thesis §4.1-4.3; the ``binary`` preset = Table 4.1, companion 1 Msun at 4 au; the separation and the
+companion's radii come from a PHANTOM dump, the thesis does not list them):
 
-* ``reference``: Bowen opacity, alpha = 1, no attenuation (optically thin Gamma and T_dust);
-* ``attenuated``: the same with the ray tracer (Gamma and T_dust attenuated by exp(-tau), companion shadow);
-* ``cooling``: the attenuated model with HI cooling, without the preset's upper cut-off of the cooling window
-  (``cooling_t_max`` = inf, as PHANTOM's ``excitation_HI`` that the thesis used: the gas heated to 1e4-1e5 K near
-  the companion is cooled; with the preset's 1.2e4 K cut-off it is not).
+* ``reference``: Bowen opacity, alpha = 1, no attenuation (optically thin Gamma);
+* ``attenuated``: the same with the ray tracer (Gamma attenuated by exp(-tau), the companion's shadow);
+* ``cooling``: the attenuated model with HI cooling.
 
-Alpha sweep: alpha in ``SWEEP_ALPHAS`` (1, 0.5, 0.2, 0), each without and with attenuation. A wind that cannot
-launch is reported as "no wind" instead of run: the stationary 1D solution of the launch state (v_ini = 7 km/s at
-R_eff, from which the injection's boundary shells are built) must reach r_out; below the launch threshold it
-decelerates to the sound speed within a fraction of an au. The threshold is found by bisection
-(:func:`launch_threshold`), and the lowest alpha on an ``EDGE_STEP`` grid above it is added to the sweep
-("edge" alpha), the most radiation-dominated wind of this setup. An SPH run that launches in 1D is also checked
-for carrying mass out (:func:`sphtau.study.binary.measure.wind_launched`). A twin of the reference run with another
-shell-rotation seed (``reference_seed1``) measures the run-to-run noise of the morphology measure.
+The **reproduction set** uses the thesis's prescriptions: T_dust = T_gas (Bowen of the gas temperature, PHANTOM's
+``iget_tdust = 0``; the thesis's low-tau beam is gas "too hot to form dust"), HI cooling as the PHANTOM of the thesis
+(``excitation_HI`` without the Cen (1992) factor and without an upper cut-off, ``cooling_t_max`` = inf), each model
+with a twin of another shell-rotation seed (run-to-run noise of every measure). Deviations, labelled as such: the
+electron fraction of the cooling is capped at full ionisation (n_e/n_H <= 1; the thesis's Palla et al. fit was not,
+which overestimates the rate 10^2-10^3x at 3-6e4 K); shells are rotated randomly, not by the Siess et al. (2022,
+table 2) angles the thesis cites (their values are not available to this project).
+The **extension set** is the same three models with the radiative dust temperature T_eff (W exp(-tau))^(1/4) (a
+later development), so that each effect is measured against its own reference.
+
+Alpha sweep (radiative T_dust, as the extension set): alpha in ``SWEEP_ALPHAS`` (1, 0.5, 0.2, 0), each without and
+with attenuation. A wind that cannot launch is reported as "no wind" instead of run: the stationary 1D solution of the
+launch state (v_ini = 7 km/s at R_eff, from which the injection's boundary shells are built) must reach r_out; below
+the launch threshold it decelerates to the sound speed within a fraction of an au. The threshold is found by
+bisection (:func:`launch_threshold`), and the lowest alpha on an ``EDGE_STEP`` grid above it is added to the sweep
+("edge" alpha), the most radiation-dominated wind of this setup. An SPH run that launches in 1D is also checked for
+carrying mass out (:func:`sphtau.study.binary.measure.wind_launched`). The sweep's run-to-run noise comes from a twin
+of the extension reference (``NOISE_CASE``).
 
 Levels (all runs of a level end at the same time, so the models are compared at equal time):
 
-* ``quick`` (CI): q = 2 (92 particles per shell) at half the shell spacing, r_out = 6 au, tau order 3, 0.2 orbits;
+* ``quick`` (CI): q = 2 (92 particles per shell) at half the shell spacing, r_out = 6 au, tau order 3, 0.2 orbits,
+  a seed twin of the reference only;
 * ``medium``: q = 3 (252), r_out = 12 au, order 4, 1 orbit;
-* ``default``: q = 4 (492), r_out = 12 au, order 5 (the thesis' order), 1 orbit;
-  ``--resolution 8`` gives 2,252 particles per shell.
+* ``default``: q = 5 (812, PHANTOM's default), PHANTOM's 5 boundary shells, r_out = 30 au (one spiral winding,
+  v_inf P ~ 30 au, inside) filled with the 1D solution at t = 0 (``fill_au``), 3 orbits, the reproduction and
+  extension sets only (the sweep on request: ``alphas``).
+  Every level runs the wind's default hydro (individual timesteps) and ray order from ``tau_tolerance`` (auto).
   Measured run times of each level: docs/benchmarks.md, "Binary study run times".
 
 The number of boundary shells is chosen per level so that the boundary zone (the shells held on the 1D solution,
@@ -53,7 +66,7 @@ from ...units import AU_MSUN, KM_S
 from . import measure as sm
 from .tables import jsonable, answer, format_tables
 from ...wind.config import TRACER_KEYS, WindConfig
-from ...wind.presets import preset_config, restore_wind, wind_solution
+from ...wind.presets import preset_config, restore_wind, wind_params, wind_solution
 
 SWEEP_ALPHAS = (1.0, 0.5, 0.2, 0.0)
 EDGE_STEP = 0.01             # the "edge" alpha: lowest multiple of this that launches (with a margin)
@@ -70,11 +83,14 @@ MDOT_PAIRS = (5e-6,)         # Msun/yr: alpha = 1 SPH pairs at a mass-loss rate 
 
 LEVELS = {
     "quick": {"config": {"resolution": 2, "shell_spacing": 0.5, "n_boundary": 3, "r_out_au": 6.0, "tau_order": 3},
-              "orbits": 0.2, "snapshots_per_orbit": 20, "pixels": 60, "mdot_scan": (5e-7, 5e-6)},
+              "orbits": 0.2, "snapshots_per_orbit": 20, "pixels": 60, "mdot_scan": (5e-7, 5e-6),
+              "twins": ("reference",), "alphas": SWEEP_ALPHAS},
     "medium": {"config": {"resolution": 3, "n_boundary": 3, "r_out_au": 12.0, "tau_order": 4}, "orbits": 1.0,
-               "snapshots_per_orbit": 16, "pixels": 150, "mdot_scan": MDOT_SCAN, "mdot_pairs": MDOT_PAIRS},
-    "default": {"config": {"resolution": 4, "n_boundary": 4, "r_out_au": 12.0, "tau_order": 5}, "orbits": 1.0,
-                "snapshots_per_orbit": 16, "pixels": 200, "mdot_scan": MDOT_SCAN, "mdot_pairs": MDOT_PAIRS},
+               "snapshots_per_orbit": 16, "pixels": 150, "mdot_scan": MDOT_SCAN, "mdot_pairs": MDOT_PAIRS,
+               "twins": ("reference", "attenuated", "cooling"), "alphas": SWEEP_ALPHAS},
+    "default": {"config": {"resolution": 5, "n_boundary": 5, "r_out_au": 30.0, "fill_au": 30.0, "tau_order": 5},
+                "orbits": 3.0, "snapshots_per_orbit": 8, "pixels": 240, "mdot_scan": MDOT_SCAN,
+                "twins": ("reference", "attenuated", "cooling"), "alphas": ()},
 }
 
 
@@ -90,9 +106,10 @@ class Case:
     attenuation: bool
     cooling: bool = False
     seed: int = 0
-    cooling_t_max: float = math.inf     # K: upper end of the HI cooling window (inf: none, as PHANTOM)
+    cooling_t_max: float = math.inf     # K: upper end of the HI cooling window (inf: none, as the thesis's PHANTOM)
     mdot_msun_yr: float = 0.0           # Msun/yr: mass-loss rate (0: the plan's, Table 4.1)
     dust_temperature: str = "radiative"  # "gas": T_dust = T_gas (PHANTOM's iget_tdust = 0, the thesis's runs)
+    cooling_cen: bool = False           # the Cen (1992) factor in the HI rate (false: as the thesis's PHANTOM)
 
     @property
     def name(self) -> str:
@@ -101,6 +118,8 @@ class Case:
             s += "_cool"
             if math.isfinite(self.cooling_t_max):
                 s += f"_tmax{self.cooling_t_max:.0f}"
+            if self.cooling_cen:
+                s += "_cen"
         if self.seed:
             s += f"_seed{self.seed}"
         if self.mdot_msun_yr > 0:
@@ -110,12 +129,24 @@ class Case:
         return s
 
 
-MODELS = {"reference": Case(1.0, False), "attenuated": Case(1.0, True), "cooling": Case(1.0, True, True)}
+MODEL_KEYS = ("reference", "attenuated", "cooling")
+# the thesis's runs: T_dust = T_gas, HI cooling without the Cen factor and without an upper cut-off
+REPRODUCTION = {"reference": Case(1.0, False, dust_temperature="gas"),
+                "attenuated": Case(1.0, True, dust_temperature="gas"),
+                "cooling": Case(1.0, True, True, dust_temperature="gas")}
+# the same with the radiative dust temperature (an extension of the thesis)
+EXTENSION = {"reference": Case(1.0, False), "attenuated": Case(1.0, True), "cooling": Case(1.0, True, True)}
+SETS = {"reproduction": REPRODUCTION, "extension": EXTENSION}
+SET_TITLES = {"reproduction": "reproduction (thesis prescriptions: T_dust = T_gas)",
+              "extension": "extension (radiative T_dust)"}
 MODEL_TITLES = {"reference": "reference (Bowen, alpha = 1)", "attenuated": "+ ray tracer",
                 "cooling": "+ ray tracer + HI cooling"}
-NOISE_CASE = Case(1.0, False, seed=1)
-# the attenuated model with PHANTOM's dust temperature (T_dust = T_gas): does the thesis's low-tau beam appear?
-GAS_TDUST_CASE = Case(1.0, True, dust_temperature="gas")
+NOISE_CASE = Case(1.0, False, seed=1)    # the sweep's run-to-run noise: a twin of the extension reference
+
+
+def twin(case: Case) -> Case:
+    """The same model with another shell-rotation seed (run-to-run noise)."""
+    return replace(case, seed=case.seed + 1)
 
 
 @dataclass
@@ -130,13 +161,16 @@ class Plan:
     pixels: int
     mdot_scan: tuple = ()   # mass-loss rates of the 1D scan [Msun/yr]
     mdot_pairs: tuple = ()  # mass-loss rates [Msun/yr] of extra alpha = 1 pairs without / with attenuation
+    twins: tuple = ()       # models (MODEL_KEYS) of the reproduction set run again with another seed
+    alphas: tuple = ()      # the level's alpha sweep (empty: none)
 
     @property
     def t_end(self) -> float:
         return self.orbits * self.period
 
     def config(self, case: Case) -> WindConfig:
-        extra = {"cooling_t_max": float(case.cooling_t_max)} if case.cooling else {}
+        extra = ({"cooling_t_max": float(case.cooling_t_max), "cooling_cen": bool(case.cooling_cen)}
+                 if case.cooling else {})
         if case.mdot_msun_yr > 0:
             extra["mdot_msun_yr"] = float(case.mdot_msun_yr)
         if case.dust_temperature != "radiative":
@@ -175,7 +209,7 @@ def make_plan(level: str = "quick", *, resolution: int | None = None, orbits: fl
     orb = number("orbits", orb, lo=0.0, lo_open=True)
     period = orbital_period(base)
     return Plan(level, base, float(orb), period, period / lv["snapshots_per_orbit"], lv["pixels"],
-                tuple(lv["mdot_scan"]), tuple(lv.get("mdot_pairs", ())))
+                tuple(lv["mdot_scan"]), tuple(lv.get("mdot_pairs", ())), tuple(lv["twins"]), tuple(lv["alphas"]))
 
 
 # ---------------------------------------------------------------------------------------------- launching
@@ -257,7 +291,7 @@ def _toml(v) -> str:
 def run_config_dict(plan: Plan, case: Case) -> dict:
     """The ``sphtau sim run`` configuration (as a TOML dict) of a case."""
     return {"run": {"tmax": plan.t_end, "dt_output": plan.dt_output, "output_dir": ".", "name": case.name},
-            "setup": {"kind": "wind", **plan.config(case).to_dict()}, "hydro": HydroParams().to_dict()}
+            "setup": {"kind": "wind", **plan.config(case).to_dict()}, "hydro": wind_params().to_dict()}
 
 
 def write_toml(d: dict, path: Path) -> Path:
@@ -288,7 +322,7 @@ def _check_same_setup(path: Path, cfg: WindConfig) -> None:
     want = cfg.to_dict()
     ignore = set() if cfg.attenuation else set(TRACER_KEYS)          # keys that do not change this run
     if not cfg.cooling:
-        ignore.add("cooling_t_max")
+        ignore.update(("cooling_t_max", "cooling_cen"))
     for k, v in want.items():
         if k in setup and k not in ignore and setup[k] != v:
             raise InputError(f"{path}: the run was made with {k} = {setup[k]!r}, this study asks {v!r}; use "
@@ -383,27 +417,29 @@ def _changed(pair_diff: float, c_thin: float, c_att: float, noise: float) -> boo
     return bool((math.isfinite(pair_diff) and pair_diff > lim) or dc > CONTRAST_CHANGE)
 
 
-def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPHAS, edge: bool = True,
-              noise: bool = True, gas_tdust: bool = True, figures: bool = True, progress: bool = True, log=None,
-              **plan_kw) -> StudyResult:
-    """Run the whole study (models, sweep, beam), write figures, ``study.json`` and ``study_tables.md`` into
-    out_dir; continue existing runs there. ``gas_tdust``: also the attenuated model with T_dust = T_gas (PHANTOM's
-    default). ``log``: callable taking a line of text (progress messages)."""
+def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge: bool = True,
+              noise: bool = True, figures: bool = True, progress: bool = True, log=None, **plan_kw) -> StudyResult:
+    """Run the whole study (the reproduction and extension sets, the alpha sweep, the beam), write figures,
+    ``study.json`` and ``study_tables.md`` into out_dir; continue existing runs there. ``alphas``: the sweep (None:
+    the level's; () for none). ``noise``: the seed twins. ``log``: callable taking a line of text (progress)."""
     say = log or (lambda s: None)
     t_study = _time.perf_counter()
     plan = make_plan(level, **plan_kw)
-    alphas = tuple(float(a) for a in alphas)
+    alphas = plan.alphas if alphas is None else tuple(float(a) for a in alphas)
     for a in alphas:
         if not 0.0 <= a <= 1.0:
             raise InputError(f"alphas: each alpha must lie in [0, 1], got {a}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     thresholds = {att: launch_threshold(replace(plan.base, attenuation=att)) for att in (False, True)}
-    a_edge = edge_alpha(max(thresholds.values())) if edge else None
+    a_edge = edge_alpha(max(thresholds.values())) if (edge and alphas) else None
     sweep_alphas = list(alphas) + ([a_edge] if a_edge is not None and a_edge not in alphas else [])
     cases: dict[str, Case] = {}
-    for c in MODELS.values():
-        cases[c.name] = c
+    for set_name, models in SETS.items():
+        for key, c in models.items():
+            cases[c.name] = c
+            if noise and set_name == "reproduction" and key in plan.twins:
+                cases[twin(c).name] = twin(c)
     for a in sweep_alphas:
         for att in (False, True):
             c = Case(a, att)
@@ -412,13 +448,12 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
         for att in (False, True):
             c = Case(1.0, att, mdot_msun_yr=float(mdot))
             cases[c.name] = c
-    if noise:
+    if noise and (sweep_alphas or plan.mdot_pairs):
         cases[NOISE_CASE.name] = NOISE_CASE
-    if gas_tdust:
-        cases[GAS_TDUST_CASE.name] = GAS_TDUST_CASE
     say(f"binary study ({level}): q = {plan.base.resolution}, r_out = {plan.r_out} au, tau {plan.base.tau_method} "
-        f"order {plan.base.tau_order}, t_end = {plan.t_end:.4g} ({plan.orbits:g} orbits of {plan.period:.4g}); "
-        f"launch threshold alpha = {thresholds[False]:.3f} (thin), {thresholds[True]:.3f} (attenuated)")
+        f"order {plan.base.tau_order} (start), t_end = {plan.t_end:.4g} ({plan.orbits:g} orbits of {plan.period:.4g});"
+        f" {len(cases)} runs; launch threshold alpha = {thresholds[False]:.3f} (thin), {thresholds[True]:.3f} "
+        "(attenuated)")
     records, launch, states, meas = {}, {}, {}, {}
     for name, case in cases.items():
         launch[name] = launches_1d(plan.config(case))
@@ -431,11 +466,26 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
         meas[name] = _measure(plan, case, records[name], states[name], launch[name])
         say(f"  {name}: done ({records[name]['steps']} steps, {records[name]['wall_s']:.0f} s), v_term = "
             f"{meas[name]['v_term_km_s']:.2f} km/s, contrast = {meas[name]['spiral_contrast']:.3g}")
-    # morphology differences
-    noise_dex = math.nan
-    ref = MODELS["reference"].name
-    if noise and ref in states and NOISE_CASE.name in states:
-        noise_dex = sm.morphology_difference(states[ref], states[NOISE_CASE.name], plan.r_out)
+
+    def morph(a: str, b: str) -> float:
+        return sm.morphology_difference(states[a], states[b], plan.r_out) if a in states and b in states else math.nan
+
+    sets = {}
+    for set_name, models in SETS.items():
+        twins = {k: twin(c).name for k, c in models.items() if set_name == "reproduction" and k in plan.twins}
+        sets[set_name] = {
+            "title": SET_TITLES[set_name],
+            "models": {k: meas.get(c.name) for k, c in models.items()},
+            "twins": {k: meas.get(n) for k, n in twins.items()},
+            "morph_diff_dex": {f"{a}_vs_{b}": morph(models[a].name, models[b].name)
+                               for a, b in (("reference", "attenuated"), ("attenuated", "cooling"))},
+            "noise_dex": {k: morph(models[k].name, n) for k, n in twins.items()},
+        }
+    rep_noise = sets["reproduction"]["noise_dex"]
+    noise_dex = morph(EXTENSION["reference"].name, NOISE_CASE.name)
+    if not math.isfinite(noise_dex):        # no sweep twin: the reproduction reference's (another T_dust)
+        noise_dex = rep_noise.get("reference", math.nan)
+
     def pair_row(thin: str, att: str, row: dict) -> dict:
         for key, nm in (("thin", thin), ("att", att)):
             if nm in meas:
@@ -459,24 +509,16 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
     pairs = [pair_row(Case(1.0, False, mdot_msun_yr=m).name, Case(1.0, True, mdot_msun_yr=m).name,
                       {"alpha": 1.0, "mdot_msun_yr": m, "edge": False, "label": f"Mdot = {m:.0e} Msun/yr"})
              for m in plan.mdot_pairs]
-    model_diffs = {}
-    for a_name, b_name in (("reference", "attenuated"), ("attenuated", "cooling")):
-        a_c, b_c = MODELS[a_name].name, MODELS[b_name].name
-        if a_c in states and b_c in states:
-            model_diffs[f"{a_name}_vs_{b_name}"] = sm.morphology_difference(states[a_c], states[b_c], plan.r_out)
-    if MODELS["attenuated"].name in states and GAS_TDUST_CASE.name in states:
-        model_diffs["attenuated_vs_T_dust_=_T_gas"] = sm.morphology_difference(
-            states[MODELS["attenuated"].name], states[GAS_TDUST_CASE.name], plan.r_out)
     summary = {
         "level": level, "plan": {"resolution": plan.base.resolution, "r_out_au": plan.r_out,
+                                 "fill_au": plan.base.fill_au, "n_boundary": plan.base.n_boundary,
                                  "tau_method": plan.base.tau_method, "tau_order": plan.base.tau_order,
+                                 "tau_tolerance": plan.base.tau_tolerance,
                                  "orbits": plan.orbits, "period_code": plan.period, "t_end_code": plan.t_end,
                                  "dt_output_code": plan.dt_output, "pixels": plan.pixels},
         "config": plan.base.to_dict(),
         "launch_threshold_alpha": {"thin": thresholds[False], "attenuated": thresholds[True]},
-        "edge_alpha": a_edge, "models": {k: meas.get(c.name) for k, c in MODELS.items()},
-        "gas_tdust": meas.get(GAS_TDUST_CASE.name),
-        "model_morph_diff_dex": model_diffs, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
+        "edge_alpha": a_edge, "sets": sets, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
         "mdot_pairs": pairs,
         "runs": records, "answer": answer(sweep, a_edge, noise_dex, pairs), "mdot_scan_1d": mdot_scan(plan, plan.mdot_scan),
     }
@@ -484,8 +526,13 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=SWEEP_ALPH
     if figures:
         from . import figures as sf
 
-        res.figures = sf.all_figures(plan, states, meas, out, MODELS, sweep, pairs, titles=MODEL_TITLES,
-                                      zoom_fraction=ZOOM_FRACTION)
+        res.figures = {}
+        for set_name, models in SETS.items():
+            prefix = "" if set_name == "reproduction" else "ext_"
+            res.figures.update(sf.model_figures(plan, states, out, models, prefix=prefix,
+                                                titles={k: f"{MODEL_TITLES[k]}, {SET_TITLES[set_name].split(' (')[0]}"
+                                                        for k in models}, zoom_fraction=ZOOM_FRACTION))
+        res.figures.update(sf.study_figures(plan, states, meas, out, sweep, pairs))
         summary["figures"] = res.figures
     summary["study_wall_s"] = _time.perf_counter() - t_study
     (out / "study.json").write_text(json.dumps(jsonable(summary), indent=1))

@@ -73,44 +73,46 @@ def format_tables(summary: dict) -> str:
     """Markdown tables of a study summary (models, alpha sweep, beam/shadow) and the answer."""
     p = summary["plan"]
     lines = [f"# Binary wind study ({summary['level']})", "",
-             f"q = {p['resolution']}, r_out = {p['r_out_au']} au, tau {p['tau_method']} order {p['tau_order']}, "
-             f"t_end = {p['t_end_code']:.4g} code units = {p['orbits']:g} orbits; launch threshold alpha = "
+             f"q = {p['resolution']}, {p.get('n_boundary', '?')} boundary shells, r_out = {p['r_out_au']} au "
+             f"(filled to {p.get('fill_au', 0):g} au at t = 0), tau {p['tau_method']} from order {p['tau_order']} "
+             f"(tolerance {p.get('tau_tolerance', 0):g}), t_end = {p['t_end_code']:.4g} code units = "
+             f"{p['orbits']:g} orbits; launch threshold alpha = "
              f"{_f(summary['launch_threshold_alpha']['thin'], '.3f')} (thin), "
-             f"{_f(summary['launch_threshold_alpha']['attenuated'], '.3f')} (attenuated)", "",
-             "## Models (thesis §4.1-4.3)", "",
-             "| model | v_term [km/s] | Mdot(R_out) [Msun/yr] | Mdot band [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
-             "spiral contrast | tau_max | near companion: N, T [K], kappa | wall [s] | steps |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    models = dict(summary["models"])
-    if summary.get("gas_tdust"):
-        models["+ ray tracer, T_dust = T_gas (PHANTOM)"] = summary["gas_tdust"]
-    for k, m in models.items():
-        if m is None:
-            continue
-        lines.append(f"| {k} | {_f(m['v_term_km_s'], '.2f')} | {_f(m['mdot_out_msun_yr'])} | "
-                     f"{_f(m['mdot_band_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
-                     f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {_region(m)} | {_f(m['wall_s'], '.0f')} | "
-                     f"{m['steps']} |")
-    if summary["model_morph_diff_dex"]:
-        lines += ["", "Morphology difference (rms log10 density ratio, orbital plane, r < R_out): " + ", ".join(
-            f"{k.replace('_', ' ')} {_f(v)} dex" for k, v in summary["model_morph_diff_dex"].items())
-            + f"; seed noise {_f(summary['noise_morph_diff_dex'])} dex"]
-    lines += ["", "## Alpha sweep", "",
-              "| alpha | attenuation | wind | v_term [km/s] (1D) | Mdot(R_out) [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
-              "spiral contrast | morph. diff [dex] | changed |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in summary["sweep"]:
-        for key in ("thin", "att"):
-            m = r[key]
-            if not m.get("launched_1d"):
-                lines.append(f"| {r['alpha']:g} | {'yes' if key == 'att' else 'no'} | no wind (1D: {m['status_1d']} at "
-                             f"{m['r_end_1d_au']:.2f} au) | - | - | - | - | - | - |")
+             f"{_f(summary['launch_threshold_alpha']['attenuated'], '.3f')} (attenuated)"]
+    for set_name, st in summary["sets"].items():
+        lines += ["", f"## Models, {st['title']} (thesis §4.1-4.3)", "",
+                  "| model | v_term [km/s] | Mdot(R_out) [Msun/yr] | Mdot band [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
+                  "spiral contrast | tau_max | near companion: N, T [K], kappa | wall [s] | steps |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        rows = [(k, m) for k, m in st["models"].items()] + [(f"{k} (seed twin)", m) for k, m in st["twins"].items()]
+        for k, m in rows:
+            if m is None:
                 continue
-            wind = "yes" if m["launched_sph"] else "no (SPH)"
-            extra = (f"{_f(r.get('morph_diff_dex'))} | {_f(r.get('changed'))}" if key == "att" else " | ")
-            lines.append(f"| {r['alpha']:g}{' (edge)' if r['edge'] else ''} | {'yes' if key == 'att' else 'no'} | "
-                         f"{wind} | {_f(m['v_term_km_s'], '.2f')} ({_f(m['v_term_1d_km_s'], '.2f')}) | "
-                         f"{_f(m['mdot_out_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
-                         f"{_f(m['spiral_contrast'])} | {extra} |")
+            lines.append(f"| {k} | {_f(m['v_term_km_s'], '.2f')} | {_f(m['mdot_out_msun_yr'])} | "
+                         f"{_f(m['mdot_band_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
+                         f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {_region(m)} | "
+                         f"{_f(m['wall_s'], '.0f')} | {m['steps']} |")
+        diffs = ", ".join(f"{k.replace('_', ' ')} {_f(v)} dex" for k, v in st["morph_diff_dex"].items())
+        noise = ", ".join(f"{k} {_f(v)} dex" for k, v in st["noise_dex"].items()) or "no twins run"
+        lines += ["", f"Morphology difference (rms log10 density ratio, orbital plane, r < R_out): {diffs}; "
+                      f"seed noise (model vs its twin): {noise}"]
+    if summary["sweep"]:
+        lines += ["", "## Alpha sweep (radiative T_dust)", "",
+                  "| alpha | attenuation | wind | v_term [km/s] (1D) | Mdot(R_out) [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
+                  "spiral contrast | morph. diff [dex] | changed |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in summary["sweep"]:
+            for key in ("thin", "att"):
+                m = r[key]
+                if not m.get("launched_1d"):
+                    lines.append(f"| {r['alpha']:g} | {'yes' if key == 'att' else 'no'} | no wind (1D: {m['status_1d']} at "
+                                 f"{m['r_end_1d_au']:.2f} au) | - | - | - | - | - | - |")
+                    continue
+                wind = "yes" if m["launched_sph"] else "no (SPH)"
+                extra = (f"{_f(r.get('morph_diff_dex'))} | {_f(r.get('changed'))}" if key == "att" else " | ")
+                lines.append(f"| {r['alpha']:g}{' (edge)' if r['edge'] else ''} | {'yes' if key == 'att' else 'no'} | "
+                             f"{wind} | {_f(m['v_term_km_s'], '.2f')} ({_f(m['v_term_1d_km_s'], '.2f')}) | "
+                             f"{_f(m['mdot_out_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
+                             f"{_f(m['spiral_contrast'])} | {extra} |")
     if summary.get("mdot_pairs"):
         lines += ["", "## Attenuation at a higher mass-loss rate (alpha = 1)", "",
                   "| Mdot [Msun/yr] | attenuation | v_term [km/s] (1D) | Mdot(R_out) [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
@@ -130,7 +132,7 @@ def format_tables(summary: dict) -> str:
               "| run | r [au] | tau core | tau ref | contrast | kind | width [deg] | theta_0 [deg] | min at (az, el) |",
               "|---|---|---|---|---|---|---|---|---|"]
     seen = set()
-    rows = ([m for m in summary["models"].values() if m] + [summary.get("gas_tdust")]
+    rows = ([m for st in summary["sets"].values() for m in list(st["models"].values()) + list(st["twins"].values())]
             + [r[k] for r in summary["sweep"] + summary.get("mdot_pairs", []) for k in ("thin", "att")])
     for m in rows:
         if not m or "beam" not in m or m["case"] in seen:
