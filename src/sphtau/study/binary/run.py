@@ -434,12 +434,13 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     thresholds = {att: launch_threshold(replace(plan.base, attenuation=att)) for att in (False, True)}
     a_edge = edge_alpha(max(thresholds.values())) if (edge and alphas) else None
     sweep_alphas = list(alphas) + ([a_edge] if a_edge is not None and a_edge not in alphas else [])
-    cases: dict[str, Case] = {}
-    for set_name, models in SETS.items():
-        for key, c in models.items():
+    cases: dict[str, Case] = {}          # run order: the models of both sets first, then the twins
+    for models in SETS.values():
+        for c in models.values():
             cases[c.name] = c
-            if noise and set_name == "reproduction" and key in plan.twins:
-                cases[twin(c).name] = twin(c)
+    if noise:
+        for key in plan.twins:
+            cases[twin(REPRODUCTION[key]).name] = twin(REPRODUCTION[key])
     for a in sweep_alphas:
         for att in (False, True):
             c = Case(a, att)
