@@ -67,3 +67,23 @@ def test_condensation_radius_interpolates_the_1d_dust_temperature(result):
     sol = res.att.solution
     rc = condensation_radius(sol, 1500.0)
     assert sol.at(rc)["T_dust"] == pytest.approx(1500.0, rel=1e-3)
+
+
+def test_the_gas_temperature_prescription_passes_too(tmp_path):
+    """T_dust = T_gas (the thesis's chapter-4 runs): the same checks against its own 1D solutions, its own files next
+    to the radiative ones. At r_out = 6 au this wind (gamma = 1.2, T_gas > Tcond for several au) has hardly made dust:
+    the 1D drop of v_term by attenuation is 0.1% (measured), so the drop is compared in absolute terms
+    (DELTA_ABS_FLOOR); the full benchmark (r_out = 20 au) has a drop of ~15% and the relative 5% check."""
+    from sphtau.study.spherical import DELTA_ABS_FLOOR
+
+    res = run_benchmark("ci", tmp_path, dust_temperature="gas")
+    s = res.summary
+    assert s["dust_temperature"] == "gas" and s["mdot_msun_yr"] == 5e-6
+    for run in (res.thin, res.att):
+        assert run.metrics["median_rel_err_v"] < LEVELS["ci"]["v_tol"], format_summary(res)   # measured 2.5-2.8%
+    assert 0.0 < s["delta_v_term_1d"] < 0.01
+    assert abs(s["delta_v_term_sph"] - s["delta_v_term_1d"]) < DELTA_ABS_FLOOR, format_summary(res)
+    assert res.passed and "T_dust = T_gas" in format_summary(res)
+    assert (tmp_path / "benchmark_spherical_tgas.json").exists() and (tmp_path / "benchmark_spherical_tgas.png").exists()
+    with pytest.raises(Exception, match="dust_temperature"):
+        run_benchmark("ci", tmp_path, dust_temperature="dust")

@@ -46,8 +46,9 @@ def register(sub) -> None:
     n.set_defaults(func=init)
     b = s.add_parser("benchmark", help="run a validation benchmark of the wind physics",
                      description="spherical: SPH dusty winds without and with attenuation vs the 1D stationary "
-                                 "solutions (thesis Fig. 3.17); prints the comparison, writes the figure and a JSON "
-                                 "summary. Exit status 1 if a check fails.")
+                                 "solutions (thesis Fig. 3.17) at Mdot = 5e-6 Msun/yr, for the radiative dust "
+                                 "temperature and for T_dust = T_gas (the thesis's runs); prints both comparisons, "
+                                 "writes their figures and JSON summaries. Exit status 1 if a check fails.")
     b.add_argument("case", choices=["spherical"], help="benchmark to run")
     b.add_argument("--quick", action="store_true", help="the reduced CI version (coarser, looser tolerances)")
     b.add_argument("--out", default="benchmark_spherical", help="output folder (default: %(default)s)")
@@ -197,14 +198,13 @@ def init(args) -> int:
 
 
 def benchmark(args) -> int:
-    from ..study.spherical import format_summary, run_benchmark
+    from ..study.spherical import DUST_TEMPERATURES, format_summary, run_benchmark
 
     set_threads(args.threads)
     factory = None
+    bars = {}                          # one progress bar per run of a pair
     if not args.no_progress:
         from tqdm import tqdm
-
-        bars = {}
 
         def factory(att):
             def progress(sim, t_end):
@@ -218,10 +218,14 @@ def benchmark(args) -> int:
                     bar.close()
             return progress
 
-    res = run_benchmark("ci" if args.quick else "full", args.out, progress_factory=factory,
-                        scan=not (args.quick or args.no_tau_scan))
-    print(format_summary(res))
-    return 0 if res.passed else 1
+    ok = True
+    for td in DUST_TEMPERATURES:       # the radiative dust temperature, then T_dust = T_gas (the thesis's runs)
+        res = run_benchmark("ci" if args.quick else "full", args.out, progress_factory=factory,
+                            scan=not (args.quick or args.no_tau_scan) and td == "radiative", dust_temperature=td)
+        print(format_summary(res), flush=True)
+        ok = ok and res.passed
+        bars.clear()
+    return 0 if ok else 1
 
 
 def study(args) -> int:

@@ -14,12 +14,14 @@ Comparison at the end of each run, over the free (non-boundary) particles:
   T_d falls to Tcond) and r_out; required below ``v_tol`` (5%; PHANTOM's own wind test allows 16%);
 * terminal velocity: median v_r of the particles in the band [TERMINAL_BAND] x r_out, SPH and 1D (the 1D at the
   same radii); the relative drop Delta = 1 - v_att / v_thin of the SPH runs must match the 1D one within
-  ``delta_tol`` (5% of Delta);
+  ``delta_tol`` (5% of Delta), or within ``DELTA_ABS_FLOOR`` where Delta itself is that small;
 * density and temperature: the same median relative errors, reported;
 * the fraction of the attenuated run's step wall time spent computing tau (``optical_depth``; steps after the
   first ``WARMUP_STEPS``), reported against the 25% target.
 
-``run_benchmark(level)`` runs it ("full": q = 5, 812 particles per shell, r_out = 20 au, tau at order 5; "ci":
+Both dust-temperature prescriptions are benchmarked (``run_both``): the radiative T_d = T_eff (W e^-tau)^(1/4) and
+T_d = T_gas (the thesis's chapter-4 runs, PHANTOM's ``iget_tdust = 0``), each pair against its own 1D solutions.
+``run_benchmark(level, dust_temperature=...)`` runs one ("full": q = 5, 812 particles per shell, r_out = 20 au, tau at order 5; "ci":
 q = 4 with half the shell spacing, r_out = 6 au, tau at order 4, a looser tolerance on the terminal-velocity drop),
 writes the figure and a JSON summary, and returns the results; the full level also scans the tau cost fraction
 against the particle number (:func:`tau_cost_scan`).
@@ -39,6 +41,9 @@ from ..units import AU_MSUN, KM_S
 from ..wind.presets import preset_config, build_wind, crossing_time, wind_solution
 
 TERMINAL_BAND = (0.8, 0.95)   # terminal velocity measured between these fractions of r_out
+DELTA_ABS_FLOOR = 0.005       # the drop also passes within this of the 1D drop (0.5% of v_term, the SPH terminal
+                              # velocity's noise): a drop that small (T_dust = T_gas at r_out = 6 au: 0.1%) has no
+                              # meaningful relative error; it loosens nothing where 5% of the drop exceeds it
 WARMUP_STEPS = 2              # steps excluded from the timing (JIT compilation, cold caches)
 TICKS_AU = (1.27, 2, 3, 5, 7, 10, 15, 20, 30, 50)   # radius ticks of the figure [au]
 SCAN_RESOLUTIONS = (5, 8, 12) # shell resolutions q of the tau-cost scan (812, 2252, 5292 particles per shell)
@@ -185,14 +190,15 @@ def compare(thin: RunResult, att: RunResult, level: str) -> tuple[dict, bool]:
     checks = {
         "velocity_thin": mt["median_rel_err_v"] < lv["v_tol"],
         "velocity_attenuated": ma["median_rel_err_v"] < lv["v_tol"],
-        "terminal_delta": summary["delta_rel_mismatch"] < lv["delta_tol"],
+        "terminal_delta": bool(summary["delta_rel_mismatch"] < lv["delta_tol"]
+                               or abs(d_sph - d_1d) < DELTA_ABS_FLOOR),
         "bookkeeping": thin.bookkeeping["exact"] and att.bookkeeping["exact"],
     }
     summary["checks"] = checks
     return summary, all(checks.values())
 
 
-def plot_benchmark(thin: RunResult, att: RunResult, path, r_out_au: float):
+def plot_benchmark(thin: RunResult, att: RunResult, path, r_out_au: float, title: str = ""):
     """Figure like thesis Fig. 3.17: SPH dots and 1D lines of v(r), and rho(r), T(r), tau(r) panels."""
     import matplotlib
 
@@ -233,8 +239,8 @@ def plot_benchmark(thin: RunResult, att: RunResult, path, r_out_au: float):
         ax.xaxis.set_major_formatter(ScalarFormatter())
         ax.xaxis.set_minor_formatter(NullFormatter())
     axes[0, 0].legend(loc="lower right", fontsize=8)
-    fig.suptitle("Spherical dusty wind: SPH (dots) vs 1D stationary solutions (lines); dotted: condensation radius",
-                 fontsize=10)
+    fig.suptitle("Spherical dusty wind" + (f" ({title})" if title else "") + ": SPH (dots) vs 1D stationary "
+                 "solutions (lines); dotted: condensation radius", fontsize=10)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=130)
@@ -242,31 +248,55 @@ def plot_benchmark(thin: RunResult, att: RunResult, path, r_out_au: float):
     return path
 
 
-def run_benchmark(level: str = "full", out_dir=None, *, figure: bool = True, progress_factory=None,
-                  scan: bool | None = None, **overrides) -> BenchmarkResult:
-    """Both runs, the comparison, the figure and ``benchmark_spherical.json`` in out_dir (if given); ``scan``
-    (default: for the full level) adds :func:`tau_cost_scan` to the summary."""
-    if level not in LEVELS:
-        from ..errors import InputError
+DUST_TEMPERATURES = ("radiative", "gas")   # both prescriptions are benchmarked (``run_both``)
 
+
+def output_stem(dust_temperature: str) -> str:
+    """File stem of a benchmark's figure and JSON: ``benchmark_spherical`` (radiative T_dust), ``..._tgas``."""
+    return "benchmark_spherical" + ("" if dust_temperature == "radiative" else "_tgas")
+
+
+def run_benchmark(level: str = "full", out_dir=None, *, figure: bool = True, progress_factory=None,
+                  scan: bool | None = None, dust_temperature: str = "radiative", **overrides) -> BenchmarkResult:
+    """Both runs (without and with attenuation) of one dust-temperature prescription ("radiative": T_eff (W
+    e^-tau)^(1/4); "gas": T_dust = T_gas, the thesis's runs), the comparison, the figure and
+    ``<output_stem>.json`` in out_dir (if given); ``scan`` (default: for the full level and the radiative
+    prescription) adds :func:`tau_cost_scan` to the summary."""
+    from ..errors import InputError
+
+    if level not in LEVELS:
         raise InputError(f"level: unknown benchmark level {level!r} (known: {', '.join(LEVELS)})")
+    if dust_temperature not in DUST_TEMPERATURES:
+        raise InputError(f"dust_temperature: expected one of {DUST_TEMPERATURES}, got {dust_temperature!r}")
     runs = {}
     for att in (False, True):
         prog = progress_factory(att) if progress_factory is not None else None
-        runs[att] = run_one(att, level, progress=prog, **overrides)
+        runs[att] = run_one(att, level, progress=prog, dust_temperature=dust_temperature, **overrides)
     summary, ok = compare(runs[False], runs[True], level)
-    if scan if scan is not None else level == "full":
+    summary["dust_temperature"] = dust_temperature
+    summary["mdot_msun_yr"] = float(preset_config("spherical", **{**LEVELS[level]["config"], **overrides}).mdot_msun_yr)
+    if scan is None:
+        scan = level == "full" and dust_temperature == "radiative"
+    if scan:
         summary["tau_scan"] = tau_cost_scan(level=level)
     fig_path = None
     r_out = {**LEVELS[level]["config"], **overrides}["r_out_au"]
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
+        stem = output_stem(dust_temperature)
         if figure:
-            fig_path = str(plot_benchmark(runs[False], runs[True], out / "benchmark_spherical.png", r_out))
-        (out / "benchmark_spherical.json").write_text(json.dumps({**summary, "passed": ok, "figure": fig_path},
-                                                                 indent=2, default=float))
+            fig_path = str(plot_benchmark(runs[False], runs[True], out / f"{stem}.png", r_out,
+                                          title=f"T_dust {'= T_gas' if dust_temperature == 'gas' else 'radiative'}"))
+        (out / f"{stem}.json").write_text(json.dumps({**summary, "passed": ok, "figure": fig_path}, indent=2,
+                                                     default=float))
     return BenchmarkResult(level, runs[False], runs[True], summary, ok, fig_path)
+
+
+def run_both(level: str = "full", out_dir=None, **kw) -> dict:
+    """``run_benchmark`` for each of DUST_TEMPERATURES: {prescription: BenchmarkResult} (the benchmark passes when
+    both do)."""
+    return {td: run_benchmark(level, out_dir, dust_temperature=td, **kw) for td in DUST_TEMPERATURES}
 
 
 def tau_cost_scan(resolutions=SCAN_RESOLUTIONS, steps: int = SCAN_STEPS, level: str = "full") -> list[dict]:
@@ -304,7 +334,9 @@ def format_scan(rows) -> str:
 def format_summary(res: BenchmarkResult) -> str:
     """Human-readable report of a benchmark result."""
     s = res.summary
-    lines = [f"sphtau spherical-wind benchmark ({res.level}): {'PASSED' if res.passed else 'FAILED'}"]
+    td = s.get("dust_temperature", "radiative")
+    lines = [f"sphtau spherical-wind benchmark ({res.level}, T_dust {'= T_gas' if td == 'gas' else 'radiative'}, "
+             f"Mdot = {s.get('mdot_msun_yr', float('nan')):.1e} Msun/yr): {'PASSED' if res.passed else 'FAILED'}"]
     for key, name in (("thin", "no attenuation"), ("attenuated", "attenuated")):
         m = s[key]
         lines.append(f"  {name:15s} N = {m['n_particles']:7d}  steps = {m['steps']:5d}  wall = {m['wall_s']:7.1f} s  "
