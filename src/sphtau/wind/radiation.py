@@ -365,11 +365,13 @@ class WindRadiation:
                             self.order = next_order(self.order, err, p.tau_tolerance)
                         sim.aux["tau_order_used"] = used
                         sim.aux["tau_error"] = err
+                    # block steps: the field checks (and ray crossings) this cycle's substeps reuse, kept in the
+                    # snapshot so that a restart mid-cycle makes the same reads/sampling choices
                     state = {"order": self.order}
-                    if act is not None:   # block steps: the field checks (and ray crossings) this cycle's substeps
-                        self._field_check = check_field(parts, src, self.order, companion=comp)   # reuse; kept in
-                        state["crossings"] = self._field_check.crossings   # the snapshot: a restart mid-cycle
-                    if act is not None or p.tau_tolerance > 0:              # makes the same reads/sampling choices
+                    if act is not None:
+                        self._field_check = check_field(parts, src, self.order, companion=comp)
+                        state["crossings"] = self._field_check.crossings
+                    if act is not None or p.tau_tolerance > 0:
                         sim.aux.setdefault("setup", {})["radiation_state"] = state
                 t_tau = _time.perf_counter() - ta
             tau[:] = new_tau
