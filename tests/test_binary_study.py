@@ -199,6 +199,9 @@ def test_spiral_contrast_sees_an_arm():
 def test_cli_rejects_bad_alphas(tmp_path, capsys):
     from sphtau.cli import main
 
+    assert main(["sim", "study", "binary", "--level", "quick", "--sets", "thesis", "--out", str(tmp_path / "z")]) == 2
+    assert "sets" in capsys.readouterr().err
+
     assert main(["sim", "study", "binary", "--level", "quick", "--alphas", "2", "--out", str(tmp_path / "x")]) == 2
     assert "alpha" in capsys.readouterr().err
     assert main(["sim", "study", "binary", "--alphas", "a,b", "--out", str(tmp_path / "y")]) == 2

@@ -77,6 +77,10 @@ def register(sub) -> None:
     st.add_argument("--alphas", default=None, help="comma-separated alpha values of the sweep (default: the level's: "
                                                    "1,0.5,0.2,0 at quick and medium, none at default)")
     st.add_argument("--no-edge", action="store_true", help="do not add the lowest launching alpha to the sweep")
+    st.add_argument("--sets", default="reproduction,extension",
+                    help="comma-separated model sets: reproduction (the thesis's prescriptions, T_dust = T_gas) "
+                         "and/or extension (radiative T_dust) (default: %(default)s)")
+    st.add_argument("--no-twins", action="store_true", help="skip the seed twins (e.g. for a convergence run)")
     st.add_argument("--out", default="binary_study", help="output folder (default: %(default)s)")
     add_threads_option(st, help="numba threads (default: all)")
     add_no_progress_option(st, help="no progress bars")
@@ -230,7 +234,7 @@ def benchmark(args) -> int:
 
 def study(args) -> int:
     from ..errors import InputError
-    from ..study.binary.run import StudyInterrupted, run_study
+    from ..study.binary.run import SETS, StudyInterrupted, run_study
     from ..study.binary.tables import format_summary
 
     set_threads(args.threads)
@@ -240,8 +244,12 @@ def study(args) -> int:
             alphas = tuple(float(a) for a in args.alphas.split(",") if a.strip())
         except ValueError:
             raise InputError(f"--alphas: expected comma-separated numbers, got {args.alphas!r}") from None
+    sets = tuple(x.strip() for x in args.sets.split(",") if x.strip())
+    if not sets or any(x not in SETS for x in sets):
+        raise InputError(f"--sets: expected a comma-separated list of {', '.join(SETS)}, got {args.sets!r}")
     try:
         res = run_study(args.level, args.out, alphas=alphas, edge=not args.no_edge, progress=not args.no_progress,
+                        sets=sets, noise=not args.no_twins,
                         resolution=args.resolution, orbits=args.orbits, tau_method=args.tau_method,
                         log=lambda line: print(line, file=sys.stderr, flush=True))
     except StudyInterrupted as exc:

@@ -418,12 +418,18 @@ def _changed(pair_diff: float, c_thin: float, c_att: float, noise: float) -> boo
 
 
 def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge: bool = True,
-              noise: bool = True, figures: bool = True, progress: bool = True, log=None, **plan_kw) -> StudyResult:
+              noise: bool = True, sets=tuple(SETS), figures: bool = True, progress: bool = True, log=None,
+              **plan_kw) -> StudyResult:
     """Run the whole study (the reproduction and extension sets, the alpha sweep, the beam), write figures,
     ``study.json`` and ``study_tables.md`` into out_dir; continue existing runs there. ``alphas``: the sweep (None:
-    the level's; () for none). ``noise``: the seed twins. ``log``: callable taking a line of text (progress)."""
+    the level's; () for none). ``noise``: the seed twins. ``sets``: which of SETS to run (a convergence run at
+    another resolution may take the reproduction set alone). ``log``: callable taking a line of text (progress)."""
     say = log or (lambda s: None)
     t_study = _time.perf_counter()
+    sets = tuple(sets)
+    unknown = [x for x in sets if x not in SETS]
+    if unknown or not sets:
+        raise InputError(f"sets: expected one or more of {', '.join(SETS)}, got {', '.join(sets) or 'none'}")
     plan = make_plan(level, **plan_kw)
     alphas = plan.alphas if alphas is None else tuple(float(a) for a in alphas)
     for a in alphas:
@@ -434,11 +440,11 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     thresholds = {att: launch_threshold(replace(plan.base, attenuation=att)) for att in (False, True)}
     a_edge = edge_alpha(max(thresholds.values())) if (edge and alphas) else None
     sweep_alphas = list(alphas) + ([a_edge] if a_edge is not None and a_edge not in alphas else [])
-    cases: dict[str, Case] = {}          # run order: the models of both sets first, then the twins
-    for models in SETS.values():
-        for c in models.values():
+    cases: dict[str, Case] = {}          # run order: the models of the sets first, then the twins
+    for set_name in sets:
+        for c in SETS[set_name].values():
             cases[c.name] = c
-    if noise:
+    if noise and "reproduction" in sets:
         for key in plan.twins:
             cases[twin(REPRODUCTION[key]).name] = twin(REPRODUCTION[key])
     for a in sweep_alphas:
@@ -471,10 +477,11 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     def morph(a: str, b: str) -> float:
         return sm.morphology_difference(states[a], states[b], plan.r_out) if a in states and b in states else math.nan
 
-    sets = {}
-    for set_name, models in SETS.items():
+    results = {}
+    for set_name in sets:
+        models = SETS[set_name]
         twins = {k: twin(c).name for k, c in models.items() if set_name == "reproduction" and k in plan.twins}
-        sets[set_name] = {
+        results[set_name] = {
             "title": SET_TITLES[set_name],
             "models": {k: meas.get(c.name) for k, c in models.items()},
             "twins": {k: meas.get(n) for k, n in twins.items()},
@@ -482,10 +489,9 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
                                for a, b in (("reference", "attenuated"), ("attenuated", "cooling"))},
             "noise_dex": {k: morph(models[k].name, n) for k, n in twins.items()},
         }
-    rep_noise = sets["reproduction"]["noise_dex"]
     noise_dex = morph(EXTENSION["reference"].name, NOISE_CASE.name)
-    if not math.isfinite(noise_dex):        # no sweep twin: the reproduction reference's (another T_dust)
-        noise_dex = rep_noise.get("reference", math.nan)
+    if not math.isfinite(noise_dex) and "reproduction" in results:   # no sweep twin: the reproduction
+        noise_dex = results["reproduction"]["noise_dex"].get("reference", math.nan)   # reference's (T_dust = T_gas)
 
     def pair_row(thin: str, att: str, row: dict) -> dict:
         for key, nm in (("thin", thin), ("att", att)):
@@ -519,7 +525,7 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
                                  "dt_output_code": plan.dt_output, "pixels": plan.pixels},
         "config": plan.base.to_dict(),
         "launch_threshold_alpha": {"thin": thresholds[False], "attenuated": thresholds[True]},
-        "edge_alpha": a_edge, "sets": sets, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
+        "edge_alpha": a_edge, "sets": results, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
         "mdot_pairs": pairs,
         "runs": records, "answer": answer(sweep, a_edge, noise_dex, pairs), "mdot_scan_1d": mdot_scan(plan, plan.mdot_scan),
     }
@@ -528,7 +534,8 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
         from . import figures as sf
 
         res.figures = {}
-        for set_name, models in SETS.items():
+        for set_name in sets:
+            models = SETS[set_name]
             prefix = "" if set_name == "reproduction" else "ext_"
             res.figures.update(sf.model_figures(plan, states, out, models, prefix=prefix,
                                                 titles={k: f"{MODEL_TITLES[k]}, {SET_TITLES[set_name].split(' (')[0]}"
