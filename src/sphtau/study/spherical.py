@@ -230,13 +230,13 @@ def plot_benchmark(thin: RunResult, att: RunResult, path, r_out_au: float, title
     axes[1, 1].set_ylabel(r"optical depth $\tau$ (attenuated run)")
     for ax in axes[1]:
         ax.set_xlabel("r [au]")
-    from matplotlib.ticker import NullFormatter, ScalarFormatter
+    from matplotlib.ticker import FuncFormatter, NullFormatter
 
     ticks = [t for t in TICKS_AU if r_line[0] <= t <= r_out_au]
     for ax in axes.flat:
         ax.set_xscale("log")
         ax.set_xticks(ticks)
-        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.xaxis.set_minor_formatter(NullFormatter())
     axes[0, 0].legend(loc="lower right", fontsize=8)
     fig.suptitle("Spherical dusty wind" + (f" ({title})" if title else "") + ": SPH (dots) vs 1D stationary "
