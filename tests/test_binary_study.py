@@ -45,6 +45,7 @@ def test_every_figure_and_table_exists(study):
     tables = (out / "study_tables.md").read_text()
     assert "## Alpha sweep" in tables and "no wind" in tables and "**Answer:**" in tables
     assert "reproduction (thesis prescriptions" in tables and "extension (radiative" in tables
+    assert "## Thesis chapter 4, figure by figure" in tables and "| 4.6 | an accretion disc" in tables
     assert set(d["runs"]) == set(REPRO + EXT)
     for case in REPRO + EXT:
         run_dir = out / "runs" / case
@@ -232,3 +233,55 @@ def test_the_default_level_is_the_issue_15_resolution():
     assert plan.twins == bs.MODEL_KEYS and plan.alphas == () and plan.mdot_pairs == ()
     raw = bs.run_config_dict(plan, bs.REPRODUCTION["attenuated"])
     assert raw["hydro"]["individual_timesteps"] is True and raw["setup"]["tau_tolerance"] > 0
+
+
+def test_edge_on_shells_and_radial_velocity_measures():
+    """edge_on_shells: ~1 for the smooth r^-2 cloud, above SHELLS_SEEN once every fourth shell carries 4x the mass;
+    vr_flatness: 0 for a constant outflow, the spread of a linear ramp; tau_buildup: the fraction of tau reached
+    by 1.5 separations."""
+    from sphtau.study.binary.tables import SHELLS_SEEN
+    from sphtau.units import KM_S
+
+    smooth = synthetic_state()
+    assert sm.edge_on_shells(smooth, 12.0)["contrast"] < 1.3
+    lumpy = synthetic_state()
+    n_shell = lumpy.x.shape[0] // 24
+    heavy = (np.arange(lumpy.x.shape[0]) // n_shell) % 4 == 0
+    lumpy.m[heavy] *= 4.0
+    res = sm.edge_on_shells(lumpy, 12.0)
+    assert res["contrast"] > SHELLS_SEEN and res["lines"] == 12
+    r = np.linalg.norm(smooth.x - smooth.primary, axis=1)
+    u = (smooth.x - smooth.primary) / r[:, None]
+    v0 = 20 * KM_S / AU_MSUN.velocity
+    flat = sm.vr_flatness(replace(smooth, v=u * v0), 12.0)
+    med = np.array(flat["v_r_km_s"])               # (bins between the synthetic shells are empty: NaN)
+    assert flat["spread"] == pytest.approx(0.0, abs=1e-9) and np.isfinite(med).sum() >= 3
+    assert np.allclose(med[np.isfinite(med)], 20.0)
+    ramp = sm.vr_flatness(replace(smooth, v=u * v0 * (r / 12.0)[:, None]), 12.0)
+    assert 0.15 < ramp["spread"] < 0.4              # v ~ r over 8-10.8 au
+    tau = np.minimum(r, 6.0)                     # tau saturates at 6 au: by 1.5 a (6 au) all of it
+    b = sm.tau_buildup(replace(smooth, tau=tau), 12.0)
+    assert b["fraction"] == pytest.approx(1.0, rel=0.1) and b["radius_au"] == pytest.approx(6.0)
+
+
+def test_companion_disc_tells_a_disc_from_a_cloud():
+    """companion_disc: a thin Keplerian ring inside the Roche lobe gives v_phi/v_K ~ 1 and a small aspect ratio, a
+    static ball ~0 and ~0.6; the Roche radius is Eggleton's (0.379 a at q = 1)."""
+    assert sm.roche_lobe_radius(1.0, 1.0, 1.0) == pytest.approx(0.3789, rel=1e-3)
+    st = synthetic_state()
+    rng = np.random.default_rng(1)
+    k = 400
+    R = rng.uniform(0.2, 0.8, k)
+    phi = rng.uniform(0, 2 * np.pi, k)
+    ring = np.stack([R * np.cos(phi), R * np.sin(phi), rng.normal(0, 0.02, k)], axis=-1)
+    vk = np.sqrt(float(st.sink_m[1]) / R)
+    vring = np.stack([-vk * np.sin(phi), vk * np.cos(phi), np.zeros(k)], axis=-1)
+    def with_gas(x, v):
+        n = x.shape[0]
+        return replace(st, x=st.companion + x, v=v, m=np.full(n, 1e-12), h=np.full(n, 0.1), rho=np.ones(n),
+                       T=np.ones(n), kappa=np.ones(n), tau=np.zeros(n), T_dust=np.zeros(n), free=None)
+    disc = sm.companion_disc(with_gas(ring, vring))
+    assert disc["n"] == k and disc["v_phi_over_v_k"] == pytest.approx(1.0, rel=1e-6) and disc["aspect"] < 0.1
+    ball = rng.normal(0, 0.3, (k, 3))
+    cloud = sm.companion_disc(with_gas(ball, np.zeros((k, 3))))
+    assert abs(cloud["v_phi_over_v_k"]) < 1e-12 and cloud["aspect"] > 0.4

@@ -38,6 +38,12 @@ BEAM_BIN = 2.0                # degrees: width of the bins of the angular profil
 BEAM_REF = (25.0, 40.0)       # degrees: reference band of the profile (the wind away from the companion)
 BEAM_CORE_MIN = 3.0           # degrees: the core of the profile spans at least this (and 2 theta_0)
 BEAM_TOL = 0.1                # |contrast - 1| below this: neither beam nor shadow
+SHELL_BAND = (0.3, 0.9)       # edge-on shells: meridional-plane lines from the primary between these fractions
+SHELL_ELEVATIONS = (30.0, 45.0, 60.0)   # of r_out, at these elevations [deg] above and below the orbital plane,
+SHELL_SAMPLES = 120           # towards and away from the companion, sampled at this many radii each
+FLAT_BAND = (2.0, 0.9)        # v_r flatness: radial bins from FLAT_BAND[0] x separation to FLAT_BAND[1] x r_out
+FLAT_BINS = 8
+TAU_BUILDUP_RADIUS = 1.5      # tau build-up: the fraction of tau(r_out) reached by this many separations
 LAUNCH_SHELL = 1.5            # ... measured in the shell [r_check, LAUNCH_SHELL r_check]
 LAUNCH_FRACTION = 0.3         # an SPH wind "launches" if its band mass flux exceeds this fraction of Mdot
 
@@ -332,6 +338,107 @@ def companion_region(state: State, radius: float) -> dict:
     return {"radius_au": radius, "n": int(sel.sum()), "T_median": float(np.median(state.T[sel])),
             "rho_median": float(np.median(state.rho[sel]) * state.units.density),
             "kappa_median": float(np.median(state.kappa[sel]))}
+
+
+def edge_on_shells(state: State, r_out: float) -> dict:
+    """Shells in the meridional plane (thesis Fig. 4.1, "a shell structure in the edge-on plane"): along straight
+    lines from the primary in the xz plane through both stars, at SHELL_ELEVATIONS above and below the orbital
+    plane, towards and away from the companion, the density times r^2 (flat for a smooth r^-2 wind) at
+    SHELL_SAMPLES radii in SHELL_BAND x r_out; per line the ratio of its 95th to 5th percentile, median over the
+    lines (1 for a spherical wind; a value well above the seed twins' spread means shells). The band ends inside
+    the wind front (0.9 x the 99th percentile of the gas's distance from the primary) in a domain still filling."""
+    r, _ = state.from_primary()
+    front = 0.9 * float(np.percentile(r, 99.0)) if r.size else 0.0
+    hi = min(SHELL_BAND[1] * r_out, front)
+    if not hi > SHELL_BAND[0] * r_out:
+        return {"contrast": math.nan, "lines": 0, "elevations_deg": list(SHELL_ELEVATIONS)}
+    radii = np.linspace(SHELL_BAND[0] * r_out, hi, SHELL_SAMPLES)
+    lines = []
+    for el in SHELL_ELEVATIONS:
+        for sz in (1.0, -1.0):
+            for sx in (1.0, -1.0):
+                e = math.radians(el)
+                u = np.array([sx * math.cos(e), 0.0, sz * math.sin(e)])
+                lines.append(state.primary + radii[:, None] * u)
+    pts = np.concatenate(lines)
+    rho = orbital_plane_density(state, pts).reshape(len(lines), radii.size) * radii ** 2
+    per = []
+    for row in rho:
+        pos = row[row > 0]
+        if pos.size < SHELL_SAMPLES // 2:
+            continue
+        lo, hi = np.percentile(pos, CONTRAST_PERCENTILES)
+        per.append(float(hi / lo))
+    return {"contrast": float(np.median(per)) if per else math.nan, "lines": len(per),
+            "elevations_deg": list(SHELL_ELEVATIONS)}
+
+
+def vr_flatness(state: State, r_out: float) -> dict:
+    """How constant the radial velocity is beyond the orbit (thesis Fig. 4.2: "about constant on larger scales
+    than the semi-major axis"): the median v_r [km/s] of the free gas in FLAT_BINS radial bins from FLAT_BAND[0]
+    separations to FLAT_BAND[1] r_out, and max/min - 1 of those medians."""
+    from ...units import KM_S
+
+    r, vr = state.from_primary()
+    free = state.free_mask()
+    edges = np.linspace(FLAT_BAND[0] * state.separation, FLAT_BAND[1] * r_out, FLAT_BINS + 1)
+    med = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        sel = free & (r >= a) & (r < b)
+        med.append(float(np.median(vr[sel])) * state.units.velocity / KM_S if sel.sum() >= 10 else math.nan)
+    ok = [v for v in med if math.isfinite(v) and v > 0]
+    spread = max(ok) / min(ok) - 1.0 if len(ok) >= 2 else math.nan
+    return {"spread": float(spread), "v_r_km_s": med, "edges_au": edges.tolist()}
+
+
+def tau_buildup(state: State, r_out: float) -> dict:
+    """Where tau builds up (thesis §4.2: "most of the attenuation of the light happens close to the companion, in
+    the region just before the spiral structure"): per particle direction, tau of the particles near r = 1.5
+    separations and near 0.9 r_out (medians over the particles in +-10% shells, shadowed ones left out), and their
+    ratio: the fraction of the total optical depth reached by 1.5 a."""
+    if not state.attenuated:
+        return {"fraction": math.nan, "tau_near": 0.0, "tau_far": 0.0}
+    r, _ = state.from_primary()
+    lit = np.isfinite(state.tau)
+
+    def at(radius):
+        sel = lit & (np.abs(r / radius - 1.0) < 0.1)
+        return float(np.median(state.tau[sel])) if sel.any() else math.nan
+
+    near = at(TAU_BUILDUP_RADIUS * state.separation)
+    far = at(0.9 * r_out)
+    return {"fraction": near / far if far > 0 else math.nan, "tau_near": near, "tau_far": far,
+            "radius_au": TAU_BUILDUP_RADIUS * state.separation}
+
+
+def roche_lobe_radius(separation: float, m_primary: float, m_companion: float) -> float:
+    """The companion's Roche-lobe radius (Eggleton 1983), same unit as the separation."""
+    q = m_companion / m_primary
+    q13 = q ** (1.0 / 3.0)
+    return separation * 0.49 * q13 * q13 / (0.6 * q13 * q13 + math.log1p(q13))
+
+
+def companion_disc(state: State) -> dict:
+    """The accretion-disc question of thesis §4.3 (Fig. 4.6, "the accretion disk forming"): the gas within the
+    companion's Roche lobe: particle count, the median ratio of its rotation about the companion's z axis to the
+    Keplerian speed there (v_phi / v_K: ~1 in a disc, ~0 in a pressure-supported cloud) and its aspect ratio
+    (rms height / rms cylindrical radius about the companion: << 1 in a disc)."""
+    from ...units import G_CGS
+
+    r_l = roche_lobe_radius(state.separation, float(state.sink_m[0]), float(state.sink_m[1]))
+    d = state.x - state.companion
+    dv = state.v - state.sink_v[1]
+    R = np.hypot(d[:, 0], d[:, 1])
+    sel = (np.linalg.norm(d, axis=1) < r_l) & (R > 0)
+    out = {"roche_radius_au": r_l, "n": int(sel.sum()), "v_phi_over_v_k": math.nan, "aspect": math.nan}
+    if sel.sum() < 5:
+        return out
+    v_phi = (d[sel, 0] * dv[sel, 1] - d[sel, 1] * dv[sel, 0]) / R[sel]
+    g = G_CGS * state.units.umass * state.units.utime ** 2 / state.units.udist ** 3   # G in code units
+    v_k = np.sqrt(g * float(state.sink_m[1]) / R[sel])
+    out["v_phi_over_v_k"] = float(np.median(v_phi / v_k))
+    out["aspect"] = float(np.sqrt(np.mean(d[sel, 2] ** 2) / np.mean(R[sel] ** 2)))
+    return out
 
 
 def gas_temperature_opacity(state: State) -> State:

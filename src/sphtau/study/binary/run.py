@@ -405,6 +405,10 @@ def _measure(plan: Plan, case: Case, record: dict, state: sm.State, launch: dict
            "wall_s": record["wall_s"], "steps": record["steps"]}
     out.update({f"spiral_{k}": v for k, v in sm.spiral_contrast(state, r_out).items()})
     out["companion_region"] = sm.companion_region(state, ZOOM_FRACTION * state.separation)
+    out["edge_on_shells"] = sm.edge_on_shells(state, r_out)
+    out["vr_flatness"] = sm.vr_flatness(state, r_out)
+    out["tau_buildup"] = sm.tau_buildup(state, r_out)
+    out["companion_disc"] = sm.companion_disc(state)
     if state.attenuated:
         out["beam"] = sm.beam_measure(state, r_out)
         out["beam_gas_T"] = sm.beam_measure(sm.gas_temperature_opacity(state), r_out)

@@ -69,6 +69,86 @@ def _region(m: dict) -> str:
     return f"{c['n']}, {_f(c['T_median'], '.3g')}, {_f(c['kappa_median'], '.2g')}"
 
 
+SPIRAL_SEEN = 2.0          # spiral contrast (p95/p5 over azimuth) above which an arm is "seen" (spherical: ~1.1)
+SHELLS_SEEN = 1.5          # edge-on contrast of rho r^2 along meridional lines above which shells are "seen"
+HOT = 1.0e4                # K: "high temperature" near the companion
+FLAT = 0.2                 # v_r medians beyond 2a within this fraction: "about constant"
+NOISE_FACTOR = 2.0         # a model difference below this x the twins' (or MIN_DEX) is "small"
+MIN_DEX = 0.05
+BUILDUP = 0.5              # "most of the attenuation" by 1.5 a: this fraction of tau(0.9 r_out)
+LOW_KAPPA = 0.1            # opacity near the companion "small": below this x kappa_max
+DISC_V = 0.5               # a disc: v_phi / v_K above this, aspect below DISC_ASPECT, at least DISC_N particles
+DISC_ASPECT = 0.5
+DISC_N = 50
+
+
+def _yes(flag) -> str:
+    return "-" if flag is None else ("agrees" if flag else "differs")
+
+
+def thesis_rows(st: dict, kappa_max: float) -> list[tuple]:
+    """(figure, thesis statement, measure, value, twin value, verdict) for the reproduction set ``st``; the twin
+    columns are the run-to-run noise (another shell-rotation seed) where a twin was run."""
+    m, tw = st["models"], st["twins"]
+    noise = [v for v in st["noise_dex"].values() if isinstance(v, (int, float)) and math.isfinite(v)]
+    small = max(NOISE_FACTOR * max(noise), MIN_DEX) if noise else MIN_DEX
+    rows = []
+
+    def get(key, path):
+        d = m.get(key) if path[0] != "twin" else tw.get(key)
+        for k in path[1:]:
+            if not isinstance(d, dict):
+                return math.nan
+            d = d.get(k)
+        return d if d is not None else math.nan
+
+    def add(fig, claim, measure, key, path, test, fmt=".3g"):
+        v, t = get(key, ("m",) + path), get(key, ("twin",) + path)
+        ok = None if not (isinstance(v, (int, float)) and math.isfinite(v)) else bool(test(v))
+        rows.append((fig, claim, measure, _f(v, fmt), _f(t, fmt) if key in tw else "-", _yes(ok)))
+
+    add("4.1", "a spiral in the orbital plane", "spiral contrast (p95/p5 over azimuth, 0.45-0.75 r_out), reference",
+        "reference", ("spiral_contrast",), lambda v: v > SPIRAL_SEEN)
+    add("4.1", "shells in the edge-on plane", "rho r^2 contrast along meridional lines, reference", "reference",
+        ("edge_on_shells", "contrast"), lambda v: v > SHELLS_SEEN)
+    add("4.2", "high temperature near the companion (no cooling)", "median T [K] within 0.3 a of the companion",
+        "reference", ("companion_region", "T_median"), lambda v: v > HOT)
+    add("4.2", "v_r about constant beyond the orbit", "max/min - 1 of the median v_r in bins 2a-0.9 r_out",
+        "reference", ("vr_flatness", "spread"), lambda v: v < FLAT, ".2f")
+    diff = st["morph_diff_dex"].get("reference_vs_attenuated", math.nan)
+    rows.append(("4.3-4.4", "the ray tracer changes little at alpha = 1",
+                 f"morphology difference reference vs + tracer [dex] (small: < {small:.3f})", _f(diff, ".3f"), "-",
+                 _yes(None if not math.isfinite(diff) else diff < small)))
+    add("4.3", "most attenuation close to the companion, before the spiral", "tau(1.5 a) / tau(0.9 r_out), + tracer",
+        "attenuated", ("tau_buildup", "fraction"), lambda v: v > BUILDUP, ".2f")
+    b = m.get("attenuated") or {}
+    kind = (b.get("beam") or {}).get("kind")
+    rows.append(("4.5", "a cone of low tau behind the companion", "tau behind / around the companion at 1.5 a, "
+                 "+ tracer", f"{_f((b.get('beam') or {}).get('contrast'))} ({kind})",
+                 f"{_f(((tw.get('attenuated') or {}).get('beam') or {}).get('contrast'))}"
+                 if "attenuated" in tw else "-", _yes(None if kind is None else kind == "beam")))
+    add("4.5", "small opacity near the companion (too hot for dust)", "median kappa [cm^2/g] within 0.3 a",
+        "attenuated", ("companion_region", "kappa_median"), lambda v: v < LOW_KAPPA * kappa_max, ".2g")
+    d = (m.get("cooling") or {}).get("companion_disc") or {}
+    disc = None if not d else bool(d.get("n", 0) >= DISC_N and d.get("v_phi_over_v_k", 0) > DISC_V
+                                   and d.get("aspect", 9) < DISC_ASPECT)
+    rows.append(("4.6", "an accretion disc forms with HI cooling", "Roche lobe: N, v_phi/v_K, aspect, + cooling",
+                 f"{d.get('n', '-')}, {_f(d.get('v_phi_over_v_k'), '.2f')}, {_f(d.get('aspect'), '.2f')}", "-",
+                 "disc" if disc else ("no disc" if disc is not None else "-")))
+    diff = st["morph_diff_dex"].get("attenuated_vs_cooling", math.nan)
+    rows.append(("4.7-4.8", "no significant global change with cooling",
+                 f"morphology difference + tracer vs + cooling [dex] (small: < {small:.3f})", _f(diff, ".3f"), "-",
+                 _yes(None if not math.isfinite(diff) else diff < small)))
+    add("4.7", "cooling does not bring the companion's gas below Tcond", "median T [K] within 0.3 a, + cooling",
+        "cooling", ("companion_region", "T_median"), lambda v: v > 1500.0)
+    c = m.get("cooling") or {}
+    kind = (c.get("beam") or {}).get("kind")
+    rows.append(("4.7", "the low-tau beam persists with cooling", "beam / shadow at 1.5 a, + cooling",
+                 f"{_f((c.get('beam') or {}).get('contrast'))} ({kind})", "-",
+                 _yes(None if kind is None else kind == "beam")))
+    return rows
+
+
 def format_tables(summary: dict) -> str:
     """Markdown tables of a study summary (models, alpha sweep, beam/shadow) and the answer."""
     p = summary["plan"]
@@ -96,6 +176,13 @@ def format_tables(summary: dict) -> str:
         noise = ", ".join(f"{k} {_f(v)} dex" for k, v in st["noise_dex"].items()) or "no twins run"
         lines += ["", f"Morphology difference (rms log10 density ratio, orbital plane, r < R_out): {diffs}; "
                       f"seed noise (model vs its twin): {noise}"]
+    rep = summary["sets"].get("reproduction")
+    if rep:
+        lines += ["", "## Thesis chapter 4, figure by figure (reproduction set)", "",
+                  "| Fig. | thesis | measure | value | seed twin | verdict |", "|---|---|---|---|---|---|"]
+        kmax = float(summary.get("config", {}).get("kappa_max", math.nan))
+        for row in thesis_rows(rep, kmax):
+            lines.append("| " + " | ".join(str(c) for c in row) + " |")
     if summary["sweep"]:
         lines += ["", "## Alpha sweep (radiative T_dust)", "",
                   "| alpha | attenuation | wind | v_term [km/s] (1D) | Mdot(R_out) [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
