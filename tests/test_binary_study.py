@@ -285,3 +285,34 @@ def test_companion_disc_tells_a_disc_from_a_cloud():
     ball = rng.normal(0, 0.3, (k, 3))
     cloud = sm.companion_disc(with_gas(ball, np.zeros((k, 3))))
     assert abs(cloud["v_phi_over_v_k"]) < 1e-12 and cloud["aspect"] > 0.4
+
+
+def test_thesis_table_reads_the_convergence_pair(study, tmp_path):
+    """The figure-by-figure table: every thesis statement of chapter 4 with its measure; the convergence column is
+    the largest difference from the studies at other resolutions (here the same study's json relabelled), and a
+    folder of another domain or duration is refused before anything runs."""
+    from sphtau.study.binary.tables import THESIS_ROWS, format_tables, thesis_rows
+
+    res, out = study
+    rep = res.summary["sets"]["reproduction"]
+    rows = thesis_rows(rep, 6.0)
+    assert len(rows) == len(THESIS_ROWS) and {r[0] for r in rows} >= {"4.1", "4.2", "4.5", "4.6", "4.7"}
+    assert all(r[5] == "-" for r in rows)
+    other = json.loads((out / "study.json").read_text())
+    other["sets"]["reproduction"]["models"]["reference"]["spiral_contrast"] += 0.5
+    other["plan"]["resolution"] = 3
+    d = tmp_path / "q3"
+    d.mkdir()
+    (d / "study.json").write_text(json.dumps(other))
+    conv = bs.load_convergence([d], res.plan)
+    assert conv[0]["resolution"] == 3
+    rows = thesis_rows(rep, 6.0, [c["set"] for c in conv])
+    assert rows[0][5] == "0.5"
+    text = format_tables({**res.summary, "convergence": conv})
+    assert "q = 3" in text
+    other["plan"]["orbits"] = 1.0
+    (d / "study.json").write_text(json.dumps(other))
+    with pytest.raises(InputError, match="orbits"):
+        bs.load_convergence([d], res.plan)
+    with pytest.raises(InputError, match="does not exist"):
+        bs.load_convergence([tmp_path / "none"], res.plan)

@@ -81,6 +81,9 @@ def register(sub) -> None:
                     help="comma-separated model sets: reproduction (the thesis's prescriptions, T_dust = T_gas) "
                          "and/or extension (radiative T_dust) (default: %(default)s)")
     st.add_argument("--no-twins", action="store_true", help="skip the seed twins (e.g. for a convergence run)")
+    st.add_argument("--convergence", default=None, metavar="DIRS",
+                    help="comma-separated output folders of this study at other resolutions (the q +- 1 pair): "
+                         "their reproduction set gives the convergence column of the thesis table")
     st.add_argument("--out", default="binary_study", help="output folder (default: %(default)s)")
     add_threads_option(st, help="numba threads (default: all)")
     add_no_progress_option(st, help="no progress bars")
@@ -250,6 +253,7 @@ def study(args) -> int:
     try:
         res = run_study(args.level, args.out, alphas=alphas, edge=not args.no_edge, progress=not args.no_progress,
                         sets=sets, noise=not args.no_twins,
+                        convergence=tuple(x for x in (args.convergence or "").split(",") if x.strip()),
                         resolution=args.resolution, orbits=args.orbits, tau_method=args.tau_method,
                         log=lambda line: print(line, file=sys.stderr, flush=True))
     except StudyInterrupted as exc:

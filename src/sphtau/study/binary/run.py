@@ -421,13 +421,36 @@ def _changed(pair_diff: float, c_thin: float, c_att: float, noise: float) -> boo
     return bool((math.isfinite(pair_diff) and pair_diff > lim) or dc > CONTRAST_CHANGE)
 
 
+def load_convergence(dirs, plan: Plan) -> list[dict]:
+    """The reproduction-set results of studies at other resolutions (their ``study.json`` in ``dirs``), for the
+    convergence column: each must have run the same domain and duration. Returns [{resolution, dir, set}]."""
+    out = []
+    for d in dirs:
+        path = Path(d) / "study.json"
+        if not path.exists():
+            raise InputError(f"convergence: {path} does not exist (run the study at that resolution first)")
+        other = json.loads(path.read_text())
+        op = other.get("plan", {})
+        for key, mine in (("r_out_au", plan.r_out), ("orbits", plan.orbits)):
+            if not math.isclose(float(op.get(key, math.nan)), float(mine), rel_tol=1e-9):
+                raise InputError(f"convergence: {path} ran {key} = {op.get(key)}, this study {mine}: compare equal "
+                                 "domains and durations")
+        rep = other.get("sets", {}).get("reproduction")
+        if rep is None:
+            raise InputError(f"convergence: {path} holds no reproduction set")
+        out.append({"resolution": int(op["resolution"]), "dir": str(d), "set": rep})
+    return out
+
+
 def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge: bool = True,
               noise: bool = True, sets=tuple(SETS), figures: bool = True, progress: bool = True, log=None,
-              **plan_kw) -> StudyResult:
+              convergence=(), **plan_kw) -> StudyResult:
     """Run the whole study (the reproduction and extension sets, the alpha sweep, the beam), write figures,
     ``study.json`` and ``study_tables.md`` into out_dir; continue existing runs there. ``alphas``: the sweep (None:
     the level's; () for none). ``noise``: the seed twins. ``sets``: which of SETS to run (a convergence run at
-    another resolution may take the reproduction set alone). ``log``: callable taking a line of text (progress)."""
+    another resolution may take the reproduction set alone). ``convergence``: output folders of the same study at
+    other resolutions (the q +- 1 pair), read for the convergence column of the thesis table. ``log``: callable
+    taking a line of text (progress)."""
     say = log or (lambda s: None)
     t_study = _time.perf_counter()
     sets = tuple(sets)
@@ -435,6 +458,7 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     if unknown or not sets:
         raise InputError(f"sets: expected one or more of {', '.join(SETS)}, got {', '.join(sets) or 'none'}")
     plan = make_plan(level, **plan_kw)
+    others = load_convergence(convergence, plan)       # checked before any run starts
     alphas = plan.alphas if alphas is None else tuple(float(a) for a in alphas)
     for a in alphas:
         if not 0.0 <= a <= 1.0:
@@ -529,7 +553,8 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
                                  "dt_output_code": plan.dt_output, "pixels": plan.pixels},
         "config": plan.base.to_dict(),
         "launch_threshold_alpha": {"thin": thresholds[False], "attenuated": thresholds[True]},
-        "edge_alpha": a_edge, "sets": results, "noise_morph_diff_dex": noise_dex, "sweep": sweep,
+        "edge_alpha": a_edge, "sets": results, "convergence": others, "noise_morph_diff_dex": noise_dex,
+        "sweep": sweep,
         "mdot_pairs": pairs,
         "runs": records, "answer": answer(sweep, a_edge, noise_dex, pairs), "mdot_scan_1d": mdot_scan(plan, plan.mdot_scan),
     }

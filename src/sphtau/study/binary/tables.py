@@ -86,66 +86,81 @@ def _yes(flag) -> str:
     return "-" if flag is None else ("agrees" if flag else "differs")
 
 
-def thesis_rows(st: dict, kappa_max: float) -> list[tuple]:
-    """(figure, thesis statement, measure, value, twin value, verdict) for the reproduction set ``st``; the twin
-    columns are the run-to-run noise (another shell-rotation seed) where a twin was run."""
-    m, tw = st["models"], st["twins"]
-    noise = [v for v in st["noise_dex"].values() if isinstance(v, (int, float)) and math.isfinite(v)]
+def _num(v) -> float:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan
+
+
+def _path(d, path):
+    for k in path:
+        if not isinstance(d, dict):
+            return math.nan
+        d = d.get(k)
+    return d
+
+
+# (figure, thesis statement, measure, model, path into the model's measurements (or ("morph", key)), fmt, rule)
+THESIS_ROWS = [
+    ("4.1", "a spiral in the orbital plane", "spiral contrast (p95/p5 over azimuth, 0.45-0.75 r_out), reference",
+     "reference", ("spiral_contrast",), ".3g", lambda v: v > SPIRAL_SEEN),
+    ("4.1", "shells in the edge-on plane", "rho r^2 contrast along meridional lines, reference", "reference",
+     ("edge_on_shells", "contrast"), ".3g", lambda v: v > SHELLS_SEEN),
+    ("4.2", "high temperature near the companion (no cooling)", "median T [K] within 0.3 a of the companion",
+     "reference", ("companion_region", "T_median"), ".3g", lambda v: v > HOT),
+    ("4.2", "v_r about constant beyond the orbit", "max/min - 1 of the median v_r in bins 2a-0.9 r_out",
+     "reference", ("vr_flatness", "spread"), ".2f", lambda v: v < FLAT),
+    ("4.3-4.4", "the ray tracer changes little at alpha = 1", "morphology difference reference vs + tracer [dex]",
+     None, ("morph", "reference_vs_attenuated"), ".3f", "small"),
+    ("4.3", "most attenuation close to the companion, before the spiral", "tau(1.5 a) / tau(0.9 r_out), + tracer",
+     "attenuated", ("tau_buildup", "fraction"), ".2f", lambda v: v > BUILDUP),
+    ("4.5", "a cone of low tau behind the companion", "tau behind / around the companion at 1.5 a (< 0.9: beam, "
+     "> 1.1: shadow), + tracer", "attenuated", ("beam", "contrast"), ".3g", lambda v: v < 1.0 - BEAM_TOL),
+    ("4.5", "small opacity near the companion (too hot for dust)", "median kappa [cm^2/g] within 0.3 a, + tracer",
+     "attenuated", ("companion_region", "kappa_median"), ".2g", "low_kappa"),
+    ("4.6", "an accretion disc forms with HI cooling", "Roche-lobe gas v_phi / v_K (a disc: > 0.5, aspect < 0.5, "
+     "N >= 50), + cooling", "cooling", ("companion_disc", "v_phi_over_v_k"), ".2f", "disc"),
+    ("4.7-4.8", "no significant global change with cooling", "morphology difference + tracer vs + cooling [dex]",
+     None, ("morph", "attenuated_vs_cooling"), ".3f", "small"),
+    ("4.7", "cooling does not bring the companion's gas below Tcond", "median T [K] within 0.3 a, + cooling",
+     "cooling", ("companion_region", "T_median"), ".3g", lambda v: v > 1500.0),
+    ("4.7", "the low-tau beam persists with cooling", "tau behind / around the companion at 1.5 a, + cooling",
+     "cooling", ("beam", "contrast"), ".3g", lambda v: v < 1.0 - BEAM_TOL),
+]
+BEAM_TOL = 0.1    # as measure.BEAM_TOL: |contrast - 1| below this is neither beam nor shadow
+
+
+def row_value(st: dict, model, path, twin: bool = False) -> float:
+    """The number a THESIS_ROWS row reads from a model set's results ``st`` (its seed twin's with ``twin``)."""
+    if path[0] == "morph":
+        return math.nan if twin else _num(st["morph_diff_dex"].get(path[1]))
+    src = st["twins"] if twin else st["models"]
+    return _num(_path(src.get(model), path))
+
+
+def thesis_rows(st: dict, kappa_max: float, others: list[dict] = ()) -> list[tuple]:
+    """(figure, thesis statement, measure, value, seed twin, convergence, verdict) for the reproduction set ``st``:
+    the twin is the run-to-run noise (another shell-rotation seed); ``others``: the same set at other resolutions
+    (the convergence pair), whose largest difference from the value is the convergence error."""
+    noise = [v for v in st["noise_dex"].values() if math.isfinite(_num(v))]
     small = max(NOISE_FACTOR * max(noise), MIN_DEX) if noise else MIN_DEX
     rows = []
-
-    def get(key, path):
-        d = m.get(key) if path[0] != "twin" else tw.get(key)
-        for k in path[1:]:
-            if not isinstance(d, dict):
-                return math.nan
-            d = d.get(k)
-        return d if d is not None else math.nan
-
-    def add(fig, claim, measure, key, path, test, fmt=".3g"):
-        v, t = get(key, ("m",) + path), get(key, ("twin",) + path)
-        ok = None if not (isinstance(v, (int, float)) and math.isfinite(v)) else bool(test(v))
-        rows.append((fig, claim, measure, _f(v, fmt), _f(t, fmt) if key in tw else "-", _yes(ok)))
-
-    add("4.1", "a spiral in the orbital plane", "spiral contrast (p95/p5 over azimuth, 0.45-0.75 r_out), reference",
-        "reference", ("spiral_contrast",), lambda v: v > SPIRAL_SEEN)
-    add("4.1", "shells in the edge-on plane", "rho r^2 contrast along meridional lines, reference", "reference",
-        ("edge_on_shells", "contrast"), lambda v: v > SHELLS_SEEN)
-    add("4.2", "high temperature near the companion (no cooling)", "median T [K] within 0.3 a of the companion",
-        "reference", ("companion_region", "T_median"), lambda v: v > HOT)
-    add("4.2", "v_r about constant beyond the orbit", "max/min - 1 of the median v_r in bins 2a-0.9 r_out",
-        "reference", ("vr_flatness", "spread"), lambda v: v < FLAT, ".2f")
-    diff = st["morph_diff_dex"].get("reference_vs_attenuated", math.nan)
-    rows.append(("4.3-4.4", "the ray tracer changes little at alpha = 1",
-                 f"morphology difference reference vs + tracer [dex] (small: < {small:.3f})", _f(diff, ".3f"), "-",
-                 _yes(None if not math.isfinite(diff) else diff < small)))
-    add("4.3", "most attenuation close to the companion, before the spiral", "tau(1.5 a) / tau(0.9 r_out), + tracer",
-        "attenuated", ("tau_buildup", "fraction"), lambda v: v > BUILDUP, ".2f")
-    b = m.get("attenuated") or {}
-    kind = (b.get("beam") or {}).get("kind")
-    rows.append(("4.5", "a cone of low tau behind the companion", "tau behind / around the companion at 1.5 a, "
-                 "+ tracer", f"{_f((b.get('beam') or {}).get('contrast'))} ({kind})",
-                 f"{_f(((tw.get('attenuated') or {}).get('beam') or {}).get('contrast'))}"
-                 if "attenuated" in tw else "-", _yes(None if kind is None else kind == "beam")))
-    add("4.5", "small opacity near the companion (too hot for dust)", "median kappa [cm^2/g] within 0.3 a",
-        "attenuated", ("companion_region", "kappa_median"), lambda v: v < LOW_KAPPA * kappa_max, ".2g")
-    d = (m.get("cooling") or {}).get("companion_disc") or {}
-    disc = None if not d else bool(d.get("n", 0) >= DISC_N and d.get("v_phi_over_v_k", 0) > DISC_V
-                                   and d.get("aspect", 9) < DISC_ASPECT)
-    rows.append(("4.6", "an accretion disc forms with HI cooling", "Roche lobe: N, v_phi/v_K, aspect, + cooling",
-                 f"{d.get('n', '-')}, {_f(d.get('v_phi_over_v_k'), '.2f')}, {_f(d.get('aspect'), '.2f')}", "-",
-                 "disc" if disc else ("no disc" if disc is not None else "-")))
-    diff = st["morph_diff_dex"].get("attenuated_vs_cooling", math.nan)
-    rows.append(("4.7-4.8", "no significant global change with cooling",
-                 f"morphology difference + tracer vs + cooling [dex] (small: < {small:.3f})", _f(diff, ".3f"), "-",
-                 _yes(None if not math.isfinite(diff) else diff < small)))
-    add("4.7", "cooling does not bring the companion's gas below Tcond", "median T [K] within 0.3 a, + cooling",
-        "cooling", ("companion_region", "T_median"), lambda v: v > 1500.0)
-    c = m.get("cooling") or {}
-    kind = (c.get("beam") or {}).get("kind")
-    rows.append(("4.7", "the low-tau beam persists with cooling", "beam / shadow at 1.5 a, + cooling",
-                 f"{_f((c.get('beam') or {}).get('contrast'))} ({kind})", "-",
-                 _yes(None if kind is None else kind == "beam")))
+    for fig, claim, measure, model, path, fmt, rule in THESIS_ROWS:
+        v = row_value(st, model, path)
+        t = row_value(st, model, path, twin=True)
+        conv = [abs(row_value(o, model, path) - v) for o in others]
+        conv = [c for c in conv if math.isfinite(c)]
+        if rule == "small":
+            measure = f"{measure} (small: < {small:.3f})"
+            ok = v < small
+        elif rule == "low_kappa":
+            ok = v < LOW_KAPPA * kappa_max
+        elif rule == "disc":
+            d = _path(st["models"].get(model), ("companion_disc",)) or {}
+            ok = bool(d.get("n", 0) >= DISC_N and _num(d.get("aspect")) < DISC_ASPECT and v > DISC_V)
+            measure = f"{measure}; N = {d.get('n', '-')}, aspect {_f(_num(d.get('aspect')), '.2f')}"
+        else:
+            ok = rule(v)
+        rows.append((fig, claim, measure, _f(v, fmt), _f(t, fmt) if math.isfinite(t) else "-",
+                     _f(max(conv), fmt) if conv else "-", _yes(None if not math.isfinite(v) else bool(ok))))
     return rows
 
 
@@ -178,10 +193,15 @@ def format_tables(summary: dict) -> str:
                       f"seed noise (model vs its twin): {noise}"]
     rep = summary["sets"].get("reproduction")
     if rep:
+        others = summary.get("convergence", [])
         lines += ["", "## Thesis chapter 4, figure by figure (reproduction set)", "",
-                  "| Fig. | thesis | measure | value | seed twin | verdict |", "|---|---|---|---|---|---|"]
+                  "Seed twin: the same model with another shell rotation (run-to-run noise); convergence: the "
+                  "largest difference from the value at the other resolutions ("
+                  + (", ".join(f"q = {o['resolution']}" for o in others) or "none run") + ").", "",
+                  "| Fig. | thesis | measure | value | seed twin | convergence | verdict |",
+                  "|---|---|---|---|---|---|---|"]
         kmax = float(summary.get("config", {}).get("kappa_max", math.nan))
-        for row in thesis_rows(rep, kmax):
+        for row in thesis_rows(rep, kmax, [o["set"] for o in others]):
             lines.append("| " + " | ".join(str(c) for c in row) + " |")
     if summary["sweep"]:
         lines += ["", "## Alpha sweep (radiative T_dust)", "",
