@@ -247,7 +247,7 @@ def test_tau_error_measures_the_interpolation_error_against_exact_inward():
     from pathlib import Path
 
     import sphtau
-    from sphtau.api import tau_error
+    from sphtau.tau_order import tau_error
 
     snap = sphtau.read_phantom(Path(__file__).parent / "data" / "windbin_00004")
     p, src, comp = snap.particles, snap.source, snap.companion
@@ -262,7 +262,7 @@ def test_tau_error_measures_the_interpolation_error_against_exact_inward():
 
 
 def test_next_order_moves_one_step_towards_the_tolerance():
-    from sphtau.api import AUTO_MAX_ORDER, next_order
+    from sphtau.tau_order import AUTO_MAX_ORDER, next_order
 
     assert next_order(3, 5e-3, 3e-3) == 4            # too coarse: one finer
     assert next_order(3, 2e-3, 3e-3) == 3            # 2e-3 x 2.5 > 0.8 x 3e-3: stays

@@ -18,7 +18,7 @@ STAGES = {
     "interpolate": 5,
     "inward": 6, "inward_delaunay": 6,
     "adaptive": 7,
-    "api": 8, "io": 8, "models": 8, "": 8,          # "": the package itself (the public API)
+    "api": 8, "io": 8, "models": 8, "tau_order": 8, "": 8,          # "": the package itself (the public API)
     "sim": 9,
     "wind": 10,
     "study": 11,

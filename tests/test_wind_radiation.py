@@ -293,7 +293,7 @@ def test_a_fresh_run_searches_its_ray_order_once():
     """tau_tolerance > 0: the first evaluation of a run searches the order with next_order's rule (down while the
     error predicted one order lower stays within the margin, up while above the tolerance, the finer one where
     they alternate), tracing at every order it visits; later evaluations move one order per check."""
-    from sphtau.wind.radiation import _search_order
+    from sphtau.tau_order import search_order as _search_order
 
     def run(start, errors, tol=3e-3):
         seen = []

@@ -297,7 +297,8 @@ class WindRadiation:
     # the hook -------------------------------------------------------------------------------------------------
     def __call__(self, sim, tree) -> None:
         """Step hook: tau (if attenuated), T_d and kappa for every live particle, into sim.aux."""
-        from ..api import check_field, needs_tree, next_order, optical_depth, optical_depth_of, tau_error
+        from ..api import check_field, needs_tree, optical_depth, optical_depth_of
+        from ..tau_order import next_order, search_order, tau_error
         from ..particles import Particles
 
         t0 = _time.perf_counter()
@@ -357,7 +358,7 @@ class WindRadiation:
                         err = check(new_tau)
                         used = self.order
                         if not self.order_settled:   # a run's first evaluation: search, then one step per cycle
-                            used, new_tau, err = _search_order(self.order, new_tau, err, p.tau_tolerance, full,
+                            used, new_tau, err = search_order(self.order, new_tau, err, p.tau_tolerance, full,
                                                                check)
                             self.order = used
                             self.order_settled = True
@@ -390,29 +391,6 @@ class WindRadiation:
 
     def to_dict(self) -> dict:
         return self.params.to_dict()
-
-
-def _search_order(order: int, tau, err: float, tolerance: float, full, check):
-    """The lowest HEALPix order whose measured error stays within ``tolerance``, searched from ``order`` (tau and
-    err measured there) with ``api.next_order``'s rule, tracing at each order it moves to (``full(order)`` ->
-    tau, ``check(tau)`` -> error). Returns (order, its tau, its error): a fresh run starts at the order the
-    per-cycle checks would otherwise reach one step per cycle."""
-    from ..api import AUTO_MAX_ORDER, next_order
-
-    tried = {order: (tau, err)}
-    for _ in range(AUTO_MAX_ORDER + 1):
-        nxt = next_order(order, err, tolerance)
-        if nxt == order:
-            break
-        if nxt in tried:       # between an order too coarse and one fine enough: keep the fine one
-            order = max(order, nxt)
-            break
-        order = nxt
-        tau = full(order)
-        err = check(tau)
-        tried[order] = (tau, err)
-    tau, err = tried[order]
-    return order, tau, err
 
 
 class RadiationForce(ExternalForce):
