@@ -91,19 +91,46 @@ def test_injection_cadence_shell_counts_and_boundary_on_trajectory():
 
 
 def test_shells_are_rotated_geodesic_spheres():
-    sim = _small_wind(seed=7)
+    sim = _small_wind(seed=7, shell_rotation="random")
     geo = geodesic_points(2)
     d0 = sim.shell_directions(0)
     d1 = sim.shell_directions(1)
     np.testing.assert_allclose(np.linalg.norm(d0, axis=1), 1.0, rtol=1e-14)
     np.testing.assert_allclose(d0 @ d0.T, geo @ geo.T, atol=1e-13)          # a rotation of the geodesic sphere
     assert np.abs(d0 - d1).max() > 0.1                                        # each shell has its own rotation
-    again = _small_wind(seed=7).shell_directions(1)
+    again = _small_wind(seed=7, shell_rotation="random").shell_directions(1)
     np.testing.assert_array_equal(again, d1)                                  # deterministic in (seed, shell)
-    assert np.abs(_small_wind(seed=8).shell_directions(1) - d1).max() > 0.1
+    assert np.abs(_small_wind(seed=8, shell_rotation="random").shell_directions(1) - d1).max() > 0.1
     # PHANTOM's neighbour distance on the unit sphere: the spacing of the shell points is of that order
     dots = np.sort(d0 @ d0.T, axis=1)[:, -2]
     assert np.median(np.arccos(dots)) == pytest.approx(neighbour_distance(2), rel=0.2)
+
+
+def test_shells_turn_by_the_siess_2022_angles_by_default():
+    """shell_rotation = "siess2022" (default, the PHANTOM of the thesis): shell j is the geodesic sphere turned by
+    j x the resolution's angle triple (Siess et al. 2022, table 2; a q outside the table takes q = 1's); a seed > 0
+    turns the whole pattern once more (a twin: the same shell-to-shell relation); "random" as before; a bad value
+    is refused naming the key."""
+    from sphtau.models.wind import SIESS2022_ANGLES, angle_rotation, siess_rotation
+
+    geo = geodesic_points(2)
+    sim = _small_wind()
+    assert sim.injection.shell_rotation == "siess2022"
+    a = SIESS2022_ANGLES[2]
+    for j in (-2, 0, 1, 5):
+        want = geo @ angle_rotation(j * a[0], j * a[1], j * a[2]).T
+        np.testing.assert_allclose(sim.shell_directions(j), want, atol=1e-15)
+    r = siess_rotation(7, 3)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-14)
+    assert np.linalg.det(r) == pytest.approx(1.0) and np.allclose(r, siess_rotation(1, 3))
+    twin = _small_wind(seed=1)
+    d0, d1, t0, t1 = sim.shell_directions(3), sim.shell_directions(4), twin.shell_directions(3), twin.shell_directions(4)
+    assert np.abs(t0 - d0).max() > 0.1
+    np.testing.assert_allclose(t0 @ t1.T, d0 @ d1.T, atol=1e-13)             # the same shell-to-shell pattern
+    rnd = _small_wind(shell_rotation="random", seed=7)
+    assert np.abs(rnd.shell_directions(4) - d1).max() > 0.1
+    with pytest.raises(InputError, match="shell_rotation"):
+        WindConfig(shell_rotation="fibonacci")
 
 
 def test_fill_domain_follows_the_1d_solution():

@@ -228,3 +228,15 @@ def test_wind_with_individual_timesteps(tmp_path):
         return v[(r > 3) & (r < 4)].mean()
 
     assert vr(blk) == pytest.approx(vr(glob), rel=0.02)      # measured 0.5%
+
+
+def test_a_snapshot_from_before_shell_rotation_continues_with_random_shells(tmp_path):
+    """Runs made before the shell_rotation setting turned every shell randomly: a snapshot without the key is
+    restored with shell_rotation = "random", so it continues as it ran (new runs default to "siess2022")."""
+    sim = _steps(_new(keys=dict(SMALL, shell_rotation="random", attenuation=False)), 2)
+    snap = read_snapshot(write_snapshot(sim, tmp_path / "old.h5"))
+    del snap.aux["setup"]["shell_rotation"]
+    resumed = restore_wind(snap)
+    assert resumed.injection.shell_rotation == "random"
+    np.testing.assert_array_equal(resumed.shell_directions(9), sim.shell_directions(9))
+    assert _new().injection.shell_rotation == "siess2022"

@@ -141,6 +141,37 @@ def geodesic_points(q: int) -> np.ndarray:
     return np.ascontiguousarray(pts)
 
 
+SHELL_ROTATIONS = ("siess2022", "random")   # how successive injected shells are turned (see the wind config)
+# Siess et al. (2022, table 2): per geodesic resolution q, the angles (x, y, z) [rad] by which shell k is turned k
+# times (the injection of the PHANTOM the thesis ran); q outside the table takes the q = 1 triple, as PHANTOM did
+SIESS2022_ANGLES = {
+    1: (1.28693610288783, 2.97863087745917, 1.03952835451832),
+    2: (1.22718722289660, 2.58239466067315, 1.05360422660344),
+    3: (0.235711384317490, 3.10477287368657, 2.20440220924383),
+    4: (3.05231445647236, 0.397072776282339, 2.27500616856518),
+    5: (0.137429597545199, 1.99860670500403, 1.71609391574493),
+    6: (2.90443293496604, 1.77939686318657, 1.04113050588920),
+    10: (2.40913070927068, 1.91721010369865, 0.899557511636617),
+    15: (1.95605828396746, 0.110825898718538, 1.91174856362170),
+}
+
+
+def angle_rotation(ax: float, ay: float, az: float) -> np.ndarray:
+    """The rotation matrix (3, 3) of the angle triple of SIESS2022_ANGLES (its convention:
+    R = [[cy cz, -cy sz, -sy], [-sx sy cz + cx sz, sx sy sz + cx cz, -sx cy], [cx sy cz + sx sz,
+    -cx sy sz + sx cz, cx cy]], c/s the cosines and sines of the angles); applied to row vectors as v @ R.T."""
+    cx, sx, cy, sy, cz, sz = math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay), math.cos(az), math.sin(az)
+    return np.array([[cy * cz, -cy * sz, -sy],
+                     [-sx * sy * cz + cx * sz, sx * sy * sz + cx * cz, -sx * cy],
+                     [cx * sy * cz + sx * sz, -cx * sy * sz + sx * cz, cx * cy]])
+
+
+def siess_rotation(q: int, k: int) -> np.ndarray:
+    """Rotation of shell k (counted from the first injected one) at resolution q: k x the q's angle triple."""
+    a = SIESS2022_ANGLES.get(int(q), SIESS2022_ANGLES[1])
+    return angle_rotation(k * a[0], k * a[1], k * a[2])
+
+
 def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` independent rotation matrices (n, 3, 3), uniform on SO(3) (normalised Gaussian quaternions)."""
     qt = rng.standard_normal((n, 4))

@@ -21,7 +21,7 @@ from dataclasses import asdict, fields, make_dataclass
 from .. import api
 from ..errors import InputError
 from ..interpolate import ALLOWED_RAYS, ALLOWED_WEIGHT_POWERS
-from ..models.wind import MAX_Q
+from ..models.wind import MAX_Q, SHELL_ROTATIONS
 from ..opacity import LAWS
 from ..rays.uniform import MAX_ORDER
 from ..validate import check_settings, declared, setting, tagged
@@ -72,7 +72,12 @@ SETTINGS = [
                                 "au", lo=0.0, group=INJECTION)),
     ("fill_au", float, setting(0.0, "at t = 0 fill the domain with the 1D solution out to this radius (0: start "
                                "empty)", "au", lo=0.0, group=INJECTION)),
-    ("seed", int, setting(0, "seed of the random shell rotations", lo=0, group=INJECTION)),
+    ("shell_rotation", str, setting("siess2022", "how shells are turned: \"siess2022\" (shell k by k x the angles "
+                                    "of Siess et al. 2022, table 2, for the resolution: the PHANTOM of the thesis) or "
+                                    "\"random\" (an independent uniform rotation per shell)",
+                                    choices=SHELL_ROTATIONS, group=INJECTION)),
+    ("seed", int, setting(0, "seed of the shell rotations (random: every shell's; siess2022: 0 none, else one "
+                          "random rotation of the whole pattern, a twin of the run)", lo=0, group=INJECTION)),
     ("dt_fraction", float, setting(0.2, "hydro step <= dt_fraction x time between shells (PHANTOM: 0.2)", lo=0.0,
                                    lo_open=True, group=INJECTION)),
     ("f_acc", float, setting(0.8, "accrete unconditionally inside f_acc x racc (PHANTOM: 0.8)", lo=0.0, hi=1.0,

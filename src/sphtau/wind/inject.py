@@ -2,12 +2,13 @@
 sink accretion by the four criteria of thesis §2.4.2.
 
 Shells. Each shell holds n = 10 (2q - 1)^2 + 2 particles on the icosahedral geodesic sphere of resolution q
-(:func:`sphtau.models.wind.geodesic_points`), turned by its own uniform random rotation
-(:func:`sphtau.models.wind.random_rotations`, seeded by ``(seed, shell index)``, so the sequence does not depend
-on when a shell is made). With PHANTOM's neighbour distance d_perp(q) on the unit sphere, shells are launched
-dr = w_ss d_perp R_inj apart, i.e. one shell every dt_shell = dr / v_launch, and each particle has the mass
-m = Mdot dt_shell / n (PHANTOM's ``init_resolution``): the cadence and the particle mass follow from Mdot, the
-launch velocity and the resolution.
+(:func:`sphtau.models.wind.geodesic_points`), turned by j x the Siess et al. (2022) angles of its resolution
+(``shell_rotation = "siess2022"``, the default, as the PHANTOM of the thesis: :func:`sphtau.models.wind.siess_rotation`)
+or by its own uniform random rotation (``"random"``: :func:`sphtau.models.wind.random_rotations`, seeded by
+``(seed, shell index)``); either way the sequence does not depend on when a shell is made. With PHANTOM's
+neighbour distance d_perp(q) on the unit sphere, shells are launched dr = w_ss d_perp R_inj apart, i.e. one shell
+every dt_shell = dr / v_launch, and each particle has the mass m = Mdot dt_shell / n (PHANTOM's
+``init_resolution``): the cadence and the particle mass follow from Mdot, the launch velocity and the resolution.
 
 Shell j is born at time j dt_shell at R_inj. Its state at age a = t - j dt_shell is that of the 1D stationary wind
 (:class:`Trajectory` of a :class:`sphtau.wind.WindSolution`: r(a), v(a), u(a), rho(a); t(r) = int dr / v). While
@@ -52,7 +53,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..validate import integer, number
-from ..models.wind import geodesic_points, neighbour_distance, random_rotations, shell_size
+from ..models.wind import (SHELL_ROTATIONS, geodesic_points, neighbour_distance, random_rotations, shell_size,
+                           siess_rotation)
 from ..sim.external import ExternalForce
 from ..sim.gravity import F_ACC
 from ..sim import blocksteps as blocks
@@ -82,7 +84,9 @@ class InjectionParams:
     r_inject : injection radius (from the source sink) [udist]; mdot [umass/utime]; v_launch [udist/utime].
     r_out : removal radius from the source [udist] (inf: none).
     fill_radius : at t = 0, fill the domain with free shells on the 1D solution out to this radius (0: none).
-    seed : seed of the shell rotations. dt_fraction : hydro step limit in units of dt_shell.
+    seed : seed of the shell rotations. shell_rotation : "siess2022" (shell j turned by j x the Siess et al. 2022
+    angles of the resolution; seed > 0 adds one seeded random rotation of the whole pattern) or "random" (a
+    seeded uniform rotation per shell). dt_fraction : hydro step limit in units of dt_shell.
     f_acc : unconditional-accretion fraction of racc. compact_fraction : see the module docstring.
     source : index of the sink that loses mass.
     """
@@ -96,6 +100,7 @@ class InjectionParams:
     r_out: float = math.inf
     fill_radius: float = 0.0
     seed: int = 0
+    shell_rotation: str = "siess2022"
     dt_fraction: float = DT_FRACTION
     f_acc: float = F_ACC
     compact_fraction: float = COMPACT_FRACTION
@@ -115,6 +120,8 @@ class InjectionParams:
         for name in ("resolution", "n_boundary", "seed", "source"):
             object.__setattr__(self, name, integer(f"injection.{name}", getattr(self, name), lo=0))
         shell_size(self.resolution)          # validates q
+        if self.shell_rotation not in SHELL_ROTATIONS:
+            raise InputError(f"injection.shell_rotation: expected one of {SHELL_ROTATIONS}, got {self.shell_rotation!r}")
         if self.n_boundary < 1:
             raise InputError(f"injection.n_boundary: at least one boundary shell is needed, got {self.n_boundary}")
 
@@ -255,11 +262,16 @@ class WindSimulation(Simulation):
 
     # ------------------------------------------------------------------------------------------- geometry
     def shell_directions(self, j: int) -> np.ndarray:
-        """Unit vectors (n, 3) of shell j: the geodesic sphere turned by the shell's random rotation."""
+        """Unit vectors (n, 3) of shell j: the geodesic sphere turned by the shell's rotation (``shell_rotation``)."""
         d = self._dirs.get(j)
         if d is None:
-            rng = np.random.default_rng([self.injection.seed, j + SEED_OFFSET])
-            rot = random_rotations(1, rng)[0]
+            inj = self.injection
+            if inj.shell_rotation == "random":
+                rot = random_rotations(1, np.random.default_rng([inj.seed, j + SEED_OFFSET]))[0]
+            else:
+                rot = siess_rotation(inj.resolution, j)
+                if inj.seed:
+                    rot = random_rotations(1, np.random.default_rng([inj.seed, SEED_OFFSET - 1]))[0] @ rot
             d = np.ascontiguousarray(self._geodesic @ rot.T)
             self._dirs[j] = d
         return d

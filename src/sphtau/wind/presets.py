@@ -101,7 +101,8 @@ def build_wind(cfg: WindConfig, params: HydroParams | None = None, units: UnitSy
                           v_launch=cfg.v_ini_km_s * KM_S / units.velocity, resolution=cfg.resolution,
                           shell_spacing=cfg.shell_spacing, n_boundary=cfg.n_boundary,
                           r_out=cfg.r_out_au * au if cfg.r_out_au > 0 else math.inf, fill_radius=cfg.fill_au * au,
-                          seed=cfg.seed, dt_fraction=cfg.dt_fraction, f_acc=cfg.f_acc)
+                          seed=cfg.seed, shell_rotation=cfg.shell_rotation, dt_fraction=cfg.dt_fraction,
+                          f_acc=cfg.f_acc)
     sol = wind_solution(cfg, params)
     traj = Trajectory(sol, units, params.gamma, params.mu)
     r_max = sol.r_out / AU_MSUN.udist
@@ -133,6 +134,7 @@ def restore_wind(sim):
     setup.pop("radiation_state", None)   # the radiation's own state (continue_from restores it)
     if setup.pop("wind_state", None) is None:
         raise InputError("restore_wind: the snapshot holds no wind_state (counters); cannot continue the wind")
+    setup.setdefault("shell_rotation", "random")   # snapshots from before the setting turned every shell randomly
     new = build_wind(WindConfig(**setup), sim.params, sim.units)
     new.continue_from(sim)
     return new

@@ -318,7 +318,8 @@ def snapshots(run_dir: Path, name: str) -> list[tuple[float, Path]]:
 def _check_same_setup(path: Path, cfg: WindConfig) -> None:
     from ...sim.snapshot import read_snapshot
 
-    setup = read_snapshot(path).aux.get("setup", {})
+    setup = dict(read_snapshot(path).aux.get("setup", {}))
+    setup.setdefault("shell_rotation", "random")     # as restore_wind reads a snapshot from before the setting
     want = cfg.to_dict()
     ignore = set() if cfg.attenuation else set(TRACER_KEYS)          # keys that do not change this run
     if not cfg.cooling:
