@@ -12,10 +12,12 @@ companion's radii come from a PHANTOM dump, the thesis does not list them):
 The **reproduction set** uses the thesis's prescriptions: T_dust = T_gas (Bowen of the gas temperature, PHANTOM's
 ``iget_tdust = 0``; the thesis's low-tau beam is gas "too hot to form dust"), HI cooling as the PHANTOM of the thesis
 (``excitation_HI`` without the Cen (1992) factor and without an upper cut-off, ``cooling_t_max`` = inf), each model
-with a twin of another shell-rotation seed (run-to-run noise of every measure). Deviations, labelled as such: the
-electron fraction of the cooling is capped at full ionisation (n_e/n_H <= 1; the thesis's Palla et al. fit was not,
-which overestimates the rate 10^2-10^3x at 3-6e4 K); shells are rotated randomly, not by the Siess et al. (2022,
-table 2) angles the thesis cites (their values are not available to this project).
+with a twin of another seed (the whole shell pattern turned once: run-to-run noise of every measure). Shells are
+turned by the Siess et al. (2022, table 2) angles of the resolution, as the PHANTOM of the thesis (``shell_rotation
+= "siess2022"``). Deviations, labelled as such: the electron fraction of the cooling is capped at full ionisation
+(n_e/n_H <= 1; the thesis's Palla et al. fit was not, which overestimates the rate 10^2-10^3x at 3-6e4 K); the base
+orientation of sphtau's geodesic sphere need not be PHANTOM's icosahedron's, so the shells follow the same rotation
+scheme, not necessarily the same points.
 The **extension set** is the same three models with the radiative dust temperature T_eff (W exp(-tau))^(1/4) (a
 later development), so that each effect is measured against its own reference.
 
