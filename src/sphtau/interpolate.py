@@ -134,7 +134,8 @@ def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau,
         val, ok = tau_on_ray(offsets, distance, tau, end, end_kind, cand[m], r)
         if not ok:
             continue
-        w = 1.0 / cdist[m] ** power
+        d = cdist[m]
+        w = 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power   # k = 2: the product (correctly rounded, = pow)
         num += w * val
         den += w
     if den > 0.0:
