@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..kernel import C_NORM, RADKERN, kernel_df, kernel_f
-from .neighbours import (NEIGH_CAP0, PAD_RTOL, active_leaves, cell_geometry, gather, gather_cell_grow,
+from .neighbours import (NEIGH_CAP0, PAD_RTOL, active_leaves, cell_geometry, gather_cell_grow, gather_grow,
                          images_unique, leaf_nodes)
 from .params import ALPHA_LOC_FACTOR
 
@@ -29,19 +29,6 @@ HSAFE = 1.1          # gather radius = RADKERN * h * HSAFE: h may grow 10% durin
 MAXITER = 100        # Newton-Raphson iterations before a particle is reported as not converged
 H_STEP_MAX = 2.0     # one Newton-Raphson step changes h by at most this factor (either way)
 TINY = 1e-300        # guard for 0/0 in the xi limiter
-
-
-@njit(cache=True)
-def _gather_grow(data, px, py, pz, radius, box_lo, box_len, periodic, idx, rx, ry, rz):
-    while True:
-        count = gather(data, px, py, pz, radius, 0.0, radius, box_lo, box_len, periodic, idx, rx, ry, rz)
-        if count <= idx.size:
-            return count, idx, rx, ry, rz
-        cap = 2 * count
-        idx = np.empty(cap, np.int64)
-        rx = np.empty(cap)
-        ry = np.empty(cap)
-        rz = np.empty(cap)
 
 
 @njit(cache=True)
@@ -94,7 +81,7 @@ def _neighbours(data, px, py, pz, radius, complete, ccount, cidx, cdx, cdy, cdz,
     (the candidate sphere minus the particle's offset), else with a query of its own."""
     if radius <= complete:
         return _filter(ccount, cidx, cdx, cdy, cdz, offx, offy, offz, radius, idx, rx, ry, rz)
-    return _gather_grow(data, px, py, pz, radius, box_lo, box_len, periodic, idx, rx, ry, rz)
+    return gather_grow(data, px, py, pz, radius, 0.0, radius, box_lo, box_len, periodic, idx, rx, ry, rz)
 
 
 @njit(parallel=True, cache=True)

@@ -206,11 +206,10 @@ def active_leaves(tree, leaves: np.ndarray, active: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def gather_sym(data, px, py, pz, radius, reach, box_lo, box_len, periodic, idx, rx, ry, rz):
-    """:func:`gather` with ``hfac = RADKERN`` (|x_b - p| < max(radius, 2 h_b): with radius = 2 h_a the force
-    neighbours), growing the buffers until every hit fits; returns (count, idx, rx, ry, rz)."""
+def gather_grow(data, px, py, pz, radius, hfac, reach, box_lo, box_len, periodic, idx, rx, ry, rz):
+    """:func:`gather`, growing the buffers until every hit fits; returns (count, idx, rx, ry, rz)."""
     while True:
-        count = gather(data, px, py, pz, radius, RADKERN, reach, box_lo, box_len, periodic, idx, rx, ry, rz)
+        count = gather(data, px, py, pz, radius, hfac, reach, box_lo, box_len, periodic, idx, rx, ry, rz)
         if count <= idx.size:
             return count, idx, rx, ry, rz
         cap = 2 * count
@@ -218,6 +217,13 @@ def gather_sym(data, px, py, pz, radius, reach, box_lo, box_len, periodic, idx, 
         rx = np.empty(cap)
         ry = np.empty(cap)
         rz = np.empty(cap)
+
+
+@njit(cache=True)
+def gather_sym(data, px, py, pz, radius, reach, box_lo, box_len, periodic, idx, rx, ry, rz):
+    """:func:`gather_grow` with ``hfac = RADKERN`` (|x_b - p| < max(radius, 2 h_b): with radius = 2 h_a the force
+    neighbours); returns (count, idx, rx, ry, rz)."""
+    return gather_grow(data, px, py, pz, radius, RADKERN, reach, box_lo, box_len, periodic, idx, rx, ry, rz)
 
 
 @njit(cache=True)
