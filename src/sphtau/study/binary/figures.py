@@ -13,13 +13,18 @@ from pathlib import Path
 import numpy as np
 
 from ...fields import slice_points, sph_density, sph_interpolate
-from ...units import KM_S
+from ...units import KM_S, YEAR
 from . import measure as sm
 
 TAU_DISPLAY_MAX = 5.0          # the companion's shadow (tau = inf) is drawn at this value
 PROFILE_POINTS = 600           # points along the x axis of the profiles
 DENSITY_RANGE = 1e-4           # log colour range of density images (max / min)
 DPI = 90
+
+
+def _t_yr(state) -> str:
+    """The state's time in years, for titles."""
+    return f"t = {state.time * state.units.utime / YEAR:.3g} yr"
 
 
 def _save(fig, path, left: float = 0.06) -> None:
@@ -113,7 +118,7 @@ def slices_figure(state: sm.State, path, extent: float, npix: int, title: str, c
             _mark_stars(ax, state, plane)
             ax.set_xlim(a0 - extent, a0 + extent)
             ax.set_ylim(b0 - extent, b0 + extent)
-    fig.suptitle(f"{title}, t = {state.time:.3g}", fontsize=11)
+    fig.suptitle(f"{title}, {_t_yr(state)}", fontsize=11)
     _save(fig, path)
     return str(path)
 
@@ -154,7 +159,7 @@ def profiles_figure(states: dict, path, r_max: float, title: str) -> str:
     axes[2].set_ylabel("T [K]")
     axes[2].set_xlabel("x [au] (through both stars; dotted: primary, companion)")
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"{title}, t = {st.time:.3g}", fontsize=11)
+    fig.suptitle(f"{title}, {_t_yr(st)}", fontsize=11)
     _save(fig, path, left=0.12)
     return str(path)
 
@@ -182,7 +187,7 @@ def side_by_side_figure(states: dict, path, extent: float, npix: int) -> str:
             ax = axes[row, col]
             _image(ax, imgs[label, plane], edges, "rho", ("x", "y") if plane == "xy" else ("x", "z"), norm=norm)
             _mark_stars(ax, st, plane)
-            ax.set_title(f"{label} ({plane}), t = {st.time:.3g}", fontsize=9)
+            ax.set_title(f"{label} ({plane}), {_t_yr(st)}", fontsize=9)
     _save(fig, path)
     return str(path)
 
