@@ -316,3 +316,48 @@ def test_thesis_table_reads_the_convergence_pair(study, tmp_path):
         bs.load_convergence([d], res.plan)
     with pytest.raises(InputError, match="does not exist"):
         bs.load_convergence([tmp_path / "none"], res.plan)
+
+
+def test_twins_from_a_seed_study_combine_from_the_summaries(study, tmp_path):
+    """Seed twins run as a study of their own (``seed = 1``, e.g. in another session) and attached afterwards from
+    the two study.json files alone (``tables_only``): the twin of the reference is the very run the study made
+    in-process (copied, not rerun), so its measurements and its morphology difference from the reference agree with
+    the in-process ones (the difference to 1e-3 dex: the stored images are rounded to that)."""
+    import shutil
+
+    res, out = study
+    twin_out = tmp_path / "seed1"
+    shutil.copytree(out / "runs" / "a1.00_thin_seed1_tgas", twin_out / "runs" / "a1.00_thin_seed1_tgas")
+    tw = bs.run_study("quick", twin_out, orbits=ORBITS, alphas=(), sets=("reproduction",), noise=False, seed=1,
+                      figures=False, progress=False)
+    rep_tw = tw.summary["sets"]["reproduction"]
+    assert [m["case"] for m in rep_tw["models"].values()] == ["a1.00_thin_seed1_tgas", "a1.00_att_seed1_tgas",
+                                                                "a1.00_att_cool_seed1_tgas"]
+    assert tw.summary["plan"]["seed"] == 1 and not rep_tw["twins"]
+    assert tw.summary["runs"]["a1.00_thin_seed1_tgas"]["segments"] == 1        # reused, not rerun
+    main = tmp_path / "main"
+    main.mkdir()
+    shutil.copy(out / "study.json", main / "study.json")
+    comb = bs.run_study("quick", main, orbits=ORBITS, tables_only=True, twins_from=twin_out).summary
+    rep = comb["sets"]["reproduction"]
+    mine = res.summary["sets"]["reproduction"]
+    assert set(rep["twins"]) == {"reference", "attenuated", "cooling"}
+    assert rep["twins"]["reference"]["spiral_contrast"] == mine["twins"]["reference"]["spiral_contrast"]
+    assert rep["noise_dex"]["reference"] == pytest.approx(mine["noise_dex"]["reference"], abs=1e-3)
+    assert all(math.isfinite(v) for v in rep["noise_dex"].values())
+    tables = (main / "study_tables.md").read_text()
+    assert "seed 1 from" in tables and json.loads((main / "study.json").read_text())["sets"]["reproduction"]["twins"]
+    with pytest.raises(InputError, match="same seed"):
+        bs.run_study("quick", main, orbits=ORBITS, tables_only=True, twins_from=main)
+    with pytest.raises(InputError, match="orbits"):
+        bs.run_study("quick", twin_out, orbits=ORBITS * 2, twins_from=main, progress=False)
+
+
+def test_stored_planes_round_trip():
+    img = np.log10(np.outer(np.linspace(1, 2, 6), np.linspace(1, 3, 6))) - 17.0
+    img[0, 0] = np.nan
+    back = sm.plane_from_stored(json.loads(json.dumps(sm.stored_plane(img))))
+    assert np.isnan(back[0, 0]) and np.nanmax(np.abs(back - img)) <= 0.5e-3 + 1e-12
+    assert sm.log_image_difference(img, img + 0.1, 1.0) == pytest.approx(0.1)
+    with pytest.raises(InputError, match="square"):
+        sm.log_image_difference(img, img[:3], 1.0)

@@ -84,6 +84,15 @@ def register(sub) -> None:
     st.add_argument("--convergence", default=None, metavar="DIRS",
                     help="comma-separated output folders of this study at other resolutions (the q +- 1 pair): "
                          "their reproduction set gives the convergence column of the thesis table")
+    st.add_argument("--seed", type=int, default=0,
+                    help="added to every run's shell-rotation seed: --seed 1 runs the seed twins of the "
+                         "reproduction set as a study of their own (default: %(default)s)")
+    st.add_argument("--twins", default=None, metavar="DIR",
+                    help="output folder of the same study run with another --seed: its reproduction set gives the "
+                         "seed twins (run-to-run noise) instead of running them here")
+    st.add_argument("--tables-only", action="store_true",
+                    help="run nothing: rewrite --out's study.json and study_tables.md with --convergence and "
+                         "--twins attached (combines studies run in separate sessions from their summaries)")
     st.add_argument("--out", default="binary_study", help="output folder (default: %(default)s)")
     add_threads_option(st, help="numba threads (default: all)")
     add_no_progress_option(st, help="no progress bars")
@@ -254,6 +263,7 @@ def study(args) -> int:
         res = run_study(args.level, args.out, alphas=alphas, edge=not args.no_edge, progress=not args.no_progress,
                         sets=sets, noise=not args.no_twins,
                         convergence=tuple(x for x in (args.convergence or "").split(",") if x.strip()),
+                        seed=args.seed, twins_from=args.twins, tables_only=args.tables_only,
                         resolution=args.resolution, orbits=args.orbits, tau_method=args.tau_method,
                         log=lambda line: print(line, file=sys.stderr, flush=True))
     except StudyInterrupted as exc:

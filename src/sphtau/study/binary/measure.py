@@ -30,6 +30,7 @@ ANNULUS_RADII = 6             # radii sampled in the annulus
 ANNULUS_AZIMUTHS = 72         # azimuths per radius (5 degrees)
 CONTRAST_PERCENTILES = (5.0, 95.0)   # robust azimuthal min / max of the density
 MORPH_PIXELS = 120            # orbital-plane image used by the morphology difference
+PLANE_DECIMALS = 3            # stored log10 images rounded to 1e-3 dex (differences of interest: >= 1e-2 dex)
 BEAM_RADIUS = 1.5             # beam/shadow measured on the sphere of this many companion distances from the primary
 BEAM_MAX_RADIUS = 0.85        # ... but at most this fraction of r_out
 BEAM_HALF_ANGLE = 40.0        # degrees: the map around the companion direction spans +-this in azimuth and elevation
@@ -245,18 +246,50 @@ def plane_image(state: State, extent: float, npix: int = MORPH_PIXELS) -> np.nda
     return orbital_plane_density(state, pts).reshape(npix, npix)
 
 
+def plane_log10(state: State, r_out: float) -> np.ndarray:
+    """log10 of the orbital-plane density image over [-r_out, r_out]^2 (MORPH_PIXELS^2) [g/cm^3], NaN where the
+    density is zero; cached on the state."""
+    key = f"_plane_log10_{r_out!r}"
+    if key not in state.__dict__:
+        img = plane_image(state, r_out)
+        with np.errstate(divide="ignore"):
+            state.__dict__[key] = np.where(img > 0, np.log10(np.where(img > 0, img, 1.0)), np.nan)
+    return state.__dict__[key]
+
+
+def stored_plane(log_img: np.ndarray) -> list:
+    """A plane_log10 image as JSON rows, rounded to PLANE_DECIMALS dex (None where empty): the study keeps it so
+    that runs of separate studies (seed twins, other sessions) can be compared without their snapshots."""
+    r = np.round(np.asarray(log_img, dtype=np.float64), PLANE_DECIMALS)
+    return [[None if not math.isfinite(v) else float(v) for v in row] for row in r]
+
+
+def plane_from_stored(rows) -> np.ndarray:
+    """The inverse of :func:`stored_plane` (NaN for None)."""
+    return np.array([[math.nan if v is None else float(v) for v in row] for row in rows], dtype=np.float64)
+
+
+def log_image_difference(la: np.ndarray, lb: np.ndarray, r_out: float) -> float:
+    """rms of la - lb [dex] over the pixels within r_out of the centre where both are finite (NaN if none); the
+    images span [-r_out, r_out]^2."""
+    la = np.asarray(la, dtype=np.float64)
+    lb = np.asarray(lb, dtype=np.float64)
+    if la.shape != lb.shape or la.ndim != 2 or la.shape[0] != la.shape[1]:
+        raise InputError(f"plane images: expected two equal square images, got {la.shape} and {lb.shape}")
+    n = la.shape[0]
+    edges = np.linspace(-r_out, r_out, n + 1)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    X, Y = np.meshgrid(mid, mid)
+    ok = np.isfinite(la) & np.isfinite(lb) & (X * X + Y * Y <= r_out * r_out)
+    if not ok.any():
+        return math.nan
+    return float(np.sqrt(np.mean((la[ok] - lb[ok]) ** 2)))
+
+
 def morphology_difference(a: State, b: State, r_out: float) -> float:
     """rms of log10(rho_a / rho_b) [dex] over the orbital-plane pixels within r_out (about the COM) where both
     densities are positive (NaN if none)."""
-    img_a = plane_image(a, r_out)
-    img_b = plane_image(b, r_out)
-    edges = np.linspace(-r_out, r_out, MORPH_PIXELS + 1)
-    mid = 0.5 * (edges[1:] + edges[:-1])
-    X, Y = np.meshgrid(mid, mid)
-    ok = (img_a > 0) & (img_b > 0) & (X * X + Y * Y <= r_out * r_out)
-    if not ok.any():
-        return math.nan
-    return float(np.sqrt(np.mean(np.log10(img_a[ok] / img_b[ok]) ** 2)))
+    return log_image_difference(plane_log10(a, r_out), plane_log10(b, r_out), r_out)
 
 
 # ---------------------------------------------------------------------------------------------- beam / shadow

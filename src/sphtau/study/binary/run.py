@@ -424,44 +424,103 @@ def _changed(pair_diff: float, c_thin: float, c_att: float, noise: float) -> boo
     return bool((math.isfinite(pair_diff) and pair_diff > lim) or dc > CONTRAST_CHANGE)
 
 
+def load_study(d, what: str) -> dict:
+    """The ``study.json`` of another output folder of this study (``what`` names the option, for errors)."""
+    path = Path(d) / "study.json"
+    if not path.exists():
+        raise InputError(f"{what}: {path} does not exist (run the study there first)")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{what}: {path} is not a study summary ({exc})") from None
+
+
+def _check_other(other: dict, path, plan: Plan, what: str, keys=("r_out_au", "orbits")) -> dict:
+    op = other.get("plan", {})
+    mine = {"r_out_au": plan.r_out, "orbits": plan.orbits, "resolution": plan.base.resolution}
+    for key in keys:
+        if not math.isclose(float(op.get(key, math.nan)), float(mine[key]), rel_tol=1e-9):
+            raise InputError(f"{what}: {path} ran {key} = {op.get(key)}, this study {mine[key]}: compare equal "
+                             "domains, durations and resolutions")
+    rep = other.get("sets", {}).get("reproduction")
+    if rep is None:
+        raise InputError(f"{what}: {path} holds no reproduction set")
+    return rep
+
+
 def load_convergence(dirs, plan: Plan) -> list[dict]:
     """The reproduction-set results of studies at other resolutions (their ``study.json`` in ``dirs``), for the
     convergence column: each must have run the same domain and duration. Returns [{resolution, dir, set}]."""
     out = []
     for d in dirs:
-        path = Path(d) / "study.json"
-        if not path.exists():
-            raise InputError(f"convergence: {path} does not exist (run the study at that resolution first)")
-        other = json.loads(path.read_text())
-        op = other.get("plan", {})
-        for key, mine in (("r_out_au", plan.r_out), ("orbits", plan.orbits)):
-            if not math.isclose(float(op.get(key, math.nan)), float(mine), rel_tol=1e-9):
-                raise InputError(f"convergence: {path} ran {key} = {op.get(key)}, this study {mine}: compare equal "
-                                 "domains and durations")
-        rep = other.get("sets", {}).get("reproduction")
-        if rep is None:
-            raise InputError(f"convergence: {path} holds no reproduction set")
-        out.append({"resolution": int(op["resolution"]), "dir": str(d), "set": rep})
+        other = load_study(d, "convergence")
+        rep = _check_other(other, d, plan, "convergence")
+        out.append({"resolution": int(other["plan"]["resolution"]), "dir": str(d), "set": rep})
     return out
+
+
+def load_twins(d, plan: Plan, seed: int) -> dict:
+    """The seed twins from another study folder ``d``: the same level, resolution, domain and duration run with
+    another shell-rotation seed (``--seed``). Returns {dir, seed, models: {key: measurements}, planes: {key: image
+    rows}} of its reproduction set."""
+    other = load_study(d, "twins")
+    rep = _check_other(other, d, plan, "twins", keys=("r_out_au", "orbits", "resolution"))
+    o_seed = int(other["plan"].get("seed", 0))
+    if o_seed == seed:
+        raise InputError(f"twins: {d} ran the same seed ({seed}) as this study; a twin study needs another --seed")
+    planes = other.get("planes", {})
+    models = {k: m for k, m in rep["models"].items() if m is not None}
+    missing = [m["case"] for m in models.values() if m["case"] not in planes]
+    if missing:
+        raise InputError(f"twins: {d}/study.json keeps no orbital-plane image of {', '.join(missing)} (made before "
+                         "the images were stored): re-measure it by running the study there again")
+    return {"dir": str(d), "seed": o_seed, "models": models,
+            "planes": {k: planes[m["case"]] for k, m in models.items()}}
+
+
+def attach_twins(summary: dict, twins: dict, r_out: float) -> None:
+    """Put the seed twins of another study (:func:`load_twins`) into the reproduction set of ``summary``: their
+    measurements and the morphology difference of each model from its twin (from the stored images)."""
+    rep = summary["sets"]["reproduction"]
+    planes = summary.get("planes", {})
+    rep["twins"] = {}
+    rep["noise_dex"] = {}
+    for k, m in rep["models"].items():
+        if m is None or k not in twins["models"]:
+            continue
+        rep["twins"][k] = twins["models"][k]
+        if m["case"] in planes:
+            rep["noise_dex"][k] = sm.log_image_difference(sm.plane_from_stored(planes[m["case"]]),
+                                                          sm.plane_from_stored(twins["planes"][k]), r_out)
+    rep["twins_from"] = {"dir": twins["dir"], "seed": twins["seed"]}
 
 
 def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge: bool = True,
               noise: bool = True, sets=tuple(SETS), figures: bool = True, progress: bool = True, log=None,
-              convergence=(), **plan_kw) -> StudyResult:
+              convergence=(), seed: int = 0, twins_from=None, tables_only: bool = False, **plan_kw) -> StudyResult:
     """Run the whole study (the reproduction and extension sets, the alpha sweep, the beam), write figures,
     ``study.json`` and ``study_tables.md`` into out_dir; continue existing runs there. ``alphas``: the sweep (None:
     the level's; () for none). ``noise``: the seed twins. ``sets``: which of SETS to run (a convergence run at
     another resolution may take the reproduction set alone). ``convergence``: output folders of the same study at
-    other resolutions (the q +- 1 pair), read for the convergence column of the thesis table. ``log``: callable
-    taking a line of text (progress)."""
+    other resolutions (the q +- 1 pair), read for the convergence column of the thesis table. ``seed``: added to
+    every run's shell-rotation seed (a study of seed twins: ``seed = 1`` runs the twins of the reproduction set).
+    ``twins_from``: the output folder of such a twin study; its reproduction set gives the seed twins (instead of
+    running them here). ``tables_only``: run nothing, read ``out_dir/study.json`` and rewrite it and
+    ``study_tables.md`` with ``convergence`` and ``twins_from`` (so studies run in separate sessions combine from
+    their committed summaries). ``log``: callable taking a line of text (progress)."""
     say = log or (lambda s: None)
     t_study = _time.perf_counter()
     sets = tuple(sets)
     unknown = [x for x in sets if x not in SETS]
     if unknown or not sets:
         raise InputError(f"sets: expected one or more of {', '.join(SETS)}, got {', '.join(sets) or 'none'}")
+    seed = integer("seed", seed, lo=0)
     plan = make_plan(level, **plan_kw)
+    if tables_only:
+        return rewrite_tables(Path(out_dir), convergence, twins_from)
     others = load_convergence(convergence, plan)       # checked before any run starts
+    twin_study = load_twins(twins_from, plan, seed) if twins_from else None
+    noise = noise and twin_study is None
     alphas = plan.alphas if alphas is None else tuple(float(a) for a in alphas)
     for a in alphas:
         if not 0.0 <= a <= 1.0:
@@ -471,23 +530,29 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     thresholds = {att: launch_threshold(replace(plan.base, attenuation=att)) for att in (False, True)}
     a_edge = edge_alpha(max(thresholds.values())) if (edge and alphas) else None
     sweep_alphas = list(alphas) + ([a_edge] if a_edge is not None and a_edge not in alphas else [])
+    def shift(c: Case) -> Case:          # the study's seed offset
+        return replace(c, seed=c.seed + seed) if seed else c
+
+    set_cases = {k: {m: shift(c) for m, c in SETS[k].items()} for k in SETS}
     cases: dict[str, Case] = {}          # run order: the models of the sets first, then the twins
     for set_name in sets:
-        for c in SETS[set_name].values():
+        for c in set_cases[set_name].values():
             cases[c.name] = c
     if noise and "reproduction" in sets:
         for key in plan.twins:
-            cases[twin(REPRODUCTION[key]).name] = twin(REPRODUCTION[key])
+            c = twin(set_cases["reproduction"][key])
+            cases[c.name] = c
     for a in sweep_alphas:
         for att in (False, True):
-            c = Case(a, att)
+            c = shift(Case(a, att))
             cases.setdefault(c.name, c)
     for mdot in plan.mdot_pairs:
         for att in (False, True):
-            c = Case(1.0, att, mdot_msun_yr=float(mdot))
+            c = shift(Case(1.0, att, mdot_msun_yr=float(mdot)))
             cases[c.name] = c
+    noise_case = shift(NOISE_CASE)
     if noise and (sweep_alphas or plan.mdot_pairs):
-        cases[NOISE_CASE.name] = NOISE_CASE
+        cases[noise_case.name] = noise_case
     say(f"binary study ({level}): q = {plan.base.resolution}, r_out = {plan.r_out} au, tau {plan.base.tau_method} "
         f"order {plan.base.tau_order} (start), t_end = {plan.t_end:.4g} ({plan.orbits:g} orbits of {plan.period:.4g});"
         f" {len(cases)} runs; launch threshold alpha = {thresholds[False]:.3f} (thin), {thresholds[True]:.3f} "
@@ -509,9 +574,11 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
         return sm.morphology_difference(states[a], states[b], plan.r_out) if a in states and b in states else math.nan
 
     results = {}
+    planes = {name: sm.stored_plane(sm.plane_log10(st, plan.r_out)) for name, st in states.items()}
     for set_name in sets:
-        models = SETS[set_name]
-        twins = {k: twin(c).name for k, c in models.items() if set_name == "reproduction" and k in plan.twins}
+        models = set_cases[set_name]
+        twins = {k: twin(c).name for k, c in models.items()
+                 if set_name == "reproduction" and k in plan.twins and noise}
         results[set_name] = {
             "title": SET_TITLES[set_name],
             "models": {k: meas.get(c.name) for k, c in models.items()},
@@ -520,7 +587,9 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
                                for a, b in (("reference", "attenuated"), ("attenuated", "cooling"))},
             "noise_dex": {k: morph(models[k].name, n) for k, n in twins.items()},
         }
-    noise_dex = morph(EXTENSION["reference"].name, NOISE_CASE.name)
+    if twin_study is not None and "reproduction" in results:
+        attach_twins({"sets": results, "planes": planes}, twin_study, plan.r_out)
+    noise_dex = morph(set_cases["extension"]["reference"].name, noise_case.name)
     if not math.isfinite(noise_dex) and "reproduction" in results:   # no sweep twin: the reproduction
         noise_dex = results["reproduction"]["noise_dex"].get("reference", math.nan)   # reference's (T_dust = T_gas)
 
@@ -542,16 +611,16 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
             row["changed"] = None
         return row
 
-    sweep = [pair_row(Case(a, False).name, Case(a, True).name, {"alpha": a, "edge": a == a_edge})
+    sweep = [pair_row(shift(Case(a, False)).name, shift(Case(a, True)).name, {"alpha": a, "edge": a == a_edge})
              for a in sweep_alphas]
-    pairs = [pair_row(Case(1.0, False, mdot_msun_yr=m).name, Case(1.0, True, mdot_msun_yr=m).name,
+    pairs = [pair_row(shift(Case(1.0, False, mdot_msun_yr=m)).name, shift(Case(1.0, True, mdot_msun_yr=m)).name,
                       {"alpha": 1.0, "mdot_msun_yr": m, "edge": False, "label": f"Mdot = {m:.0e} Msun/yr"})
              for m in plan.mdot_pairs]
     summary = {
         "level": level, "plan": {"resolution": plan.base.resolution, "r_out_au": plan.r_out,
                                  "fill_au": plan.base.fill_au, "n_boundary": plan.base.n_boundary,
                                  "tau_method": plan.base.tau_method, "tau_order": plan.base.tau_order,
-                                 "tau_tolerance": plan.base.tau_tolerance,
+                                 "tau_tolerance": plan.base.tau_tolerance, "seed": seed,
                                  "orbits": plan.orbits, "period_code": plan.period, "t_end_code": plan.t_end,
                                  "dt_output_code": plan.dt_output, "pixels": plan.pixels},
         "config": plan.base.to_dict(),
@@ -560,6 +629,7 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
         "sweep": sweep,
         "mdot_pairs": pairs,
         "runs": records, "answer": answer(sweep, a_edge, noise_dex, pairs), "mdot_scan_1d": mdot_scan(plan, plan.mdot_scan),
+        "planes": planes,
     }
     res = StudyResult(plan, out, summary)
     if figures:
@@ -567,7 +637,7 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
 
         res.figures = {}
         for set_name in sets:
-            models = SETS[set_name]
+            models = set_cases[set_name]
             prefix = "" if set_name == "reproduction" else "ext_"
             res.figures.update(sf.model_figures(plan, states, out, models, prefix=prefix,
                                                 titles={k: f"{MODEL_TITLES[k]}, {SET_TITLES[set_name].split(' (')[0]}"
@@ -578,3 +648,21 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     (out / "study.json").write_text(json.dumps(jsonable(summary), indent=1))
     (out / "study_tables.md").write_text(format_tables(summary))
     return res
+
+
+def rewrite_tables(out: Path, convergence=(), twins_from=None) -> StudyResult:
+    """``run_study(tables_only=True)``: ``out/study.json`` with the convergence pair and the seed twins of other
+    folders attached (checked as a run would check them), rewritten with ``study_tables.md``; nothing runs."""
+    summary = load_study(out, "tables")
+    p = summary["plan"]
+    plan = make_plan(summary["level"], resolution=int(p["resolution"]), orbits=float(p["orbits"]),
+                     r_out_au=float(p["r_out_au"]))
+    if convergence:
+        summary["convergence"] = load_convergence(convergence, plan)
+    if twins_from:
+        if "reproduction" not in summary.get("sets", {}):
+            raise InputError(f"twins: {out}/study.json holds no reproduction set to attach twins to")
+        attach_twins(summary, load_twins(twins_from, plan, int(p.get("seed", 0))), plan.r_out)
+    (out / "study.json").write_text(json.dumps(jsonable(summary), indent=1))
+    (out / "study_tables.md").write_text(format_tables(summary))
+    return StudyResult(plan, out, summary, dict(summary.get("figures", {})))

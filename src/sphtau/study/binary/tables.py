@@ -195,7 +195,9 @@ def format_tables(summary: dict) -> str:
     if rep:
         others = summary.get("convergence", [])
         lines += ["", "## Thesis chapter 4, figure by figure (reproduction set)", "",
-                  "Seed twin: the same model with another shell rotation (run-to-run noise); convergence: the "
+                  "Seed twin: the same model with another shell rotation (run-to-run noise"
+                  + (f", seed {rep['twins_from']['seed']} from {rep['twins_from']['dir']}" if rep.get("twins_from")
+                     else "") + "); convergence: the "
                   "largest difference from the value at the other resolutions ("
                   + (", ".join(f"q = {o['resolution']}" for o in others) or "none run") + ").", "",
                   "| Fig. | thesis | measure | value | seed twin | convergence | verdict |",
