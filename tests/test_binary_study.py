@@ -361,3 +361,38 @@ def test_stored_planes_round_trip():
     assert sm.log_image_difference(img, img + 0.1, 1.0) == pytest.approx(0.1)
     with pytest.raises(InputError, match="square"):
         sm.log_image_difference(img, img[:3], 1.0)
+
+
+def test_vr_history_follows_the_snapshots(study):
+    """The stationarity record of every run: one row of radial-velocity medians per snapshot, in time order, the
+    live count as in the snapshot; a run shorter than an orbit has no last-orbit drift; the tables list it."""
+    res, out = study
+    m = res.summary["sets"]["reproduction"]["models"]["reference"]
+    h = m["vr_history"]
+    snaps = res.summary["runs"]["a1.00_thin_tgas"]["snapshots"]
+    assert len(h["time_orbits"]) == len(h["v_r_km_s"]) == len(h["n_live"]) == len(snaps)
+    assert np.all(np.diff(h["time_orbits"]) > 0) and h["time_orbits"][-1] == pytest.approx(ORBITS, rel=1e-6)
+    assert h["n_live"][-1] == m["n_particles"]
+    finite = [v for row in h["v_r_km_s"] for v in row if math.isfinite(v)]   # NaN: no free gas in the bin yet
+    assert all(0 < v < 50 for v in finite) and sum(math.isfinite(v) for v in h["v_r_km_s"][-1]) >= 3
+    assert math.isnan(h["drift_last_orbit"])
+    assert "Median v_r [km/s] of the free gas, reference" in (out / "study_tables.md").read_text()
+
+
+def test_models_run_apart_and_gather(study, tmp_path):
+    """``models`` runs a subset of each set (one process per model, each in its own folder); gathered into one
+    folder's runs/, the measuring run finds every run done and reruns none."""
+    import shutil
+
+    res, out = study
+    with pytest.raises(InputError, match="models"):
+        bs.run_study("quick", tmp_path / "x", orbits=ORBITS, models=("shadow",), progress=False)
+    one = tmp_path / "one"
+    shutil.copytree(out / "runs" / "a1.00_att_tgas", one / "runs" / "a1.00_att_tgas")
+    r1 = bs.run_study("quick", one, orbits=ORBITS, alphas=(), sets=("reproduction",), noise=False,
+                      models=("attenuated",), figures=False, progress=False).summary
+    rep = r1["sets"]["reproduction"]
+    assert set(r1["runs"]) == {"a1.00_att_tgas"} and rep["models"]["reference"] is None
+    assert rep["models"]["attenuated"]["v_term_km_s"] == \
+        res.summary["sets"]["reproduction"]["models"]["attenuated"]["v_term_km_s"]
+    assert math.isnan(rep["morph_diff_dex"]["reference_vs_attenuated"])

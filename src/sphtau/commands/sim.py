@@ -81,6 +81,10 @@ def register(sub) -> None:
                     help="comma-separated model sets: reproduction (the thesis's prescriptions, T_dust = T_gas) "
                          "and/or extension (radiative T_dust) (default: %(default)s)")
     st.add_argument("--no-twins", action="store_true", help="skip the seed twins (e.g. for a convergence run)")
+    st.add_argument("--models", default="reference,attenuated,cooling",
+                    help="comma-separated models of each set to run (and their twins): separate processes may run "
+                         "one model each, in folders of their own, gathered into one folder's runs/ for the "
+                         "measuring run (default: %(default)s)")
     st.add_argument("--convergence", default=None, metavar="DIRS",
                     help="comma-separated output folders of this study at other resolutions (the q +- 1 pair): "
                          "their reproduction set gives the convergence column of the thesis table")
@@ -264,6 +268,7 @@ def study(args) -> int:
                         sets=sets, noise=not args.no_twins,
                         convergence=tuple(x for x in (args.convergence or "").split(",") if x.strip()),
                         seed=args.seed, twins_from=args.twins, tables_only=args.tables_only,
+                        models=tuple(x.strip() for x in args.models.split(",") if x.strip()),
                         resolution=args.resolution, orbits=args.orbits, tau_method=args.tau_method,
                         log=lambda line: print(line, file=sys.stderr, flush=True))
     except StudyInterrupted as exc:

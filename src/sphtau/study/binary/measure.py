@@ -44,6 +44,8 @@ SHELL_ELEVATIONS = (30.0, 45.0, 60.0)   # of r_out, at these elevations [deg] ab
 SHELL_SAMPLES = 120           # towards and away from the companion, sampled at this many radii each
 FLAT_BAND = (2.0, 0.9)        # v_r flatness: radial bins from FLAT_BAND[0] x separation to FLAT_BAND[1] x r_out
 FLAT_BINS = 8
+HISTORY_BAND = (0.1, 1.0)     # v_r history: radial bins from HISTORY_BAND[0] to HISTORY_BAND[1] x r_out ...
+HISTORY_BINS = 6              # ... this many (at r_out = 30 au: 3-7.5-12-...-30 au)
 TAU_BUILDUP_RADIUS = 1.5      # tau build-up: the fraction of tau(r_out) reached by this many separations
 LAUNCH_SHELL = 1.5            # ... measured in the shell [r_check, LAUNCH_SHELL r_check]
 LAUNCH_FRACTION = 0.3         # an SPH wind "launches" if its band mass flux exceeds this fraction of Mdot
@@ -422,6 +424,43 @@ def vr_flatness(state: State, r_out: float) -> dict:
     ok = [v for v in med if math.isfinite(v) and v > 0]
     spread = max(ok) / min(ok) - 1.0 if len(ok) >= 2 else math.nan
     return {"spread": float(spread), "v_r_km_s": med, "edges_au": edges.tolist()}
+
+
+def vr_history(paths, r_out: float, period: float) -> dict:
+    """Is the flow through the box stationary? At every snapshot in ``paths``: the median radial velocity [km/s]
+    (from the primary) of the free gas in HISTORY_BINS radial bins between HISTORY_BAND[0] and HISTORY_BAND[1]
+    r_out, and the live particle count. A run filled at t = 0 with the single star's 1D wind (``fill_au``) has
+    swept that initial state out of a bin only when the medians there stop changing. Read straight from the
+    snapshots (no tau). Returns {time_orbits, edges_au, v_r_km_s (snapshots x bins), n_live, drift_last_orbit}:
+    the drift is max over bins of |v(t_end) / v(t_end - 1 orbit) - 1| (NaN for runs shorter than an orbit)."""
+    from ...sim.snapshot import read_snapshot
+    from ...units import KM_S
+
+    edges = np.linspace(HISTORY_BAND[0] * r_out, HISTORY_BAND[1] * r_out, HISTORY_BINS + 1)
+    times, rows, counts = [], [], []
+    for p in paths:
+        sim = read_snapshot(p)
+        g = sim.gas
+        free = (g.h > 0) & ~np.asarray(sim.aux["wind_boundary"], dtype=bool)
+        d = g.x[free] - sim.sinks.x[0]
+        r = np.sqrt(np.einsum("ij,ij->i", d, d))
+        vr = np.einsum("ij,ij->i", g.v[free] - sim.sinks.v[0], d) / np.where(r > 0, r, 1.0)
+        idx = np.digitize(r, edges) - 1
+        row = []
+        for k in range(HISTORY_BINS):
+            sel = idx == k
+            row.append(float(np.median(vr[sel])) * sim.units.velocity / KM_S if sel.sum() >= 10 else math.nan)
+        times.append(float(sim.time) / period)
+        rows.append(row)
+        counts.append(int(g.n_live))
+    drift = math.nan
+    if times and times[-1] - times[0] >= 1.0 - 1e-9:
+        j = int(np.argmin(np.abs(np.asarray(times) - (times[-1] - 1.0))))
+        a, b = np.asarray(rows[j]), np.asarray(rows[-1])
+        ok = np.isfinite(a) & np.isfinite(b) & (a > 0)
+        drift = float(np.max(np.abs(b[ok] / a[ok] - 1.0))) if ok.any() else math.nan
+    return {"time_orbits": times, "edges_au": edges.tolist(), "v_r_km_s": rows, "n_live": counts,
+            "drift_last_orbit": drift}
 
 
 def tau_buildup(state: State, r_out: float) -> dict:

@@ -412,6 +412,7 @@ def _measure(plan: Plan, case: Case, record: dict, state: sm.State, launch: dict
     out["vr_flatness"] = sm.vr_flatness(state, r_out)
     out["tau_buildup"] = sm.tau_buildup(state, r_out)
     out["companion_disc"] = sm.companion_disc(state)
+    out["vr_history"] = sm.vr_history(record["snapshots"], r_out, plan.period)
     if state.attenuated:
         out["beam"] = sm.beam_measure(state, r_out)
         out["beam_gas_T"] = sm.beam_measure(sm.gas_temperature_opacity(state), r_out)
@@ -497,7 +498,8 @@ def attach_twins(summary: dict, twins: dict, r_out: float) -> None:
 
 def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge: bool = True,
               noise: bool = True, sets=tuple(SETS), figures: bool = True, progress: bool = True, log=None,
-              convergence=(), seed: int = 0, twins_from=None, tables_only: bool = False, **plan_kw) -> StudyResult:
+              convergence=(), seed: int = 0, twins_from=None, tables_only: bool = False,
+              models=MODEL_KEYS, **plan_kw) -> StudyResult:
     """Run the whole study (the reproduction and extension sets, the alpha sweep, the beam), write figures,
     ``study.json`` and ``study_tables.md`` into out_dir; continue existing runs there. ``alphas``: the sweep (None:
     the level's; () for none). ``noise``: the seed twins. ``sets``: which of SETS to run (a convergence run at
@@ -507,7 +509,10 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     ``twins_from``: the output folder of such a twin study; its reproduction set gives the seed twins (instead of
     running them here). ``tables_only``: run nothing, read ``out_dir/study.json`` and rewrite it and
     ``study_tables.md`` with ``convergence`` and ``twins_from`` (so studies run in separate sessions combine from
-    their committed summaries). ``log``: callable taking a line of text (progress)."""
+    their committed summaries). ``models``: which of MODEL_KEYS of each set to run (and their twins): separate
+    processes may run the models of one study side by side, each in its own output folder, whose run folders are
+    then gathered in one (``runs/<name>`` moves as it is) for the measuring run. ``log``: callable taking a line of
+    text (progress)."""
     say = log or (lambda s: None)
     t_study = _time.perf_counter()
     sets = tuple(sets)
@@ -515,6 +520,10 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     if unknown or not sets:
         raise InputError(f"sets: expected one or more of {', '.join(SETS)}, got {', '.join(sets) or 'none'}")
     seed = integer("seed", seed, lo=0)
+    models = tuple(models)
+    bad = [m for m in models if m not in MODEL_KEYS]
+    if bad or not models:
+        raise InputError(f"models: expected one or more of {', '.join(MODEL_KEYS)}, got {', '.join(bad) or 'none'}")
     plan = make_plan(level, **plan_kw)
     if tables_only:
         return rewrite_tables(Path(out_dir), convergence, twins_from)
@@ -533,13 +542,13 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     def shift(c: Case) -> Case:          # the study's seed offset
         return replace(c, seed=c.seed + seed) if seed else c
 
-    set_cases = {k: {m: shift(c) for m, c in SETS[k].items()} for k in SETS}
+    set_cases = {k: {m: shift(c) for m, c in SETS[k].items() if m in models} for k in SETS}
     cases: dict[str, Case] = {}          # run order: the models of the sets first, then the twins
     for set_name in sets:
         for c in set_cases[set_name].values():
             cases[c.name] = c
     if noise and "reproduction" in sets:
-        for key in plan.twins:
+        for key in (k for k in plan.twins if k in models):
             c = twin(set_cases["reproduction"][key])
             cases[c.name] = c
     for a in sweep_alphas:
@@ -583,13 +592,14 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
             "title": SET_TITLES[set_name],
             "models": {k: meas.get(c.name) for k, c in models.items()},
             "twins": {k: meas.get(n) for k, n in twins.items()},
-            "morph_diff_dex": {f"{a}_vs_{b}": morph(models[a].name, models[b].name)
-                               for a, b in (("reference", "attenuated"), ("attenuated", "cooling"))},
+            "morph_diff_dex": {f"{a}_vs_{b}": morph(models[a].name, models[b].name) if a in models and b in models
+                               else math.nan for a, b in (("reference", "attenuated"), ("attenuated", "cooling"))},
             "noise_dex": {k: morph(models[k].name, n) for k, n in twins.items()},
         }
     if twin_study is not None and "reproduction" in results:
         attach_twins({"sets": results, "planes": planes}, twin_study, plan.r_out)
-    noise_dex = morph(set_cases["extension"]["reference"].name, noise_case.name)
+    ext_ref = set_cases["extension"].get("reference")
+    noise_dex = morph(ext_ref.name, noise_case.name) if ext_ref else math.nan
     if not math.isfinite(noise_dex) and "reproduction" in results:   # no sweep twin: the reproduction
         noise_dex = results["reproduction"]["noise_dex"].get("reference", math.nan)   # reference's (T_dust = T_gas)
 

@@ -177,8 +177,8 @@ def format_tables(summary: dict) -> str:
     for set_name, st in summary["sets"].items():
         lines += ["", f"## Models, {st['title']} (thesis §4.1-4.3)", "",
                   "| model | v_term [km/s] | Mdot(R_out) [Msun/yr] | Mdot band [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
-                  "spiral contrast | tau_max | near companion: N, T [K], kappa | wall [s] | steps |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "spiral contrast | tau_max | near companion: N, T [K], kappa | v_r drift, last orbit | wall [s] | "
+                  "steps |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = [(k, m) for k, m in st["models"].items()] + [(f"{k} (seed twin)", m) for k, m in st["twins"].items()]
         for k, m in rows:
             if m is None:
@@ -186,11 +186,26 @@ def format_tables(summary: dict) -> str:
             lines.append(f"| {k} | {_f(m['v_term_km_s'], '.2f')} | {_f(m['mdot_out_msun_yr'])} | "
                          f"{_f(m['mdot_band_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
                          f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {_region(m)} | "
+                         f"{_f(_path(m, ('vr_history', 'drift_last_orbit')), '.1%')} | "
                          f"{_f(m['wall_s'], '.0f')} | {m['steps']} |")
         diffs = ", ".join(f"{k.replace('_', ' ')} {_f(v)} dex" for k, v in st["morph_diff_dex"].items())
         noise = ", ".join(f"{k} {_f(v)} dex" for k, v in st["noise_dex"].items()) or "no twins run"
         lines += ["", f"Morphology difference (rms log10 density ratio, orbital plane, r < R_out): {diffs}; "
-                      f"seed noise (model vs its twin): {noise}"]
+                      f"seed noise (model vs its twin): {noise}. v_r drift: the largest change of the median "
+                      "radial velocity in radial bins over the last orbit (the flow is stationary where it is small)"]
+        for k, m in st["models"].items():
+            h = (m or {}).get("vr_history")
+            if not h or not h["time_orbits"]:
+                continue
+            e = h["edges_au"]
+            lines += ["", f"Median v_r [km/s] of the free gas, {k}, by radius [au]:", "",
+                      "| t [orbits] | N live | " + " | ".join(f"{a:.3g}-{b:.3g}" for a, b in zip(e[:-1], e[1:])) + " |",
+                      "|---|---|" + "---|" * (len(e) - 1)]
+            step = max(1, len(h["time_orbits"]) // 6)
+            picks = sorted(set(range(0, len(h["time_orbits"]), step)) | {len(h["time_orbits"]) - 1})
+            for i in picks:
+                lines.append(f"| {h['time_orbits'][i]:.2f} | {h['n_live'][i]} | "
+                             + " | ".join(_f(v, ".1f") for v in h["v_r_km_s"][i]) + " |")
     rep = summary["sets"].get("reproduction")
     if rep:
         others = summary.get("convergence", [])
