@@ -392,7 +392,7 @@ def test_models_run_apart_and_gather(study, tmp_path):
     r1 = bs.run_study("quick", one, orbits=ORBITS, alphas=(), sets=("reproduction",), noise=False,
                       models=("attenuated",), figures=False, progress=False).summary
     rep = r1["sets"]["reproduction"]
-    assert set(r1["runs"]) == {"a1.00_att_tgas"} and rep["models"]["reference"] is None
+    assert set(r1["runs"]) == {"a1.00_att_tgas"} and set(rep["models"]) == {"attenuated"}
     assert rep["models"]["attenuated"]["v_term_km_s"] == \
         res.summary["sets"]["reproduction"]["models"]["attenuated"]["v_term_km_s"]
     assert math.isnan(rep["morph_diff_dex"]["reference_vs_attenuated"])

@@ -154,7 +154,8 @@ def thesis_rows(st: dict, kappa_max: float, others: list[dict] = ()) -> list[tup
         elif rule == "low_kappa":
             ok = v < LOW_KAPPA * kappa_max
         elif rule == "disc":
-            d = _path(st["models"].get(model), ("companion_disc",)) or {}
+            d = _path(st["models"].get(model), ("companion_disc",))
+            d = d if isinstance(d, dict) else {}          # the model was not run here
             ok = bool(d.get("n", 0) >= DISC_N and _num(d.get("aspect")) < DISC_ASPECT and v > DISC_V)
             measure = f"{measure}; N = {d.get('n', '-')}, aspect {_f(_num(d.get('aspect')), '.2f')}"
         else:
