@@ -396,3 +396,22 @@ def test_models_run_apart_and_gather(study, tmp_path):
     assert rep["models"]["attenuated"]["v_term_km_s"] == \
         res.summary["sets"]["reproduction"]["models"]["attenuated"]["v_term_km_s"]
     assert math.isnan(rep["morph_diff_dex"]["reference_vs_attenuated"])
+    ref = tmp_path / "ref"               # the reference measured in another folder (another session, say) ...
+    shutil.copytree(out / "runs" / "a1.00_thin_tgas", ref / "runs" / "a1.00_thin_tgas")
+    bs.run_study("quick", ref, orbits=ORBITS, alphas=(), sets=("reproduction",), noise=False,
+                 models=("reference",), figures=False, progress=False)
+    with pytest.raises(InputError, match="tables"):
+        bs.run_study("quick", one, orbits=ORBITS, gather_from=[ref], progress=False)
+    comb = bs.run_study("quick", one, orbits=ORBITS, tables_only=True, gather_from=[ref]).summary
+    rep = comb["sets"]["reproduction"]        # ... joins from the summaries alone
+    mine = res.summary["sets"]["reproduction"]
+    assert set(rep["models"]) == {"reference", "attenuated"} and set(comb["runs"]) == {"a1.00_thin_tgas",
+                                                                                       "a1.00_att_tgas"}
+    assert rep["morph_diff_dex"]["reference_vs_attenuated"] == pytest.approx(
+        mine["morph_diff_dex"]["reference_vs_attenuated"], abs=1e-3)
+    assert "| reference |" in (one / "study_tables.md").read_text()
+    twin_like = json.loads((ref / "study.json").read_text())
+    twin_like["plan"]["seed"] = 1
+    (ref / "study.json").write_text(json.dumps(twin_like))
+    with pytest.raises(InputError, match="seed"):
+        bs.run_study("quick", one, orbits=ORBITS, tables_only=True, gather_from=[ref])

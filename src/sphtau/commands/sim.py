@@ -97,6 +97,9 @@ def register(sub) -> None:
     st.add_argument("--tables-only", action="store_true",
                     help="run nothing: rewrite --out's study.json and study_tables.md with --convergence and "
                          "--twins attached (combines studies run in separate sessions from their summaries)")
+    st.add_argument("--gather", default=None, metavar="DIRS",
+                    help="with --tables-only: comma-separated folders of the same study (level, resolution, seed) "
+                         "that ran other --models; their measurements join --out's tables")
     st.add_argument("--out", default="binary_study", help="output folder (default: %(default)s)")
     add_threads_option(st, help="numba threads (default: all)")
     add_no_progress_option(st, help="no progress bars")
@@ -269,6 +272,7 @@ def study(args) -> int:
                         convergence=tuple(x for x in (args.convergence or "").split(",") if x.strip()),
                         seed=args.seed, twins_from=args.twins, tables_only=args.tables_only,
                         models=tuple(x.strip() for x in args.models.split(",") if x.strip()),
+                        gather_from=tuple(x for x in (args.gather or "").split(",") if x.strip()),
                         resolution=args.resolution, orbits=args.orbits, tau_method=args.tau_method,
                         log=lambda line: print(line, file=sys.stderr, flush=True))
     except StudyInterrupted as exc:

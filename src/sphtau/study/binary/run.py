@@ -499,7 +499,7 @@ def attach_twins(summary: dict, twins: dict, r_out: float) -> None:
 def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge: bool = True,
               noise: bool = True, sets=tuple(SETS), figures: bool = True, progress: bool = True, log=None,
               convergence=(), seed: int = 0, twins_from=None, tables_only: bool = False,
-              models=MODEL_KEYS, **plan_kw) -> StudyResult:
+              models=MODEL_KEYS, gather_from=(), **plan_kw) -> StudyResult:
     """Run the whole study (the reproduction and extension sets, the alpha sweep, the beam), write figures,
     ``study.json`` and ``study_tables.md`` into out_dir; continue existing runs there. ``alphas``: the sweep (None:
     the level's; () for none). ``noise``: the seed twins. ``sets``: which of SETS to run (a convergence run at
@@ -511,8 +511,9 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     ``study_tables.md`` with ``convergence`` and ``twins_from`` (so studies run in separate sessions combine from
     their committed summaries). ``models``: which of MODEL_KEYS of each set to run (and their twins): separate
     processes may run the models of one study side by side, each in its own output folder, whose run folders are
-    then gathered in one (``runs/<name>`` moves as it is) for the measuring run. ``log``: callable taking a line of
-    text (progress)."""
+    then gathered in one (``runs/<name>`` moves as it is) for the measuring run, or, with ``tables_only``,
+    ``gather_from`` merges their summaries (runs of separate sessions, whose snapshots are gone). ``log``: callable
+    taking a line of text (progress)."""
     say = log or (lambda s: None)
     t_study = _time.perf_counter()
     sets = tuple(sets)
@@ -525,8 +526,10 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     if bad or not models:
         raise InputError(f"models: expected one or more of {', '.join(MODEL_KEYS)}, got {', '.join(bad) or 'none'}")
     plan = make_plan(level, **plan_kw)
+    if gather_from and not tables_only:
+        raise InputError("gather: merging other folders' summaries needs tables_only (--tables-only)")
     if tables_only:
-        return rewrite_tables(Path(out_dir), convergence, twins_from)
+        return rewrite_tables(Path(out_dir), convergence, twins_from, gather_from)
     others = load_convergence(convergence, plan)       # checked before any run starts
     twin_study = load_twins(twins_from, plan, seed) if twins_from else None
     noise = noise and twin_study is None
@@ -660,13 +663,56 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     return res
 
 
-def rewrite_tables(out: Path, convergence=(), twins_from=None) -> StudyResult:
-    """``run_study(tables_only=True)``: ``out/study.json`` with the convergence pair and the seed twins of other
-    folders attached (checked as a run would check them), rewritten with ``study_tables.md``; nothing runs."""
+def gather(summary: dict, dirs, plan: Plan) -> None:
+    """Merge into ``summary`` the models that other folders of the same study (level, resolution, domain,
+    duration and seed: e.g. one model per process or per session, ``models``) measured and ``summary`` lacks:
+    their measurements, run records and orbital-plane images; the morphology differences between the models are
+    recomputed from the images."""
+    mine = summary["plan"]
+    for d in dirs:
+        other = load_study(d, "gather")
+        _check_other(other, d, plan, "gather", keys=("r_out_au", "orbits", "resolution"))
+        op = other["plan"]
+        if other.get("level") != summary.get("level") or int(op.get("seed", 0)) != int(mine.get("seed", 0)):
+            raise InputError(f"gather: {d} ran level {other.get('level')} with seed {op.get('seed', 0)}, this "
+                             f"folder level {summary.get('level')} with seed {mine.get('seed', 0)}: gather runs of "
+                             "one study only (seed twins: --twins)")
+        for set_name, st in other.get("sets", {}).items():
+            dest = summary["sets"].setdefault(set_name, {**st, "models": {}, "twins": {}, "noise_dex": {},
+                                                         "morph_diff_dex": {}})
+            for part in ("models", "twins"):
+                for k, m in st.get(part, {}).items():
+                    if m is not None and dest[part].get(k) is None:
+                        dest[part][k] = m
+                        summary.setdefault("runs", {})[m["case"]] = other.get("runs", {}).get(m["case"])
+                        if m["case"] in other.get("planes", {}):
+                            summary.setdefault("planes", {})[m["case"]] = other["planes"][m["case"]]
+    planes = summary.get("planes", {})
+
+    def diff(a, b):
+        if a is None or b is None or a["case"] not in planes or b["case"] not in planes:
+            return math.nan
+        return sm.log_image_difference(sm.plane_from_stored(planes[a["case"]]),
+                                       sm.plane_from_stored(planes[b["case"]]), plan.r_out)
+
+    for st in summary["sets"].values():
+        ms = st["models"]
+        st["morph_diff_dex"] = {f"{a}_vs_{b}": diff(ms.get(a), ms.get(b))
+                                for a, b in (("reference", "attenuated"), ("attenuated", "cooling"))}
+        st["noise_dex"] = {k: diff(ms.get(k), t) for k, t in st.get("twins", {}).items() if t is not None}
+    summary["gathered_from"] = [str(d) for d in dirs]
+
+
+def rewrite_tables(out: Path, convergence=(), twins_from=None, gather_from=()) -> StudyResult:
+    """``run_study(tables_only=True)``: ``out/study.json`` with the models of other folders of the same study
+    gathered in (:func:`gather`), the convergence pair and the seed twins of other folders attached (checked as a
+    run would check them), rewritten with ``study_tables.md``; nothing runs."""
     summary = load_study(out, "tables")
     p = summary["plan"]
     plan = make_plan(summary["level"], resolution=int(p["resolution"]), orbits=float(p["orbits"]),
                      r_out_au=float(p["r_out_au"]))
+    if gather_from:
+        gather(summary, gather_from, plan)
     if convergence:
         summary["convergence"] = load_convergence(convergence, plan)
     if twins_from:
