@@ -38,7 +38,11 @@ Levels (all runs of a level end at the same time, so the models are compared at 
 * ``default``: q = 5 (812, PHANTOM's default), PHANTOM's 5 boundary shells, r_out = 30 au (one spiral winding,
   v_inf P ~ 30 au, inside) filled with the 1D solution at t = 0 (``fill_au``), 3 orbits, the reproduction and
   extension sets only (the sweep on request: ``alphas``).
-  Every level runs the wind's default hydro (individual timesteps) and ray order from ``tau_tolerance`` (auto).
+  Every level runs the wind's default hydro (individual timesteps). The reproduction set traces at the level's
+  ``tau_order`` throughout (``tau_tolerance = 0``; the default level's 5 is the thesis's order); the extension set
+  and the sweep choose the order from ``tau_tolerance`` (auto). Measured: with T_dust = T_gas the wind is nearly
+  dust-free (median tau ~1e-4 at 1-2 orbits), where a relative tolerance on tau drives the auto order to 7 (16x
+  the rays of order 5; the tracer then took ~3/4 of the run's wall) for a force that exp(-tau) changes by 1e-4.
   Measured run times of each level: docs/benchmarks.md, "Binary study run times".
 
 The number of boundary shells is chosen per level so that the boundary zone (the shells held on the 1D solution,
@@ -112,6 +116,7 @@ class Case:
     mdot_msun_yr: float = 0.0           # Msun/yr: mass-loss rate (0: the plan's, Table 4.1)
     dust_temperature: str = "radiative"  # "gas": T_dust = T_gas (PHANTOM's iget_tdust = 0, the thesis's runs)
     cooling_cen: bool = False           # the Cen (1992) factor in the HI rate (false: as the thesis's PHANTOM)
+    fixed_order: bool = False           # trace at the level's tau_order throughout (tau_tolerance = 0), as the thesis
 
     @property
     def name(self) -> str:
@@ -132,10 +137,11 @@ class Case:
 
 
 MODEL_KEYS = ("reference", "attenuated", "cooling")
-# the thesis's runs: T_dust = T_gas, HI cooling without the Cen factor and without an upper cut-off
+# the thesis's runs: T_dust = T_gas, HI cooling without the Cen factor and without an upper cut-off, the ray
+# tracer at one fixed order (the thesis: order 5, the default level's)
 REPRODUCTION = {"reference": Case(1.0, False, dust_temperature="gas"),
-                "attenuated": Case(1.0, True, dust_temperature="gas"),
-                "cooling": Case(1.0, True, True, dust_temperature="gas")}
+                "attenuated": Case(1.0, True, dust_temperature="gas", fixed_order=True),
+                "cooling": Case(1.0, True, True, dust_temperature="gas", fixed_order=True)}
 # the same with the radiative dust temperature (an extension of the thesis)
 EXTENSION = {"reference": Case(1.0, False), "attenuated": Case(1.0, True), "cooling": Case(1.0, True, True)}
 SETS = {"reproduction": REPRODUCTION, "extension": EXTENSION}
@@ -177,6 +183,8 @@ class Plan:
             extra["mdot_msun_yr"] = float(case.mdot_msun_yr)
         if case.dust_temperature != "radiative":
             extra["dust_temperature"] = case.dust_temperature
+        if case.fixed_order and case.attenuation:
+            extra["tau_tolerance"] = 0.0
         return replace(self.base, alpha=float(case.alpha), attenuation=bool(case.attenuation),
                        cooling=bool(case.cooling), seed=int(case.seed), **extra)
 
