@@ -226,13 +226,17 @@ def test_case_names_and_configs():
 
 def test_the_default_level_is_the_issue_15_resolution():
     """default: PHANTOM's q = 5 with its 5 boundary shells, r_out = 30 au filled at t = 0, 3 orbits, the reproduction
-    set with a twin of every model and the extension set, no sweep unless asked; every run on individual timesteps."""
+    set with a twin of every model and the extension set, no sweep unless asked; every run on individual timesteps;
+    the reproduction set at fixed order 5, the extension set with the adaptive order."""
     plan = bs.make_plan("default")
     b = plan.base
     assert (b.resolution, b.n_boundary, b.r_out_au, b.fill_au, plan.orbits) == (5, 5, 30.0, 30.0, 3.0)
     assert plan.twins == bs.MODEL_KEYS and plan.alphas == () and plan.mdot_pairs == ()
     raw = bs.run_config_dict(plan, bs.REPRODUCTION["attenuated"])
-    assert raw["hydro"]["individual_timesteps"] is True and raw["setup"]["tau_tolerance"] > 0
+    # the reproduction set traces at the thesis's fixed order 5; the extension set adapts the order
+    assert raw["hydro"]["individual_timesteps"] is True and raw["setup"]["tau_tolerance"] == 0
+    assert raw["setup"]["tau_order"] == 5
+    assert bs.run_config_dict(plan, bs.EXTENSION["attenuated"])["setup"]["tau_tolerance"] > 0
 
 
 def test_edge_on_shells_and_radial_velocity_measures():
