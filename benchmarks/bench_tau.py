@@ -11,6 +11,9 @@ while ``api.uses_reads``, exact otherwise).
 binary_wind shells of 12,252 particles, no spiral, Mdot 5e-7 Msun/yr, 7 km/s, kappa = Bowen of the optically thin
 diluted-flux dust temperature, companion 0.1 au at 4 au). --threads 1 --clock cpu measures process CPU time on one
 thread (the honest number on a shared machine). --dump PATH adds a PHANTOM dump (sinks 1 and 2: star, companion).
+--breakdown adds where each row's time goes: the Python-level stages of the trace and the interpolation (module
+functions wrapped with timers of the chosen clock; ``STAGES``), e.g. ``ovl`` the overlap search of sampled rays,
+``sweep`` their integration, ``query``/``groups``/``reads`` the read-radii path, ``interp`` the interpolation.
 Run:  python benchmarks/bench_tau.py [--sizes 1e4,1e5,1e6] [--orders 3,4,5,6,7] [--methods outward,exact,exact-pts]
       python benchmarks/bench_tau.py --sizes "" --smooth-wind 1e6 --dump tests/data/windbin_00004 --orders 3,4,5,6 \
           --methods exact-auto --threads 1 --clock cpu --repeat 3
@@ -37,6 +40,34 @@ from sphtau.tree import build_tree
 CLOCK = time.perf_counter
 SMOOTH_SHELL = 12_252     # particles per shell of the smooth wind (10 (2q - 1)^2 + 2 nearest 12,000)
 SMOOTH_R_OUT = 20.0       # au
+
+
+# (label, module, function) of the stages --breakdown times; each is called from Python, once or a few times per trace
+STAGES = (("ovl", "sphtau.integrate.sweep", "find_overlaps_and_members"),
+          ("sweep", "sphtau.integrate.sweep", "_trace_block"),
+          ("query", "sphtau.interpolate", "query_radii"),
+          ("groups", "sphtau.integrate.reads", "read_groups"),
+          ("reads", "sphtau.integrate.reads", "_trace_reads"),
+          ("shadow", "sphtau.api", "in_shadow"),
+          ("interp", "sphtau.api", "interpolate_to_points"))
+STAGE_TIMES: dict = {}
+
+
+def time_stages():
+    """Wrap the STAGES with timers adding to STAGE_TIMES (clear it before each timing)."""
+    import importlib
+
+    for label, mod_name, fname in STAGES:
+        mod = importlib.import_module(mod_name)
+        f = getattr(mod, fname)
+
+        def wrapped(*a, _f=f, _label=label, **k):
+            t0 = CLOCK()
+            try:
+                return _f(*a, **k)
+            finally:
+                STAGE_TIMES[_label] = STAGE_TIMES.get(_label, 0.0) + CLOCK() - t0
+        setattr(mod, fname, wrapped)
 
 
 def timed(f, *a, **k):
@@ -66,6 +97,7 @@ def main(argv=None):
                     help="also the smooth r^-2 shell wind of ~N particles to 20 au (issue 18's 1e6 case)")
     ap.add_argument("--dump", default=None, metavar="PATH",
                     help="also a PHANTOM dump (e.g. tests/data/windbin_00004), its sinks 1 and 2 as star and companion")
+    ap.add_argument("--breakdown", action="store_true", help="also print the time of each stage (STAGES) per row")
     ap.add_argument("--threads", type=int, default=None, help="numba threads (default: numba's)")
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="wall (perf_counter) or process CPU time (use with --threads 1 on a shared machine)")
@@ -79,6 +111,8 @@ def main(argv=None):
     sizes = [int(float(s)) for s in args.sizes.split(",") if s.strip()]
     orders = [int(o) for o in args.orders.split(",")]
     methods = args.methods.split(",")
+    if args.breakdown:
+        time_stages()
     warm = binary_wind(10_000)  # JIT warm-up of every kernel used below
     for m in ("outward", "exact"):
         api.optical_depth(warm.particles, warm.star, method=m, order=1, companion=warm.companion)
@@ -109,6 +143,7 @@ def main(argv=None):
             for order in orders:
                 best = None
                 for _ in range(args.repeat):
+                    STAGE_TIMES.clear()
                     reads = method == "exact-pts" or (method == "exact-auto" and api.uses_reads(p, "exact", order, source=model.star))
                     trace, t_trace = timed(api.trace_rays, p, model.star,
                                            method=method.removesuffix("-pts").removesuffix("-auto"),
@@ -116,8 +151,8 @@ def main(argv=None):
                                            read_by=p if reads else None)
                     tau, t_int = timed(api.tau_at_particles, p, trace)
                     if best is None or t_trace + t_int < best[0] + best[1]:
-                        best = (t_trace, t_int)
-                t_trace, t_int = best
+                        best = (t_trace, t_int, dict(STAGE_TIMES))
+                t_trace, t_int, stages = best
                 if method == "outward":
                     t_trace += t_tree  # the walk needs the tree; the exact integrator builds none
                 ppr = trace.tau.points_per_ray
@@ -129,7 +164,8 @@ def main(argv=None):
                 label = {"smooth": "sm-", "dump": "dump-"}.get(kind, "") + method
                 print(f"{p.n:>9,} {label:>13} {order:>5} {trace.rays.nray:>8,} {t_tree:>7.3f} {t_trace:>8.3f} "
                       f"{t_int:>8.3f} {ppr.mean():>8.1f} {ppr.max():>6} {mb:>7.1f} {rss:>7.0f} {e_irs:>8.2%} "
-                      f"{e_ex:>9.3%} {dmax:>8.1e} {t_irs_all:>9.1f} {t_irs_all / (t_trace + t_int):>8.0f}",
+                      f"{e_ex:>9.3%} {dmax:>8.1e} {t_irs_all:>9.1f} {t_irs_all / (t_trace + t_int):>8.0f}"
+                      + ("  " + " ".join(f"{k} {v:.3f}" for k, v in stages.items()) if args.breakdown else ""),
                       flush=True)
     print(f"\ntimes: {args.clock} clock, threads {args.threads or 'default'}; sm-: the smooth wind (--smooth-wind); dump-: --dump.")
     print("trace s includes the tree build for the walk; speed-up = IRS time extrapolated to all particles / "
