@@ -66,7 +66,10 @@ def test_measurements_are_finite(study):
             assert m["launched_sph"] and 5.0 < m["v_term_km_s"] < 60.0
             assert m["spiral_contrast"] >= 1.0
         for key in ("attenuated", "cooling"):
-            for beam in ("beam", "beam_gas_T"):
+            # the kappa(T_gas) diagnostic only where the run used another dust temperature
+            beams = ("beam",) if set_name == "reproduction" else ("beam", "beam_gas_T")
+            assert ("beam_gas_T" in models[key]) == (set_name == "extension")
+            for beam in beams:
                 b = models[key][beam]
                 for q in ("tau_core", "tau_ref", "contrast", "width_deg", "theta0_deg"):
                     assert math.isfinite(b[q]), (set_name, key, beam, q)

@@ -9,26 +9,18 @@ companion's radii come from a PHANTOM dump, the thesis does not list them):
 * ``attenuated``: the same with the ray tracer (Gamma attenuated by exp(-tau), the companion's shadow);
 * ``cooling``: the attenuated model with HI cooling.
 
-The **reproduction set** uses the thesis's prescriptions: T_dust = T_gas (Bowen of the gas temperature, PHANTOM's
-``iget_tdust = 0``; the thesis's low-tau beam is gas "too hot to form dust"), HI cooling as the PHANTOM of the thesis
-(``excitation_HI`` without the Cen (1992) factor and without an upper cut-off, ``cooling_t_max`` = inf), each model
-with a twin of another seed (the whole shell pattern turned once: run-to-run noise of every measure). Shells are
-turned by the Siess et al. (2022, table 2) angles of the resolution, as the PHANTOM of the thesis (``shell_rotation
-= "siess2022"``). Deviations, labelled as such: the electron fraction of the cooling is capped at full ionisation
-(n_e/n_H <= 1; the thesis's Palla et al. fit was not, which overestimates the rate 10^2-10^3x at 3-6e4 K); the base
-orientation of sphtau's geodesic sphere need not be PHANTOM's icosahedron's, so the shells follow the same rotation
-scheme, not necessarily the same points.
-The **extension set** is the same three models with the radiative dust temperature T_eff (W exp(-tau))^(1/4) (a
-later development), so that each effect is measured against its own reference.
+The **reproduction set** uses the thesis's prescriptions: T_dust = T_gas (PHANTOM's ``iget_tdust = 0``), HI cooling
+as the PHANTOM of the thesis (no Cen factor, no upper cut-off), shells turned by the Siess et al. (2022, table 2)
+angles, each model with a twin of another seed (run-to-run noise). The **extension set** is the same three models
+with the radiative dust temperature T_eff (W exp(-tau))^(1/4), so that each effect is measured against its own
+reference. The labelled deviations (capped electron fraction, sphtau's own geodesic sphere) and the reasons:
+docs/binary_study.md.
 
-Alpha sweep (radiative T_dust, as the extension set): alpha in ``SWEEP_ALPHAS`` (1, 0.5, 0.2, 0), each without and
-with attenuation. A wind that cannot launch is reported as "no wind" instead of run: the stationary 1D solution of the
-launch state (v_ini = 7 km/s at R_eff, from which the injection's boundary shells are built) must reach r_out; below
-the launch threshold it decelerates to the sound speed within a fraction of an au. The threshold is found by
-bisection (:func:`launch_threshold`), and the lowest alpha on an ``EDGE_STEP`` grid above it is added to the sweep
-("edge" alpha), the most radiation-dominated wind of this setup. An SPH run that launches in 1D is also checked for
-carrying mass out (:func:`sphtau.study.binary.measure.wind_launched`). The sweep's run-to-run noise comes from a twin
-of the extension reference (``NOISE_CASE``).
+Alpha sweep (radiative T_dust): alpha in ``SWEEP_ALPHAS``, each without and with attenuation. A wind that cannot
+launch (its stationary 1D launch solution does not reach r_out) is reported as "no wind" instead of run; the
+threshold comes from bisection (:func:`launch_threshold`) and the lowest alpha on an ``EDGE_STEP`` grid above it
+is added ("edge" alpha). An SPH run is also checked for carrying mass out
+(:func:`sphtau.study.binary.measure.wind_launched`); the sweep's noise comes from ``NOISE_CASE``.
 
 Levels (all runs of a level end at the same time, so the models are compared at equal time):
 
@@ -40,9 +32,7 @@ Levels (all runs of a level end at the same time, so the models are compared at 
   extension sets only (the sweep on request: ``alphas``).
   Every level runs the wind's default hydro (individual timesteps). The reproduction set traces at the level's
   ``tau_order`` throughout (``tau_tolerance = 0``; the default level's 5 is the thesis's order); the extension set
-  and the sweep choose the order from ``tau_tolerance`` (auto). Measured: with T_dust = T_gas the wind is nearly
-  dust-free (median tau ~1e-4 at 1-2 orbits), where a relative tolerance on tau drives the auto order to 7 (16x
-  the rays of order 5; the tracer then took ~3/4 of the run's wall) for a force that exp(-tau) changes by 1e-4.
+  and the sweep choose the order from ``tau_tolerance`` (auto; why not the reproduction set: docs/binary_study.md).
   Measured run times of each level: docs/benchmarks.md, "Binary study run times".
 
 The number of boundary shells is chosen per level so that the boundary zone (the shells held on the 1D solution,
@@ -53,7 +43,8 @@ which do not feel the companion) ends near 2 au, where PHANTOM's default (q = 5,
 ``<out>/runs/<name>/`` (its TOML configuration, HDF5 snapshots, step log, timing.json); running the study again
 continues every run from its latest snapshot (bit for bit: snapshots hold tau, kappa, T_dust and the injector's
 state) and re-measures. Outputs in ``<out>``: figures (:mod:`sphtau.study.binary.figures`),
-``study.json`` (configuration, run times, every measurement), ``study_tables.md``.
+``study.json`` (configuration, run times, every measurement), ``study_tables.md``. Studies run in pieces combine
+from their summaries (:mod:`sphtau.study.binary.combine`, :func:`rewrite_tables`).
 """
 from __future__ import annotations
 
@@ -67,18 +58,14 @@ import numpy as np
 
 from ...errors import InputError
 from ...validate import integer, number
-from ...sim.params import HydroParams
-from ...units import AU_MSUN, KM_S
 from . import measure as sm
+from .launch import check_radius, edge_alpha, launch_threshold, launches_1d, mdot_scan
+from .combine import attach_twins, gather, load_convergence, load_study, load_twins
 from .tables import jsonable, answer, format_tables
 from ...wind.config import TRACER_KEYS, WindConfig
-from ...wind.presets import preset_config, restore_wind, wind_params, wind_solution
+from ...wind.presets import preset_config, restore_wind, wind_params
 
 SWEEP_ALPHAS = (1.0, 0.5, 0.2, 0.0)
-EDGE_STEP = 0.01             # the "edge" alpha: lowest multiple of this that launches (with a margin)
-EDGE_MARGIN = 0.005          # ... at least this above the bisected launch threshold
-THRESHOLD_TOL = 1e-3         # bisection tolerance of the launch threshold in alpha
-LAUNCH_CHECK_AGE = 0.6       # SPH launch checked where the 1D flow is at this fraction of the run time
 MORPH_NOISE_FACTOR = 2.0     # attenuation "changes the morphology" if the rms log-density difference exceeds
 MORPH_MIN_DEX = 0.05         # max(MORPH_NOISE_FACTOR x seed noise, MORPH_MIN_DEX) dex ...
 CONTRAST_CHANGE = 0.2        # ... or the spiral contrast changes by more than this fraction
@@ -223,72 +210,6 @@ def make_plan(level: str = "quick", *, resolution: int | None = None, orbits: fl
 
 
 # ---------------------------------------------------------------------------------------------- launching
-def launches_1d(cfg: WindConfig, params: HydroParams | None = None) -> dict:
-    """The 1D stationary wind of ``cfg``'s launch state: {'ok', 'status', 'r_end_au', 'v_term_km_s'}."""
-    sol = wind_solution(cfg, params or HydroParams())
-    ok = sol.status == "ok"
-    return {"ok": ok, "status": sol.status, "r_end_au": float(sol.r[-1] / AU_MSUN.udist),
-            "v_term_km_s": float(sol.v[-1] / KM_S) if ok else math.nan, "solution": sol}
-
-
-def launch_threshold(cfg: WindConfig, tol: float = THRESHOLD_TOL) -> float:
-    """Lowest alpha in [0, 1] at which the 1D wind of ``cfg`` (its attenuation setting) reaches r_out (bisection;
-    assumes launching is monotonic in alpha). NaN if even alpha = 1 does not launch."""
-    if not launches_1d(replace(cfg, alpha=1.0))["ok"]:
-        return math.nan
-    if launches_1d(replace(cfg, alpha=0.0))["ok"]:
-        return 0.0
-    lo, hi = 0.0, 1.0
-    while hi - lo > tol:
-        mid = 0.5 * (lo + hi)
-        if launches_1d(replace(cfg, alpha=mid))["ok"]:
-            hi = mid
-        else:
-            lo = mid
-    return hi
-
-
-def edge_alpha(threshold: float) -> float | None:
-    """Lowest multiple of EDGE_STEP at least EDGE_MARGIN above the threshold (None if it would reach 1)."""
-    if not math.isfinite(threshold):
-        return None
-    a = math.ceil((threshold + EDGE_MARGIN) / EDGE_STEP - 1e-9) * EDGE_STEP
-    return round(a, 6) if a < 1.0 else None
-
-
-def mdot_scan(plan: Plan, mdots) -> list[dict]:
-    """1D stationary winds of the plan's star at alpha = 1 for each mass-loss rate [Msun/yr]: terminal velocities
-    without and with attenuation, their relative drop, tau at r_out, and the launch threshold in alpha (with
-    attenuation). Shows what sets the attenuation effect (tau, i.e. Mdot) and what sets the threshold."""
-    rows = []
-    for mdot in mdots:
-        cfg = replace(plan.base, mdot_msun_yr=float(mdot), alpha=1.0)
-        thin = launches_1d(replace(cfg, attenuation=False))
-        att = launches_1d(replace(cfg, attenuation=True))
-        rows.append({"mdot_msun_yr": float(mdot), "v_term_thin_km_s": thin["v_term_km_s"],
-                     "v_term_att_km_s": att["v_term_km_s"],
-                     "v_term_drop": 1.0 - att["v_term_km_s"] / thin["v_term_km_s"],
-                     "tau_r_out": float(att["solution"].tau[-1]) if att["ok"] else math.nan,
-                     "launch_threshold_alpha": launch_threshold(replace(cfg, attenuation=True))})
-    return rows
-
-
-def check_radius(plan: Plan, solution) -> float:
-    """Radius [au] where the SPH launch is checked: where the 1D flow is at LAUNCH_CHECK_AGE of the run time, at
-    least the release radius of the boundary shells (the check counts free particles), at most the inner edge of
-    the terminal band."""
-    from ...models.wind import neighbour_distance
-    from ...wind.inject import Trajectory
-
-    params = HydroParams()
-    traj = Trajectory(solution, AU_MSUN, params.gamma, params.mu)
-    r = float(traj.state(np.array([min(LAUNCH_CHECK_AGE * plan.t_end, traj.age_max)]))[0][0])
-    inj_dt = plan.base.shell_spacing * neighbour_distance(plan.base.resolution) * plan.base.r_eff_au \
-        / (plan.base.v_ini_km_s * KM_S / AU_MSUN.velocity)
-    release = float(traj.state(np.array([min(plan.base.n_boundary * inj_dt, traj.age_max)]))[0][0])
-    return min(max(r, release), sm.TERMINAL_BAND[0] * plan.r_out)
-
-
 # ---------------------------------------------------------------------------------------------- running
 def _toml(v) -> str:
     if isinstance(v, bool):
@@ -423,7 +344,8 @@ def _measure(plan: Plan, case: Case, record: dict, state: sm.State, launch: dict
     out["vr_history"] = sm.vr_history(record["snapshots"], r_out, plan.period)
     if state.attenuated:
         out["beam"] = sm.beam_measure(state, r_out)
-        out["beam_gas_T"] = sm.beam_measure(sm.gas_temperature_opacity(state), r_out)
+        if cfg.dust_temperature != "gas":   # the kappa(T_gas) diagnostic of a run with another dust temperature
+            out["beam_gas_T"] = sm.beam_measure(sm.gas_temperature_opacity(state), r_out)
     return out
 
 
@@ -431,77 +353,6 @@ def _changed(pair_diff: float, c_thin: float, c_att: float, noise: float) -> boo
     lim = max(MORPH_NOISE_FACTOR * noise, MORPH_MIN_DEX) if math.isfinite(noise) else MORPH_MIN_DEX
     dc = abs(c_att / c_thin - 1.0) if (math.isfinite(c_thin) and c_thin > 0 and math.isfinite(c_att)) else 0.0
     return bool((math.isfinite(pair_diff) and pair_diff > lim) or dc > CONTRAST_CHANGE)
-
-
-def load_study(d, what: str) -> dict:
-    """The ``study.json`` of another output folder of this study (``what`` names the option, for errors)."""
-    path = Path(d) / "study.json"
-    if not path.exists():
-        raise InputError(f"{what}: {path} does not exist (run the study there first)")
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{what}: {path} is not a study summary ({exc})") from None
-
-
-def _check_other(other: dict, path, plan: Plan, what: str, keys=("r_out_au", "orbits")) -> dict:
-    op = other.get("plan", {})
-    mine = {"r_out_au": plan.r_out, "orbits": plan.orbits, "resolution": plan.base.resolution}
-    for key in keys:
-        if not math.isclose(float(op.get(key, math.nan)), float(mine[key]), rel_tol=1e-9):
-            raise InputError(f"{what}: {path} ran {key} = {op.get(key)}, this study {mine[key]}: compare equal "
-                             "domains, durations and resolutions")
-    rep = other.get("sets", {}).get("reproduction")
-    if rep is None:
-        raise InputError(f"{what}: {path} holds no reproduction set")
-    return rep
-
-
-def load_convergence(dirs, plan: Plan) -> list[dict]:
-    """The reproduction-set results of studies at other resolutions (their ``study.json`` in ``dirs``), for the
-    convergence column: each must have run the same domain and duration. Returns [{resolution, dir, set}]."""
-    out = []
-    for d in dirs:
-        other = load_study(d, "convergence")
-        rep = _check_other(other, d, plan, "convergence")
-        out.append({"resolution": int(other["plan"]["resolution"]), "dir": str(d), "set": rep})
-    return out
-
-
-def load_twins(d, plan: Plan, seed: int) -> dict:
-    """The seed twins from another study folder ``d``: the same level, resolution, domain and duration run with
-    another shell-rotation seed (``--seed``). Returns {dir, seed, models: {key: measurements}, planes: {key: image
-    rows}} of its reproduction set."""
-    other = load_study(d, "twins")
-    rep = _check_other(other, d, plan, "twins", keys=("r_out_au", "orbits", "resolution"))
-    o_seed = int(other["plan"].get("seed", 0))
-    if o_seed == seed:
-        raise InputError(f"twins: {d} ran the same seed ({seed}) as this study; a twin study needs another --seed")
-    planes = other.get("planes", {})
-    models = {k: m for k, m in rep["models"].items() if m is not None}
-    missing = [m["case"] for m in models.values() if m["case"] not in planes]
-    if missing:
-        raise InputError(f"twins: {d}/study.json keeps no orbital-plane image of {', '.join(missing)} (made before "
-                         "the images were stored): re-measure it by running the study there again")
-    return {"dir": str(d), "seed": o_seed, "models": models,
-            "planes": {k: planes[m["case"]] for k, m in models.items()}}
-
-
-def attach_twins(summary: dict, twins: dict, r_out: float) -> None:
-    """Put the seed twins of another study (:func:`load_twins`) into the reproduction set of ``summary``: their
-    measurements and the morphology difference of each model from its twin (from the stored images)."""
-    rep = summary["sets"]["reproduction"]
-    planes = summary.get("planes", {})
-    rep["twins"] = {}
-    rep["noise_dex"] = {}
-    for k, m in rep["models"].items():
-        if m is None or k not in twins["models"]:
-            continue
-        rep["twins"][k] = twins["models"][k]
-        if m["case"] in planes:
-            rep["noise_dex"][k] = sm.log_image_difference(sm.plane_from_stored(planes[m["case"]]),
-                                                          sm.plane_from_stored(twins["planes"][k]), r_out)
-    rep["twins_from"] = {"dir": twins["dir"], "seed": twins["seed"]}
 
 
 def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge: bool = True,
@@ -669,46 +520,6 @@ def run_study(level: str = "quick", out_dir="binary_study", *, alphas=None, edge
     (out / "study.json").write_text(json.dumps(jsonable(summary), indent=1))
     (out / "study_tables.md").write_text(format_tables(summary))
     return res
-
-
-def gather(summary: dict, dirs, plan: Plan) -> None:
-    """Merge into ``summary`` the models that other folders of the same study (level, resolution, domain,
-    duration and seed: e.g. one model per process or per session, ``models``) measured and ``summary`` lacks:
-    their measurements, run records and orbital-plane images; the morphology differences between the models are
-    recomputed from the images."""
-    mine = summary["plan"]
-    for d in dirs:
-        other = load_study(d, "gather")
-        _check_other(other, d, plan, "gather", keys=("r_out_au", "orbits", "resolution"))
-        op = other["plan"]
-        if other.get("level") != summary.get("level") or int(op.get("seed", 0)) != int(mine.get("seed", 0)):
-            raise InputError(f"gather: {d} ran level {other.get('level')} with seed {op.get('seed', 0)}, this "
-                             f"folder level {summary.get('level')} with seed {mine.get('seed', 0)}: gather runs of "
-                             "one study only (seed twins: --twins)")
-        for set_name, st in other.get("sets", {}).items():
-            dest = summary["sets"].setdefault(set_name, {**st, "models": {}, "twins": {}, "noise_dex": {},
-                                                         "morph_diff_dex": {}})
-            for part in ("models", "twins"):
-                for k, m in st.get(part, {}).items():
-                    if m is not None and dest[part].get(k) is None:
-                        dest[part][k] = m
-                        summary.setdefault("runs", {})[m["case"]] = other.get("runs", {}).get(m["case"])
-                        if m["case"] in other.get("planes", {}):
-                            summary.setdefault("planes", {})[m["case"]] = other["planes"][m["case"]]
-    planes = summary.get("planes", {})
-
-    def diff(a, b):
-        if a is None or b is None or a["case"] not in planes or b["case"] not in planes:
-            return math.nan
-        return sm.log_image_difference(sm.plane_from_stored(planes[a["case"]]),
-                                       sm.plane_from_stored(planes[b["case"]]), plan.r_out)
-
-    for st in summary["sets"].values():
-        ms = st["models"]
-        st["morph_diff_dex"] = {f"{a}_vs_{b}": diff(ms.get(a), ms.get(b))
-                                for a, b in (("reference", "attenuated"), ("attenuated", "cooling"))}
-        st["noise_dex"] = {k: diff(ms.get(k), t) for k, t in st.get("twins", {}).items() if t is not None}
-    summary["gathered_from"] = [str(d) for d in dirs]
 
 
 def rewrite_tables(out: Path, convergence=(), twins_from=None, gather_from=()) -> StudyResult:

@@ -170,21 +170,23 @@ def format_tables(summary: dict) -> str:
     p = summary["plan"]
     lines = [f"# Binary wind study ({summary['level']})", "",
              f"q = {p['resolution']}, {p.get('n_boundary', '?')} boundary shells, r_out = {p['r_out_au']} au "
-             f"(filled to {p.get('fill_au', 0):g} au at t = 0), tau {p['tau_method']} from order {p['tau_order']} "
-             f"(tolerance {p.get('tau_tolerance', 0):g}), t_end = {p['t_end_code']:.4g} code units = "
+             f"(filled to {p.get('fill_au', 0):g} au at t = 0), tau {p['tau_method']}: the reproduction set at fixed "
+             f"order {p['tau_order']}, the extension set from order {p['tau_order']} (tolerance "
+             f"{p.get('tau_tolerance', 0):g}), t_end = {p['t_end_code']:.4g} code units = "
              f"{p['orbits']:g} orbits; launch threshold alpha = "
              f"{_f(summary['launch_threshold_alpha']['thin'], '.3f')} (thin), "
              f"{_f(summary['launch_threshold_alpha']['attenuated'], '.3f')} (attenuated)"]
     for set_name, st in summary["sets"].items():
         lines += ["", f"## Models, {st['title']} (thesis §4.1-4.3)", "",
-                  "| model | v_term [km/s] | Mdot(R_out) [Msun/yr] | Mdot band [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
+                  "| model | v_term [km/s] (1D) | Mdot(R_out) [Msun/yr] | Mdot band [Msun/yr] | Mdot_acc,2 [Msun/yr] | "
                   "spiral contrast | tau_max | near companion: N, T [K], kappa | v_r drift, last orbit | wall [s] | "
                   "steps |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = [(k, m) for k, m in st["models"].items()] + [(f"{k} (seed twin)", m) for k, m in st["twins"].items()]
         for k, m in rows:
             if m is None:
                 continue
-            lines.append(f"| {k} | {_f(m['v_term_km_s'], '.2f')} | {_f(m['mdot_out_msun_yr'])} | "
+            lines.append(f"| {k} | {_f(m['v_term_km_s'], '.2f')} ({_f(m.get('v_term_1d_km_s'), '.2f')}) | "
+                         f"{_f(m['mdot_out_msun_yr'])} | "
                          f"{_f(m['mdot_band_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
                          f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {_region(m)} | "
                          f"{_f(_path(m, ('vr_history', 'drift_last_orbit')), '.1%')} | "
@@ -254,8 +256,13 @@ def format_tables(summary: dict) -> str:
                              f"{_f(m['mdot_out_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
                              f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {extra} |")
     lines += ["", "## Companion beam / shadow (attenuated runs)", "",
-              "| run | r [au] | tau core | tau ref | contrast | kind | width [deg] | theta_0 [deg] | min at (az, el) |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "Delta e^-tau = abs(e^-tau_core - e^-tau_ref): what the contrast changes in the radiative force (a "
+              "contrast of tau values far below 1 changes nothing); the kappa(T_gas) diagnostic (the state "
+              "re-evaluated with the Bowen opacity of the gas temperature) is shown where the run used another dust "
+              "temperature.", "",
+              "| run | r [au] | tau core | tau ref | contrast | kind | Delta e^-tau | width [deg] | "
+              "theta_0 [deg] | min at (az, el) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     seen = set()
     rows = ([m for st in summary["sets"].values() for m in list(st["models"].values()) + list(st["twins"].values())]
             + [r[k] for r in summary["sweep"] + summary.get("mdot_pairs", []) for k in ("thin", "att")])
@@ -264,18 +271,24 @@ def format_tables(summary: dict) -> str:
             continue
         seen.add(m["case"])
         for key, label in (("beam", m["case"]), ("beam_gas_T", m["case"] + ", kappa(T_gas) diagnostic")):
-            b = m[key]
+            b = m.get(key)
+            if not b or (key == "beam_gas_T" and b == m["beam"]):  # T_dust = T_gas already: the same numbers
+                continue
+            de = abs(math.exp(-_num(b["tau_core"])) - math.exp(-_num(b["tau_ref"])))
             lines.append(f"| {label} | {b['radius_au']:.2f} | {_f(b['tau_core'])} | {_f(b['tau_ref'])} | "
-                         f"{_f(b['contrast'])} | {b['kind']} | {_f(b['width_deg'], '.1f')} | {b['theta0_deg']:.2f} | "
-                         f"({b['min_at_deg'][0]:.0f}, {b['min_at_deg'][1]:.0f}) |")
-    lines += ["", "## 1D: attenuation effect and launch threshold vs mass-loss rate (alpha = 1)", "",
+                         f"{_f(b['contrast'])} | {b['kind']} | {_f(de, '.2g')} | {_f(b['width_deg'], '.1f')} | "
+                         f"{b['theta0_deg']:.2f} | ({b['min_at_deg'][0]:.0f}, {b['min_at_deg'][1]:.0f}) |")
+    lines += ["", "## 1D: attenuation effect and launch threshold vs mass-loss rate (the star alone, alpha = 1, "
+                  "radiative T_dust)", "",
               "| Mdot [Msun/yr] | v_term thin [km/s] | v_term attenuated [km/s] | drop | tau(R_out) | "
               "launch threshold alpha |", "|---|---|---|---|---|---|"]
     for r in summary.get("mdot_scan_1d", []):
         lines.append(f"| {r['mdot_msun_yr']:.2g} | {_f(r['v_term_thin_km_s'], '.2f')} | {_f(r['v_term_att_km_s'], '.2f')}"
                      f" | {_f(r['v_term_drop'], '.1%')} | {_f(r['tau_r_out'], '.3f')} | "
                      f"{_f(r['launch_threshold_alpha'], '.3f')} |")
-    lines += ["", f"**Answer:** {summary['answer']}", ""]
+    if summary.get("answer"):   # the alpha sweep's answer (no sweep, no answer)
+        lines += ["", f"**Answer:** {summary['answer']}"]
+    lines += [""]
     return "\n".join(lines)
 
 
