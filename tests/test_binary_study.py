@@ -46,6 +46,9 @@ def test_every_figure_and_table_exists(study):
     assert "## Alpha sweep" in tables and "no wind" in tables and "**Answer:**" in tables
     assert "reproduction (thesis prescriptions" in tables and "extension (radiative" in tables
     assert "## Thesis chapter 4, figure by figure" in tables and "| 4.6 | an accretion disc" in tables
+    # the kappa(T_gas) diagnostic of the beam only for runs with another dust temperature
+    assert "| a1.00_att, kappa(T_gas) diagnostic |" in tables and "a1.00_att_tgas, kappa(T_gas)" not in tables
+    assert "Delta e^-tau" in tables and "fixed order 3" in tables   # the quick level's reproduction order
     assert set(d["runs"]) == set(REPRO + EXT)
     for case in REPRO + EXT:
         run_dir = out / "runs" / case
