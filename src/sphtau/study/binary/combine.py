@@ -13,6 +13,11 @@ from ...errors import InputError
 from . import measure as sm
 
 
+def stored_difference(rows_a, rows_b, r_out: float) -> float:
+    """Morphology difference [dex] of two orbital-plane images as ``study.json`` stores them."""
+    return sm.log_image_difference(sm.plane_from_stored(rows_a), sm.plane_from_stored(rows_b), r_out)
+
+
 def load_study(d, what: str) -> dict:
     """The ``study.json`` of another output folder of this study (``what`` names the option, for errors)."""
     path = Path(d) / "study.json"
@@ -79,8 +84,7 @@ def attach_twins(summary: dict, twins: dict, r_out: float) -> None:
             continue
         rep["twins"][k] = twins["models"][k]
         if m["case"] in planes:
-            rep["noise_dex"][k] = sm.log_image_difference(sm.plane_from_stored(planes[m["case"]]),
-                                                          sm.plane_from_stored(twins["planes"][k]), r_out)
+            rep["noise_dex"][k] = stored_difference(planes[m["case"]], twins["planes"][k], r_out)
     rep["twins_from"] = {"dir": twins["dir"], "seed": twins["seed"]}
 
 
@@ -113,8 +117,7 @@ def gather(summary: dict, dirs, plan) -> None:
     def diff(a, b):
         if a is None or b is None or a["case"] not in planes or b["case"] not in planes:
             return math.nan
-        return sm.log_image_difference(sm.plane_from_stored(planes[a["case"]]),
-                                       sm.plane_from_stored(planes[b["case"]]), plan.r_out)
+        return stored_difference(planes[a["case"]], planes[b["case"]], plan.r_out)
 
     for st in summary["sets"].values():
         ms = st["models"]

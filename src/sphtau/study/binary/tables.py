@@ -272,7 +272,7 @@ def format_tables(summary: dict) -> str:
         seen.add(m["case"])
         for key, label in (("beam", m["case"]), ("beam_gas_T", m["case"] + ", kappa(T_gas) diagnostic")):
             b = m.get(key)
-            if not b or (key == "beam_gas_T" and b == m["beam"]):  # T_dust = T_gas already: the same numbers
+            if not b:   # no kappa(T_gas) diagnostic for a run with T_dust = T_gas
                 continue
             de = abs(math.exp(-_num(b["tau_core"])) - math.exp(-_num(b["tau_ref"])))
             lines.append(f"| {label} | {b['radius_au']:.2f} | {_f(b['tau_core'])} | {_f(b['tau_ref'])} | "
