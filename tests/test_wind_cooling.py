@@ -163,3 +163,40 @@ def test_cooling_conserves_nothing_it_should_not(tmp_path):
     # the conversion used: T = (gamma - 1) mu m_H u / k_B
     assert float(temperature(u_before[0], UNITS, GAMMA, MU)) == pytest.approx(
         (GAMMA - 1) * MU * M_HYDROGEN * u_before[0] * UNITS.energy_per_mass / K_BOLTZMANN)
+
+
+def _bisection_root(u0, rho_code, dt, t_max, cen):
+    """The backward-Euler root by plain bisection of [u(3000 K), u0] with the module's own rate, down to 1e-15 u0
+    (the reference the secant solver must meet to BISECT_RTOL = 1e-13)."""
+    rc = rho_code * UNITS.density
+    fac = UNITS.utime / UNITS.energy_per_mass
+
+    def g(x):
+        T = float(temperature(x, UNITS, GAMMA, MU))
+        return x - u0 + dt * fac * C.hi_cooling_rate(T, rc, t_max=t_max, cen=cen) / rc
+
+    lo, hi = _u(3000.0), u0
+    if g(hi) <= 0:
+        return u0
+    while hi - lo > 1e-15 * u0:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if g(mid) > 0 else (mid, hi)
+    return hi
+
+
+@pytest.mark.parametrize("t_max, cen", [(C.T_MAX, True), (math.inf, False), (math.inf, True)])
+def test_secant_solver_meets_the_bisection_root(t_max, cen):
+    """The regula-falsi solver (explicit-step bracket, Illinois rule, closing probe) returns the root of a plain
+    bisection to within 1e-13 u_old and never below it (no overcooling), for steps from 1e-15 to 1e6 cooling
+    times and temperatures across the window (and, with t_max = inf, far above it)."""
+    T = np.array([3001.0, 3500.0, 5000.0, 8000.0, 1.19e4, 3e4, 1e5])
+    rho_cgs = np.array([1e-16, 1e-13, 1e-10])
+    for r in rho_cgs:
+        t_cool = _t_cool_at_floor(1.15e4, r)
+        for f in (1e-15, 1e-9, 1e-4, 0.3, 1.0, 1e6):
+            u0 = np.array([_u(t) for t in T])
+            rho = np.full(T.size, _rho_code(r))
+            u1 = C.cool_implicit(u0, rho, f * t_cool, units=UNITS, gamma=GAMMA, mu=MU, t_max=t_max, cen=cen)
+            ref = np.array([_bisection_root(u, _rho_code(r), f * t_cool, t_max, cen) for u in u0])
+            assert np.all(np.abs(u1 - ref) <= 1.01e-13 * u0), (r, f)       # the tolerance is relative to u_old
+            assert np.all(u1 >= ref - 1e-15 * u0), (r, f)

@@ -117,34 +117,91 @@ def hi_cooling_rate(T, rho, *, t_min: float = T_MIN, t_max: float = T_MAX, cen: 
     return out.reshape(t.shape) if t.ndim else float(out[0])
 
 
+@njit(cache=True)
+def _g(x, ui, c, u_to_t, rc, t_min, t_max, t_cen):
+    """Backward-Euler residual g(u') = u' - u_old + dt Lambda(T(u'), rho) / rho in code units (c = dt dudt_fac
+    / rho_cgs): increasing in u' wherever Lambda rises with T; its root is the cooled energy."""
+    return x - ui + c * cooling_rate_scalar(x * u_to_t, rc, t_min, t_max, t_cen)
+
+
+@njit(cache=True)
+def cool_one(ui, rc, dt, u_to_t, dudt_fac, t_min, t_max, t_cen):
+    """u_new of one particle (code units; rc: density in g/cm^3): the root of ``_g`` in [u(t_min), u_old].
+    The explicit step u_old - dt Lambda(u_old) / rho bounds the root from below where Lambda rises with T
+    (g <= 0 there), which narrows the bracket to the step's own change; regula falsi with the Illinois rule
+    (the stalled end's residual halved) then converges superlinearly, a bisection step whenever a secant point
+    leaves the bracket, and after each secant point a probe half a tolerance beyond it, which closes the bracket
+    when the point was that close. Stops when the bracket is below BISECT_RTOL u_old and returns its upper end
+    (never below the root: no overcooling); a change below that tolerance returns the explicit step. ~3
+    evaluations of Lambda per particle where the plain bisection of [u(t_min), u_old] took ~45."""
+    if not ui > 0.0 or not rc > 0.0:
+        return ui
+    T = ui * u_to_t
+    if not (T > t_min and T < t_max):
+        return ui
+    c = dt * dudt_fac / rc
+    hi = ui
+    g_hi = c * cooling_rate_scalar(T, rc, t_min, t_max, t_cen)   # g(u_old)
+    if not g_hi > 0.0:
+        return ui
+    u_min = t_min / u_to_t
+    if g_hi <= BISECT_RTOL * ui:        # a change below the tolerance: the explicit step is the root to O(g^2)
+        return max(ui - g_hi, u_min)
+    lo = ui - g_hi                                                 # the explicit step
+    g_lo = 0.0
+    if lo > u_min:
+        g_lo = _g(lo, ui, c, u_to_t, rc, t_min, t_max, t_cen)
+    if not lo > u_min or g_lo > 0.0:                               # beyond the floor, or Lambda falling with T
+        lo = u_min
+        g_lo = _g(lo, ui, c, u_to_t, rc, t_min, t_max, t_cen)
+        if not g_lo < 0.0:                                         # the floor itself solves it (Lambda = 0 there)
+            return u_min if g_lo == 0.0 else hi
+    tol = BISECT_RTOL * ui
+    side = 0
+    for _ in range(BISECT_MAX_ITER):
+        if hi - lo <= tol:
+            break
+        x = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
+        if not (x > lo and x < hi):
+            x = 0.5 * (lo + hi)
+        gx = _g(x, ui, c, u_to_t, rc, t_min, t_max, t_cen)
+        if gx == 0.0:
+            return x
+        # a secant point near the root lands on one side of it: a probe half a tolerance to the other side closes
+        # the bracket at once when the point was that close (the usual case: g is nearly linear on the bracket)
+        if gx > 0.0:
+            hi, g_hi = x, gx
+            y = x - 0.5 * tol
+            if y > lo:
+                gy = _g(y, ui, c, u_to_t, rc, t_min, t_max, t_cen)
+                if gy > 0.0:
+                    hi, g_hi = y, gy
+                else:
+                    lo, g_lo = y, gy
+            if side == 1:
+                g_lo *= 0.5
+            side = 1
+        else:
+            lo, g_lo = x, gx
+            y = x + 0.5 * tol
+            if y < hi:
+                gy = _g(y, ui, c, u_to_t, rc, t_min, t_max, t_cen)
+                if gy > 0.0:
+                    hi, g_hi = y, gy
+                else:
+                    lo, g_lo = y, gy
+            if side == -1:
+                g_hi *= 0.5
+            side = -1
+    return hi
+
+
 @njit(parallel=True, cache=True)
 def _cool_implicit(u, rho, active, dt, u_to_t, rho_to_cgs, dudt_fac, t_min, t_max, t_cen, out):
-    """Backward-Euler cooling per particle (see the module docstring); u in code units, out = u_new."""
+    """Backward-Euler cooling per particle (``cool_one``); u in code units, out = u_new."""
     for i in prange(u.size):
-        ui = u[i]
-        out[i] = ui
-        if not active[i] or not ui > 0.0 or not rho[i] > 0.0:
-            continue
-        T = ui * u_to_t
-        if not (T > t_min and T < t_max):
-            continue
-        rc = rho[i] * rho_to_cgs
-        # g(u') = u' - ui + dt * Lambda(T(u'), rho) / rho   (code units; dudt_fac converts erg/g/s)
-        lo = t_min / u_to_t
-        hi = ui
-        g_hi = dt * dudt_fac * cooling_rate_scalar(T, rc, t_min, t_max, t_cen) / rc
-        if not g_hi > 0.0:
-            continue
-        for _ in range(BISECT_MAX_ITER):
-            if hi - lo <= BISECT_RTOL * ui:
-                break
-            mid = 0.5 * (lo + hi)
-            g = mid - ui + dt * dudt_fac * cooling_rate_scalar(mid * u_to_t, rc, t_min, t_max, t_cen) / rc
-            if g > 0.0:
-                hi = mid
-            else:
-                lo = mid
-        out[i] = hi
+        out[i] = cool_one(u[i], rho[i] * rho_to_cgs, dt, u_to_t, dudt_fac, t_min, t_max, t_cen) if active[i] \
+            else u[i]
 
 
 def _t_cen(cen) -> float:
