@@ -1,19 +1,21 @@
 """Issue-2 benchmark: cost and accuracy of tau on the built-in binary wind model.
 
 For N in --sizes and HEALPix orders in --orders, prints: rays, trace time, interpolation time, points per ray
-(mean/max), memory of the ray data, process peak RSS, and the error against the IRS and the exact line-integral
-reference on a random subsample. Times are after JIT warm-up; compare ratios across rows, not seconds across
-machines. Methods: outward (the thesis walk), exact (exact columns sampled along the whole rays), exact-pts (exact
-columns only at the radii the interpolation reads), exact-auto (what optical_depth(method="exact") does: exact-pts
-while ``api.uses_reads``, exact otherwise).
+(mean/max), memory of the ray data, process peak RSS, the peak RSS of the tau call itself (tau MB: trace +
+interpolation, above the RSS it started from; and per particle), and the error against the IRS and the exact
+line-integral reference on a random subsample. Times are after JIT warm-up; compare ratios across rows, not seconds
+across machines. Methods: outward (the thesis walk), exact (exact columns sampled along the whole rays), exact-pts
+(exact columns only at the radii the interpolation reads), exact-auto (what optical_depth(method="exact") does:
+exact-pts while ``api.uses_reads``, exact otherwise).
 
---smooth-wind N adds the issue-18 large case: a smooth r^-2 shell wind of ~N particles to 20 au (``smooth_wind``:
-binary_wind shells of 12,252 particles, no spiral, Mdot 5e-7 Msun/yr, 7 km/s, kappa = Bowen of the optically thin
-diluted-flux dust temperature, companion 0.1 au at 4 au). --threads 1 --clock cpu measures process CPU time on one
-thread (the honest number on a shared machine). --dump PATH adds a PHANTOM dump (sinks 1 and 2: star, companion).
---breakdown adds where each row's time goes: the Python-level stages of the trace and the interpolation (module
-functions wrapped with timers of the chosen clock; ``STAGES``), e.g. ``ovl`` the overlap search of sampled rays,
-``sweep`` their integration, ``query``/``groups``/``reads`` the read-radii path, ``interp`` the interpolation.
+--smooth-wind N[,N...] adds the issue-18 large case: a smooth r^-2 shell wind of ~N particles to 20 au
+(``smooth_wind``: binary_wind shells of 12,252 particles, no spiral, Mdot 5e-7 Msun/yr, 7 km/s, kappa = Bowen of the
+optically thin diluted-flux dust temperature, companion 0.1 au at 4 au); with two or more sizes the tau peak is
+fitted per order as a N + c and extrapolated to 1e7 particles. --threads 1 --clock cpu measures process CPU time on
+one thread (the honest number on a shared machine). --dump PATH adds a PHANTOM dump (sinks 1 and 2: star,
+companion). --breakdown adds where each row's time goes: the Python-level stages of the trace and the interpolation
+(module functions wrapped with timers of the chosen clock; ``STAGES``), e.g. ``ovl`` the overlap search of sampled
+rays, ``sweep`` their integration, ``query``/``groups``/``reads`` the read-radii path, ``interp`` the interpolation.
 Run:  python benchmarks/bench_tau.py [--sizes 1e4,1e5,1e6] [--orders 3,4,5,6,7] [--methods outward,exact,exact-pts]
       python benchmarks/bench_tau.py --sizes "" --smooth-wind 1e6 --dump tests/data/windbin_00004 --orders 3,4,5,6 \
           --methods exact-auto --threads 1 --clock cpu --repeat 3
@@ -70,6 +72,61 @@ def time_stages():
         setattr(mod, fname, wrapped)
 
 
+def _status_kb(key):
+    """A field of /proc/self/status in kB (Linux), or None where there is none."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _libc():
+    try:
+        import ctypes
+
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
+def fix_mmap_threshold():
+    """glibc: large arrays always from mmap (threshold fixed at 128 kB, not raised by frees), so that freed arrays
+    leave the RSS and the next row's peak starts clean."""
+    libc = _libc()
+    if libc is not None:
+        libc.mallopt(-3, 128 * 1024)  # M_MMAP_THRESHOLD
+
+
+def peak_start():
+    """Reset the process's peak RSS (VmHWM) to its current RSS (Linux >= 4.0: /proc/self/clear_refs 5); returns
+    the current RSS in bytes, or None where the kernel does not offer it (then no tau peak is reported)."""
+    libc = _libc()
+    if libc is not None:
+        libc.malloc_trim(0)
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        return None
+    rss = _status_kb("VmRSS")
+    return None if rss is None else rss * 1024
+
+
+def peak_since(rss0):
+    """Peak RSS above ``rss0`` (bytes) since ``peak_start``: the memory a call needed beyond what it found."""
+    hwm = _status_kb("VmHWM")
+    return None if rss0 is None or hwm is None else max(0, hwm * 1024 - rss0)
+
+
+def particle_bytes(p):
+    """Bytes of the particle arrays sphtau is handed (positions, h, masses, kappa, alive)."""
+    return sum(a.nbytes for a in (p.positions, p.h, p.masses, np.asarray(p.kappa), p.alive))
+
+
 def timed(f, *a, **k):
     t0 = CLOCK()
     out = f(*a, **k)
@@ -93,8 +150,9 @@ def main(argv=None):
     ap.add_argument("--methods", default="outward,exact,exact-pts")
     ap.add_argument("--sample", type=int, default=1000)
     ap.add_argument("--repeat", type=int, default=1, help="best of this many timings")
-    ap.add_argument("--smooth-wind", type=float, default=None, metavar="N",
-                    help="also the smooth r^-2 shell wind of ~N particles to 20 au (issue 18's 1e6 case)")
+    ap.add_argument("--smooth-wind", default=None, metavar="N[,N]",
+                    help="also the smooth r^-2 shell wind of ~N particles to 20 au (issue 18's 1e6 case); two or "
+                         "more sizes add the memory fit per order and its extrapolation to 1e7")
     ap.add_argument("--dump", default=None, metavar="PATH",
                     help="also a PHANTOM dump (e.g. tests/data/windbin_00004), its sinks 1 and 2 as star and companion")
     ap.add_argument("--breakdown", action="store_true", help="also print the time of each stage (STAGES) per row")
@@ -113,6 +171,7 @@ def main(argv=None):
     methods = args.methods.split(",")
     if args.breakdown:
         time_stages()
+    fix_mmap_threshold()
     warm = binary_wind(10_000)  # JIT warm-up of every kernel used below
     for m in ("outward", "exact"):
         api.optical_depth(warm.particles, warm.star, method=m, order=1, companion=warm.companion)
@@ -121,11 +180,13 @@ def main(argv=None):
     api.optical_depth(warm.particles, warm.star, method="inward", sample=10, companion=warm.companion)
     api.optical_depth(warm.particles, warm.star, method="exact-inward", sample=10, companion=warm.companion)
     hdr = (f"{'N':>9} {'method':>13} {'order':>5} {'rays':>8} {'tree s':>7} {'trace s':>8} {'interp s':>8} "
-           f"{'pts/ray':>8} {'max':>6} {'ray MB':>7} {'RSS MB':>7} {'err IRS':>8} {'err exact':>9} {'max dE':>8} "
+           f"{'pts/ray':>8} {'max':>6} {'ray MB':>7} {'RSS MB':>7} {'tau MB':>7} {'B/part':>6} {'err IRS':>8} {'err exact':>9} {'max dE':>8} "
            f"{'IRS/all s':>9} {'speed-up':>8}")
     print(hdr)
-    cases = [("binwind", n) for n in sizes] + ([("smooth", int(args.smooth_wind))] if args.smooth_wind else [])
+    smooth = [int(float(n)) for n in args.smooth_wind.split(",") if n.strip()] if args.smooth_wind else []
+    cases = [("binwind", n) for n in sizes] + [("smooth", n) for n in smooth]
     cases += [("dump", args.dump)] if args.dump else []
+    memory = {}  # (method, order) -> [(N, tau peak bytes, particle bytes)] of the smooth winds
     for kind, n in cases:
         if kind == "dump":
             snap = read_phantom(n)
@@ -142,14 +203,20 @@ def main(argv=None):
         for method in methods:
             for order in orders:
                 best = None
-                for _ in range(args.repeat):
+                peak = None
+                for rep in range(args.repeat):
                     STAGE_TIMES.clear()
+                    if rep == 0:
+                        trace = tau = None
+                        rss0 = peak_start()
                     reads = method == "exact-pts" or (method == "exact-auto" and api.uses_reads(p, "exact", order, source=model.star))
                     trace, t_trace = timed(api.trace_rays, p, model.star,
                                            method=method.removesuffix("-pts").removesuffix("-auto"),
                                            order=order, companion=model.companion, tree=tree,
                                            read_by=p if reads else None)
                     tau, t_int = timed(api.tau_at_particles, p, trace)
+                    if rep == 0:
+                        peak = peak_since(rss0)
                     if best is None or t_trace + t_int < best[0] + best[1]:
                         best = (t_trace, t_int, dict(STAGE_TIMES))
                 t_trace, t_int, stages = best
@@ -162,14 +229,41 @@ def main(argv=None):
                 e_ex = relative_error(tau[sample], exact_ref[sample])
                 _, dmax = attenuation_error(tau[sample], exact_ref[sample])
                 label = {"smooth": "sm-", "dump": "dump-"}.get(kind, "") + method
+                peak_mb = "-" if peak is None else f"{peak / 2**20:.0f}"
+                per_part = "-" if peak is None else f"{peak / p.n:.0f}"
+                if kind == "smooth" and peak is not None:
+                    memory.setdefault((method, order), []).append((p.n, peak, particle_bytes(p)))
                 print(f"{p.n:>9,} {label:>13} {order:>5} {trace.rays.nray:>8,} {t_tree:>7.3f} {t_trace:>8.3f} "
-                      f"{t_int:>8.3f} {ppr.mean():>8.1f} {ppr.max():>6} {mb:>7.1f} {rss:>7.0f} {e_irs:>8.2%} "
+                      f"{t_int:>8.3f} {ppr.mean():>8.1f} {ppr.max():>6} {mb:>7.1f} {rss:>7.0f} {peak_mb:>7} {per_part:>6} {e_irs:>8.2%} "
                       f"{e_ex:>9.3%} {dmax:>8.1e} {t_irs_all:>9.1f} {t_irs_all / (t_trace + t_int):>8.0f}"
                       + ("  " + " ".join(f"{k} {v:.3f}" for k, v in stages.items()) if args.breakdown else ""),
                       flush=True)
     print(f"\ntimes: {args.clock} clock, threads {args.threads or 'default'}; sm-: the smooth wind (--smooth-wind); dump-: --dump.")
     print("trace s includes the tree build for the walk; speed-up = IRS time extrapolated to all particles / "
           "(trace + interp); err = thesis eq. 3.13 on the subsample; max dE = max |exp(-tau) - exp(-tau_exact)|.")
+    print("RSS MB: the process's peak so far; tau MB: the peak RSS of this row's first trace + interpolation above "
+          "the RSS it started from (Linux VmHWM); B/part: tau MB per particle.")
+    print_memory_fit(memory)
+
+
+def print_memory_fit(memory):
+    """Per (method, order) of the smooth winds of two or more sizes: tau peak = a N + c fitted, a in bytes per
+    particle, and the peak extrapolated to 1e7 particles (plus the particle arrays themselves)."""
+    fits = {k: v for k, v in memory.items() if len({n for n, _, _ in v}) >= 2}
+    if not fits:
+        return
+    print("\nmemory of the smooth winds: tau peak = a N + c (least squares over the sizes run), extrapolated to "
+          "N = 1e7")
+    print(f"{'method':>13} {'order':>5} {'sizes':>17} {'a B/part':>8} {'c MB':>7} {'tau GB @1e7':>11} "
+          f"{'particles GB':>12}")
+    for (method, order), rows in sorted(fits.items()):
+        n = np.array([r[0] for r in rows], dtype=float)
+        peak = np.array([r[1] for r in rows], dtype=float)
+        a, c = np.polyfit(n, peak, 1)
+        part = rows[-1][2] / rows[-1][0]
+        sizes = ",".join(f"{x:.0e}" for x in n)
+        print(f"{method:>13} {order:>5} {sizes:>17} {a:>8.0f} {c / 2**20:>7.0f} {(a * 1e7 + c) / 2**30:>11.2f} "
+              f"{part * 1e7 / 2**30:>12.2f}")
 
 
 if __name__ == "__main__":
