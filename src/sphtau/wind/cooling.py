@@ -23,10 +23,11 @@ the upper cut-off: ``t_max = inf`` and ``cen = False`` give that window and rate
 physics: hydrogen cannot give more than one electron per atom).
 
 Integration (:func:`cool_implicit`): backward Euler over the whole step at fixed rho,
-u_new = u_old - dt Lambda(u_new) / rho, solved per particle by bisection on [u(T_MIN), u_old]. Lambda grows
-monotonically with T inside the default window, so the root is unique (with t_max = inf and the Cen factor the
-rate falls slowly above ~3e5 K; bisection still returns a root of the bracket); the result never falls below u(T_MIN) (nor below
-0) and never exceeds u_old, for any dt, so the scheme is unconditionally stable. For dt -> 0 it reduces to the
+u_new = u_old - dt Lambda(u_new) / rho, solved per particle in a bracket within [u(T_MIN), u_old] (regula falsi
+with safeguards, :func:`cool_one`; to 1e-13 u_old). Lambda grows monotonically with T inside the default window,
+so the root is unique (with t_max = inf and the Cen factor the rate falls slowly above ~3e5 K; the solver still
+returns a root of its bracket); the result never falls below u(T_MIN) (nor below 0) and never exceeds u_old, for
+any dt, so the scheme is unconditionally stable. For dt -> 0 it reduces to the
 explicit rate; for dt -> inf the gas relaxes to T_MIN.
 """
 from __future__ import annotations
@@ -53,8 +54,8 @@ PALLA_K3 = 1.35e-9         # associative detachment
 PALLA_K8 = 5.80e-11        # collisional ionisation, times sqrt(T) exp(-PALLA_T8 / T)
 PALLA_T8 = 1.58e5          # K
 PALLA_K9_FRACTION = 1.7e-4  # k9 = PALLA_K9_FRACTION k8
-BISECT_RTOL = 1e-13        # bisection stops when the bracket is below this fraction of u_old
-BISECT_MAX_ITER = 200
+BISECT_RTOL = 1e-13        # the root solver stops when its bracket is below this fraction of u_old
+BISECT_MAX_ITER = 200      # and after this many secant/bisection steps at most
 
 
 @njit(cache=True)
@@ -132,8 +133,9 @@ def cool_one(ui, rc, dt, u_to_t, dudt_fac, t_min, t_max, t_cen):
     (the stalled end's residual halved) then converges superlinearly, a bisection step whenever a secant point
     leaves the bracket, and after each secant point a probe half a tolerance beyond it, which closes the bracket
     when the point was that close. Stops when the bracket is below BISECT_RTOL u_old and returns its upper end
-    (never below the root: no overcooling); a change below that tolerance returns the explicit step. ~3
-    evaluations of Lambda per particle where the plain bisection of [u(t_min), u_old] took ~45."""
+    (never below the root: no overcooling); a change below that tolerance returns the explicit step. Evaluations
+    of Lambda per particle in the q = 5 cooling run's gas (T > 3000 K, its step 1e-3): 3.7 on average (median
+    3, 99th percentile 18), 7 at 1000x that step, where the plain bisection of [u(t_min), u_old] took ~45."""
     if not ui > 0.0 or not rc > 0.0:
         return ui
     T = ui * u_to_t
