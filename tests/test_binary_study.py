@@ -425,3 +425,27 @@ def test_models_run_apart_and_gather(study, tmp_path):
     (ref / "study.json").write_text(json.dumps(twin_like))
     with pytest.raises(InputError, match="seed"):
         bs.run_study("quick", one, orbits=ORBITS, tables_only=True, gather_from=[ref])
+
+
+def test_disc_verdict_needs_cooling_to_flatten_the_lobe():
+    """Fig. 4.6's row: a rotating, populated Roche lobe is "a disc formed with cooling" only if it is flatter than
+    the same lobe without cooling (the + tracer model): a thick rotating envelope without cooling (aspect 0.46, as
+    at q = 5) does not make the cooling model's 0.44 a disc; 0.33 does."""
+    from sphtau.study.binary.tables import thesis_rows
+
+    def st(a_cool, a_att, n=4000, v=0.88):
+        disc = lambda a, nn: {"companion_disc": {"n": nn, "v_phi_over_v_k": v, "aspect": a}}
+        return {"models": {"cooling": disc(a_cool, n), "attenuated": disc(a_att, 1300)}, "twins": {},
+                "noise_dex": {}, "morph_diff_dex": {}}
+
+    def verdict(s):
+        return next(r for r in thesis_rows(s, 6.0) if r[0] == "4.6")
+
+    assert verdict(st(0.33, 0.47))[6] == "agrees"
+    row = verdict(st(0.44, 0.46))
+    assert row[6] == "differs" and "+ tracer: N = 1300, aspect 0.46" in row[2]
+    assert verdict(st(0.33, 0.47, n=20))[6] == "differs"          # too few particles to call it a disc
+    assert verdict(st(0.33, 0.47, v=0.3))[6] == "differs"         # not rotationally supported
+    alone = {"models": {"cooling": st(0.33, 0.47)["models"]["cooling"]}, "twins": {}, "noise_dex": {},
+             "morph_diff_dex": {}}
+    assert verdict(alone)[6] == "agrees"                          # no + tracer model run: the absolute criteria

@@ -77,9 +77,10 @@ NOISE_FACTOR = 2.0         # a model difference below this x the twins' (or MIN_
 MIN_DEX = 0.05
 BUILDUP = 0.5              # "most of the attenuation" by 1.5 a: this fraction of tau(0.9 r_out)
 LOW_KAPPA = 0.1            # opacity near the companion "small": below this x kappa_max
-DISC_V = 0.5               # a disc: v_phi / v_K above this, aspect below DISC_ASPECT, at least DISC_N particles
-DISC_ASPECT = 0.5
-DISC_N = 50
+DISC_V = 0.5               # a disc: v_phi / v_K above this, aspect below DISC_ASPECT, at least DISC_N particles,
+DISC_ASPECT = 0.5          #   and "formed with cooling": its aspect below DISC_THINNER x the + tracer model's (the
+DISC_N = 50                #   same Roche lobe without cooling: at q = 5 already a thick, rotating envelope, aspect
+DISC_THINNER = 0.8         #   0.46, v_phi / v_K 0.78, which the absolute criteria alone do not tell from a disc)
 
 
 def _yes(flag) -> str:
@@ -116,8 +117,9 @@ THESIS_ROWS = [
      "> 1.1: shadow), + tracer", "attenuated", ("beam", "contrast"), ".3g", lambda v: v < 1.0 - BEAM_TOL),
     ("4.5", "small opacity near the companion (too hot for dust)", "median kappa [cm^2/g] within 0.3 a, + tracer",
      "attenuated", ("companion_region", "kappa_median"), ".2g", "low_kappa"),
-    ("4.6", "an accretion disc forms with HI cooling", "Roche-lobe gas v_phi / v_K (a disc: > 0.5, aspect < 0.5, "
-     "N >= 50), + cooling", "cooling", ("companion_disc", "v_phi_over_v_k"), ".2f", "disc"),
+    ("4.6", "an accretion disc forms with HI cooling", "Roche-lobe gas v_phi / v_K, + cooling (a disc: > 0.5, "
+     "N >= 50, aspect < 0.5 and < 0.8 x the + tracer model's)", "cooling", ("companion_disc", "v_phi_over_v_k"),
+     ".2f", "disc"),
     ("4.7-4.8", "no significant global change with cooling", "morphology difference + tracer vs + cooling [dex]",
      None, ("morph", "attenuated_vs_cooling"), ".3f", "small"),
     ("4.7", "cooling does not bring the companion's gas below Tcond", "median T [K] within 0.3 a, + cooling",
@@ -134,6 +136,23 @@ def row_value(st: dict, model, path, twin: bool = False) -> float:
         return math.nan if twin else _num(st["morph_diff_dex"].get(path[1]))
     src = st["twins"] if twin else st["models"]
     return _num(_path(src.get(model), path))
+
+
+def _disc_verdict(st: dict, model, v: float, measure: str) -> tuple[bool, str]:
+    """Thesis Fig. 4.6: whether the Roche-lobe gas of ``model`` (+ cooling) is a disc that cooling made: rotating
+    (v_phi / v_K = ``v`` > DISC_V), populated (N >= DISC_N), flat (aspect < DISC_ASPECT) and flatter than the same
+    lobe without cooling (aspect < DISC_THINNER x the + tracer model's, when that model ran); the measure text gains
+    both models' N and aspect."""
+    def disc(k):
+        d = _path(st["models"].get(k), ("companion_disc",))
+        return d if isinstance(d, dict) else {}           # the model was not run here
+    d, ref = disc(model), disc("attenuated")
+    a, a_ref = _num(d.get("aspect")), _num(ref.get("aspect"))
+    ok = d.get("n", 0) >= DISC_N and a < DISC_ASPECT and v > DISC_V and not a >= DISC_THINNER * a_ref
+    text = f"{measure}; N = {d.get('n', '-')}, aspect {_f(a, '.2f')}"
+    if ref:
+        text += f" (+ tracer: N = {ref.get('n', '-')}, aspect {_f(a_ref, '.2f')})"
+    return bool(ok), text
 
 
 def thesis_rows(st: dict, kappa_max: float, others: list[dict] = ()) -> list[tuple]:
@@ -154,10 +173,7 @@ def thesis_rows(st: dict, kappa_max: float, others: list[dict] = ()) -> list[tup
         elif rule == "low_kappa":
             ok = v < LOW_KAPPA * kappa_max
         elif rule == "disc":
-            d = _path(st["models"].get(model), ("companion_disc",))
-            d = d if isinstance(d, dict) else {}          # the model was not run here
-            ok = bool(d.get("n", 0) >= DISC_N and _num(d.get("aspect")) < DISC_ASPECT and v > DISC_V)
-            measure = f"{measure}; N = {d.get('n', '-')}, aspect {_f(_num(d.get('aspect')), '.2f')}"
+            ok, measure = _disc_verdict(st, model, v, measure)
         else:
             ok = rule(v)
         rows.append((fig, claim, measure, _f(v, fmt), _f(t, fmt) if math.isfinite(t) else "-",
