@@ -156,8 +156,8 @@ def cool_one(ui, rc, dt, u_to_t, dudt_fac, t_min, t_max, t_cen):
     if not lo > u_min or g_lo > 0.0:                               # beyond the floor, or Lambda falling with T
         lo = u_min
         g_lo = _g(lo, ui, c, u_to_t, rc, t_min, t_max, t_cen)
-        if not g_lo < 0.0:                                         # the floor itself solves it (Lambda = 0 there)
-            return u_min if g_lo == 0.0 else hi
+        if not g_lo < 0.0:   # the root at or below the floor (not with Lambda = 0 at t_min): the floor, as bisection
+            return u_min
     tol = BISECT_RTOL * ui
     side = 0
     for _ in range(BISECT_MAX_ITER):
