@@ -449,3 +449,19 @@ def test_disc_verdict_needs_cooling_to_flatten_the_lobe():
     alone = {"models": {"cooling": st(0.33, 0.47)["models"]["cooling"]}, "twins": {}, "noise_dex": {},
              "morph_diff_dex": {}}
     assert verdict(alone)[6] == "agrees"                          # no + tracer model run: the absolute criteria
+
+
+def test_tables_mark_runs_timed_from_a_restart(study):
+    """A run whose first segments were killed before they ended (no timing entry) has wall time and steps only from
+    its first timed segment: the table says from when (a clean run is timed from 0 and unmarked)."""
+    import copy
+
+    from sphtau.study.binary.tables import format_tables
+
+    res, _ = study
+    summary = copy.deepcopy(res.summary)
+    ref = summary["sets"]["reproduction"]["models"]["reference"]
+    assert ref["timed_from_orbits"] == 0.0 and "(from " not in format_tables(summary)
+    ref["timed_from_orbits"] = 2.125
+    text = format_tables(summary)
+    assert f"| {ref['wall_s']:.0f} (from 2.12 P) | {ref['steps']} (from 2.12 P) |" in text

@@ -304,7 +304,9 @@ def run_case(plan: Plan, case: Case, out_dir: Path, *, progress: bool = True) ->
     usable = [p for t, p in snaps if t <= t_end * (1 + TIME_RTOL) and "interrupted" not in p.name]
     return {"name": case.name, "dir": str(run_dir), "final": str(final[-1][1]), "snapshots": [str(p) for p in usable],
             "wall_s": float(sum(s["wall_s"] for s in timing)), "steps": int(sum(s["steps"] for s in timing)),
-            "segments": len(timing), "time": float(final[-1][0])}
+            "segments": len(timing), "time": float(final[-1][0]),
+            "timed_from": float(timing[0]["t_from"]) if timing else 0.0}   # segments killed before they ended
+            # (no timing.json entry) leave wall_s and steps counting from the first recorded segment's start
 
 
 # ---------------------------------------------------------------------------------------------- the study
@@ -334,7 +336,8 @@ def _measure(plan: Plan, case: Case, record: dict, state: sm.State, launch: dict
            "mdot_acc_primary_msun_yr": rates["mdot_acc_primary"], "rate_window": rates["window"],
            "tau_max": float(np.max(state.tau[np.isfinite(state.tau)])) if state.attenuated else 0.0,
            "shadowed_fraction": float(np.mean(np.isinf(state.tau))),
-           "wall_s": record["wall_s"], "steps": record["steps"]}
+           "wall_s": record["wall_s"], "steps": record["steps"],
+           "timed_from_orbits": float(record.get("timed_from", 0.0)) / plan.period}
     out.update({f"spiral_{k}": v for k, v in sm.spiral_contrast(state, r_out).items()})
     out["companion_region"] = sm.companion_region(state, ZOOM_FRACTION * state.separation)
     out["edge_on_shells"] = sm.edge_on_shells(state, r_out)

@@ -62,6 +62,13 @@ def _f(v, fmt=".3g"):
     return format(v, fmt)
 
 
+def _timed(m: dict, cell) -> str:
+    """A run's wall time or step count, marked with the time its timing starts where earlier segments of it
+    were not timed (killed before they ended)."""
+    t0 = _num(m.get("timed_from_orbits", 0.0))
+    return f"{cell} (from {t0:.2f} P)" if t0 > 1e-6 else str(cell)
+
+
 def _region(m: dict) -> str:
     c = m.get("companion_region")
     if not c:
@@ -206,7 +213,7 @@ def format_tables(summary: dict) -> str:
                          f"{_f(m['mdot_band_msun_yr'])} | {_f(m['mdot_acc_companion_msun_yr'])} | "
                          f"{_f(m['spiral_contrast'])} | {_f(m['tau_max'])} | {_region(m)} | "
                          f"{_f(_path(m, ('vr_history', 'drift_last_orbit')), '.1%')} | "
-                         f"{_f(m['wall_s'], '.0f')} | {m['steps']} |")
+                         f"{_timed(m, _f(m['wall_s'], '.0f'))} | {_timed(m, m['steps'])} |")
         diffs = ", ".join(f"{k.replace('_', ' ')} {_f(v)} dex" for k, v in st["morph_diff_dex"].items())
         noise = ", ".join(f"{k} {_f(v)} dex" for k, v in st["noise_dex"].items()) or "no twins run"
         lines += ["", f"Morphology difference (rms log10 density ratio, orbital plane, r < R_out): {diffs}; "
