@@ -302,11 +302,11 @@ def run_case(plan: Plan, case: Case, out_dir: Path, *, progress: bool = True) ->
         raise InputError(f"{run_dir}: no snapshot at t_end = {t_end:.6g} (found times "
                          f"{[round(t, 4) for t, _ in snaps[-3:]]}); remove the folder or use another --out")
     usable = [p for t, p in snaps if t <= t_end * (1 + TIME_RTOL) and "interrupted" not in p.name]
+    # segments killed before they ended leave no timing.json entry: wall_s and steps count from "timed_from"
     return {"name": case.name, "dir": str(run_dir), "final": str(final[-1][1]), "snapshots": [str(p) for p in usable],
             "wall_s": float(sum(s["wall_s"] for s in timing)), "steps": int(sum(s["steps"] for s in timing)),
             "segments": len(timing), "time": float(final[-1][0]),
-            "timed_from": float(timing[0]["t_from"]) if timing else 0.0}   # segments killed before they ended
-            # (no timing.json entry) leave wall_s and steps counting from the first recorded segment's start
+            "timed_from": float(timing[0]["t_from"]) if timing else 0.0}
 
 
 # ---------------------------------------------------------------------------------------------- the study
