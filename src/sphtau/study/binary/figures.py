@@ -19,6 +19,8 @@ from . import measure as sm
 TAU_DISPLAY_MAX = 5.0          # the companion's shadow (tau = inf) is drawn at this value
 PROFILE_POINTS = 600           # points along the x axis of the profiles
 DENSITY_RANGE = 1e-4           # log colour range of density images (max / min)
+DENSITY_TOP_PERCENTILE = 99.5  # the top of that range: this percentile of the pixels, so that a few pixels of a
+                               # dense disc (1e-11 g/cm^3 at the companion) saturate instead of darkening the wind
 DPI = 90
 
 
@@ -75,14 +77,28 @@ CMAPS = {"rho": "inferno", "T": "coolwarm", "kappa": "viridis", "tau": "magma"}
 LOG = {"rho": True, "T": True, "kappa": False, "tau": False}
 
 
+def density_norm(good):
+    """Log colour scale of density images from their positive pixels ``good``: from DENSITY_RANGE below the top
+    (the DENSITY_TOP_PERCENTILE-th percentile) to the top; None for no pixels."""
+    import matplotlib.colors as mcolors
+
+    if not good.size:
+        return None
+    vmax = float(np.percentile(good, DENSITY_TOP_PERCENTILE))
+    vmin = max(float(good.min()), vmax * DENSITY_RANGE)
+    return mcolors.LogNorm(vmin=vmin, vmax=max(vmax, vmin * 1.0001))
+
+
 def _image(ax, img, edges, key, names, norm=None, offset=(0.0, 0.0)):
     import matplotlib.colors as mcolors
 
     if norm is None:
         good = img[np.isfinite(img) & (img > 0)]
-        if LOG[key] and good.size:
+        if key == "rho":
+            norm = density_norm(good)
+        elif LOG[key] and good.size:
             vmax = float(good.max())
-            vmin = max(float(good.min()), vmax * DENSITY_RANGE) if key == "rho" else float(good.min())
+            vmin = float(good.min())
             norm = mcolors.LogNorm(vmin=vmin, vmax=max(vmax, vmin * 1.0001))
         elif good.size:
             norm = mcolors.Normalize(vmin=0.0, vmax=max(float(good.max()), 1e-12))
@@ -166,7 +182,6 @@ def profiles_figure(states: dict, path, r_max: float, title: str) -> str:
 
 def side_by_side_figure(states: dict, path, extent: float, npix: int) -> str:
     """Density of the models (columns) in the xy and xz planes (rows) on one colour scale, at equal time."""
-    import matplotlib.colors as mcolors
 
     plt = _plt()
     n = len(states)
@@ -178,10 +193,7 @@ def side_by_side_figure(states: dict, path, extent: float, npix: int) -> str:
             pts, _, edges = slice_points(plane, extent, npix)
             imgs[label, plane] = sph_density(p, tree, pts).reshape(npix, npix) * st.units.density
     good = np.concatenate([im[im > 0] for im in imgs.values()]) if imgs else np.zeros(0)
-    norm = None
-    if good.size:
-        vmax = float(good.max())
-        norm = mcolors.LogNorm(vmin=max(float(good.min()), vmax * DENSITY_RANGE), vmax=vmax)
+    norm = density_norm(good)
     for col, (label, st) in enumerate(states.items()):
         for row, plane in enumerate(("xy", "xz")):
             ax = axes[row, col]
@@ -194,7 +206,6 @@ def side_by_side_figure(states: dict, path, extent: float, npix: int) -> str:
 
 def sweep_figure(states: dict, sweep: list, path, extent: float, npix: int) -> str:
     """Orbital-plane density of every launched sweep run: columns alpha, rows without / with attenuation."""
-    import matplotlib.colors as mcolors
 
     plt = _plt()
     cols = [r for r in sweep if r["thin"].get("case") in states or r["att"].get("case") in states]
@@ -213,7 +224,7 @@ def sweep_figure(states: dict, sweep: list, path, extent: float, npix: int) -> s
             p, tree = st.particles()
             img = sph_density(p, tree, pts).reshape(npix, npix) * st.units.density
             good = img[img > 0]
-            norm = mcolors.LogNorm(vmin=max(good.min(), good.max() * DENSITY_RANGE), vmax=good.max()) if good.size else None
+            norm = density_norm(good)
             _image(ax, img, edges, "rho", ("x", "y"), norm=norm)
             _mark_stars(ax, st, "xy")
             label = r.get("label", f"alpha = {r['alpha']:g}")
