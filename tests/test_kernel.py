@@ -133,3 +133,52 @@ def test_column_at_matches_column_setup_and_eval():
     got = np.array([column_at(a, b, q_lookup(a, full_t), q_lookup(a, split_t)) for a, b in zip(q, z)])
     want = np.array([partial_column_kernel(a, b) for a, b in zip(q, z)])
     assert np.abs(got - want).max() < 1e-14 * COLUMN_KERNEL_0
+
+
+def test_log_batch_is_the_log_to_the_last_bits():
+    """The branch-free log of the vectorised columns against numpy's over 600 decades and near 1 and sqrt(2)."""
+    from sphtau.kernel import log_batch
+
+    rng = np.random.default_rng(5)
+    x = np.concatenate([10.0 ** rng.uniform(-300, 300, 200_000), 1.0 + rng.uniform(-1e-3, 1e-3, 10_000),
+                        np.sqrt(2.0) * (1.0 + rng.uniform(-1e-6, 1e-6, 10_000)), [1.0, 2.0, 0.5, np.e]])
+    out = np.empty_like(x)
+    log_batch(x, x.size, out, np.empty_like(x))
+    ref = np.log(x)
+    assert out[-4] == 0.0
+    assert np.all(np.abs(out - ref) <= 6e-16 * np.maximum(np.abs(ref), 1e-300) + 2.3e-16)
+
+
+def test_column_batch_matches_column_at():
+    """Vectorised partial columns (reads and sweep paths) against the scalar closed form: q from 0 (and 1e-200,
+    where the log is not taken) to beyond the support, z both signs and beyond the chord; < 1e-14 of G(0)."""
+    from sphtau.kernel import (SPLIT_TABLE_MIN_Q, column_at, column_batch, column_eval_derivs, column_setup,
+                               full_column_table, line_rates, q_lookup, split_column_table)
+
+    rng = np.random.default_rng(6)
+    n = 50_000
+    q = np.concatenate([2.1 * np.sqrt(rng.random(n)), [0.0, 1e-200, 1e-9, 0.05, 1.0, 1.999999, 2.0, 2.5]])
+    z = np.concatenate([rng.uniform(-2.3, 2.3, n), [0.3, -0.3, 1.0, -1.99, 0.0, 1e-3, 0.1, 0.0]])
+    full_t, split_t = full_column_table(), split_column_table()
+    half = np.empty(q.size)
+    split = np.empty(q.size)
+    ref = np.empty(q.size)
+    for i, (qi, zi) in enumerate(zip(q, z)):
+        full = q_lookup(qi, full_t)
+        if qi < SPLIT_TABLE_MIN_Q:
+            za, zb, pin, pout, half[i] = column_setup(qi)
+            split[i] = pin - pout
+        else:
+            half[i] = full * (0.5 / C_NORM)
+            split[i] = q_lookup(qi, split_t)
+        ref[i] = column_at(qi, zi, full, q_lookup(qi, split_t))
+    out = np.empty(q.size)
+    work = np.empty(3 * q.size)
+    column_batch(q, z, half, split, q.size, out, work)
+    assert np.all(np.isfinite(out))
+    assert np.max(np.abs(out - ref)) < 1e-14 * COLUMN_KERNEL_0
+    r = work[2 * q.size:]
+    for i in range(0, q.size, 97):
+        _, d1, d2 = column_eval_derivs(q[i], z[i], *column_setup(q[i]))
+        e1, e2 = line_rates(r[i], z[i])
+        assert e1 == pytest.approx(d1, abs=1e-14) and e2 == pytest.approx(d2, abs=1e-14)

@@ -58,14 +58,15 @@ def tau_on_ray(offsets, distance, tau, end, end_kind, ray, s):
         if end_kind[ray] == END_SHADOW and s > end[ray]:
             return tau[b - 1], False
         return tau[b - 1], True
+    # the last sample at or before s, by a branch-free binary search (conditional moves: the branches of a plain
+    # one mispredict half the time, ~2x its cost on 10^6 particles); distance[a] < s < distance[b - 1]
     lo = a
-    hi = b - 1  # distance[lo] < s < distance[hi]
-    while hi - lo > 1:
-        mid = (lo + hi) >> 1
-        if distance[mid] <= s:
-            lo = mid
-        else:
-            hi = mid
+    n = b - 1 - a
+    while n > 1:
+        half = n >> 1
+        lo = lo + half if distance[lo + half] <= s else lo
+        n -= half
+    hi = lo + 1
     d0 = distance[lo]
     d1 = distance[hi]
     w = (s - d0) / (d1 - d0)

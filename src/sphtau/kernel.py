@@ -177,6 +177,97 @@ def column_kernel(q):
     return 2.0 * C_NORM * half
 
 
+
+# ---------------------------------------------------------------------------------------------
+# Batches of partial columns, vectorised. numba's log is a scalar libm call (the pip llvmlite has no SVML), which
+# keeps LLVM from vectorising any loop holding one: a scalar G(q, z) costs ~16 ns, the dependent chain
+# sqrt -> log -> polynomials. ``log_batch`` takes the exponent from the bits and a series for the mantissa,
+# branch-free, so the loops below compile to SIMD (AVX2/AVX-512 where the CPU has them): ``half_line_batch`` costs
+# ~4 ns per column on 4M random (q, z) (one thread, this machine), the same columns as ``_half_line`` to
+# ~3e-15 of G(0) (tests).
+# ---------------------------------------------------------------------------------------------
+_LN2 = 0.6931471805599453
+_SQRT2 = 1.4142135623730951
+_MANTISSA_BITS = np.int64(0x000FFFFFFFFFFFFF)
+_EXPONENT_ONE = np.int64(0x3FF0000000000000)
+_TINY_Q = 1e-150   # below this q the q^4 asinh term is 0 in double precision: its log is not taken
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})  # no zero-division checks (they keep LLVM from
+def log_batch(x, n, out, work):
+    # vectorising); fused multiply-adds
+    """out[:n] = log(x[:n]) for positive, finite, normal x (relative error < 5e-16, tests): x = 2^e m with m in
+    [sqrt(1/2), sqrt(2)) and log m = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, by its series to s^21.
+    ``work``: float64 scratch of at least n; ``out`` may be ``x``."""
+    xi = x.view(np.int64)
+    wi = work.view(np.int64)
+    for i in range(n):
+        wi[i] = (xi[i] & _MANTISSA_BITS) | _EXPONENT_ONE
+    for i in range(n):
+        e = ((xi[i] >> 52) & 0x7FF) - 1023
+        m = work[i]
+        big = m > _SQRT2
+        m = 0.5 * m if big else m
+        ef = e + (1.0 if big else 0.0)
+        s = (m - 1.0) / (m + 1.0)
+        s2 = s * s
+        p = s2 * (1.0 / 21.0) + 1.0 / 19.0
+        p = p * s2 + 1.0 / 17.0
+        p = p * s2 + 1.0 / 15.0
+        p = p * s2 + 1.0 / 13.0
+        p = p * s2 + 1.0 / 11.0
+        p = p * s2 + 1.0 / 9.0
+        p = p * s2 + 1.0 / 7.0
+        p = p * s2 + 1.0 / 5.0
+        p = p * s2 + 1.0 / 3.0
+        p = p * s2 + 1.0
+        out[i] = ef * _LN2 + 2.0 * s * p
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def column_batch(q, z, half, split, n, out, work):
+    """out[:n] = G(q, z) = ``_column_from(q, z, half, split)`` for n (q, z) pairs, each with its kernel's
+    ``half`` = F(q, inf) and ``split`` = pin - pout (``column_setup``, or ``q_lookup`` of the tables for q >=
+    SPLIT_TABLE_MIN_Q as ``column_at``): the same formula, vectorised (``log_batch``; fused multiply-adds).
+    ``work``: float64 scratch of at least 3 n."""
+    arg = work[:n]
+    rr = work[2 * n:3 * n]
+    for i in range(n):
+        qi = q[i]
+        ai = abs(z[i])
+        r = np.sqrt(qi * qi + ai * ai)
+        rr[i] = r
+        arg[i] = (ai + r) / qi if qi > _TINY_Q else 1.0
+    log_batch(arg, n, arg, work[n:2 * n])
+    for i in range(n):
+        qi = q[i]
+        ai = abs(z[i])
+        q2 = qi * qi
+        r = rr[i]
+        ash = arg[i]
+        i2 = q2 * ai + ai * ai * ai * (1.0 / 3.0)
+        i3 = 0.25 * ai * r * r * r + 0.375 * q2 * ai * r + 0.375 * q2 * q2 * ash
+        f_in = ai - 1.5 * i2 + 0.75 * i3
+        f_out = split[i] + (2.0 * ai - 1.5 * (ai * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
+        h = half[i]
+        f_out = h if f_out > h else f_out
+        f = h if r >= RADKERN else (f_in if r <= 1.0 else f_out)
+        g_neg = C_NORM * (h - f)
+        out[i] = C_NORM * (h + f) if z[i] >= 0.0 else (g_neg if g_neg > 0.0 else 0.0)
+
+
+
+@njit(cache=True)
+def line_rates(r, z):
+    """(dG/dz, d2G/dz2) = (C_NORM f(r), C_NORM f'(r) z / r) at r = sqrt(q^2 + z^2) on the line, branch-free (as
+    ``column_eval_derivs``; r from ``column_batch``'s work)."""
+    t = 2.0 - r
+    inner = r <= 1.0
+    rate = (1.0 - 1.5 * r * r + 0.75 * r * r * r) if inner else 0.25 * t * t * t
+    curv = z * (-3.0 + 2.25 * r) if inner else -0.75 * t * t * z / r
+    live = r < RADKERN
+    return (C_NORM * rate if live else 0.0), (C_NORM * curv if live else 0.0)
+
 _SIXTH = 1.0 / 6.0
 FULL_COLUMN_TABLE_INTERVALS = 1 << 14  # functions of q tabulated on [0, RADKERN]: 4-point Lagrange error < 3e-15
 SPLIT_TABLE_MIN_Q = 0.1  # column_at uses the split table from here up (error < 1e-14 of G(0) there, tests)

@@ -19,7 +19,8 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..healpix import pixel_centres
-from ..kernel import RADKERN, RADKERN2, column_at, full_column_table, q_lookup, split_column_table
+from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_at, column_batch, column_setup,
+                      full_column_table, q_lookup, split_column_table)
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, RayTau
@@ -29,6 +30,8 @@ from .overlaps import ANGLE_MARGIN, find_overlaps_and_members
 READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
 READ_LUT_BINS_PER_READ = 16  # and located among a ray's radii by a table of this many bins per radius ...
 READ_LUT_MAX_BINS = 1 << 16   # ... at most this many
+PARTIAL_BATCH = 1024          # (read, kernel) partial columns evaluated together (``column_batch``, vectorised)
+BATCH_ROWS = 10               # scratch per batch entry: q, z, half, split, weight, read index, G, 3 of work
 
 
 @njit(cache=True)
@@ -61,16 +64,25 @@ def _first_read_beyond(x, s0, radii, lut, nb, scale):
 
 
 @njit(cache=True)
+def _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work):
+    """out[bk[e]] += bA[e] * G(bq[e], bz[e]) for the ne buffered partial columns, in buffer order."""
+    column_batch(bq, bz, bhalf, bsplit, ne, g, work)
+    for e in range(ne):
+        out[bk[e]] += bA[e] * g[e]
+
+
+@njit(cache=True)
 def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, full_table, split_table, diff,
-                 lut):
+                 lut, batch):
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
     the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
     sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated,
     ``full_table``; error < 3e-15 of a central column) to every radius beyond its exit, through the difference
-    array ``diff``; one around a radius is evaluated there in closed form (``sphtau.kernel.column_at``, its
-    constants from ``full_table`` and ``split_table``). ``lut`` (scratch) locates a distance
-    among the radii in O(1). ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]);
-    returns the last kernel exit (code lengths)."""
+    array ``diff``; one around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of
+    PARTIAL_BATCH (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``full_table`` and
+    ``split_table`` as ``column_at``). ``lut`` (scratch) locates a distance among the radii in O(1); ``batch``
+    (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH. ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] =
+    tau(radii[k]); returns the last kernel exit (code lengths)."""
     nr = radii.size
     for k in range(nr + 1):
         diff[k] = 0.0
@@ -78,6 +90,16 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
         out[k] = 0.0
     rmax = radii[nr - 1] if nr else s0
     nb, scale = _read_lut(s0, radii, lut) if nr else (0, 0.0)
+    cap = batch.size // BATCH_ROWS
+    bq = batch[:cap]
+    bz = batch[cap:2 * cap]
+    bhalf = batch[2 * cap:3 * cap]
+    bsplit = batch[3 * cap:4 * cap]
+    bA = batch[4 * cap:5 * cap]
+    bk = batch[5 * cap:6 * cap].view(np.int64)
+    g = batch[6 * cap:7 * cap]
+    work = batch[7 * cap:]
+    ne = 0
     s_last = s0
     for kk in range(cand.size):
         j = cand[kk]
@@ -110,12 +132,29 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
         ka = kb  # first radius > entry: the radii inside the chord lie just below kb
         while ka > 0 and radii[ka - 1] > ent:
             ka -= 1
-        split = q_lookup(qj, split_table)
-        g0 = column_at(qj, (s0 - t) * ihj, full, split) if ent < s0 else 0.0
+        if qj < SPLIT_TABLE_MIN_Q:   # as column_at: the closed-form constants where the split table is not exact
+            za, zb, pin, pout, half = column_setup(qj)
+            split = pin - pout
+        else:
+            half = full * (0.5 / C_NORM)
+            split = q_lookup(qj, split_table)
+        g0 = column_at(qj, (s0 - t) * ihj, full, q_lookup(qj, split_table)) if ent < s0 else 0.0
         for k in range(ka, kb):
-            out[k] += A * (column_at(qj, (radii[k] - t) * ihj, full, split) - g0)
+            if ne == cap:
+                _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
+                ne = 0
+            bq[ne] = qj
+            bz[ne] = (radii[k] - t) * ihj
+            bhalf[ne] = half
+            bsplit[ne] = split
+            bA[ne] = A
+            bk[ne] = k
+            ne += 1
+            if g0 != 0.0:
+                out[k] -= A * g0
         if kb < nr:
             diff[kb] += A * (full - g0)
+    _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
     acc = 0.0
     for k in range(nr):
         acc += diff[k]
@@ -132,6 +171,7 @@ def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h,
     for c in prange(nchunk):
         diff = np.empty(max_radii + 1)
         lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
+        batch = np.empty(BATCH_ROWS * PARTIAL_BATCH)
         for i in range(c, nray, nchunk):
             a = offsets[i]
             qa = q_off[i]
@@ -152,7 +192,7 @@ def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h,
             g = group_of[i]
             s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel, r2,
                                   h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
-                                  split_table, diff, lut)
+                                  split_table, diff, lut, batch)
             if shadowed:
                 ends[i] = s1
             else:

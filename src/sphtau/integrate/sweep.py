@@ -24,7 +24,8 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import InputError
-from ..kernel import C_NORM, RADKERN, RADKERN2, column_eval, column_eval_derivs, column_setup
+from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_batch, column_setup, full_column_table,
+                      line_rates, q_lookup, split_column_table)
 from ..particles import Particles
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
@@ -55,24 +56,51 @@ CAP_PER_OVERLAP = 0.5      #   rays needing more are redone with their exact cou
 
 
 @njit(cache=True)
-def _evaluate(s, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done):
+def _evaluate(s, win, nw, t, ih, q, A, split, half, g0, done, scratch):
     """Exact tau(s) (= done + window contributions), kappa*rho(s) and d(kappa*rho)/ds at s on the ray
-    (per code length, per code length^2), and the scale of the window's columns (sets the rounding floor)."""
-    tau = done
+    (per code length, per code length^2), and the scale of the window's columns (sets the rounding floor). The
+    window's columns are evaluated together (``sphtau.kernel.column_batch``, vectorised); ``scratch``: float64 of
+    at least 11 nw."""
+    bq = scratch[:nw]
+    bz = scratch[nw:2 * nw]
+    bh = scratch[2 * nw:3 * nw]
+    bs = scratch[3 * nw:4 * nw]
+    bA = scratch[4 * nw:5 * nw]
+    bih = scratch[5 * nw:6 * nw]
+    bg0 = scratch[6 * nw:7 * nw]
+    g = scratch[7 * nw:8 * nw]
+    work = scratch[8 * nw:11 * nw]
+    for w in range(nw):
+        j = win[w]
+        bq[w] = q[j]
+        bz[w] = (s - t[j]) * ih[j]
+        bh[w] = half[j]
+        bs[w] = split[j]
+        bA[w] = A[j]
+        bih[w] = ih[j]
+        bg0[w] = g0[j]
+    column_batch(bq, bz, bh, bs, nw, g, work)
+    tau, rate, curv, scale = _window_sums(nw, g, work[2 * nw:3 * nw], bz, bh, bA, bih, bg0)
+    return done + tau, rate, curv, scale
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"})  # vectorised sums: a fixed order per build, any thread count
+def _window_sums(nw, g, r, z, half, A, ih, g0):
+    """Sums over the window of A (G - g0), A dG/dz / h, A d2G/dz2 / h^2 and A half (kernels with G = dG/dz = 0
+    left out of the last), from ``column_batch``'s G and r."""
+    tau = 0.0
     rate = 0.0
     curv = 0.0
     scale = 0.0
     for w in range(nw):
-        j = win[w]
-        ihj = ih[j]
-        g, d1, d2 = column_eval_derivs(q[j], (s - t[j]) * ihj, za[j], zb[j], pin[j], pout[j], half[j])
-        if d1 == 0.0 and g == 0.0:
-            continue
-        aj = A[j]
-        tau += aj * (g - g0[j])
+        d1, d2 = line_rates(r[w], z[w])
+        aj = A[w]
+        ihj = ih[w]
+        live = d1 != 0.0 or g[w] != 0.0
+        tau += aj * (g[w] - g0[w]) if live else 0.0
         rate += aj * d1 * ihj
         curv += aj * d2 * ihj * ihj
-        scale += aj * half[j]
+        scale += aj * half[w] if live else 0.0
     return tau, rate, curv, scale
 
 
@@ -183,23 +211,34 @@ def _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
 
 
 @njit(cache=True)
-def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
-    """``_ray_overlaps`` plus, per kernel, the constants (za, zb, pin, pout, half) of ``column_setup(q)``,
-    g0 = G(q, (s0 - t)/h) for kernels entered before s0 (else 0) and full = G(q, inf):
-    (m, t, h, 1/h, q, A, entry, exit, za, zb, pin, pout, half, g0, full, s_last)."""
+def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, full_table, split_table):
+    """``_ray_overlaps`` plus, per kernel, split = pin - pout and half of ``column_setup(q)`` (from the tables
+    ``full_column_table`` and ``split_column_table`` for q >= SPLIT_TABLE_MIN_Q, as ``column_at``), g0 = G(q, (s0 - t)/h)
+    for kernels entered before s0 (else 0; by ``column_batch``, as every node, so that tau at s0 is exactly 0) and
+    full = G(q, inf): (m, t, h, 1/h, q, A, entry, exit, split, half, g0, full, s_last)."""
     m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
-    za, zb, pin, pout, half, full = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-    g0 = np.zeros(m)
+    split, half, full, g0 = np.empty(m), np.empty(m), np.empty(m), np.zeros(m)
+    z0 = np.empty(m)
     for k in range(m):
-        za[k], zb[k], pin[k], pout[k], half[k] = column_setup(q[k])
-        full[k] = 2.0 * C_NORM * half[k]
-        if ent[k] < s0:
-            g0[k] = column_eval(q[k], (s0 - t[k]) * ih[k], za[k], zb[k], pin[k], pout[k], half[k])
-    return m, t, hh, ih, q, A, ent, ext, za, zb, pin, pout, half, g0, full, s_last
+        if q[k] < SPLIT_TABLE_MIN_Q:
+            za, zb, pin, pout, half[k] = column_setup(q[k])
+            split[k] = pin - pout
+            full[k] = 2.0 * C_NORM * half[k]
+        else:
+            full[k] = q_lookup(q[k], full_table)
+            half[k] = full[k] * (0.5 / C_NORM)
+            split[k] = q_lookup(q[k], split_table)
+        z0[k] = (s0 - t[k]) * ih[k]
+    column_batch(q, z0, half, split, m, g0, np.empty(3 * m))
+    for k in range(m):
+        if not ent[k] < s0:
+            g0[k] = 0.0
+    return m, t, hh, ih, q, A, ent, ext, split, half, g0, full, s_last
 
 
 @njit(cache=True)
-def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, weight, out_d, out_t):
+def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, weight, out_d, out_t, full_table,
+                  split_table):
     """tau along one ray from s0 to s1 (inf: until the last kernel ends) through the particles ``plist``.
 
     weight[j] = m_j kappa_j column_to_cgs / h_j^2. Nodes: exact tau, kappa*rho and its derivative; a step is
@@ -211,11 +250,12 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
     end, trial nodes, kernel evaluations); a count above the buffer size means "call again with a buffer
     this long".
     """
-    m, t, hh, ih, q, A, ent, ext, za, zb, pin, pout, half, g0, full, s_last = _ray_kernels(
-        ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
+    m, t, hh, ih, q, A, ent, ext, split, half, g0, full, s_last = _ray_kernels(
+        ux, uy, uz, s0, s1, plist, rel, r2, h, weight, full_table, split_table)
     s_end = s1 if s1 < np.inf else s_last
     cap = out_d.size
     win = np.empty(m, np.int64)
+    scratch = np.empty(11 * m)
     nw = 0
     nxt = 0
     done = 0.0
@@ -224,7 +264,7 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
         win[nw] = nxt
         nw += 1
         nxt += 1
-    tau_a, r1_a, r2_a, _ = _evaluate(a, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done)
+    tau_a, r1_a, r2_a, _ = _evaluate(a, win, nw, t, ih, q, A, split, half, g0, done, scratch)
     if cap > 0:
         out_d[0] = a
         out_t[0] = tau_a
@@ -294,7 +334,7 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
             if b - a > MAX_STEP_H * hcross and step > MAX_STEP_H * hcross and MAX_STEP_H * hcross > dl_min:
                 step = MAX_STEP_H * hcross
                 continue
-            tau_b, r1_b, r2_b, scale = _evaluate(b, win, nw, t, ih, q, A, za, zb, pin, pout, half, g0, done)
+            tau_b, r1_b, r2_b, scale = _evaluate(b, win, nw, t, ih, q, A, split, half, g0, done, scratch)
             n_eval += nw
             n_node += 1
             dl = b - a
@@ -374,7 +414,7 @@ def _subsample(a, b, p0, p1, m0, m1, c0, c1, rtol, atol, out_d, out_t, ns):
 
 @njit(parallel=True, cache=True)
 def _trace_block(rays, nchunk, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel, r2, h, weight,
-                 cap_off, out_d, out_t, n_out, kinds, ends):
+                 full_table, split_table, cap_off, out_d, out_t, n_out, kinds, ends):
     for c in prange(nchunk):
         for k in range(c, rays.size, nchunk):
             i = rays[k]
@@ -382,7 +422,7 @@ def _trace_block(rays, nchunk, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, 
             b = cap_off[k + 1]
             ns, kind, end, _, _ = integrate_ray(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], tau_max, rtol, atol,
                                           parts[ray_off[i]:ray_off[i + 1]], rel, r2, h, weight,
-                                          out_d[a:b], out_t[a:b])
+                                          out_d[a:b], out_t[a:b], full_table, split_table)
             n_out[k] = ns
             kinds[k] = kind
             ends[k] = end
@@ -437,7 +477,8 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     ends = np.empty(nray)
     pieces_d, pieces_t = [], []
     i0 = 0
-    args = (dirs, r_start, ray_end, float(tau_max), float(rtol), float(atol), ray_off, parts, rel, r2, h, weight)
+    args = (dirs, r_start, ray_end, float(tau_max), float(rtol), float(atol), ray_off, parts, rel, r2, h, weight,
+            full_column_table(), split_column_table())
     while i0 < nray:
         base = cum[i0 - 1] if i0 else 0
         i1 = int(np.searchsorted(cum, base + BLOCK_SAMPLES, side="right"))
