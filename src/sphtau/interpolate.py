@@ -58,15 +58,14 @@ def tau_on_ray(offsets, distance, tau, end, end_kind, ray, s):
         if end_kind[ray] == END_SHADOW and s > end[ray]:
             return tau[b - 1], False
         return tau[b - 1], True
-    # the last sample at or before s, by a branch-free binary search (conditional moves: the branches of a plain
-    # one mispredict half the time, ~2x its cost on 10^6 particles); distance[a] < s < distance[b - 1]
     lo = a
-    n = b - 1 - a
-    while n > 1:
-        half = n >> 1
-        lo = lo + half if distance[lo + half] <= s else lo
-        n -= half
-    hi = lo + 1
+    hi = b - 1  # distance[lo] < s < distance[hi]
+    while hi - lo > 1:
+        mid = (lo + hi) >> 1
+        if distance[mid] <= s:
+            lo = mid
+        else:
+            hi = mid
     d0 = distance[lo]
     d1 = distance[hi]
     w = (s - d0) / (d1 - d0)
@@ -76,39 +75,37 @@ def tau_on_ray(offsets, distance, tau, end, end_kind, ray, s):
 @njit(cache=True)
 def _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb):
     """The rays of the pixel of (rx, ry, rz) (relative to the source, at distance r) and of its 8 neighbours,
-    sorted by (distance at radius r, ray index) into cand/cdist; returns their number."""
+    sorted by (squared distance at radius r, ray index) into cand/cdist (cdist holds d^2); returns their number.
+    The 9 pixels are distinct, and so are their rays in a uniform set (one ray per pixel); each candidate's place
+    is its rank, counted without branches (the insertion sort this replaced mispredicted: 2x the cost)."""
     # direction in the HEALPix frame
     vx = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
     vy = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
     vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
     pix = vec2pix_nest(nside, vx, vy, vz)
     neighbours_nest(nside, pix, nb)
+    # unsorted into the tails of cand/cdist (slots 9..17), then each to its rank
     nc = 0
     for k in range(9):
         p = pix if k == 0 else nb[k - 1]
         if p < 0:
             continue
         ray = lookup[p]
-        dup = False
-        for m in range(nc):
-            if cand[m] == ray:
-                dup = True
-                break
-        if dup:
-            continue
         dx = rx - r * directions[ray, 0]
         dy = ry - r * directions[ray, 1]
         dz = rz - r * directions[ray, 2]
-        d = np.sqrt(dx * dx + dy * dy + dz * dz)
-        # insertion sort by (distance, ray index): deterministic
-        m = nc
-        while m > 0 and (cdist[m - 1] > d or (cdist[m - 1] == d and cand[m - 1] > ray)):
-            cand[m] = cand[m - 1]
-            cdist[m] = cdist[m - 1]
-            m -= 1
-        cand[m] = ray
-        cdist[m] = d
+        cdist[9 + nc] = dx * dx + dy * dy + dz * dz
+        cand[9 + nc] = ray
         nc += 1
+    for k in range(nc):
+        dk = cdist[9 + k]
+        rk = cand[9 + k]
+        rank = 0
+        for j in range(nc):
+            dj = cdist[9 + j]
+            rank += (dj < dk) | ((dj == dk) & (cand[9 + j] < rk))
+        cand[rank] = rk
+        cdist[rank] = dk
     return nc
 
 
@@ -122,7 +119,7 @@ def _interpolate_one(rx, ry, rz, frame, nside, lookup, directions, offsets, dist
 
 @njit(cache=True)
 def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind):
-    """The 1/d^k mean over the ``n_use`` nearest of the ``nc`` candidates (sorted by distance), with the
+    """The 1/d^k mean over the ``n_use`` nearest of the ``nc`` candidates (sorted by distance; cdist: d^2), with the
     module's rules for a particle on a ray and for shadowed rays."""
     nuse = min(n_use, nc)
     if cdist[0] == 0.0:
@@ -135,7 +132,7 @@ def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau,
         val, ok = tau_on_ray(offsets, distance, tau, end, end_kind, cand[m], r)
         if not ok:
             continue
-        d = cdist[m]
+        d = np.sqrt(cdist[m])
         w = 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power   # k = 2: the product (correctly rounded, = pow)
         num += w * val
         den += w
@@ -175,8 +172,8 @@ def _interpolate_all(positions, sx, sy, sz, r_start, alive, shadow, shadow_value
     n = positions.shape[0]
     out = np.empty(n)
     for c in prange(nchunk):
-        cand = np.empty(9, dtype=np.int64)
-        cdist = np.empty(9)
+        cand = np.empty(18, dtype=np.int64)  # _uniform_candidates: 9 sorted + 9 scratch
+        cdist = np.empty(18)
         nb = np.empty(8, dtype=np.int64)
         for i in range(c * n // nchunk, (c + 1) * n // nchunk):
             rx, ry, rz, r, todo = _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
@@ -215,8 +212,8 @@ def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup,
                  pair_ray, pair_r, nchunk):
     n = positions.shape[0]
     for c in prange(nchunk):
-        cand = np.empty(9, dtype=np.int64)
-        cdist = np.empty(9)
+        cand = np.empty(18, dtype=np.int64)  # _uniform_candidates: 9 sorted + 9 scratch
+        cdist = np.empty(18)
         nb = np.empty(8, dtype=np.int64)
         for i in range(c * n // nchunk, (c + 1) * n // nchunk):
             for k in range(n_use):
@@ -297,14 +294,15 @@ MIXED_NEIGHBOUR_LEVELS = 1  # 3x3 neighbourhoods are searched at the particle's 
 
 @njit(cache=True)
 def _add_candidate(ray, rx, ry, rz, r, directions, cand, cdist, nc):
-    """Insert ``ray`` (unless already there) into the candidates sorted by (distance at radius r, ray index)."""
+    """Insert ``ray`` (unless already there) into the candidates sorted by (squared distance at radius r, ray
+    index)."""
     for m in range(nc):
         if cand[m] == ray:
             return nc
     dx = rx - r * directions[ray, 0]
     dy = ry - r * directions[ray, 1]
     dz = rz - r * directions[ray, 2]
-    d = np.sqrt(dx * dx + dy * dy + dz * dz)
+    d = dx * dx + dy * dy + dz * dz   # squared, as _uniform_candidates
     m = nc
     while m > 0 and (cdist[m - 1] > d or (cdist[m - 1] == d and cand[m - 1] > ray)):
         cand[m] = cand[m - 1]

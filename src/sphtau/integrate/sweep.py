@@ -218,7 +218,7 @@ def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, full_table, spli
     full = G(q, inf): (m, t, h, 1/h, q, A, entry, exit, split, half, g0, full, s_last)."""
     m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
     split, half, full, g0 = np.empty(m), np.empty(m), np.empty(m), np.zeros(m)
-    z0 = np.empty(m)
+    n0 = 0   # kernels entered before s0 (sorted by entry: the first ones)
     for k in range(m):
         if q[k] < SPLIT_TABLE_MIN_Q:
             za, zb, pin, pout, half[k] = column_setup(q[k])
@@ -228,11 +228,16 @@ def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, full_table, spli
             full[k] = q_lookup(q[k], full_table)
             half[k] = full[k] * (0.5 / C_NORM)
             split[k] = q_lookup(q[k], split_table)
-        z0[k] = (s0 - t[k]) * ih[k]
-    column_batch(q, z0, half, split, m, g0, np.empty(3 * m))
-    for k in range(m):
-        if not ent[k] < s0:
-            g0[k] = 0.0
+        if ent[k] < s0:
+            n0 = k + 1
+    if n0:
+        z0 = np.empty(n0)
+        for k in range(n0):
+            z0[k] = (s0 - t[k]) * ih[k]
+        column_batch(q[:n0], z0, half[:n0], split[:n0], n0, g0, np.empty(3 * n0))
+        for k in range(n0):
+            if not ent[k] < s0:
+                g0[k] = 0.0
     return m, t, hh, ih, q, A, ent, ext, split, half, g0, full, s_last
 
 
