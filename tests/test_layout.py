@@ -10,7 +10,7 @@ PKG = SRC / "sphtau"
 
 # stage of each module (longest matching dotted prefix wins): a module may import its own stage and below
 STAGES = {
-    "errors": 0, "units": 0, "validate": 0, "threads": 0, "kernel": 0, "healpix": 0,
+    "errors": 0, "units": 0, "validate": 0, "threads": 0, "kernel": 0, "healpix": 0, "linalg": 0,
     "particles": 1, "tree": 1, "opacity": 1,
     "geometry": 2, "fields": 2,
     "rays": 3,
@@ -133,3 +133,20 @@ def test_module_size(mod, path):
     if n > MAX_LINES:
         doc = ast.get_docstring(ast.parse(text)) or ""
         assert "over 600 lines:" in doc.lower(), f"{mod}: {n} lines and no reason in its docstring"
+
+
+HOT_STAGES = ("rays", "integrate", "interpolate", "adaptive", "inward", "api", "sim", "wind")
+
+
+def test_no_blas_matmul_on_the_hot_paths():
+    """No ``@`` in the modules tau and the SPH steps run through: numpy's matmul calls OpenBLAS, whose spinning
+    worker threads take the cores numba needs (tau 1.6-1.9x slower on 2 cores; ``sphtau.linalg``)."""
+    bad = []
+    for mod, f, _ in _modules():
+        rel = mod.split(".", 1)[1] if "." in mod else ""
+        if not any(rel == p or rel.startswith(p + ".") for p in HOT_STAGES):
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.BinOp) and isinstance(node.op, ast.MatMult):
+                bad.append(f"{mod}:{node.lineno}")
+    assert not bad, f"use sphtau.linalg.rows_times / rows_dot instead of @ at {bad}"

@@ -16,6 +16,7 @@ from .errors import InputError
 from .geometry import SourceGeometry, in_shadow, make_geometry, ray_ends
 from .integrate.base import RayTau
 from .interpolate import check_interpolation, interpolate_to_points
+from .linalg import rows_dot
 from .particles import DEAD_TAU, Particles, Sink
 from .rays import RaySet, uniform_rays
 from .units import strip_quantity
@@ -190,10 +191,10 @@ def rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int) ->
         return np.inf
     u = rel / r[:, None]
     axis = u.sum(axis=0)
-    norm = np.sqrt(axis @ axis)
+    norm = np.sqrt(float(np.sum(axis * axis)))
     if not np.isfinite(norm) or norm <= 0.5 * r.size:
         return np.inf
-    half = np.arccos(np.clip(u @ (axis / norm), -1.0, 1.0)) + np.arcsin(np.minimum(1.0, reach / r))
+    half = np.arccos(np.clip(rows_dot(u, axis / norm), -1.0, 1.0)) + np.arcsin(np.minimum(1.0, reach / r))
     half = float(half.max())
     if half >= 0.5 * np.pi:
         return np.inf

@@ -22,6 +22,7 @@ from numba import njit, prange
 
 from ..healpix import max_pixel_radius, pixel_centres, vec2pix, vec2pix_nest
 from ..kernel import RADKERN, RADKERN2
+from ..linalg import rows_times
 from .columns import numba_threads
 
 ANGLE_MARGIN = 1e-9           # rad added to every cap: the HEALPix pruning never drops a pair the exact test keeps
@@ -220,7 +221,7 @@ def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
     for o in range(order + 1):
         cen[lev_off[o]:lev_off[o + 1]] = pixel_centres(o)
     rad = np.array([max_pixel_radius(o) for o in range(order + 1)])
-    local = dirs @ frame.T  # rows: frame @ d
+    local = rows_times(dirs, frame.T)  # rows: frame @ d
     home = vec2pix(order, local)
     if dirs.shape[0]:
         c = cen[lev_off[order] + home]
@@ -320,10 +321,23 @@ def ray_gaps(order: int, frame: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     nray = dirs.shape[0]
     if nray == 0 or npix * nray > GAP_TABLE_ENTRIES:
         return np.zeros(npix)
-    local = dirs @ np.asarray(frame, dtype=np.float64).T       # ray directions in the HEALPix frame
-    best = np.max(pixel_centres(order) @ local.T, axis=1)      # cosine to the nearest ray
+    local = np.ascontiguousarray(rows_times(dirs, np.asarray(frame, dtype=np.float64).T))  # rays, HEALPix frame
+    best = np.empty(npix)
+    _nearest_cosines(pixel_centres(order), local, best)        # cosine to the nearest ray
     ang = np.arccos(np.clip(best, -1.0, 1.0)) - max_pixel_radius(order) - ANGLE_MARGIN
     return np.ascontiguousarray(np.maximum(ang, 0.0))
+
+
+@njit(parallel=True, cache=True)
+def _nearest_cosines(cen, dirs, out):
+    """out[p] = max over the rays of cen[p] . dirs[k] (unit vectors)."""
+    for p in prange(cen.shape[0]):
+        best = -2.0
+        for k in range(dirs.shape[0]):
+            c = cen[p, 0] * dirs[k, 0] + cen[p, 1] * dirs[k, 1] + cen[p, 2] * dirs[k, 2]
+            if c > best:
+                best = c
+        out[p] = best
 
 
 def _gap_cosines(gap: np.ndarray) -> np.ndarray:

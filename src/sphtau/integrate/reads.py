@@ -19,6 +19,7 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..healpix import pixel_centres
+from ..linalg import rows_times
 from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_at, column_batch, column_setup,
                       full_column_table, q_lookup, split_column_table)
 from ..particles import Particles, as_float_array
@@ -213,7 +214,7 @@ def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GR
     group_of = (np.asarray(rayset.ray_pixel, dtype=np.int64) >> (2 * (order - go))).astype(np.int64)
     ngroup = 12 * 4 ** go
     frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
-    gdir = np.ascontiguousarray(pixel_centres(go) @ frame)
+    gdir = np.ascontiguousarray(rows_times(pixel_centres(go), frame))
     dirs = np.ascontiguousarray(rayset.directions, dtype=np.float64)
     cos_off = np.einsum("ij,ij->i", dirs, gdir[group_of]) if dirs.shape[0] else np.ones(1)
     rho = float(np.arccos(np.clip(cos_off.min(), -1.0, 1.0))) + ANGLE_MARGIN

@@ -330,10 +330,13 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
                 win[nw] = nxt
                 nw += 1
                 nxt += 1
-            # no step longer than MAX_STEP_H h of any kernel it crosses
+            # no step longer than MAX_STEP_H h of any kernel it crosses: those covering a (hmin) and those entered
+            # in (a, b), which sit at the window's end (it keeps entry order)
             hcross = hmin
-            for w in range(nw):
+            for w in range(nw - 1, -1, -1):
                 j = win[w]
+                if not ent[j] > a:
+                    break
                 if ent[j] < b and hh[j] < hcross:
                     hcross = hh[j]
             if b - a > MAX_STEP_H * hcross and step > MAX_STEP_H * hcross and MAX_STEP_H * hcross > dl_min:

@@ -34,6 +34,7 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..healpix import max_pixel_radius, neighbours, pix2vec_nest, vec2pix
+from ..linalg import rows_times
 from .base import RaySet
 from .uniform import MAX_ORDER as UNIFORM_MAX_ORDER
 
@@ -83,7 +84,7 @@ def pixel_directions(order, pixel, frame) -> np.ndarray:
     pixel = np.asarray(pixel, np.int64)
     local = np.empty((order.size, 3))
     _centres(order, pixel, local)
-    return np.ascontiguousarray(local @ frame)
+    return np.ascontiguousarray(rows_times(local, frame))
 
 
 def leaf_rayset(order, pixel, frame, omax: int) -> RaySet:
@@ -143,7 +144,7 @@ def mixed_rays(leaf_order, leaf_pixel, frame=None, *, max_order: int | None = No
         raise InputError(f"leaves: they must tile the sphere exactly; {where}")
     local = np.empty((order.size, 3))
     _centres(order, pixel, local)
-    return RaySet(directions=np.ascontiguousarray(local @ frame), frame=frame, lookup_order=omax, lookup=lookup,
+    return RaySet(directions=np.ascontiguousarray(rows_times(local, frame)), frame=frame, lookup_order=omax, lookup=lookup,
                   ray_order=order.astype(np.int8), ray_pixel=pixel)
 
 
@@ -187,7 +188,7 @@ def particle_counts(particles, geometry, order: int) -> np.ndarray:
     rel = rel[np.any(rel != 0.0, axis=1)]
     if rel.shape[0] == 0:
         return np.zeros(12 * 4 ** order, dtype=np.int64)
-    pix = vec2pix(order, rel @ geometry.frame().T)
+    pix = vec2pix(order, rows_times(rel, geometry.frame().T))
     return np.bincount(pix, minlength=12 * 4 ** order).astype(np.int64)
 
 

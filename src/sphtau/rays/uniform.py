@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..healpix import npix, pixel_centres
+from ..linalg import rows_times
 from ..validate import check_memory, integer
 from .base import RaySet
 
@@ -27,7 +28,7 @@ def uniform_rays(order: int, frame: np.ndarray | None = None) -> RaySet:
     frame = np.eye(3) if frame is None else np.ascontiguousarray(frame, dtype=np.float64)
     n = npix(order)
     local = pixel_centres(order)
-    directions = np.ascontiguousarray(local @ frame)  # rows: frame.T @ v_local
+    directions = np.ascontiguousarray(rows_times(local, frame))  # rows: frame.T @ v_local
     return RaySet(
         directions=directions,
         frame=frame,

@@ -52,6 +52,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..linalg import rows_times
 from ..validate import integer, number
 from ..models.wind import (SHELL_ROTATIONS, geodesic_points, neighbour_distance, random_rotations, shell_size,
                            siess_rotation)
@@ -271,8 +272,8 @@ class WindSimulation(Simulation):
             else:
                 rot = siess_rotation(inj.resolution, j)
                 if inj.seed:
-                    rot = random_rotations(1, np.random.default_rng([inj.seed, SEED_OFFSET - 1]))[0] @ rot
-            d = np.ascontiguousarray(self._geodesic @ rot.T)
+                    rot = rows_times(random_rotations(1, np.random.default_rng([inj.seed, SEED_OFFSET - 1]))[0], rot)
+            d = np.ascontiguousarray(rows_times(self._geodesic, rot.T))
             self._dirs[j] = d
         return d
 
