@@ -65,3 +65,32 @@ def test_geometry_errors():
         make_geometry(Sink([0, 0, 0], radius=0.1), companion=Sink([3, 0, 0], radius=0.0))
     with pytest.raises(InputError, match="source"):
         make_geometry([0, np.nan, 0], r_start=1.0)
+
+
+def test_source_view_and_cloud_cone_match_their_numpy_definitions():
+    """The numba field statistics behind the API's checks (source_view, cloud_cone) against numpy written from their
+    definitions, on a cloud seen from outside with dead particles, and the cases that return inf."""
+    from sphtau.geometry import FIELD_CHUNKS, cloud_cone, source_view
+
+    rng = np.random.default_rng(3)
+    n = 5 * FIELD_CHUNKS + 7
+    pos = np.array([40.0, -3.0, 5.0]) + rng.normal(size=(n, 3)) * 4.0
+    h = rng.uniform(0.1, 0.8, n)
+    alive = rng.random(n) > 0.1
+    src = np.array([1.0, 2.0, -1.0])
+    rel = pos[alive] - src
+    r = np.sqrt(np.sum(rel * rel, axis=1))
+    live, inside, cross, big = source_view(pos, h, alive, src, 38.0)
+    assert live == alive.sum() and inside == np.count_nonzero(r <= 38.0)
+    assert cross == pytest.approx(np.sum(np.minimum((h[alive] / r) ** 2, 1.0)), rel=1e-13)
+    assert big == np.abs(rel).max()
+    u = rel / r[:, None]
+    axis = u.sum(axis=0)
+    axis /= np.sqrt(np.sum(axis * axis))
+    want = np.max(np.arccos(np.clip(u @ axis, -1, 1)) + np.arcsin(np.minimum(1.0, 2 * h[alive] / r)))
+    assert cloud_cone(pos, h, alive, src, big) == pytest.approx(want, rel=1e-12)
+    h2 = h.copy()
+    h2[np.flatnonzero(alive)[3]] = 30.0          # a live kernel reaching the source
+    assert cloud_cone(pos, h2, alive, src, big) == np.inf
+    around = rng.normal(size=(n, 3)) * 10.0       # a source inside the cloud: directions everywhere
+    assert cloud_cone(around, np.full(n, 0.01), alive, np.zeros(3), float(np.abs(around).max())) == np.inf

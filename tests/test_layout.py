@@ -149,4 +149,4 @@ def test_no_blas_matmul_on_the_hot_paths():
         for node in ast.walk(ast.parse(f.read_text())):
             if isinstance(node, ast.BinOp) and isinstance(node.op, ast.MatMult):
                 bad.append(f"{mod}:{node.lineno}")
-    assert not bad, f"use sphtau.linalg.rows_times / rows_dot instead of @ at {bad}"
+    assert not bad, f"use sphtau.linalg.rows_times (or a numba loop) instead of @ at {bad}"

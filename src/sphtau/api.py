@@ -13,10 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
-from .geometry import SourceGeometry, in_shadow, make_geometry, ray_ends
+from .geometry import SourceGeometry, cloud_cone, in_shadow, make_geometry, ray_ends, source_view
 from .integrate.base import RayTau
 from .interpolate import check_interpolation, interpolate_to_points
-from .linalg import rows_dot
 from .particles import DEAD_TAU, Particles, Sink
 from .rays import RaySet, uniform_rays
 from .units import strip_quantity
@@ -55,11 +54,7 @@ def ray_crossings(particles: Particles, source) -> float:
     """Estimated number of kernel supports (radius 2h) one ray from ``source`` (Sink or (3,) position, code units)
     crosses, averaged over directions: the sum over live particles of the fraction of the sky their support covers,
     pi (2h/r)^2 / (4 pi) = (h/r)^2 (at most 1)."""
-    rel = particles.positions[particles.alive] - _source_position(source)
-    r2 = np.einsum("ij,ij->i", rel, rel)
-    h2 = particles.h[particles.alive] ** 2
-    with np.errstate(divide="ignore"):
-        return float(np.sum(np.minimum(np.where(r2 > 0.0, h2 / r2, 1.0), 1.0)))
+    return source_view(particles.positions, particles.h, particles.alive, _source_position(source), 0.0)[2]
 
 
 def reads_pay_off(particles: Particles, order: int, rays: int = 4, *, source, read_by: Particles | None = None,
@@ -124,11 +119,10 @@ def _build_tree(particles):
 
 def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry) -> None:
     """Refuse a source whose starting sphere holds most of the cloud: a misplaced source or wrong r_start units."""
-    rel = particles.positions[particles.alive] - geometry.position
-    r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-    inside = np.count_nonzero(r <= geometry.r_start)
-    if inside > 0.5 * r.size:
-        raise InputError(f"r_start: {inside} of {r.size} live particles lie within r_start = {geometry.r_start:g} of the "
+    live, inside, _, _ = source_view(particles.positions, particles.h, particles.alive, geometry.position,
+                                     geometry.r_start)
+    if inside > 0.5 * live:
+        raise InputError(f"r_start: {inside} of {live} live particles lie within r_start = {geometry.r_start:g} of the "
                          "source (code length units); check the source position and the units of r_start")
 
 
@@ -180,22 +174,10 @@ def rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int) ->
     """About how many of the 12 * 4**order uniform rays from the source can meet the live particles' kernels: the
     rays in the narrowest cone about their mean direction that holds every kernel (an upper bound); inf when the
     cone is a hemisphere or more (a source inside or beside the cloud)."""
-    rel = particles.positions[particles.alive] - geometry.position
-    scale = float(np.max(np.abs(rel))) if rel.size else 0.0
+    scale = source_view(particles.positions, particles.h, particles.alive, geometry.position, 0.0)[3]
     if not 0.0 < scale < np.inf:
         return np.inf
-    rel = rel / scale    # squares neither overflow nor underflow
-    r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-    reach = 2.0 * particles.h[particles.alive] / scale
-    if np.any(r <= reach):
-        return np.inf
-    u = rel / r[:, None]
-    axis = u.sum(axis=0)
-    norm = np.sqrt(float(np.sum(axis * axis)))
-    if not np.isfinite(norm) or norm <= 0.5 * r.size:
-        return np.inf
-    half = np.arccos(np.clip(rows_dot(u, axis / norm), -1.0, 1.0)) + np.arcsin(np.minimum(1.0, reach / r))
-    half = float(half.max())
+    half = cloud_cone(particles.positions, particles.h, particles.alive, geometry.position, scale)
     if half >= 0.5 * np.pi:
         return np.inf
     return 12.0 * 4.0 ** order * 0.5 * (1.0 - np.cos(half))

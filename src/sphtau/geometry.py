@@ -146,3 +146,128 @@ def in_shadow(positions: np.ndarray, geometry: SourceGeometry) -> np.ndarray:
     s, c = geometry.position, geometry.companion_rel
     return _in_shadow(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], c[0], c[1], c[2],
                       geometry.companion_radius)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The field as seen from the source: the O(N) statistics behind the API's checks and its choice of trace path, in
+# numba passes over fixed chunks (summed in chunk order: the same numbers whatever the thread count). In numpy they
+# were ~0.14 s per call at 10^6 particles (masks, copies, arccos), a quarter of tau at order 3 (issue 18).
+# ---------------------------------------------------------------------------------------------------------------
+FIELD_CHUNKS = 64
+
+
+@njit(parallel=True, cache=True)
+def _view_chunks(positions, h, alive, sx, sy, sz, r_start, out):
+    """Per chunk of particles: live count, live within r_start of the source, sum of min((h/r)^2, 1) (1 at
+    r = 0), and the largest |coordinate| of the live positions relative to the source."""
+    n = positions.shape[0]
+    nc = out.shape[0]
+    for c in prange(nc):
+        live = 0.0
+        inside = 0.0
+        cross = 0.0
+        big = 0.0
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not alive[i]:
+                continue
+            x = positions[i, 0] - sx
+            y = positions[i, 1] - sy
+            z = positions[i, 2] - sz
+            r2 = x * x + y * y + z * z
+            live += 1.0
+            if np.sqrt(r2) <= r_start:
+                inside += 1.0
+            h2 = h[i] * h[i]
+            cross += min(h2 / r2, 1.0) if r2 > 0.0 else 1.0
+            big = max(big, abs(x), abs(y), abs(z))
+        out[c, 0] = live
+        out[c, 1] = inside
+        out[c, 2] = cross
+        out[c, 3] = big
+
+
+def source_view(positions: np.ndarray, h: np.ndarray, alive: np.ndarray, source_position, r_start: float):
+    """(live particles, live particles within r_start of the source, ray crossings = sum over live particles of
+    min((h/r)^2, 1), largest |coordinate| of the live positions relative to the source); code lengths."""
+    s = np.asarray(source_position, dtype=np.float64)
+    out = np.zeros((FIELD_CHUNKS, 4))
+    _view_chunks(np.ascontiguousarray(positions, dtype=np.float64), np.ascontiguousarray(h, dtype=np.float64),
+                 np.ascontiguousarray(alive, dtype=np.bool_), s[0], s[1], s[2], float(r_start), out)
+    total = np.zeros(3)
+    for c in range(FIELD_CHUNKS):   # in chunk order
+        total += out[c, :3]
+    return int(total[0]), int(total[1]), float(total[2]), float(out[:, 3].max())
+
+
+@njit(parallel=True, cache=True)
+def _axis_chunks(positions, h, alive, sx, sy, sz, scale, out):
+    """Per chunk: whether a live kernel (radius 2h) reaches the source, and the sum of the live unit directions
+    (positions scaled by 1/scale first, so that squares neither overflow nor underflow)."""
+    n = positions.shape[0]
+    nc = out.shape[0]
+    for c in prange(nc):
+        reach = 0.0
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not alive[i]:
+                continue
+            x = (positions[i, 0] - sx) / scale
+            y = (positions[i, 1] - sy) / scale
+            z = (positions[i, 2] - sz) / scale
+            r = np.sqrt(x * x + y * y + z * z)
+            if r <= 2.0 * h[i] / scale:
+                reach = 1.0
+                continue
+            ax += x / r
+            ay += y / r
+            az += z / r
+        out[c, 0] = reach
+        out[c, 1] = ax
+        out[c, 2] = ay
+        out[c, 3] = az
+
+
+@njit(parallel=True, cache=True)
+def _half_angle_chunks(positions, h, alive, sx, sy, sz, scale, ax, ay, az, out):
+    """Per chunk: the largest angle from the unit axis a to the far edge of a live kernel (radius 2h)."""
+    n = positions.shape[0]
+    nc = out.shape[0]
+    for c in prange(nc):
+        best = 0.0
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not alive[i]:
+                continue
+            x = (positions[i, 0] - sx) / scale
+            y = (positions[i, 1] - sy) / scale
+            z = (positions[i, 2] - sz) / scale
+            r = np.sqrt(x * x + y * y + z * z)
+            cos = min(1.0, max(-1.0, (x * ax + y * ay + z * az) / r))
+            best = max(best, np.arccos(cos) + np.arcsin(min(1.0, 2.0 * h[i] / scale / r)))
+        out[c] = best
+
+
+def cloud_cone(positions: np.ndarray, h: np.ndarray, alive: np.ndarray, source_position, scale: float) -> float:
+    """Half-angle [rad] of the narrowest cone about the live particles' mean direction from the source that holds
+    every live kernel (radius 2h), or inf when a kernel reaches the source or the directions spread over more than
+    a hemisphere's worth (|mean unit direction| <= 1/2). ``scale``: the largest |coordinate| relative to the source
+    (``source_view``), > 0."""
+    s = np.asarray(source_position, dtype=np.float64)
+    p = np.ascontiguousarray(positions, dtype=np.float64)
+    hh = np.ascontiguousarray(h, dtype=np.float64)
+    al = np.ascontiguousarray(alive, dtype=np.bool_)
+    out = np.zeros((FIELD_CHUNKS, 4))
+    _axis_chunks(p, hh, al, s[0], s[1], s[2], float(scale), out)
+    if out[:, 0].any():
+        return np.inf
+    axis = np.zeros(3)
+    for c in range(FIELD_CHUNKS):
+        axis += out[c, 1:]
+    norm = float(np.sqrt(np.sum(axis * axis)))
+    if not np.isfinite(norm) or norm <= 0.5 * int(np.count_nonzero(al)):
+        return np.inf
+    axis /= norm
+    half = np.zeros(FIELD_CHUNKS)
+    _half_angle_chunks(p, hh, al, s[0], s[1], s[2], float(scale), axis[0], axis[1], axis[2], half)
+    return float(half.max())

@@ -1,4 +1,4 @@
-"""Products of (n, 3) rows with 3x3 matrices or 3-vectors, without BLAS.
+"""Products of (n, 3) rows with 3x3 matrices, without BLAS.
 
 numpy's matmul (``@``) calls OpenBLAS, whose worker threads keep spinning for a while after each call; on a machine
 with no more cores than numba threads they hold the cores numba's parallel loops need. Measured (issue 18, this
@@ -15,7 +15,3 @@ def rows_times(v: np.ndarray, m: np.ndarray) -> np.ndarray:
     """``v @ m`` for rows v (n, 3) and a 3x3 matrix m, without BLAS."""
     return np.einsum("ij,jk->ik", v, m)
 
-
-def rows_dot(v: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """``v @ w`` for rows v (n, 3) and a 3-vector w, without BLAS."""
-    return np.einsum("ij,j->i", v, w)
