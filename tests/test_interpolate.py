@@ -117,3 +117,54 @@ def test_bad_interpolation_parameters():
         interpolate_to_points(np.ones((1, 3)), np.zeros(3), rs, rt, rays=3)
     with pytest.raises(InputError, match="weight_power"):
         interpolate_to_points(np.ones((1, 3)), np.zeros(3), rs, rt, weight_power=5)
+
+
+def test_grouped_interpolation_is_the_per_point_one_in_any_point_order():
+    """The uniform path groups the points by pixel and moves a cursor along each ray (``_interpolate_sorted``):
+    bitwise the values of the per-point candidate search + bisection (``_uniform_candidates``, ``locate_candidates``,
+    ``combine_candidates``), and bitwise the same for the points shuffled; rays of irregular samples, some shadowed
+    (stopping early), points on rays and beyond the last samples."""
+    from sphtau.interpolate import _uniform_candidates, combine_candidates, locate_candidates
+
+    rng = np.random.default_rng(11)
+    order = 2
+    rs = uniform_rays(order)
+    nray = rs.nray
+    counts = rng.integers(0, 40, nray)
+    counts[:3] = (0, 1, 2)
+    offsets = np.zeros(nray + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    dist = np.concatenate([np.sort(rng.uniform(1.0, 10.0, c)) for c in counts])
+    tau = np.concatenate([np.cumsum(rng.random(c)) for c in counts])
+    kinds = np.where(rng.random(nray) < 0.2, END_SHADOW, END_FREE).astype(np.int8)
+    ends = np.where(kinds == END_SHADOW, [dist[offsets[i + 1] - 1] if counts[i] else 1.0 for i in range(nray)],
+                    np.inf)
+    rt = RayTau(offsets, dist, tau, ends, kinds, 1.0)
+    n = 4000
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    r = rng.uniform(0.5, 11.0, n)
+    r[:500] = r[500:1000]                               # ties in radius
+    pts = u * r[:, None]
+    pts[1000:1050] = rs.directions[rng.integers(0, nray, 50)] * rng.uniform(2, 9, 50)[:, None]   # on rays
+    for rays, k in ((4, 2), (1, 1), (9, 3)):
+        got = interpolate_to_points(pts, np.zeros(3), rs, rt, rays=rays, weight_power=k)
+        want = np.empty(n)
+        cand = np.empty(18, dtype=np.int64)
+        cdist = np.empty(18)
+        slot = np.empty(18, dtype=np.int64)
+        lo = np.empty(9, dtype=np.int64)
+        for i in range(n):
+            rr = float(np.sqrt(np.sum(pts[i] * pts[i])))
+            if rr <= 1.0:
+                want[i] = 0.0
+                continue
+            nc = _uniform_candidates(pts[i, 0], pts[i, 1], pts[i, 2], rr, rs.frame, np.int64(1) << order, rs.lookup,
+                                     rs.directions, cand, cdist, np.empty(8, dtype=np.int64),
+                                     np.empty(9, dtype=np.int64), slot)
+            locate_candidates(cand, min(rays, nc), offsets, dist, rr, lo)
+            want[i] = combine_candidates(cand, cdist, nc, rays, float(k), rr, offsets, dist, tau, ends, kinds, lo)
+        assert np.array_equal(got, want)
+        perm = rng.permutation(n)
+        assert np.array_equal(interpolate_to_points(pts[perm], np.zeros(3), rs, rt, rays=rays, weight_power=k),
+                              got[perm])

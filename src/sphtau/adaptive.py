@@ -30,7 +30,8 @@ from .geometry import in_shadow, ray_ends
 from .healpix import vec2pix_nest
 from .integrate.base import RayTau
 from .integrate.sweep import trace_exact
-from .interpolate import combine_candidates, mixed_candidate_capacity, mixed_candidates, node_table, tau_on_ray
+from .interpolate import (combine_candidates, locate_candidates, mixed_candidate_capacity, mixed_candidates,
+                          node_table, tau_on_ray)
 from .rays.base import RaySet
 from .rays.mixed import (DEFAULT_MAX_ORDER, DEFAULT_MIN_ORDER, THESIS_CRITERIA, balance_leaves,
                          check_order_range, leaf_rayset, particle_counts, pixel_directions, pixel_key, rim_angle,
@@ -122,7 +123,9 @@ def _spread_estimate(positions, sx, sy, sz, r_start, use, frame, omin, omax, loo
         own = lookup[vec2pix_nest(np.int64(1) << omax, vx, vy, vz)]
         leaf[i] = own
         coarsest = ray_order[own]
-        value = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+        lo = np.empty(n_use, dtype=np.int64)
+        locate_candidates(cand, min(n_use, nc), offsets, distance, r, lo)
+        value = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind, lo)
         lo = np.inf
         hi = -np.inf
         m = 0

@@ -32,6 +32,7 @@ from numba import njit, prange
 from .errors import InputError
 from .healpix import neighbours_nest, vec2pix_nest
 from .integrate.base import END_SHADOW, RayTau
+from .integrate.overlaps import counting_argsort
 from .rays.base import RaySet
 
 # what the interpolation accepts (any n <= 9 candidates and any k > 0 would run; these are the documented schemes).
@@ -47,9 +48,9 @@ def point_chunks(n: int) -> int:
 
 
 @njit(cache=True)
-def tau_on_ray(offsets, distance, tau, end, end_kind, ray, s):
-    """tau at distance ``s`` along ``ray`` by linear interpolation; returns (value, ok); ok is False when
-    ``s`` lies beyond the end of a ray stopped at the companion (no value there)."""
+def _ray_value(offsets, distance, tau, end, end_kind, ray, s, lo):
+    """``tau_on_ray`` given lo, the ray's last sample at or before s (read only where s lies strictly between the
+    ray's first and last samples)."""
     a = offsets[ray]
     b = offsets[ray + 1]
     if b == a or s <= distance[a]:
@@ -58,14 +59,7 @@ def tau_on_ray(offsets, distance, tau, end, end_kind, ray, s):
         if end_kind[ray] == END_SHADOW and s > end[ray]:
             return tau[b - 1], False
         return tau[b - 1], True
-    lo = a
-    hi = b - 1  # distance[lo] < s < distance[hi]
-    while hi - lo > 1:
-        mid = (lo + hi) >> 1
-        if distance[mid] <= s:
-            lo = mid
-        else:
-            hi = mid
+    hi = lo + 1  # distance[lo] <= s < distance[hi]
     d0 = distance[lo]
     d1 = distance[hi]
     w = (s - d0) / (d1 - d0)
@@ -73,29 +67,81 @@ def tau_on_ray(offsets, distance, tau, end, end_kind, ray, s):
 
 
 @njit(cache=True)
-def _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb):
-    """The rays of the pixel of (rx, ry, rz) (relative to the source, at distance r) and of its 8 neighbours,
-    sorted by (squared distance at radius r, ray index) into cand/cdist (cdist holds d^2); returns their number.
-    The 9 pixels are distinct, and so are their rays in a uniform set (one ray per pixel); each candidate's place
-    is its rank, counted without branches (the insertion sort this replaced mispredicted: 2x the cost)."""
-    # direction in the HEALPix frame
-    vx = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
-    vy = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
-    vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
-    pix = vec2pix_nest(nside, vx, vy, vz)
+def _last_sample(distance, lo, hi, s):
+    """The largest index j in [lo, hi) with distance[j] <= s, for increasing distances with distance[lo] <= s <
+    distance[hi] (bisection)."""
+    while hi - lo > 1:
+        mid = (lo + hi) >> 1
+        if distance[mid] <= s:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True)
+def _gallop(distance, lo, last, s):
+    """``_last_sample`` from a cursor: the largest j in [lo, last] with distance[j] <= s, given distance[lo] <= s
+    and distance[last + 1] > s; steps 1, 2, 4, ... forward, then bisects (O(log) of the distance moved)."""
+    step = 1
+    while lo + step <= last and distance[lo + step] <= s:
+        lo += step
+        step *= 2
+    return _last_sample(distance, lo, min(lo + step, last + 1), s)
+
+
+@njit(cache=True)
+def tau_on_ray(offsets, distance, tau, end, end_kind, ray, s):
+    """tau at distance ``s`` along ``ray`` by linear interpolation; returns (value, ok); ok is False when
+    ``s`` lies beyond the end of a ray stopped at the companion (no value there)."""
+    a = offsets[ray]
+    b = offsets[ray + 1]
+    lo = _last_sample(distance, a, b - 1, s) if b - a >= 2 else a
+    return _ray_value(offsets, distance, tau, end, end_kind, ray, s, lo)
+
+
+@njit(cache=True)
+def _inside(offsets, distance, ray, s):
+    """Whether s lies strictly between the first and last samples of ``ray`` (where a sample search is read)."""
+    a = offsets[ray]
+    b = offsets[ray + 1]
+    return b - a >= 2 and distance[a] < s < distance[b - 1]
+
+
+@njit(cache=True)
+def locate_candidates(cand, n, offsets, distance, s, lo):
+    """lo[m] = the last sample at or before s on ray cand[m], m < n (bisection; for ``combine_candidates``)."""
+    for m in range(n):
+        a = offsets[cand[m]]
+        lo[m] = _last_sample(distance, a, offsets[cand[m] + 1] - 1, s) if _inside(offsets, distance, cand[m], s) else a
+
+
+@njit(cache=True)
+def _pixel_rays(nside, pix, lookup, nb, rays):
+    """rays[k] = the ray of pixel ``pix`` (k = 0) and of its 8 neighbours (k = 1..8; -1 where HEALPix has none)."""
     neighbours_nest(nside, pix, nb)
-    # unsorted into the tails of cand/cdist (slots 9..17), then each to its rank
+    rays[0] = lookup[pix]
+    for k in range(8):
+        rays[k + 1] = lookup[nb[k]] if nb[k] >= 0 else -1
+
+
+@njit(cache=True)
+def _rank_candidates(rx, ry, rz, r, directions, rays, cand, cdist, slot):
+    """The rays of ``rays`` (9, -1: none) sorted by (squared distance at radius r, ray index) into cand/cdist (cdist
+    holds d^2), slot[m] = the index in ``rays`` of cand[m]; returns their number. Each candidate's place is its
+    rank, counted without branches (the insertion sort this replaced mispredicted: 2x the cost). The rays must be
+    distinct: the 9 pixels are, and a uniform set has one ray per pixel. cand/cdist/slot: 18 slots (9 scratch)."""
     nc = 0
     for k in range(9):
-        p = pix if k == 0 else nb[k - 1]
-        if p < 0:
+        ray = rays[k]
+        if ray < 0:
             continue
-        ray = lookup[p]
         dx = rx - r * directions[ray, 0]
         dy = ry - r * directions[ray, 1]
         dz = rz - r * directions[ray, 2]
         cdist[9 + nc] = dx * dx + dy * dy + dz * dz
         cand[9 + nc] = ray
+        slot[9 + nc] = k
         nc += 1
     for k in range(nc):
         dk = cdist[9 + k]
@@ -106,30 +152,41 @@ def _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, c
             rank += (dj < dk) | ((dj == dk) & (cand[9 + j] < rk))
         cand[rank] = rk
         cdist[rank] = dk
+        slot[rank] = slot[9 + k]
     return nc
 
 
 @njit(cache=True)
-def _interpolate_one(rx, ry, rz, frame, nside, lookup, directions, offsets, distance, tau, end, end_kind,
-                     n_use, power, cand, cdist, nb):
-    r = np.sqrt(rx * rx + ry * ry + rz * rz)
-    nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb)
-    return combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+def _direction_pixel(rx, ry, rz, frame, nside):
+    """Nested pixel at ``nside`` of the direction (rx, ry, rz) (relative to the source) in the HEALPix ``frame``."""
+    vx = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
+    vy = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
+    vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
+    return vec2pix_nest(nside, vx, vy, vz)
 
 
 @njit(cache=True)
-def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind):
+def _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb, rays, slot):
+    """The rays of the pixel of (rx, ry, rz) (relative to the source, at distance r) and of its 8 neighbours,
+    ranked (``_rank_candidates``); returns their number. ``rays`` (9), ``slot`` (18): int64 scratch."""
+    _pixel_rays(nside, _direction_pixel(rx, ry, rz, frame, nside), lookup, nb, rays)
+    return _rank_candidates(rx, ry, rz, r, directions, rays, cand, cdist, slot)
+
+
+@njit(cache=True)
+def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind, lo):
     """The 1/d^k mean over the ``n_use`` nearest of the ``nc`` candidates (sorted by distance; cdist: d^2), with the
-    module's rules for a particle on a ray and for shadowed rays."""
+    module's rules for a particle on a ray and for shadowed rays; lo[m] (m < min(n_use, nc)): the last sample at or
+    before r on cand[m] (``locate_candidates``, or the cursors of ``_interpolate_sorted``)."""
     nuse = min(n_use, nc)
     if cdist[0] == 0.0:
-        val, ok = tau_on_ray(offsets, distance, tau, end, end_kind, cand[0], r)
+        val, ok = _ray_value(offsets, distance, tau, end, end_kind, cand[0], r, lo[0])
         if ok:
             return val
     num = 0.0
     den = 0.0
     for m in range(nuse):
-        val, ok = tau_on_ray(offsets, distance, tau, end, end_kind, cand[m], r)
+        val, ok = _ray_value(offsets, distance, tau, end, end_kind, cand[m], r, lo[m])
         if not ok:
             continue
         d = np.sqrt(cdist[m])
@@ -142,7 +199,7 @@ def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau,
         val, ok = tau_on_ray(offsets, distance, tau, end, end_kind, cand[m], r)
         if ok:
             return val
-    val, ok = tau_on_ray(offsets, distance, tau, end, end_kind, cand[0], r)
+    val, ok = _ray_value(offsets, distance, tau, end, end_kind, cand[0], r, lo[0])
     return val
 
 
@@ -167,20 +224,110 @@ def _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
 
 
 @njit(parallel=True, cache=True)
-def _interpolate_all(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value,
-                     frame, nside, lookup, directions, offsets, distance, tau, end, end_kind, n_use, power, nchunk):
+def _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside, out, key,
+                 rad):
+    """Per point: its distance from the source and its pixel at ``nside`` (key -1 for points that need no ray: their
+    value goes to out here)."""
+    for i in prange(positions.shape[0]):
+        rx, ry, rz, r, todo = _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
+                                           dead_value, out)
+        rad[i] = r
+        key[i] = _direction_pixel(rx, ry, rz, frame, nside) if todo else -1
+
+
+@njit(parallel=True, cache=True)
+def _radius_order(order, start, count, rad):
+    """Sort each bucket order[start[b]:start[b] + count[b]] by radius (the buckets independently)."""
+    for bkt in prange(start.size):
+        a = start[bkt]
+        n = count[bkt]
+        if n > 1:
+            seg = order[a:a + n].copy()
+            order[a:a + n] = seg[np.argsort(rad[seg])]
+
+
+@njit(parallel=True, cache=True)
+def _gather_sorted(positions, sx, sy, sz, order, k0, key, rad, rel_s, key_s, rad_s):
+    """The points order[k0:] copied into contiguous arrays in that order (relative to the source): one pass of
+    independent loads, so that the interpolation after it streams through memory."""
+    for j in prange(order.size - k0):
+        i = order[k0 + j]
+        rel_s[j, 0] = positions[i, 0] - sx
+        rel_s[j, 1] = positions[i, 1] - sy
+        rel_s[j, 2] = positions[i, 2] - sz
+        key_s[j] = key[i]
+        rad_s[j] = rad[i]
+
+
+@njit(parallel=True, cache=True)
+def _scatter_sorted(order, k0, vals, out):
+    for j in prange(order.size - k0):
+        out[order[k0 + j]] = vals[j]
+
+
+@njit(parallel=True, cache=True)
+def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, distance, tau, end, end_kind, n_use,
+                        power, nchunk, out):
+    """The points (rel: relative to the source; grouped by pixel ``key``, by radius within a pixel): each pixel's 9
+    candidate rays are found once, and on each ray a cursor moves outwards with the points (``_gallop``) instead of
+    a search per point."""
+    m = rel.shape[0]
+    for c in prange(nchunk):
+        cand = np.empty(18, dtype=np.int64)
+        cdist = np.empty(18)
+        slot = np.empty(18, dtype=np.int64)
+        nb = np.empty(8, dtype=np.int64)
+        rays = np.empty(9, dtype=np.int64)
+        cur = np.empty(9, dtype=np.int64)
+        lo = np.empty(9, dtype=np.int64)
+        prev = -1
+        for k in range(c * m // nchunk, (c + 1) * m // nchunk):
+            if key[k] != prev:
+                prev = key[k]
+                _pixel_rays(nside, prev, lookup, nb, rays)
+                for q in range(9):
+                    cur[q] = offsets[rays[q]] if rays[q] >= 0 else 0
+            r = rad[k]
+            nc = _rank_candidates(rel[k, 0], rel[k, 1], rel[k, 2], r, directions, rays, cand, cdist, slot)
+            for u in range(min(n_use, nc)):
+                q = slot[u]
+                ray = cand[u]
+                if _inside(offsets, distance, ray, r):
+                    cur[q] = _gallop(distance, cur[q], offsets[ray + 1] - 2, r)
+                lo[u] = cur[q]
+            out[k] = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind, lo)
+
+
+def _interpolate_uniform(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside,
+                         lookup, directions, offsets, distance, tau, end, end_kind, n_use, power):
+    """Uniform ray sets: the points grouped by their pixel and sorted by radius within it (O(N + pixels) and small
+    sorts), copied into that order, interpolated there (consecutive points read the same few rays, along which a
+    cursor moves outwards) and scattered back; the order of the points changes no value (tests). 10^6 points of
+    the smooth wind, one thread, best of 3: 0.38 -> 0.30 s with 768 rays, 0.73 -> 0.37 s with 12,288 rays of 339
+    samples (67 MB of ray data, which the per-point searches fetched from memory; issue 18)."""
     n = positions.shape[0]
     out = np.empty(n)
-    for c in prange(nchunk):
-        cand = np.empty(18, dtype=np.int64)  # _uniform_candidates: 9 sorted + 9 scratch
-        cdist = np.empty(18)
-        nb = np.empty(8, dtype=np.int64)
-        for i in range(c * n // nchunk, (c + 1) * n // nchunk):
-            rx, ry, rz, r, todo = _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
-                                               dead_value, out)
-            if todo:
-                out[i] = _interpolate_one(rx, ry, rz, frame, nside, lookup, directions, offsets, distance, tau,
-                                          end, end_kind, n_use, power, cand, cdist, nb)
+    key = np.empty(n, dtype=np.int64)
+    rad = np.empty(n)
+    _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside, out, key, rad)
+    npix = 12 * int(nside) * int(nside)
+    order = counting_argsort(key, npix + 1)
+    count = np.bincount(key[key >= 0], minlength=npix).astype(np.int64)
+    k0 = n - int(count.sum())             # the points with key -1 come first
+    start = np.empty(npix, dtype=np.int64)
+    start[0] = k0
+    np.cumsum(count[:-1], out=start[1:])
+    start[1:] += k0
+    _radius_order(order, start, count, rad)
+    m = n - k0
+    rel_s = np.empty((m, 3))
+    key_s = np.empty(m, dtype=np.int64)
+    rad_s = np.empty(m)
+    _gather_sorted(positions, sx, sy, sz, order, k0, key, rad, rel_s, key_s, rad_s)
+    vals = np.empty(m)
+    _interpolate_sorted(rel_s, key_s, rad_s, nside, lookup, directions, offsets, distance, tau, end, end_kind, n_use,
+                        power, point_chunks(m), vals)
+    _scatter_sorted(order, k0, vals, out)
     return out
 
 
@@ -214,7 +361,9 @@ def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup,
     for c in prange(nchunk):
         cand = np.empty(18, dtype=np.int64)  # _uniform_candidates: 9 sorted + 9 scratch
         cdist = np.empty(18)
+        slot = np.empty(18, dtype=np.int64)
         nb = np.empty(8, dtype=np.int64)
+        rays = np.empty(9, dtype=np.int64)
         for i in range(c * n // nchunk, (c + 1) * n // nchunk):
             for k in range(n_use):
                 pair_ray[i, k] = -1
@@ -226,7 +375,7 @@ def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup,
             r = np.sqrt(rx * rx + ry * ry + rz * rz)  # as _point_state computes it: the reads hit the samples
             if r <= r_start:
                 continue
-            nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb)
+            nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb, rays, slot)
             _reads(cand, cdist, nc, n_use, r, ray_end, pair_ray[i])
             pair_r[i] = r
 
@@ -366,6 +515,7 @@ def _interpolate_mixed_all(positions, sx, sy, sz, r_start, alive, shadow, shadow
         cand = np.empty(ncap, dtype=np.int64)
         cdist = np.empty(ncap)
         nb = np.empty(8, dtype=np.int64)
+        lo = np.empty(ncap, dtype=np.int64)
         for i in range(c * n // nchunk, (c + 1) * n // nchunk):
             rx, ry, rz, r, todo = _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
                                                dead_value, out)
@@ -376,7 +526,8 @@ def _interpolate_mixed_all(positions, sx, sy, sz, r_start, alive, shadow, shadow
             vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
             nc = mixed_candidates(rx, ry, rz, r, vx, vy, vz, omin, omax, lookup, ray_order, node_off, node_rays,
                                   directions, cand, cdist, nb)
-            out[i] = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind)
+            locate_candidates(cand, min(n_use, nc), offsets, distance, r, lo)
+            out[i] = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind, lo)
     return out
 
 
@@ -434,8 +585,9 @@ def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, ra
                                       rayset.directions, raytau.offsets, raytau.distance, raytau.tau, raytau.end,
                                       raytau.end_kind, int(rays), float(weight_power),
                                       mixed_candidate_capacity(omin, omax), point_chunks(n))
-    return _interpolate_all(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], raytau.r_start,
-                            alive, shadow, float(shadow_value), float(dead_value),
-                            rayset.frame, np.int64(1) << rayset.lookup_order, rayset.lookup, rayset.directions,
-                            raytau.offsets, raytau.distance, raytau.tau, raytau.end, raytau.end_kind,
-                            int(rays), float(weight_power), point_chunks(n))
+    return _interpolate_uniform(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], raytau.r_start,
+                                np.ascontiguousarray(alive, dtype=np.bool_), np.ascontiguousarray(shadow, dtype=np.bool_),
+                                float(shadow_value), float(dead_value), rayset.frame,
+                                np.int64(1) << rayset.lookup_order, rayset.lookup, rayset.directions, raytau.offsets,
+                                raytau.distance, raytau.tau, raytau.end, raytau.end_kind, int(rays),
+                                float(weight_power))

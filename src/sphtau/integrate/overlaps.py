@@ -266,7 +266,7 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     sort_order = min(int(lookup_order), SORT_ORDER)
     key = np.empty(members.size, dtype=np.int64)
     _direction_keys(rel, r2, members, frame, np.int64(2 ** sort_order), key)
-    members = members[_counting_argsort(key, 12 * 4 ** sort_order + 1)]
+    members = members[counting_argsort(key, 12 * 4 ** sort_order + 1)]
     n = members.size
     vdir = np.empty((n, 3))
     cosc = np.empty(n)
@@ -390,7 +390,7 @@ def _direction_keys(rel, r2, members, frame, nside, key):
 
 
 @njit(cache=True)
-def _counting_argsort(key, nkeys):
+def counting_argsort(key, nkeys):
     """Stable argsort of integer keys in [-1, nkeys - 1) (O(n + nkeys))."""
     count = np.zeros(nkeys + 1, np.int64)
     for i in range(key.size):
