@@ -422,7 +422,7 @@ def query_radii(positions: np.ndarray, source_position: np.ndarray, rayset: RayS
     ray_of = flat[used]
     r_of = np.broadcast_to(pair_r[:, None], pair_ray.shape).ravel()[used]
     nray = rayset.nray
-    order = np.argsort(ray_of, kind="stable")
+    order = counting_argsort(ray_of, nray)   # O(pairs + rays): np.argsort took ~0.3 s for the 4x10^6 pairs of 10^6 points
     values = r_of[order]
     offsets = np.zeros(nray + 1, dtype=np.int64)
     np.cumsum(np.bincount(ray_of, minlength=nray), out=offsets[1:])
