@@ -134,10 +134,17 @@ def length_scale(particles: Particles) -> float:
     """1.0, or for particles whose median live h lies outside [1/LENGTH_SCALE_LIMIT, LENGTH_SCALE_LIMIT] code
     lengths the power of two nearest to it: lengths divided by it stay near 1 (squares and cubes neither overflow
     nor underflow); a power of two, so the scaling itself is exact."""
-    h = particles.h[particles.alive]
-    if h.size == 0:
+    n = particles.n_alive
+    if n == 0:
         return 1.0
-    m = float(np.median(h))
+    # the median lies well inside the bounds when fewer than half the live h lie beyond each (two counting passes;
+    # the median itself, a copy and a partition, cost ~15 ms per call at 10^6 particles): only then is it needed
+    dead = particles.n - n
+    below = np.count_nonzero(particles.h < 1.0 / LENGTH_SCALE_LIMIT) - dead   # dead particles have h <= 0
+    above = np.count_nonzero(particles.h > LENGTH_SCALE_LIMIT)
+    if 2 * (below + 1) < n and 2 * (above + 1) < n:
+        return 1.0
+    m = float(np.median(particles.h[particles.alive]))
     if 1.0 / LENGTH_SCALE_LIMIT <= m <= LENGTH_SCALE_LIMIT:
         return 1.0
     return float(2.0 ** round(np.log2(m)))
