@@ -74,7 +74,7 @@ def _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work):
 
 @njit(cache=True)
 def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, full_table, split_table, diff,
-                 lut, batch):
+                 lut, batch, geo):
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
     the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
     sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated,
@@ -82,8 +82,8 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
     array ``diff``; one around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of
     PARTIAL_BATCH (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``full_table`` and
     ``split_table`` as ``column_at``). ``lut`` (scratch) locates a distance among the radii in O(1); ``batch``
-    (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH. ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] =
-    tau(radii[k]); returns the last kernel exit (code lengths)."""
+    (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch) 3 x the candidates. ih = 1/h, weight =
+    m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last kernel exit (code lengths)."""
     nr = radii.size
     for k in range(nr + 1):
         diff[k] = 0.0
@@ -102,17 +102,26 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
     work = batch[7 * cap:]
     ne = 0
     s_last = s0
-    for kk in range(cand.size):
+    nc = cand.size
+    ct = geo[:nc]
+    cb2 = geo[nc:2 * nc]
+    cc = geo[2 * nc:3 * nc]
+    for kk in range(nc):   # the geometry of every candidate first: no branch, so it vectorises (gathers)
         j = cand[kk]
         t = rel[j, 0] * ux + rel[j, 1] * uy + rel[j, 2] * uz
         hj = h[j]
         R2 = RADKERN2 * hj * hj
         b2 = r2[j] - t * t
-        if b2 >= R2:
+        ct[kk] = t
+        cb2[kk] = b2 if b2 > 0.0 else 0.0
+        cc[kk] = np.sqrt(R2 - b2) if b2 < R2 else -1.0   # -1: the ray misses the support
+    for kk in range(nc):
+        c = cc[kk]
+        if c < 0.0:
             continue
-        if b2 < 0.0:
-            b2 = 0.0
-        c = math.sqrt(R2 - b2)
+        j = cand[kk]
+        t = ct[kk]
+        b2 = cb2[kk]
         ent = t - c
         ext = t + c
         if ext <= s0 or ent >= s1:
@@ -165,7 +174,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
 
 @njit(parallel=True, cache=True)
 def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
-                 dist, tau, ends, full_table, split_table, max_radii):
+                 dist, tau, ends, full_table, split_table, max_radii, max_cand):
     """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
     candidates of ray i are the particles listed for its group ``group_of[i]``."""
     nray = dirs.shape[0]
@@ -173,6 +182,7 @@ def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h,
         diff = np.empty(max_radii + 1)
         lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
         batch = np.empty(BATCH_ROWS * PARTIAL_BATCH)
+        geo = np.empty(3 * max_cand)
         for i in range(c, nray, nchunk):
             a = offsets[i]
             qa = q_off[i]
@@ -193,7 +203,7 @@ def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h,
             g = group_of[i]
             s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel, r2,
                                   h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
-                                  split_table, diff, lut, batch)
+                                  split_table, diff, lut, batch, geo)
             if shadowed:
                 ends[i] = s1
             else:
@@ -285,6 +295,7 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     ends = np.empty(nray)
     nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
     _trace_reads(nchunk, dirs, r_start, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
-                 dist, tau, ends, full_column_table(), split_column_table(), int(counts.max()) if nray else 0)
+                 dist, tau, ends, full_column_table(), split_column_table(), int(counts.max()) if nray else 0,
+                 int(np.diff(g_off).max()) if g_off.size > 1 else 0)
     kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
     return RayTau(offsets, dist, tau, ends, kinds, r_start)
