@@ -156,6 +156,21 @@ def in_shadow(positions: np.ndarray, geometry: SourceGeometry) -> np.ndarray:
 FIELD_CHUNKS = 64
 
 
+@njit(cache=True)
+def _chunk(c, nc, n):
+    """range of the particles of chunk c of nc (contiguous, in index order)."""
+    return range(c * n // nc, (c + 1) * n // nc)
+
+
+@njit(cache=True)
+def _rel(positions, i, sx, sy, sz, scale):
+    """Position i relative to the source (sx, sy, sz), divided by ``scale``: (x, y, z, r)."""
+    x = (positions[i, 0] - sx) / scale
+    y = (positions[i, 1] - sy) / scale
+    z = (positions[i, 2] - sz) / scale
+    return x, y, z, np.sqrt(x * x + y * y + z * z)
+
+
 @njit(parallel=True, cache=True)
 def _view_chunks(positions, h, alive, sx, sy, sz, r_start, out):
     """Per chunk of particles: live count, live within r_start of the source, sum of min((h/r)^2, 1) (1 at
@@ -167,18 +182,15 @@ def _view_chunks(positions, h, alive, sx, sy, sz, r_start, out):
         inside = 0.0
         cross = 0.0
         big = 0.0
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        for i in _chunk(c, nc, n):
             if not alive[i]:
                 continue
-            x = positions[i, 0] - sx
-            y = positions[i, 1] - sy
-            z = positions[i, 2] - sz
-            r2 = x * x + y * y + z * z
+            x, y, z, r = _rel(positions, i, sx, sy, sz, 1.0)
             live += 1.0
-            if np.sqrt(r2) <= r_start:
+            if r <= r_start:
                 inside += 1.0
-            h2 = h[i] * h[i]
-            cross += min(h2 / r2, 1.0) if r2 > 0.0 else 1.0
+            r2 = x * x + y * y + z * z
+            cross += min(h[i] * h[i] / r2, 1.0) if r2 > 0.0 else 1.0
             big = max(big, abs(x), abs(y), abs(z))
         out[c, 0] = live
         out[c, 1] = inside
@@ -210,13 +222,10 @@ def _axis_chunks(positions, h, alive, sx, sy, sz, scale, out):
         ax = 0.0
         ay = 0.0
         az = 0.0
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        for i in _chunk(c, nc, n):
             if not alive[i]:
                 continue
-            x = (positions[i, 0] - sx) / scale
-            y = (positions[i, 1] - sy) / scale
-            z = (positions[i, 2] - sz) / scale
-            r = np.sqrt(x * x + y * y + z * z)
+            x, y, z, r = _rel(positions, i, sx, sy, sz, scale)
             if r <= 2.0 * h[i] / scale:
                 reach = 1.0
                 continue
@@ -236,13 +245,10 @@ def _half_angle_chunks(positions, h, alive, sx, sy, sz, scale, ax, ay, az, out):
     nc = out.shape[0]
     for c in prange(nc):
         best = 0.0
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        for i in _chunk(c, nc, n):
             if not alive[i]:
                 continue
-            x = (positions[i, 0] - sx) / scale
-            y = (positions[i, 1] - sy) / scale
-            z = (positions[i, 2] - sz) / scale
-            r = np.sqrt(x * x + y * y + z * z)
+            x, y, z, r = _rel(positions, i, sx, sy, sz, scale)
             cos = min(1.0, max(-1.0, (x * ax + y * ay + z * az) / r))
             best = max(best, np.arccos(cos) + np.arcsin(min(1.0, 2.0 * h[i] / scale / r)))
         out[c] = best

@@ -136,12 +136,20 @@ def _half_line(q, az, half, split):
         return half, RADKERN
     r = np.sqrt(r2)
     ash = np.log((az + r) / q) if q > 0.0 else 0.0
+    return _half_line_in(q2, az, r, ash, half, split), r
+
+
+@njit(cache=True, fastmath={"contract"})
+def _half_line_in(q2, az, r, ash, half, split):
+    """F(q, az) inside the support (r = sqrt(q^2 + az^2) < RADKERN) from r and ash = asinh(az / q): the inner
+    antiderivative for r <= 1, beyond it the outer one joined by ``split`` (clipped at ``half``); branch-free, so
+    that it is the one formula of the scalar ``_half_line`` and of the vectorised ``column_batch``."""
     i2 = q2 * az + az * az * az / 3.0
     i3 = 0.25 * az * r * r * r + 0.375 * q2 * az * r + 0.375 * q2 * q2 * ash
-    if r2 <= 1.0:
-        return az - 1.5 * i2 + 0.75 * i3, r
-    f = split + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
-    return (half if f > half else f), r
+    f_in = az - 1.5 * i2 + 0.75 * i3
+    f_out = split + (2.0 * az - 1.5 * (az * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
+    f_out = half if f_out > half else f_out
+    return f_in if r <= 1.0 else f_out
 
 
 @njit(cache=True)
@@ -241,32 +249,25 @@ def column_batch(q, z, half, split, n, out, work):
     log_batch(arg, n, arg, work[n:2 * n])
     for i in range(n):
         qi = q[i]
-        ai = abs(z[i])
-        q2 = qi * qi
         r = rr[i]
-        ash = arg[i]
-        i2 = q2 * ai + ai * ai * ai * (1.0 / 3.0)
-        i3 = 0.25 * ai * r * r * r + 0.375 * q2 * ai * r + 0.375 * q2 * q2 * ash
-        f_in = ai - 1.5 * i2 + 0.75 * i3
-        f_out = split[i] + (2.0 * ai - 1.5 * (ai * r + q2 * ash) + 1.5 * i2 - 0.25 * i3)
         h = half[i]
-        f_out = h if f_out > h else f_out
-        f = h if r >= RADKERN else (f_in if r <= 1.0 else f_out)
+        f = h if r >= RADKERN else _half_line_in(qi * qi, abs(z[i]), r, arg[i], h, split[i])
         g_neg = C_NORM * (h - f)
         out[i] = C_NORM * (h + f) if z[i] >= 0.0 else (g_neg if g_neg > 0.0 else 0.0)
 
 
-
 @njit(cache=True)
 def line_rates(r, z):
-    """(dG/dz, d2G/dz2) = (C_NORM f(r), C_NORM f'(r) z / r) at r = sqrt(q^2 + z^2) on the line, branch-free (as
-    ``column_eval_derivs``; r from ``column_batch``'s work)."""
+    """(dG/dz, d2G/dz2) = (C_NORM f(r), C_NORM f'(r) z / r) at r = sqrt(q^2 + z^2) on the line (0 beyond the
+    support), branch-free: for ``column_eval_derivs`` and, with r from ``column_batch``'s work, the sweep's
+    vectorised nodes. f'(r) / r = -3 + 9/4 r inside r = 1."""
     t = 2.0 - r
     inner = r <= 1.0
     rate = (1.0 - 1.5 * r * r + 0.75 * r * r * r) if inner else 0.25 * t * t * t
     curv = z * (-3.0 + 2.25 * r) if inner else -0.75 * t * t * z / r
     live = r < RADKERN
     return (C_NORM * rate if live else 0.0), (C_NORM * curv if live else 0.0)
+
 
 _SIXTH = 1.0 / 6.0
 FULL_COLUMN_TABLE_INTERVALS = 1 << 14  # functions of q tabulated on [0, RADKERN]: 4-point Lagrange error < 3e-15
@@ -365,14 +366,5 @@ def column_eval_derivs(q, z, za, zb, pin, pout, half):
     """(G(q, z), dG/dz, d2G/dz2) from the constants of ``column_setup(q)``: the partial column, the
     normalised kernel C_NORM f(r) on the line and its z-derivative C_NORM f'(r) z / r, r = sqrt(q^2 + z^2)."""
     f, r = _half_line(q, abs(z), half, pin - pout)
-    g = _signed(z, half, f)
-    if r >= RADKERN:
-        return g, 0.0, 0.0
-    if r <= 1.0:
-        rate = 1.0 - 1.5 * r * r + 0.75 * r * r * r
-        curv = z * (-3.0 + 2.25 * r)            # f'(r) z / r with f'(r)/r = -3 + 9/4 r
-    else:
-        t = 2.0 - r
-        rate = 0.25 * t * t * t
-        curv = -0.75 * t * t * z / r             # r >= 1 here
-    return g, C_NORM * rate, C_NORM * curv
+    d1, d2 = line_rates(r, z)
+    return _signed(z, half, f), d1, d2
