@@ -148,7 +148,8 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
         else:
             half = full * (0.5 / C_NORM)
             split = q_lookup(qj, split_table)
-        g0 = column_at(qj, (s0 - t) * ihj, full, q_lookup(qj, split_table)) if ent < s0 else 0.0
+        # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form above), so ``split`` serves both
+        g0 = column_at(qj, (s0 - t) * ihj, full, split) if ent < s0 else 0.0
         for k in range(ka, kb):
             if ne == cap:
                 _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
