@@ -63,6 +63,9 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--n", type=int, default=1 << 22)
     args = ap.parse_args(argv)
+    for name in ("batch", "repeat", "n"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     set_threads(1)
     rng = np.random.default_rng(1)
     n = args.n
