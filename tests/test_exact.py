@@ -196,6 +196,45 @@ def test_overlaps_equal_brute_force(case):
         assert members.size < 0.5 * p.n_alive
 
 
+@pytest.mark.parametrize("order", [0, 1, 2, 4])
+def test_ring_scan_equals_brute_force_and_the_descent(order):
+    """Rays at pixel centres are found ring by ring (``_ring_scan``): the same pairs as brute force, in the same
+    order as the pixel descent, for small and sky-wide caps, particles on the poles' axis and around the source, a
+    rotated frame, rays stopped short; a subset of the pixels (group centres of the read path) and rays moved off
+    their centres (the descent takes over) too."""
+    p = random_cloud(400, 12 + order, spread=(0.01, 2.0), box=3.0)
+    pos = p.positions.copy()
+    pos[:6] = [[0, 0, 1.3], [0, 0, -2.0], [1e-9, 0, 0.9], [0.05, 0.0, 0.0], [0, 0, 0], [0.3, -0.2, 0.1]]
+    p = Particles(pos, p.h, p.masses, p.kappa, p.units)
+    frame = _random_frame(order)
+    rays = uniform_rays(order, frame)
+    src = np.zeros(3)
+    r_start = 0.1
+    ends = np.full(rays.nray, np.inf)
+    ends[::4] = np.random.default_rng(order).uniform(r_start, 3.0, ends[::4].size)
+    _, s0, rel, h, w = column_inputs(p, src, r_start)
+    want = brute_overlaps(rel, h, rays.directions, s0, ends)
+    ring = find_overlaps_and_members(rel, h, w, rays.directions, frame, order, s0, ends, ray_pixels=rays.ray_pixel)
+    desc = find_overlaps_and_members(rel, h, w, rays.directions, frame, order, s0, ends)
+    for a, b in zip(ring[:3], desc[:3]):
+        assert np.array_equal(a, b)
+    ray_off, parts, members, _ = ring
+    got = {(i, int(j)) for i in range(rays.nray) for j in members[parts[ray_off[i]:ray_off[i + 1]]]}
+    assert got == want and len(got) == ray_off[-1]
+    sub = np.sort(np.random.default_rng(1).choice(rays.nray, max(1, rays.nray // 3), replace=False))
+    got_sub = find_overlaps_and_members(rel, h, w, np.ascontiguousarray(rays.directions[sub]), frame, order, s0,
+                                        ends[sub], ray_pixels=sub)
+    ray_off, parts, members, _ = got_sub
+    got = {(int(sub[i]), int(j)) for i in range(sub.size) for j in members[parts[ray_off[i]:ray_off[i + 1]]]}
+    assert got == {(i, j) for i, j in want if i in set(sub.tolist())}
+    off = rays.directions + 1e-7 * np.random.default_rng(2).normal(size=rays.directions.shape)
+    off = np.ascontiguousarray(off / np.linalg.norm(off, axis=1)[:, None])
+    ray_off, parts, members, _ = find_overlaps_and_members(rel, h, w, off, frame, order, s0, ends,
+                                                           ray_pixels=rays.ray_pixel)
+    got = {(i, int(j)) for i in range(rays.nray) for j in members[parts[ray_off[i]:ray_off[i + 1]]]}
+    assert got == brute_overlaps(rel, h, off, s0, ends)
+
+
 def test_ray_gaps_bound_the_angle_to_the_nearest_ray():
     """ray_gaps: a lower bound on the angle from any direction of a pixel to the nearest ray (checked on random
     directions), 0 where a ray lies in the pixel, all zeros when the table would be too large."""

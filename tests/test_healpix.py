@@ -251,3 +251,24 @@ def test_pixel_centres_is_a_cached_read_only_pix2vec():
     assert np.array_equal(a, H.pix2vec(3)) and pixel_centres(3) is a
     with pytest.raises(ValueError):
         a[0, 0] = 1.0
+
+
+@pytest.mark.parametrize("order", [0, 1, 2, 3, 5])
+def test_ring_layout_lists_every_pixel_by_ring_in_phi_order(order):
+    """ring_layout: every nested pixel once; ring k's pixels share z exactly and sit at phi0 + m dphi (the HEALPix
+    RING scheme: 4 nr pixels per ring, the rings from the north pole, nr = nside in the equatorial belt)."""
+    nside = 2 ** order
+    rl = H.ring_layout(order)
+    c = H.pix2vec(order)
+    assert np.array_equal(np.sort(rl.pixels), np.arange(H.npix(order)))
+    assert rl.z.size == 4 * nside - 1 and np.all(np.diff(rl.z) < 0)
+    sizes = np.diff(rl.start)
+    k = np.arange(1, 4 * nside)
+    assert np.array_equal(sizes, 4 * np.minimum(np.minimum(k, 4 * nside - k), nside))
+    for ring in range(rl.z.size):
+        px = rl.pixels[rl.start[ring]:rl.start[ring + 1]]
+        assert np.all(c[px, 2] == rl.z[ring])
+        phi = np.mod(np.arctan2(c[px, 1], c[px, 0]), 2 * np.pi)
+        assert np.allclose(phi, rl.phi0[ring] + np.arange(px.size) * rl.dphi[ring], rtol=0, atol=1e-13)
+        assert np.allclose(np.hypot(c[px, 0], c[px, 1]), rl.sin[ring], rtol=0, atol=1e-15)
+    assert not rl.pixels.flags.writeable

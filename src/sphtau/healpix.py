@@ -10,14 +10,15 @@ with ``healpy(..., nest=True)`` exactly for ``vec2pix``/``neighbours`` and to ro
 Scalar kernels (``@njit``, callable from other numba code):
     ``pix2vec_nest(nside, ipix) -> (x, y, z)``, ``vec2pix_nest(nside, x, y, z) -> ipix``,
     ``neighbours_nest(nside, ipix, out)`` (``out``: int64[8], SW, W, NW, N, NE, E, SE, S; -1 = none),
-    ``parent_nest(ipix, levels)``, ``first_child_nest(ipix, levels)``.
+    ``parent_nest(ipix, levels)``, ``first_child_nest(ipix, levels)``, ``ring_coords(nside, ipix)``.
 Python level (vectorised, validated): ``npix``, ``nside_of``, ``pix2vec``, ``vec2pix``, ``neighbours``,
-``max_pixel_radius``, ``parent``, ``children``.
+``max_pixel_radius``, ``parent``, ``children``, ``ring_layout`` (the pixels by iso-latitude ring).
 """
 from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
@@ -125,38 +126,50 @@ def xyf2nest(nside, ix, iy, face):
 
 
 @njit(cache=True)
+def ring_coords(nside, ipix):
+    """Ring coordinates of nested pixel ``ipix``: (ring jr in 1 .. 4 nside - 1, counted from the north pole; nr, the
+    ring's pixels / 4; t, the pixel's phi in units of pi / (4 nr): phi = pi t / (4 nr), one parity per ring)."""
+    nside = np.int64(nside)
+    ix, iy, face = nest2xyf(nside, ipix)
+    jr = (JRLL[face] * nside) - ix - iy - 1
+    if jr < nside:  # north polar cap
+        nr = jr
+    elif jr > 3 * nside:  # south polar cap
+        nr = nside * 4 - jr
+    else:  # equatorial belt
+        nr = nside
+    t = JPLL[face] * nr + ix - iy
+    if t < 0:
+        t += 8 * nr
+    elif t >= 8 * nr:
+        t -= 8 * nr
+    return jr, nr, t
+
+
+@njit(cache=True)
 def pix2vec_nest(nside, ipix):
     """Unit vector (x, y, z) of the centre of nested pixel ``ipix`` at resolution ``nside``."""
     nside = np.int64(nside)
-    ix, iy, face = nest2xyf(nside, ipix)
+    jr, nr, t = ring_coords(nside, ipix)
     npix_f = float(N_BASE_PIXELS * nside * nside)
     fact2 = 4.0 / npix_f
     fact1 = float(nside << 1) * fact2
-    jr = (JRLL[face] * nside) - ix - iy - 1
     have_sth = False
     sth = 0.0
     if jr < nside:  # north polar cap
-        nr = jr
         tmp = float(nr * nr) * fact2
         z = 1.0 - tmp
         if z > POLAR_STH_Z:
             sth = math.sqrt(tmp * (2.0 - tmp))
             have_sth = True
     elif jr > 3 * nside:  # south polar cap
-        nr = nside * 4 - jr
         tmp = float(nr * nr) * fact2
         z = tmp - 1.0
         if z < -POLAR_STH_Z:
             sth = math.sqrt(tmp * (2.0 - tmp))
             have_sth = True
     else:  # equatorial belt
-        nr = nside
         z = float(2 * nside - jr) * fact1
-    t = JPLL[face] * nr + ix - iy
-    if t < 0:
-        t += 8 * nr
-    elif t >= 8 * nr:
-        t -= 8 * nr
     if nr == nside:
         phi = 0.75 * HALF_PI * float(t) * fact1
     else:
@@ -324,6 +337,12 @@ def _pix2vec_all_kernel(nside, out):
 
 
 @njit(parallel=True, cache=True)
+def _ring_coords_all_kernel(nside, jr, nr, t):
+    for i in prange(jr.size):
+        jr[i], nr[i], t[i] = ring_coords(nside, np.int64(i))
+
+
+@njit(parallel=True, cache=True)
 def _vec2pix_kernel(nside, vec, out):
     for i in prange(vec.shape[0]):
         out[i] = vec2pix_nest(nside, vec[i, 0], vec[i, 1], vec[i, 2])
@@ -400,6 +419,55 @@ def pixel_centres(order: int) -> np.ndarray:
     for callers that need the same table at every hydro step."""
     order = _check_order(order)
     return _cached_centres(order) if order <= CENTRES_CACHE_MAX_ORDER else pix2vec(order)
+
+
+@dataclass(frozen=True)
+class RingLayout:
+    """The nested pixels of one order by iso-latitude ring (HEALPix's RING layout), rings from the north pole.
+
+    Ring k (0-based; HEALPix ring k + 1) holds the pixels ``pixels[start[k]:start[k + 1]]`` in increasing phi, at
+    z = cos(theta) ``z[k]`` (``sin[k]`` = sin(theta)), pixel m at phi = ``phi0[k] + m * dphi[k]`` [rad]."""
+
+    order: int
+    z: np.ndarray
+    sin: np.ndarray
+    start: np.ndarray
+    phi0: np.ndarray
+    dphi: np.ndarray
+    pixels: np.ndarray
+
+
+@functools.lru_cache(maxsize=None)
+def _cached_rings(order: int) -> RingLayout:
+    nside = 2 ** order
+    n = npix(order)
+    jr = np.empty(n, dtype=np.int64)
+    nr = np.empty(n, dtype=np.int64)
+    t = np.empty(n, dtype=np.int64)
+    _ring_coords_all_kernel(np.int64(nside), jr, nr, t)
+    nring = 4 * nside - 1
+    ring = jr - 1
+    size = np.zeros(nring, dtype=np.int64)
+    size[ring] = 4 * nr
+    start = np.zeros(nring + 1, dtype=np.int64)
+    np.cumsum(size, out=start[1:])
+    pixels = np.empty(n, dtype=np.int64)
+    pixels[start[ring] + t // 2] = np.arange(n, dtype=np.int64)
+    first = pixels[start[:-1]]
+    centres = pixel_centres(order)[first]
+    ring_nr = nr[first]
+    arrays = dict(z=centres[:, 2].copy(), sin=np.hypot(centres[:, 0], centres[:, 1]), start=start,
+                  phi0=np.pi * (t[first] % 2) / (4.0 * ring_nr), dphi=np.pi / (2.0 * ring_nr), pixels=pixels)
+    for a in arrays.values():
+        a.flags.writeable = False
+    return RingLayout(order=order, **arrays)
+
+
+def ring_layout(order: int) -> RingLayout:
+    """The nested pixels of ``order`` by ring (``RingLayout``), computed once per order up to
+    CENTRES_CACHE_MAX_ORDER (read-only arrays)."""
+    order = _check_order(order)
+    return _cached_rings(order) if order <= CENTRES_CACHE_MAX_ORDER else _cached_rings.__wrapped__(order)
 
 
 def vec2pix(order: int, vectors) -> np.ndarray:

@@ -20,7 +20,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ..healpix import max_pixel_radius, pixel_centres, vec2pix, vec2pix_nest
+from ..healpix import TWO_THIRDS, max_pixel_radius, pixel_centres, ring_layout, vec2pix, vec2pix_nest
 from ..kernel import RADKERN, RADKERN2
 from ..linalg import rows_times
 from .columns import numba_threads
@@ -36,6 +36,8 @@ DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, thi
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
 _COS_MARGIN_ANGLE = math.cos(ANGLE_MARGIN)
 _SIN_MARGIN_ANGLE = math.sin(ANGLE_MARGIN)
+CENTRE_TOLERANCE = 1e-13      # rad: rays this close to their pixel centres are found ring by ring (``_ring_scan``;
+                              #   its cosine margin COS_MARGIN covers 1e-12 rad)
 GAP_ORDER = 3                 # particles whose cap is narrower than the angle from their pixel at this order to the
 GAP_TABLE_ENTRIES = 1 << 22   #   nearest ray take no part (a few rays: a trace for a few readers); table cost
                               #   pixels * rays, skipped above this
@@ -137,28 +139,111 @@ def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r
         # rays homed in the pixel (or, for a pixel inside the cap, in all its descendants at level L)
         shift = 2 * (L - o)
         for q in range(pix_off[p << shift], pix_off[(p + 1) << shift]):
-            i = pix_rays[q]
-            if segment_meets(x, y, z, rr, dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], R2):
-                hits += 1
-                if mode == 1:
-                    parts[prow[i]] = j
-                    prow[i] += 1
+            hit, cur = _record(pix_rays[q], j, x, y, z, rr, R2, dirs, s0, ray_end, mode, parts, prow, hrow, buf, cur,
+                               cend_c)
+            hits += hit
+    curs[c] = cur
+    return hits
+
+
+@njit(cache=True)
+def _record(i, j, x, y, z, rr, R2, dirs, s0, ray_end, mode, parts, prow, hrow, buf, cur, cend_c):
+    """Test ray i against particle j exactly (``segment_meets``) and record a hit (mode 1: ``parts`` at ``prow[i]``;
+    mode 2: count it in ``hrow[i]``, buffer the ray at ``cur`` while below ``cend_c``). Returns (hit, cur)."""
+    if not segment_meets(x, y, z, rr, dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], R2):
+        return 0, cur
+    if mode == 1:
+        parts[prow[i]] = j
+        prow[i] += 1
+    else:
+        hrow[i] += 1
+        if cur < cend_c:
+            buf[cur] = i
+        cur += 1
+    return 1, cur
+
+
+@njit(cache=True)
+def _ring_near(nside, z):
+    """The 0-based HEALPix ring whose z = cos(theta) is nearest below ``z``, to within one ring (the ring formulas
+    z(ring) of the polar caps and the equatorial belt inverted; callers widen the range)."""
+    if z > TWO_THIRDS:
+        i = nside * math.sqrt(3.0 * (1.0 - z))
+    elif z < -TWO_THIRDS:
+        i = 4 * nside - nside * math.sqrt(3.0 * (1.0 + z))
+    else:
+        i = nside * (2.0 - 1.5 * z)
+    return int(i) - 1
+
+
+@njit(cache=True)
+def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_sin, ring_start, ring_phi0, ring_inv,
+               ring_dirs, ring_rays, mode, c, hist, pos, parts, buf, curs, cend):
+    """``_descend`` for rays at the centres of the pixels of one order (``ring_rays``: the ray of each pixel in
+    ring order, -1 for none; ``ring_dirs``: the pixel centres, HEALPix frame). On a ring the angle to ``v`` grows
+    with |phi - phi_v|, so the pixels in the cap (cos(angle) >= cosc - COS_MARGIN) form one arc around phi_v: from
+    the two pixels that bracket phi_v a walk goes outwards each way until a pixel leaves the cap; the rays of the
+    arc's pixels are tested exactly. Rings out of the cap's latitude range are skipped. Returns the number of hits."""
+    vx, vy, vz = v[0], v[1], v[2]
+    x, y, z = rel[j, 0], rel[j, 1], rel[j, 2]
+    rr = r2[j]
+    R2 = RADKERN2 * h[j] * h[j]
+    hrow = hist[c]
+    prow = pos[c]
+    cur = curs[c]
+    cend_c = cend[c]
+    nring = ring_z.size
+    cm = cosc - COS_MARGIN
+    sv = math.sqrt(vx * vx + vy * vy)
+    if cosc <= -1.0:
+        k0 = 0
+        k1 = nring - 1
+    else:  # the cap spans colatitudes theta_v -+ theta_c: z from cos(theta_v + theta_c) to cos(theta_v - theta_c)
+        sinc = math.sqrt(max(0.0, 1.0 - cosc * cosc))
+        z_hi = 1.0 if cosc <= vz else vz * cosc + sv * sinc
+        z_lo = -1.0 if cosc <= -vz else vz * cosc - sv * sinc
+        k0 = max(0, _ring_near(nside, z_hi) - 1)
+        k1 = min(nring - 1, _ring_near(nside, z_lo) + 2)
+    phiv = math.atan2(vy, vx) if sv > 0.0 else 0.0
+    hits = 0
+    for k in range(k0, k1 + 1):
+        if cm - vz * ring_z[k] > sv * ring_sin[k]:
+            continue  # no point of the ring in the cap
+        a = ring_start[k]
+        n = ring_start[k + 1] - a
+        m = int(math.floor((phiv - ring_phi0[k]) * ring_inv[k])) % n   # phi_m <= phi_v < phi_(m+1), to rounding
+        left = 0   # pixels m, m - 1, ... in the cap, then m + 1, m + 2, ... (at most the n - left not yet seen)
+        for side in range(2):
+            mm = m if side == 0 else (m + 1) % n
+            for _ in range(n - left if side == 1 else n):
+                q = a + mm
+                if (ring_dirs[q, 0] * vx + ring_dirs[q, 1] * vy + ring_dirs[q, 2] * vz) < cm:
+                    break
+                i = ring_rays[q]
+                if i >= 0:
+                    hit, cur = _record(i, j, x, y, z, rr, R2, dirs, s0, ray_end, mode, parts, prow, hrow, buf, cur,
+                                       cend_c)
+                    hits += hit
+                if side == 0:
+                    left += 1
+                    mm = mm - 1 if mm > 0 else n - 1
                 else:
-                    hrow[i] += 1
-                    if cur < cend_c:
-                        buf[cur] = i
-                    cur += 1
+                    mm = mm + 1 if mm < n - 1 else 0
     curs[c] = cur
     return hits
 
 
 @njit(parallel=True, cache=True)
 def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
-                  sin_r, pix_off, pix_rays, hist, pos, parts, buf, curs, cend, pcount):
+                  sin_r, pix_off, pix_rays, rings, hist, pos, parts, buf, curs, cend, pcount):
     """Overlaps of the particles of the listed chunks (contiguous ranges of the direction-sorted particles):
-    mode 2 counts them per (chunk, ray) and buffers each particle's rays; mode 1 writes them ray-major."""
+    mode 2 counts them per (chunk, ray) and buffers each particle's rays; mode 1 writes them ray-major. ``rings``
+    (nside, z, sin, start, phi0, 1/dphi, centres, rays; ``_ring_tables``): rays at pixel centres, found ring by ring
+    (``_ring_scan``); with an empty ``start`` the pixel descent (``_descend``) finds them."""
     n = vdir.shape[0]
     L = cos_r.size - 1
+    nside, ring_z, ring_sin, ring_start, ring_phi0, ring_inv, ring_dirs, ring_rays = rings
+    by_ring = ring_start.size > 1
     for ic in prange(chunks.size):
         c = chunks[ic]
         thr = np.empty(L + 1)
@@ -166,9 +251,14 @@ def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_en
         stack_o = np.empty(12 + 4 * (L + 1), np.int64)
         stack_p = np.empty(12 + 4 * (L + 1), np.int64)
         for j in range(c * n // nchunk, (c + 1) * n // nchunk):
-            pcount[j] = _descend(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
-                                 sin_r, pix_off, pix_rays, thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts,
-                                 buf, curs, cend)
+            if by_ring:
+                pcount[j] = _ring_scan(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_sin,
+                                       ring_start, ring_phi0, ring_inv, ring_dirs, ring_rays, mode, c, hist, pos,
+                                       parts, buf, curs, cend)
+            else:
+                pcount[j] = _descend(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
+                                     sin_r, pix_off, pix_rays, thr, thr_in, stack_o, stack_p, mode, c, hist, pos,
+                                     parts, buf, curs, cend)
 
 
 @njit(parallel=True, cache=True)
@@ -235,6 +325,32 @@ def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
     return cen, lev_off, rad, np.cos(rad), np.sin(rad), pix_off, pix_rays
 
 
+def _at_centres(order: int, ray_pixels: np.ndarray, frame: np.ndarray, dirs: np.ndarray) -> bool:
+    """Whether every ray i lies within CENTRE_TOLERANCE of the centre of its pixel ray_pixels[i] at ``order``."""
+    if dirs.shape[0] == 0:
+        return True
+    local = rows_times(dirs, np.asarray(frame, dtype=np.float64).T)
+    sin_off = np.linalg.norm(np.cross(local, pixel_centres(order)[ray_pixels]), axis=1)
+    return bool(sin_off.max() <= CENTRE_TOLERANCE)
+
+
+def _ring_tables(order: int, ray_pixels, frame: np.ndarray, dirs: np.ndarray):
+    """The arguments ``rings`` of ``_overlap_pass``: for rays at the centres of the nested pixels ``ray_pixels`` of
+    ``order`` (ray i at pixel ray_pixels[i]), the HEALPix ring layout of that order with each pixel's ray (-1: none);
+    empty tables (the pixel descent is used) for ``ray_pixels`` None or rays away from those centres."""
+    nray = dirs.shape[0]
+    if ray_pixels is not None:
+        ray_pixels = np.asarray(ray_pixels, dtype=np.int64)
+    if ray_pixels is None or ray_pixels.shape != (nray,) or not _at_centres(order, ray_pixels, frame, dirs):
+        e = np.zeros(0)
+        return (np.int64(0), e, e, np.zeros(1, dtype=np.int64), e, e, np.zeros((0, 3)), np.zeros(0, dtype=np.int64))
+    rl = ring_layout(order)
+    ray_of_pixel = np.full(12 * 4 ** order, -1, dtype=np.int64)
+    ray_of_pixel[ray_pixels] = np.arange(nray, dtype=np.int64)
+    return (np.int64(2 ** order), rl.z, rl.sin, rl.start, rl.phi0, 1.0 / rl.dphi,
+            np.ascontiguousarray(pixel_centres(order)[rl.pixels]), np.ascontiguousarray(ray_of_pixel[rl.pixels]))
+
+
 def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
     """The (ray, particle) pairs whose ray segment [r_start, ray_end[i]] meets the particle's support 2h.
 
@@ -250,9 +366,13 @@ def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
 
 
 def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end, buffer_slack=BUFFER_SLACK,
-                   buffer_extra=BUFFER_EXTRA):
+                   buffer_extra=BUFFER_EXTRA, ray_pixels=None):
     """find_overlaps, also returning the members' (rel, r2, h, weight) in members order. ``buffer_slack``,
-    ``buffer_extra``: sizing of the per-chunk hit buffers (tests force the no-buffer fallback with 0, 0)."""
+    ``buffer_extra``: sizing of the per-chunk hit buffers (tests force the no-buffer fallback with 0, 0).
+    ``ray_pixels`` (nray,): when ray i lies at the centre of nested pixel ray_pixels[i] of ``lookup_order`` (uniform
+    ray sets, group centres), the candidate rays are read off the HEALPix rings (``_ring_scan``: 10^6 particles,
+    one thread, 0.19 / 0.31 / 0.60 s -> see docs/benchmarks.md at orders 3 / 4 / 5) instead of the pixel descent;
+    the pairs found, and their order, are the same."""
     nray = dirs.shape[0]
     far = float(np.max(ray_end)) if nray else 0.0
     n_all = rel.shape[0]
@@ -275,8 +395,13 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     m_h = np.empty(n)
     m_w = np.empty(n)
     _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
-    cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
-                                                                        frame, dirs)
+    rings = _ring_tables(int(lookup_order), ray_pixels, frame, dirs)
+    if rings[3].size == 1:
+        cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
+                                                                            frame, dirs)
+    else:
+        e, ei = np.zeros(0), np.zeros(1, dtype=np.int64)
+        cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = np.zeros((0, 3)), ei, e, e, e, ei, ei
     # chunks are contiguous ranges of the direction-sorted members, so every ray lists its particles in members
     # order whatever the number of chunks: it may follow the thread count without changing any result
     nchunk = int(max(1, min(CHUNKS_PER_THREAD * numba_threads(), MAX_CHUNKS, CHUNK_TABLE_ENTRIES // max(nray, 1),
@@ -293,7 +418,7 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     no_pos = np.zeros((nchunk, 0), dtype=np.int64)
     no_parts = np.zeros(0, dtype=np.int32)
     args = (vdir, cosc, m_rel, m_r2, m_h, dirs, float(r_start), ray_end, cen, lev_off, rad, cos_r, sin_r,
-            pix_off, pix_rays)
+            pix_off, pix_rays, rings)
     all_chunks = np.arange(nchunk, dtype=np.int64)
     _overlap_pass(2, all_chunks, nchunk, *args, hist, no_pos, no_parts, buf, curs, cend, pcount)
     counts = hist.sum(axis=0)

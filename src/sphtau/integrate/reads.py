@@ -237,7 +237,7 @@ def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GR
     r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
     h_wide = np.where(h > 0.0, h + 0.5 * (r + RADKERN * h) * rho, h)
     s_off, gparts, members, (m_rel, m_r2, _, m_w) = find_overlaps_and_members(
-        rel, h_wide, weight, np.ascontiguousarray(gdir[searched]), frame, go, r_start, g_end)
+        rel, h_wide, weight, np.ascontiguousarray(gdir[searched]), frame, go, r_start, g_end, ray_pixels=searched)
     counts = np.zeros(ngroup, dtype=np.int64)     # CSR over all groups (the unsearched ones empty)
     counts[searched] = np.diff(s_off)
     g_off = np.zeros(ngroup + 1, dtype=np.int64)

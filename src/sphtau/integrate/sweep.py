@@ -474,8 +474,9 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     dirs, ray_end = check_rays(rayset, ray_end, r_start)
     nray = dirs.shape[0]
     frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
-    ray_off, parts, members, (rel, r2, h, weight) = find_overlaps_and_members(rel, h, weight, dirs, frame,
-                                                                   int(rayset.lookup_order), r_start, ray_end)
+    ray_off, parts, members, (rel, r2, h, weight) = find_overlaps_and_members(
+        rel, h, weight, dirs, frame, int(rayset.lookup_order), r_start, ray_end,
+        ray_pixels=rayset.ray_pixel if rayset.is_uniform else None)
     n_ov = np.diff(ray_off)
     caps = CAP_BASE + (n_ov * CAP_PER_OVERLAP).astype(np.int64)
     cum = np.cumsum(caps)
