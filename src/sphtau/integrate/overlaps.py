@@ -370,9 +370,9 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     """find_overlaps, also returning the members' (rel, r2, h, weight) in members order. ``buffer_slack``,
     ``buffer_extra``: sizing of the per-chunk hit buffers (tests force the no-buffer fallback with 0, 0).
     ``ray_pixels`` (nray,): when ray i lies at the centre of nested pixel ray_pixels[i] of ``lookup_order`` (uniform
-    ray sets, group centres), the candidate rays are read off the HEALPix rings (``_ring_scan``: 10^6 particles,
-    one thread, 0.19 / 0.31 / 0.60 s -> see docs/benchmarks.md at orders 3 / 4 / 5) instead of the pixel descent;
-    the pairs found, and their order, are the same."""
+    ray sets, group centres), the candidate rays are read off the HEALPix rings (``_ring_scan``) instead of the pixel
+    descent: the same pairs in the same order, this whole function ~2x faster (10^6 particles of the smooth wind, one
+    thread, in-process alternated: 0.457 -> 0.230, 0.661 -> 0.291, 1.241 -> 0.608 s at orders 3, 4, 5)."""
     nray = dirs.shape[0]
     far = float(np.max(ray_end)) if nray else 0.0
     n_all = rel.shape[0]
