@@ -211,10 +211,14 @@ def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_si
             continue  # no point of the ring in the cap
         a = ring_start[k]
         n = ring_start[k + 1] - a
-        m = int(math.floor((phiv - ring_phi0[k]) * ring_inv[k])) % n   # phi_m <= phi_v < phi_(m+1), to rounding
+        m = int(math.floor((phiv - ring_phi0[k]) * ring_inv[k]))   # phi_m <= phi_v < phi_(m+1), to rounding
+        while m < 0:       # phi_v in [-pi, pi]: one step at most (no integer division: it is slow)
+            m += n
+        while m >= n:
+            m -= n
         left = 0   # pixels m, m - 1, ... in the cap, then m + 1, m + 2, ... (at most the n - left not yet seen)
         for side in range(2):
-            mm = m if side == 0 else (m + 1) % n
+            mm = m if side == 0 else (m + 1 if m < n - 1 else 0)
             for _ in range(n - left if side == 1 else n):
                 q = a + mm
                 if (ring_dirs[q, 0] * vx + ring_dirs[q, 1] * vy + ring_dirs[q, 2] * vz) < cm:
