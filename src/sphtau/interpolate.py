@@ -269,8 +269,10 @@ def _scatter_sorted(order, k0, vals, out):
 def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, distance, tau, end, end_kind, n_use,
                         power, nchunk, out):
     """The points (rel: relative to the source; grouped by pixel ``key``, by radius within a pixel): each pixel's 9
-    candidate rays are found once, and on each ray a cursor moves outwards with the points (``_gallop``) instead of
-    a search per point."""
+    candidate rays are found once, with each ray's first and last samples and end, and on each ray a cursor moves
+    outwards with the points (``_gallop``) instead of a search per point. A point whose nearest rays all give a
+    value is combined here, with ``combine_candidates``' arithmetic in its order (bitwise the same value); one on
+    a ray, or reading a ray beyond the companion, goes through ``combine_candidates`` itself."""
     m = rel.shape[0]
     for c in prange(nchunk):
         cand = np.empty(18, dtype=np.int64)
@@ -279,6 +281,11 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
         nb = np.empty(8, dtype=np.int64)
         rays = np.empty(9, dtype=np.int64)
         cur = np.empty(9, dtype=np.int64)
+        last = np.empty(9, dtype=np.int64)      # the cursor's bound: the ray's last sample but one
+        d_first = np.empty(9)                    # tau = 0 at or before it (inf: a ray without samples)
+        d_last = np.empty(9)                     # tau = t_last at or beyond it ...
+        t_last = np.empty(9)
+        cut = np.empty(9)                        # ... up to here (a ray stopped at the companion: its end)
         lo = np.empty(9, dtype=np.int64)
         prev = -1
         for k in range(c * m // nchunk, (c + 1) * m // nchunk):
@@ -286,10 +293,46 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
                 prev = key[k]
                 _pixel_rays(nside, prev, lookup, nb, rays)
                 for q in range(9):
-                    cur[q] = offsets[rays[q]] if rays[q] >= 0 else 0
+                    ray = rays[q]
+                    if ray < 0:
+                        continue
+                    ra = offsets[ray]
+                    rb = offsets[ray + 1]
+                    cur[q] = ra
+                    last[q] = rb - 2
+                    d_first[q] = distance[ra] if rb > ra else np.inf
+                    d_last[q] = distance[rb - 1] if rb > ra else np.inf
+                    t_last[q] = tau[rb - 1] if rb > ra else 0.0
+                    cut[q] = end[ray] if end_kind[ray] == END_SHADOW else np.inf
             r = rad[k]
             nc = _rank_candidates(rel[k, 0], rel[k, 1], rel[k, 2], r, directions, rays, cand, cdist, slot)
-            for u in range(min(n_use, nc)):
+            nuse = min(n_use, nc)
+            fast = nuse > 0 and cdist[0] != 0.0
+            num = 0.0
+            den = 0.0
+            for u in range(nuse if fast else 0):
+                q = slot[u]
+                if r <= d_first[q]:
+                    val = 0.0
+                elif r >= d_last[q]:
+                    if r > cut[q]:
+                        fast = False
+                        break
+                    val = t_last[q]
+                else:
+                    j = _gallop(distance, cur[q], last[q], r)
+                    cur[q] = j
+                    d0 = distance[j]
+                    w = (r - d0) / (distance[j + 1] - d0)
+                    val = tau[j] + w * (tau[j + 1] - tau[j])
+                d = np.sqrt(cdist[u])
+                wt = 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power
+                num += wt * val
+                den += wt
+            if fast:
+                out[k] = num / den
+                continue
+            for u in range(nuse):
                 q = slot[u]
                 ray = cand[u]
                 if _inside(offsets, distance, ray, r):

@@ -1,0 +1,169 @@
+"""One module of the tau pipeline at an older revision against the working tree, side by side in one process.
+
+On a machine whose speed drifts by 1.5x within an hour (docs/benchmarks.md, "Ninth session"), two benchmark
+processes run minutes apart cannot be compared; two versions called alternately on the same arrays in one process
+can. This loads ``--module`` (e.g. ``sphtau.integrate.overlaps``) as it was at git revision ``--old`` beside the
+current one, and times ``optical_depth(method="exact")`` (or, ``--call tau_at_particles``, the interpolation of one
+trace) with every reference the package holds to the current
+module's functions pointed at the old ones, then back, alternately, ``--repeat`` times per order. Keywords the old
+functions do not accept are dropped (a new option then falls back to the old behaviour). Prints min and median wall
+seconds of each, the ratio of the minima, and the largest relative difference of tau between the two (a change that
+should not move results shows ~1e-15 or 0).
+
+Cases: ``--smooth-wind N`` (bench_tau's issue-18 wind) or ``--dump PATH`` (a PHANTOM dump, sinks 1 and 2).
+Run:  python benchmarks/bench_ab.py --old c4b788b --module sphtau.integrate.overlaps --smooth-wind 1e6 --orders 3,4,5
+      python benchmarks/bench_ab.py --old c4b788b --module sphtau.integrate.overlaps --dump tests/data/windbin_00004
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import importlib
+import importlib.util
+import inspect
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
+
+import numpy as np
+
+from sphtau import api
+from sphtau.io import read_phantom
+from sphtau.threads import set_threads
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def old_module(module: str, rev: str, workdir: Path) -> ModuleType:
+    """``module`` as it was at git revision ``rev``, imported as a sibling (its relative imports resolve against the
+    current package)."""
+    path = "src/" + module.replace(".", "/") + ".py"
+    try:
+        source = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True, capture_output=True,
+                                text=True).stdout
+    except subprocess.CalledProcessError as err:
+        raise SystemExit(f"--old/--module: git show {rev}:{path} failed: {err.stderr.strip()}")
+    package, _, leaf = module.rpartition(".")
+    name = f"{package}._ab_old_{leaf}"
+    file = workdir / f"_ab_old_{leaf}.py"
+    file.write_text(source)
+    spec = importlib.util.spec_from_file_location(name, file)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _accepting(func):
+    """``func`` called with only the keywords it takes (numba dispatchers as they are: compiled callers bind them)."""
+    if hasattr(func, "py_func"):
+        return func
+    try:
+        params = inspect.signature(func).parameters
+    except (TypeError, ValueError):
+        return func
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return func
+
+    @functools.wraps(func)
+    def call(*args, **kwargs):
+        return func(*args, **{k: v for k, v in kwargs.items() if k in params})
+    return call
+
+
+def swaps(new: ModuleType, old: ModuleType):
+    """(holder, attribute, current object, old replacement) for every sphtau module attribute that is one of the
+    current module's public or private callables also present in the old module (the module itself included)."""
+    targets = {id(obj): name for name, obj in vars(new).items()
+               if callable(obj) and getattr(obj, "__module__", None) == new.__name__ and hasattr(old, name)}
+    out = []
+    for holder in list(sys.modules.values()):
+        if holder is None or holder is old or not getattr(holder, "__name__", "").startswith("sphtau"):
+            continue
+        for attr, obj in list(vars(holder).items()):
+            if id(obj) in targets:
+                out.append((holder, attr, obj, _accepting(getattr(old, targets[id(obj)]))))
+    return out
+
+
+def load_case(args):
+    if args.dump:
+        snap = read_phantom(args.dump)
+        return "dump", SimpleNamespace(particles=snap.particles, star=snap.source, companion=snap.companion)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_tau import smooth_wind
+    return f"smooth wind {args.smooth_wind}", smooth_wind(int(float(args.smooth_wind)))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--old", required=True, help="git revision of the old module (e.g. a commit hash)")
+    ap.add_argument("--module", required=True, help="dotted module of the tau pipeline, e.g. sphtau.integrate.sweep")
+    ap.add_argument("--smooth-wind", default="1e6", help="particles of the smooth wind (ignored with --dump)")
+    ap.add_argument("--dump", help="a PHANTOM dump instead of the smooth wind")
+    ap.add_argument("--orders", default="3,4,5")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=5, help="alternated calls of each version per order")
+    ap.add_argument("--call", choices=("optical_depth", "tau_at_particles"), default="optical_depth",
+                    help="what is timed: the whole call, or only the interpolation of one trace (made once, by the "
+                         "current code) to the particles")
+    args = ap.parse_args(argv)
+    if args.repeat < 1 or args.threads < 1:
+        ap.error("--repeat and --threads: at least 1")
+    try:
+        orders = [int(o) for o in args.orders.split(",")]
+    except ValueError:
+        ap.error(f"--orders: comma-separated integers, got {args.orders!r}")
+    try:
+        new = importlib.import_module(args.module)
+    except ImportError as err:
+        ap.error(f"--module: {err}")
+    set_threads(args.threads)
+    label, model = load_case(args)
+    p = model.particles
+    with tempfile.TemporaryDirectory() as tmp:
+        old = old_module(args.module, args.old, Path(tmp))
+        table = swaps(new, old)
+        if not table:
+            raise SystemExit(f"--module: no function of {args.module} is called through the package")
+        print(f"{label}, {p.n_alive:,} live particles; {args.module} at {args.old} vs the working tree; "
+              f"{len(table)} references swapped; {args.call}, {args.threads} threads, wall s")
+        for order in orders:
+            if args.call == "optical_depth":
+                def run():
+                    return api.optical_depth(p, model.star, method="exact", order=order, companion=model.companion)
+            else:
+                trace = api.trace_for_particles(p, model.star, method="exact", order=order, companion=model.companion)
+
+                def run():
+                    return api.tau_at_particles(p, trace)
+            times = {"old": [], "new": []}
+            taus = {}
+            for which in ("new", "old"):   # compile both first (the current one before any swap)
+                for holder, attr, cur, repl in table:
+                    setattr(holder, attr, repl if which == "old" else cur)
+                run()
+            for _ in range(args.repeat):
+                for which in ("old", "new"):
+                    for holder, attr, cur, repl in table:
+                        setattr(holder, attr, repl if which == "old" else cur)
+                    t0 = time.perf_counter()
+                    taus[which] = run()
+                    times[which].append(time.perf_counter() - t0)
+            for holder, attr, cur, _ in table:
+                setattr(holder, attr, cur)
+            a, b = taus["old"], taus["new"]
+            ok = np.isfinite(a) & (a > 0)
+            diff = float(np.max(np.abs(b[ok] - a[ok]) / a[ok])) if ok.any() else 0.0
+            to = np.array(times["old"])
+            tn = np.array(times["new"])
+            print(f"order {order}: old min {to.min():.3f} med {np.median(to):.3f}  new min {tn.min():.3f} med "
+                  f"{np.median(tn):.3f}  old/new {to.min() / tn.min():.2f}  max rel diff of tau {diff:.1e}",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
