@@ -2,8 +2,8 @@
 
 On a machine whose speed drifts by 1.5x within an hour (docs/benchmarks.md, "Ninth session"), two benchmark
 processes run minutes apart cannot be compared; two versions called alternately on the same arrays in one process
-can. This loads ``--module`` (e.g. ``sphtau.integrate.overlaps``) as it was at git revision ``--old`` beside the
-current one, and times ``optical_depth(method="exact")`` (or, ``--call tau_at_particles``, the interpolation of one
+can. This loads ``--module`` (e.g. ``sphtau.integrate.overlaps``; several, comma-separated, are swapped together) as it
+was at git revision ``--old`` beside the current one, and times ``optical_depth(method="exact")`` (or, ``--call tau_at_particles``, the interpolation of one
 trace) with every reference the package holds to the current
 module's functions pointed at the old ones, then back, alternately, ``--repeat`` times per order. Keywords the old
 functions do not accept are dropped (a new option then falls back to the old behaviour). Prints min and median wall
@@ -101,7 +101,8 @@ def load_case(args):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--old", required=True, help="git revision of the old module (e.g. a commit hash)")
-    ap.add_argument("--module", required=True, help="dotted module of the tau pipeline, e.g. sphtau.integrate.sweep")
+    ap.add_argument("--module", required=True,
+                    help="dotted module(s) of the tau pipeline, comma-separated, e.g. sphtau.integrate.sweep")
     ap.add_argument("--smooth-wind", default="1e6", help="particles of the smooth wind (ignored with --dump)")
     ap.add_argument("--dump", help="a PHANTOM dump instead of the smooth wind")
     ap.add_argument("--orders", default="3,4,5")
@@ -117,16 +118,23 @@ def main(argv=None):
         orders = [int(o) for o in args.orders.split(",")]
     except ValueError:
         ap.error(f"--orders: comma-separated integers, got {args.orders!r}")
-    try:
-        new = importlib.import_module(args.module)
-    except ImportError as err:
-        ap.error(f"--module: {err}")
+    news = []
+    for name in args.module.split(","):
+        try:
+            news.append(importlib.import_module(name.strip()))
+        except ImportError as err:
+            ap.error(f"--module: {err}")
     set_threads(args.threads)
     label, model = load_case(args)
     p = model.particles
+    # one call per order first: the pipeline imports some stages lazily (the sampled sweep, the read path), and their
+    # references must exist to be swapped
+    for order in orders:
+        api.optical_depth(p, model.star, method="exact", order=order, companion=model.companion)
     with tempfile.TemporaryDirectory() as tmp:
-        old = old_module(args.module, args.old, Path(tmp))
-        table = swaps(new, old)
+        table = []
+        for new in news:
+            table += swaps(new, old_module(new.__name__, args.old, Path(tmp)))
         if not table:
             raise SystemExit(f"--module: no function of {args.module} is called through the package")
         print(f"{label}, {p.n_alive:,} live particles; {args.module} at {args.old} vs the working tree; "
