@@ -233,6 +233,11 @@ def test_ring_scan_equals_brute_force_and_the_descent(order):
                                                            ray_pixels=rays.ray_pixel)
     got = {(i, int(j)) for i in range(rays.nray) for j in members[parts[ray_off[i]:ray_off[i + 1]]]}
     assert got == brute_overlaps(rel, h, off, s0, ends)
+    from sphtau.integrate.overlaps import _ring_tables
+    assert _ring_tables(order, rays.ray_pixel, frame, rays.directions)[3].size > 1          # the rings are used ...
+    assert _ring_tables(order, rays.ray_pixel, frame, off)[3].size == 1                     # ... not off the centres
+    fine = DESCENT_MAX_ORDER + 1                                       # ... nor above the descent's finest tables
+    assert _ring_tables(fine, np.arange(3), np.eye(3), pix2vec(fine, np.arange(3)))[3].size == 1
 
 
 def test_ray_gaps_bound_the_angle_to_the_nearest_ray():

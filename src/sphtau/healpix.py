@@ -454,7 +454,7 @@ def _cached_rings(order: int) -> RingLayout:
     pixels = np.empty(n, dtype=np.int64)
     pixels[start[ring] + t // 2] = np.arange(n, dtype=np.int64)
     first = pixels[start[:-1]]
-    centres = pixel_centres(order)[first]
+    centres = pix2vec(order, first)
     ring_nr = nr[first]
     arrays = dict(z=centres[:, 2].copy(), sin=np.hypot(centres[:, 0], centres[:, 1]), start=start,
                   phi0=np.pi * (t[first] % 2) / (4.0 * ring_nr), dphi=np.pi / (2.0 * ring_nr), pixels=pixels)

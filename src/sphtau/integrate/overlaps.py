@@ -341,11 +341,13 @@ def _at_centres(order: int, ray_pixels: np.ndarray, frame: np.ndarray, dirs: np.
 def _ring_tables(order: int, ray_pixels, frame: np.ndarray, dirs: np.ndarray):
     """The arguments ``rings`` of ``_overlap_pass``: for rays at the centres of the nested pixels ``ray_pixels`` of
     ``order`` (ray i at pixel ray_pixels[i]), the HEALPix ring layout of that order with each pixel's ray (-1: none);
-    empty tables (the pixel descent is used) for ``ray_pixels`` None or rays away from those centres."""
+    empty tables (the pixel descent is used) for ``ray_pixels`` None, rays away from those centres, or orders above
+    DESCENT_MAX_ORDER (the tables hold 32 B per pixel: 400 MB at order 10, where the descent stops at order 8)."""
     nray = dirs.shape[0]
     if ray_pixels is not None:
         ray_pixels = np.asarray(ray_pixels, dtype=np.int64)
-    if ray_pixels is None or ray_pixels.shape != (nray,) or not _at_centres(order, ray_pixels, frame, dirs):
+    if (ray_pixels is None or order > DESCENT_MAX_ORDER or ray_pixels.shape != (nray,)
+            or not _at_centres(order, ray_pixels, frame, dirs)):
         e = np.zeros(0)
         return (np.int64(0), e, e, np.zeros(1, dtype=np.int64), e, e, np.zeros((0, 3)), np.zeros(0, dtype=np.int64))
     rl = ring_layout(order)
