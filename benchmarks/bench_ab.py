@@ -154,8 +154,9 @@ def main(argv=None):
                 for holder, attr, cur, repl in table:
                     setattr(holder, attr, repl if which == "old" else cur)
                 run()
-            for _ in range(args.repeat):
-                for which in ("old", "new"):
+            for rep in range(args.repeat):
+                for which in (("old", "new") if rep % 2 == 0 else ("new", "old")):   # ABBA: the second call of a
+                    # pair runs measurably slower on this machine (fresh pages?), so neither version is always second
                     for holder, attr, cur, repl in table:
                         setattr(holder, attr, repl if which == "old" else cur)
                     t0 = time.perf_counter()

@@ -36,6 +36,8 @@ DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, thi
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
 _COS_MARGIN_ANGLE = math.cos(ANGLE_MARGIN)
 _SIN_MARGIN_ANGLE = math.sin(ANGLE_MARGIN)
+RING_EPS = 1e-6              # rings (in ring units) added to each end of a cap's ring range: covers the rounding of
+                              #   the inverted ring formula (< 1e-11 at order 8)
 CENTRE_TOLERANCE = 1e-13      # rad: rays this close to their pixel centres are found ring by ring (``_ring_scan``;
                               #   its cosine margin COS_MARGIN covers 1e-12 rad)
 GAP_ORDER = 3                 # particles whose cap is narrower than the angle from their pixel at this order to the
@@ -164,16 +166,14 @@ def _record(i, j, x, y, z, rr, R2, dirs, s0, ray_end, mode, parts, prow, hrow, b
 
 
 @njit(cache=True)
-def _ring_near(nside, z):
-    """The 0-based HEALPix ring whose z = cos(theta) is nearest below ``z``, to within one ring (the ring formulas
-    z(ring) of the polar caps and the equatorial belt inverted; callers widen the range)."""
+def _ring_coordinate(nside, z):
+    """The HEALPix ring coordinate of z = cos(theta): ring k (0-based) lies at exactly k + 1 (the ring formulas
+    z(ring) of the polar caps and the equatorial belt inverted; continuous and decreasing in z)."""
     if z > TWO_THIRDS:
-        i = nside * math.sqrt(3.0 * (1.0 - z))
-    elif z < -TWO_THIRDS:
-        i = 4 * nside - nside * math.sqrt(3.0 * (1.0 + z))
-    else:
-        i = nside * (2.0 - 1.5 * z)
-    return int(i) - 1
+        return nside * math.sqrt(3.0 * max(0.0, 1.0 - z))
+    if z < -TWO_THIRDS:
+        return 4 * nside - nside * math.sqrt(3.0 * max(0.0, 1.0 + z))
+    return nside * (2.0 - 1.5 * z)
 
 
 @njit(cache=True)
@@ -199,11 +199,11 @@ def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_si
         k0 = 0
         k1 = nring - 1
     else:  # the cap spans colatitudes theta_v -+ theta_c: z from cos(theta_v + theta_c) to cos(theta_v - theta_c)
-        sinc = math.sqrt(max(0.0, 1.0 - cosc * cosc))
-        z_hi = 1.0 if cosc <= vz else vz * cosc + sv * sinc
-        z_lo = -1.0 if cosc <= -vz else vz * cosc - sv * sinc
-        k0 = max(0, _ring_near(nside, z_hi) - 1)
-        k1 = min(nring - 1, _ring_near(nside, z_lo) + 2)
+        sinc = math.sqrt(max(0.0, 1.0 - cm * cm))     # the widened cap (cm): no ring it reaches is left out
+        z_hi = 1.0 if cm <= vz else vz * cm + sv * sinc
+        z_lo = -1.0 if cm <= -vz else vz * cm - sv * sinc
+        k0 = max(0, int(math.ceil(_ring_coordinate(nside, z_hi) - RING_EPS)) - 1)
+        k1 = min(nring - 1, int(math.floor(_ring_coordinate(nside, z_lo) + RING_EPS)) - 1)
     phiv = math.atan2(vy, vx) if sv > 0.0 else 0.0
     hits = 0
     for k in range(k0, k1 + 1):
