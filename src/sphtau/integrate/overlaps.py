@@ -1,14 +1,15 @@
-"""Ray-kernel overlaps by a descent of the nested HEALPix hierarchy (no neighbour walk).
+"""Ray-kernel overlaps from the HEALPix geometry of the rays (no neighbour walk).
 
 For each particle the set of ray directions whose ray segment ``[r_start, ray_end]`` meets its support is a cap of
 half-angle ``asin(2h/r)`` around its direction (smaller when ``r_start`` cuts into it, the whole sky when the kernel
-holds the start of every ray). A descent of the nested HEALPix hierarchy (pixel centres within cap + pixel radius)
-finds the pixels at the ray set's ``lookup_order`` that may hold such rays; each candidate (particle, ray) pair is
-then decided by geometry alone (distance from the particle to the ray segment < 2h), so any ray set whose rays can
-be located by a pixel at ``lookup_order`` works (mixed orders included). Particles are processed in direction
-order, in chunks: one descent pass counts the hits per (chunk, ray) and buffers each particle's rays, a prefix sum
-gives every (chunk, ray) its slot, and a scatter writes the ray-major CSR (chunks whose buffer estimate was too
-small descend again). Peak memory ~8 bytes per overlap.
+holds the start of every ray). Rays at the centres of the pixels of one order (uniform ray sets, the read path's group
+centres) are found ring by ring (``_ring_scan``: on each iso-latitude ring the cap reaches, the arc of pixels in it);
+any other ray set whose rays can be located by a pixel at its ``lookup_order`` (mixed orders included) by a descent of
+the nested hierarchy (``_descend``: pixel centres within cap + pixel radius). Each candidate (particle, ray) pair is
+then decided by geometry alone (distance from the particle to the ray segment < 2h). Particles are processed in
+direction order, in chunks: one pass counts the hits per (chunk, ray) and buffers each particle's rays, a prefix sum
+gives every (chunk, ray) its slot, and a scatter writes the ray-major CSR (chunks whose buffer estimate was too small
+are searched again). Peak memory ~8 bytes per overlap.
 
 Used by the sampled sweep (``sphtau.integrate.sweep``) and the read-radii evaluation (``sphtau.integrate.reads``).
 Code length units throughout. Results do not depend on the number of threads.
@@ -36,7 +37,7 @@ DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, thi
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
 _COS_MARGIN_ANGLE = math.cos(ANGLE_MARGIN)
 _SIN_MARGIN_ANGLE = math.sin(ANGLE_MARGIN)
-RING_EPS = 1e-6              # rings (in ring units) added to each end of a cap's ring range: covers the rounding of
+RING_EPS = 1e-6               # rings (in ring units) added to each end of a cap's ring range: covers the rounding of
                               #   the inverted ring formula (< 1e-11 at order 8)
 CENTRE_TOLERANCE = 1e-13      # rad: rays this close to their pixel centres are found ring by ring (``_ring_scan``;
                               #   its cosine margin COS_MARGIN covers 1e-12 rad)
@@ -212,7 +213,7 @@ def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_si
         a = ring_start[k]
         n = ring_start[k + 1] - a
         m = int(math.floor((phiv - ring_phi0[k]) * ring_inv[k]))   # phi_m <= phi_v < phi_(m+1), to rounding
-        while m < 0:       # phi_v in [-pi, pi]: one step at most (no integer division: it is slow)
+        while m < 0:       # phi_v in [-pi, pi]: one step at most
             m += n
         while m >= n:
             m -= n
