@@ -15,7 +15,7 @@ from sphtau.api import optical_depth, tau_at_particles, trace_rays
 from sphtau.geometry import make_geometry, ray_ends
 from sphtau.integrate import END_FREE, END_SHADOW
 from sphtau.integrate.reads import trace_exact_at
-from sphtau.interpolate import query_radii
+from sphtau.read_radii import query_radii
 from sphtau.inward.exact import exact_tau_points
 from sphtau.rays import uniform_rays
 

@@ -15,7 +15,7 @@ STAGES = {
     "geometry": 2, "fields": 2,
     "rays": 3,
     "integrate": 4,
-    "interpolate": 5,
+    "interpolate": 5, "read_radii": 5,
     "inward": 6, "inward_delaunay": 6,
     "adaptive": 7,
     "api": 8, "io": 8, "models": 8, "tau_order": 8, "": 8,          # "": the package itself (the public API)

@@ -284,7 +284,7 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         raytau = trace_walk(particles, tree, geometry.position, geometry.r_start, rays, ends, tau_max)
     elif read_by is not None:
         from .integrate.reads import trace_exact_at
-        from .interpolate import query_radii
+        from .read_radii import query_radii
 
         _check_particles(read_by)
         check_interpolation(read_rays, 2)

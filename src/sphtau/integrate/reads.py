@@ -1,6 +1,6 @@
 """Exact tau at the radii an interpolation will read (method "exact" while reads per ray are few): ``trace_exact_at``.
 
-Only the distances ``sphtau.interpolate.query_radii`` lists are evaluated, on uniform rays. Candidates are listed
+Only the distances ``sphtau.read_radii.query_radii`` lists are evaluated, on uniform rays. Candidates are listed
 per group of 4**READ_GROUP_LEVELS rays (``read_groups``: the overlap search of ``sphtau.integrate.overlaps`` on
 the groups' centre rays with supports widened by the group's angular radius, ~3x fewer pairs), then each ray takes
 its group's candidates in one pass, no sorting: a kernel with no read radius inside its chord adds its tabulated
@@ -252,7 +252,7 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
 
     query_offsets (nray + 1,) int64 and query_radii: the distances [code length] ray i must provide are
     ``query_radii[query_offsets[i]:query_offsets[i+1]]``, strictly increasing, in (r_start, ray_end[i]]
-    (``sphtau.interpolate.query_radii`` gives them for the particles' 1/4/9-ray interpolation). Other arguments as
+    (``sphtau.read_radii.query_radii`` gives them for the particles' 1/4/9-ray interpolation). Other arguments as
     ``trace_exact`` (full rays: no tau_max). The RayTau holds, per ray, a sample at r_start (tau 0), one at every
     query radius and, for rays stopped at the companion (finite ray_end, END_SHADOW), one at ray_end; each value is
     the exact column sum, so reading tau at a query radius is exact, while linear interpolation between these
