@@ -240,6 +240,41 @@ def test_ring_scan_equals_brute_force_and_the_descent(order):
     assert _ring_tables(fine, np.arange(3), np.eye(3), pix2vec(fine, np.arange(3)))[3].size == 1
 
 
+@pytest.mark.parametrize("order", [1, 3])
+def test_ring_scan_on_adversarial_directions(order):
+    """Particles exactly on ray directions, midway between two rays of a ring, on ring latitudes and halfway
+    between rings, at phi = +-pi, on the poles, with caps from far below a pixel to several pixels: the ring scan
+    finds exactly the brute-force pairs (identity frame: the HEALPix directions are the world ones)."""
+    from sphtau.healpix import ring_layout
+
+    rays = uniform_rays(order)
+    cen = rays.directions
+    rl = ring_layout(order)
+    dirs = [cen[rl.pixels[rl.start[k]:rl.start[k + 1]]] for k in range(0, rl.z.size, 2)]
+    mids = []
+    for k in range(rl.z.size):
+        ph = rl.phi0[k] + (np.arange(rl.start[k + 1] - rl.start[k]) + 0.5) * rl.dphi[k]
+        mids.append(np.column_stack([rl.sin[k] * np.cos(ph), rl.sin[k] * np.sin(ph), np.full(ph.size, rl.z[k])]))
+    zb = 0.5 * (rl.z[:-1] + rl.z[1:])      # halfway between rings
+    between = np.column_stack([np.sqrt(1 - zb**2), np.zeros(zb.size), zb])
+    special = np.array([[-1.0, 0.0, 0.0], [-1.0, -1e-300, 0.0], [-1.0, 1e-17, 0.3], [0, 0, 1.0], [0, 0, -1.0],
+                        [1e-12, 0, 1.0], [-1.0, 0.0, -0.5]])
+    special /= np.linalg.norm(special, axis=1)[:, None]
+    u = np.concatenate(dirs + mids + [between, special])
+    rng = np.random.default_rng(order)
+    r = rng.uniform(1.0, 3.0, u.shape[0])
+    pix = 4 * np.pi / rays.nray
+    h = np.sqrt(pix) * r * rng.choice([1e-4, 0.05, 0.3, 1.0], u.shape[0])    # caps from tiny to a few pixels
+    p = Particles(u * r[:, None], h, np.ones(u.shape[0]), np.ones(u.shape[0]), CGS)
+    ends = np.full(rays.nray, np.inf)
+    _, s0, rel, hh, w = column_inputs(p, np.zeros(3), 0.5)
+    ray_off, parts, members, _ = find_overlaps_and_members(rel, hh, w, rays.directions, rays.frame, order, s0, ends,
+                                                           ray_pixels=rays.ray_pixel)
+    got = {(i, int(j)) for i in range(rays.nray) for j in members[parts[ray_off[i]:ray_off[i + 1]]]}
+    want = brute_overlaps(rel, hh, rays.directions, s0, ends)
+    assert len(want) > u.shape[0] and got == want
+
+
 def test_ray_gaps_bound_the_angle_to_the_nearest_ray():
     """ray_gaps: a lower bound on the angle from any direction of a pixel to the nearest ray (checked on random
     directions), 0 where a ray lies in the pixel, all zeros when the table would be too large."""
