@@ -89,7 +89,7 @@ def segment_meets(x, y, z, r2, ux, uy, uz, s0, s1, R2):
     return d2 < R2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
 def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays,
              thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts, buf, curs, cend):
     """Every ray of the pixels at the finest level whose centre lies within (cap + pixel radius) of the
@@ -149,7 +149,7 @@ def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r
     return hits
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
 def _record(i, j, x, y, z, rr, R2, dirs, s0, ray_end, mode, parts, prow, hrow, buf, cur, cend_c):
     """Test ray i against particle j exactly (``segment_meets``) and record a hit (mode 1: ``parts`` at ``prow[i]``;
     mode 2: count it in ``hrow[i]``, buffer the ray at ``cur`` while below ``cend_c``). Returns (hit, cur)."""
@@ -177,7 +177,7 @@ def _ring_coordinate(nside, z):
     return nside * (2.0 - 1.5 * z)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
 def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_sin, ring_start, ring_phi0, ring_inv,
                ring_dirs, ring_rays, mode, c, hist, pos, parts, buf, curs, cend):
     """``_descend`` for rays at the centres of the pixels of one order (``ring_rays``: the ray of each pixel in
