@@ -124,6 +124,11 @@ def main(argv=None):
             news.append(importlib.import_module(name.strip()))
         except ImportError as err:
             ap.error(f"--module: {err}")
+    for new in news:   # the old sources exist, before any work
+        path = "src/" + new.__name__.replace(".", "/") + ".py"
+        found = subprocess.run(["git", "cat-file", "-e", f"{args.old}:{path}"], cwd=ROOT, capture_output=True)
+        if found.returncode:
+            ap.error(f"--old/--module: {args.old}:{path} not found in the repository")
     set_threads(args.threads)
     label, model = load_case(args)
     p = model.particles
