@@ -89,6 +89,14 @@ def segment_meets(x, y, z, r2, ux, uy, uz, s0, s1, R2):
     return d2 < R2
 
 
+@njit(cache=True, inline="always")
+def _particle(j, v, rel, r2, h, c, hist, pos, curs, cend):
+    """What ``_descend`` and ``_ring_scan`` read of particle j and of its chunk c: its direction, position, |.|^2,
+    support^2, the chunk's rows of ``hist`` and ``pos``, its buffer cursor and the buffer's end."""
+    return (v[0], v[1], v[2], rel[j, 0], rel[j, 1], rel[j, 2], r2[j], RADKERN2 * h[j] * h[j], hist[c], pos[c],
+            curs[c], cend[c])
+
+
 @njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
 def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays,
              thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts, buf, curs, cend):
@@ -111,14 +119,7 @@ def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r
             thr_in[o] = cosc * cos_r[o] + sinc * sin_r[o] + COS_MARGIN
         else:
             thr_in[o] = 2.0
-    vx, vy, vz = v[0], v[1], v[2]
-    x, y, z = rel[j, 0], rel[j, 1], rel[j, 2]
-    rr = r2[j]
-    R2 = RADKERN2 * h[j] * h[j]
-    hrow = hist[c]
-    prow = pos[c]
-    cur = curs[c]
-    cend_c = cend[c]
+    vx, vy, vz, x, y, z, rr, R2, hrow, prow, cur, cend_c = _particle(j, v, rel, r2, h, c, hist, pos, curs, cend)
     sp = 0
     for p in range(11, -1, -1):
         stack_o[sp] = 0
@@ -185,14 +186,7 @@ def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_si
     with |phi - phi_v|, so the pixels in the cap (cos(angle) >= cosc - COS_MARGIN) form one arc around phi_v: from
     the two pixels that bracket phi_v a walk goes outwards each way until a pixel leaves the cap; the rays of the
     arc's pixels are tested exactly. Rings out of the cap's latitude range are skipped. Returns the number of hits."""
-    vx, vy, vz = v[0], v[1], v[2]
-    x, y, z = rel[j, 0], rel[j, 1], rel[j, 2]
-    rr = r2[j]
-    R2 = RADKERN2 * h[j] * h[j]
-    hrow = hist[c]
-    prow = pos[c]
-    cur = curs[c]
-    cend_c = cend[c]
+    vx, vy, vz, x, y, z, rr, R2, hrow, prow, cur, cend_c = _particle(j, v, rel, r2, h, c, hist, pos, curs, cend)
     nring = ring_z.size
     cm = cosc - COS_MARGIN
     sv = math.sqrt(vx * vx + vy * vy)
