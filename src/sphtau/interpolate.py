@@ -59,11 +59,15 @@ def _ray_value(offsets, distance, tau, end, end_kind, ray, s, lo):
         if end_kind[ray] == END_SHADOW and s > end[ray]:
             return tau[b - 1], False
         return tau[b - 1], True
-    hi = lo + 1  # distance[lo] <= s < distance[hi]
+    return _between(distance, tau, lo, s), True
+
+
+@njit(cache=True)
+def _between(distance, tau, lo, s):
+    """tau at s by linear interpolation between samples lo and lo + 1 (distance[lo] <= s < distance[lo + 1])."""
     d0 = distance[lo]
-    d1 = distance[hi]
-    w = (s - d0) / (d1 - d0)
-    return tau[lo] + w * (tau[hi] - tau[lo]), True
+    w = (s - d0) / (distance[lo + 1] - d0)
+    return tau[lo] + w * (tau[lo + 1] - tau[lo])
 
 
 @njit(cache=True)
@@ -320,11 +324,8 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
                         break
                     val = t_last[q]
                 else:
-                    j = _gallop(distance, cur[q], last[q], r)
-                    cur[q] = j
-                    d0 = distance[j]
-                    w = (r - d0) / (distance[j + 1] - d0)
-                    val = tau[j] + w * (tau[j + 1] - tau[j])
+                    cur[q] = _gallop(distance, cur[q], last[q], r)
+                    val = _between(distance, tau, cur[q], r)
                 d = np.sqrt(cdist[u])
                 wt = 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power
                 num += wt * val
