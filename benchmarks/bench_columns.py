@@ -15,8 +15,8 @@ import numpy as np
 from numba import njit
 
 from sphtau.integrate.reads import PARTIAL_BATCH
-from sphtau.kernel import (C_NORM, COLUMN_KERNEL_0, SPLIT_TABLE_MIN_Q, column_at, column_batch, column_setup,
-                           full_column_table, q_lookup, split_column_table)
+from sphtau.kernel import (COLUMN_KERNEL_0, batch_constants, column_at, column_batch, full_column_table, q_lookup,
+                           split_column_table)
 from sphtau.threads import set_threads
 
 
@@ -27,12 +27,7 @@ def constants(q, full_t, split_t, full, split_tab, half, split):
     for i in range(q.size):
         full[i] = q_lookup(q[i], full_t)
         split_tab[i] = q_lookup(q[i], split_t)
-        if q[i] < SPLIT_TABLE_MIN_Q:
-            za, zb, pin, pout, half[i] = column_setup(q[i])
-            split[i] = pin - pout
-        else:
-            half[i] = full[i] * (0.5 / C_NORM)
-            split[i] = split_tab[i]
+        half[i], split[i] = batch_constants(q[i], full[i], split_t)
 
 
 @njit(cache=True)

@@ -338,6 +338,17 @@ def q_lookup(q, table):
 
 
 @njit(cache=True)
+def batch_constants(q, full, split_table):
+    """(half, split) of a kernel at impact q for ``column_batch``, given full = G(q) (``q_lookup`` of
+    ``full_column_table``): from ``split_column_table`` for q >= SPLIT_TABLE_MIN_Q, the closed form
+    (``column_setup``) below it, as ``column_at`` chooses."""
+    if q < SPLIT_TABLE_MIN_Q:
+        za, zb, pin, pout, half = column_setup(q)
+        return half, pin - pout
+    return full * (0.5 / C_NORM), q_lookup(q, split_table)
+
+
+@njit(cache=True)
 def column_at(q, z, full, split):
     """G(q, z) from full = G(q) and split = D(q) (``q_lookup`` of the two tables) instead of ``column_setup``:
     one sqrt and one log, for a kernel evaluated at one or two points only. Agrees with ``column_eval`` to

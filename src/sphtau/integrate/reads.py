@@ -20,8 +20,8 @@ from numba import njit, prange
 from ..errors import InputError
 from ..healpix import pixel_centres
 from ..linalg import rows_times
-from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_at, column_batch, column_setup,
-                      full_column_table, q_lookup, split_column_table)
+from ..kernel import (RADKERN, RADKERN2, batch_constants, column_at, column_batch, full_column_table, q_lookup,
+                      split_column_table)
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, RayTau
@@ -142,13 +142,8 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
         ka = kb  # first radius > entry: the radii inside the chord lie just below kb
         while ka > 0 and radii[ka - 1] > ent:
             ka -= 1
-        if qj < SPLIT_TABLE_MIN_Q:   # as column_at: the closed-form constants where the split table is not exact
-            za, zb, pin, pout, half = column_setup(qj)
-            split = pin - pout
-        else:
-            half = full * (0.5 / C_NORM)
-            split = q_lookup(qj, split_table)
-        # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form above), so ``split`` serves both
+        half, split = batch_constants(qj, full, split_table)
+        # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form), so ``split`` serves both
         g0 = column_at(qj, (s0 - t) * ihj, full, split) if ent < s0 else 0.0
         for k in range(ka, kb):
             if ne == cap:

@@ -24,8 +24,8 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import InputError
-from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_batch, column_setup, full_column_table,
-                      line_rates, q_lookup, split_column_table)
+from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, batch_constants, column_batch,
+                      full_column_table, line_rates, q_lookup, split_column_table)
 from ..particles import Particles
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
@@ -220,14 +220,10 @@ def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, full_table, spli
     split, half, full, g0 = np.empty(m), np.empty(m), np.empty(m), np.zeros(m)
     n0 = 0   # kernels entered before s0 (sorted by entry: the first ones)
     for k in range(m):
-        if q[k] < SPLIT_TABLE_MIN_Q:
-            za, zb, pin, pout, half[k] = column_setup(q[k])
-            split[k] = pin - pout
+        full[k] = q_lookup(q[k], full_table)
+        half[k], split[k] = batch_constants(q[k], full[k], split_table)
+        if q[k] < SPLIT_TABLE_MIN_Q:   # the closed-form half: full as the window's G(q, z) beyond the support
             full[k] = 2.0 * C_NORM * half[k]
-        else:
-            full[k] = q_lookup(q[k], full_table)
-            half[k] = full[k] * (0.5 / C_NORM)
-            split[k] = q_lookup(q[k], split_table)
         if ent[k] < s0:
             n0 = k + 1
     if n0:
