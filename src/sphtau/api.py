@@ -75,11 +75,13 @@ def reads_pay_off(particles: Particles, order: int, rays: int = 4, *, source, re
 
 
 def uses_reads(particles: Particles, method: str, order: int, rays: int = 4, tau_max: float = np.inf, *,
-               source) -> bool:
+               source, crossings: float | None = None) -> bool:
     """Whether the trace behind the ``rays``-ray interpolation of ``particles`` themselves evaluates tau only at the
     radii they read (``trace_rays(read_by=particles)``) rather than sampling whole rays: method "exact" on full rays
-    (tau_max = inf) while ``reads_pay_off`` (``source``: Sink or (3,) position, code units)."""
-    return method == "exact" and not np.isfinite(tau_max) and reads_pay_off(particles, order, rays, source=source)
+    (tau_max = inf) while ``reads_pay_off`` (``source``: Sink or (3,) position, code units; ``crossings``: its
+    ``ray_crossings`` when known)."""
+    return method == "exact" and not np.isfinite(tau_max) and reads_pay_off(particles, order, rays, source=source,
+                                                                             crossings=crossings)
 
 
 def needs_tree(method: str) -> bool:
@@ -117,10 +119,16 @@ def _build_tree(particles):
     return build_tree(particles.positions, particles.h)
 
 
-def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry) -> None:
-    """Refuse a source whose starting sphere holds most of the cloud: a misplaced source or wrong r_start units."""
-    live, inside, _, _ = source_view(particles.positions, particles.h, particles.alive, geometry.position,
-                                     geometry.r_start)
+def _view(particles: Particles, geometry: SourceGeometry):
+    """``source_view`` of the live particles from the geometry's source and r_start: (live, inside r_start, ray
+    crossings, largest |coordinate|), the one pass the field checks share."""
+    return source_view(particles.positions, particles.h, particles.alive, geometry.position, geometry.r_start)
+
+
+def check_source_outside_cloud(particles: Particles, geometry: SourceGeometry, view=None) -> None:
+    """Refuse a source whose starting sphere holds most of the cloud: a misplaced source or wrong r_start units.
+    ``view``: ``_view(particles, geometry)`` when already computed."""
+    live, inside, _, _ = _view(particles, geometry) if view is None else view
     if inside > 0.5 * live:
         raise InputError(f"r_start: {inside} of {live} live particles lie within r_start = {geometry.r_start:g} of the "
                          "source (code length units); check the source position and the units of r_start")
@@ -177,11 +185,11 @@ def _scaled_frame(particles: Particles, geometry: SourceGeometry, scale: float):
     return scaled, geometry.position / scale, geometry.r_start / scale, comp, crad
 
 
-def rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int) -> float:
+def rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int, view=None) -> float:
     """About how many of the 12 * 4**order uniform rays from the source can meet the live particles' kernels: the
     rays in the narrowest cone about their mean direction that holds every kernel (an upper bound); inf when the
-    cone is a hemisphere or more (a source inside or beside the cloud)."""
-    scale = source_view(particles.positions, particles.h, particles.alive, geometry.position, 0.0)[3]
+    cone is a hemisphere or more (a source inside or beside the cloud). ``view``: ``_view`` when computed."""
+    scale = (_view(particles, geometry) if view is None else view)[3]
     if not 0.0 < scale < np.inf:
         return np.inf
     half = cloud_cone(particles.positions, particles.h, particles.alive, geometry.position, scale)
@@ -191,11 +199,11 @@ def rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int) ->
 
 
 def check_rays_on_cloud(particles: Particles, geometry: SourceGeometry, order: int, needed: int = MIN_RAYS_ON_CLOUD,
-                        what: str = "order") -> None:
+                        what: str = "order", view=None) -> None:
     """Refuse an outward trace whose rays would mostly miss a cloud seen from outside (a distant source): fewer
     than ``needed`` rays of ``order`` can meet it, and tau interpolated between them is wrong (zero where no ray
     meets it)."""
-    hits = rays_on_cloud(particles, geometry, order)
+    hits = rays_on_cloud(particles, geometry, order, view)
     if hits >= needed:
         return
     better = order + max(1, int(np.ceil(0.5 * np.log2(needed / max(hits, 1e-300)))))
@@ -225,9 +233,10 @@ def check_field(particles: Particles, source, order: int, *, companion=None, r_s
     order = check_order(order)
     _check_length_scale(particles, "trace_rays")
     geometry = make_geometry(source, r_start, companion, companion_radius)
-    check_source_outside_cloud(particles, geometry)
-    check_rays_on_cloud(particles, geometry, order)
-    return FieldCheck(order, ray_crossings(particles, source))
+    view = _view(particles, geometry)   # one pass: the checks and the crossings (independent of r_start)
+    check_source_outside_cloud(particles, geometry, view)
+    check_rays_on_cloud(particles, geometry, order, view=view)
+    return FieldCheck(order, view[2])
 
 
 def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, order: int = DEFAULT_ORDER, companion=None,
@@ -263,18 +272,20 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     if read_by is not None and (method != "exact" or np.isfinite(tau_max) or rayset is not None):
         raise InputError("read_by: needs method 'exact' on its own uniform rays with tau_max = inf")
     geometry = make_geometry(source, r_start, companion, companion_radius)
+    view = None
     if not field_checked:
-        check_source_outside_cloud(particles, geometry)
+        view = _view(particles, geometry)
+        check_source_outside_cloud(particles, geometry, view)
     adaptive_opts = dict(min_order=min_order, max_order=max_order, criterion=criterion, tolerance=tolerance)
     if method == "adaptive":
-        return _trace_adaptive(particles, geometry, rayset, tau_max, adaptive_opts)
+        return _trace_adaptive(particles, geometry, rayset, tau_max, adaptive_opts, view)
     given = [k for k, v in adaptive_opts.items() if v is not None]
     if given:
         raise InputError(f"{given[0]}: only used with method 'adaptive', not {method!r}")
     if rayset is None:
         order = check_order(order)
         if not field_checked:
-            check_rays_on_cloud(particles, geometry, order)
+            check_rays_on_cloud(particles, geometry, order, view=view)
     rays = uniform_rays(order, geometry.frame()) if rayset is None else rayset
     ends = ray_ends(rays.directions, geometry)
     if method == "outward":
@@ -306,12 +317,19 @@ def trace_for_particles(particles: Particles, source, *, method: str = DEFAULT_M
     tau only at the radii they read where that pays off (``uses_reads``), samples along whole rays otherwise.
     ``options``: the other keywords of ``trace_rays`` (companion, r_start, companion_radius, tree, adaptive
     options); interpolate with ``tau_at_particles(particles, trace, rays=rays)``."""
-    read_by = particles if uses_reads(particles, method, order, rays, tau_max, source=source) else None
+    crossings = None
+    if method in UNIFORM_METHODS and not options.get("field_checked", False):
+        # the field checks and the crossings the choice of path needs, in one pass (trace_rays then skips them)
+        crossings = check_field(particles, source, order, **{k: options.get(k) for k in
+                                                             ("companion", "r_start", "companion_radius")}).crossings
+        options = {**options, "field_checked": True}
+    read_by = particles if uses_reads(particles, method, order, rays, tau_max, source=source,
+                                      crossings=crossings) else None
     return trace_rays(particles, source, method=method, order=order, tau_max=tau_max, read_by=read_by,
                       read_rays=rays, **options)
 
 
-def _trace_adaptive(particles, geometry, rayset, tau_max, opts) -> RayTrace:
+def _trace_adaptive(particles, geometry, rayset, tau_max, opts, view=None) -> RayTrace:
     from . import adaptive
 
     if rayset is not None:
@@ -322,8 +340,8 @@ def _trace_adaptive(particles, geometry, rayset, tau_max, opts) -> RayTrace:
                     criterion=adaptive.DEFAULT_CRITERION, tolerance=adaptive.DEFAULT_TOLERANCE)
     kw = {k: (defaults[k] if v is None else v) for k, v in opts.items()}
     if isinstance(kw["min_order"], (int, np.integer)) and isinstance(kw["max_order"], (int, np.integer)):
-        check_rays_on_cloud(particles, geometry, int(kw["max_order"]), what="max_order")
-        check_rays_on_cloud(particles, geometry, int(kw["min_order"]), MIN_SEED_RAYS, what="min_order")
+        check_rays_on_cloud(particles, geometry, int(kw["max_order"]), what="max_order", view=view)
+        check_rays_on_cloud(particles, geometry, int(kw["min_order"]), MIN_SEED_RAYS, what="min_order", view=view)
     result = adaptive.adaptive_trace(particles, geometry, **kw)
     return RayTrace(geometry, result.rays, result.tau, "adaptive", result)
 
