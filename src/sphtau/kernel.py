@@ -206,7 +206,8 @@ def log_batch(x, n, out, work):
     # vectorising); fused multiply-adds
     """out[:n] = log(x[:n]) for positive, finite, normal x (relative error < 5e-16, tests): x = 2^e m with m in
     [sqrt(1/2), sqrt(2)) and log m = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, by its series to s^21.
-    ``work``: float64 scratch of at least n; ``out`` may be ``x``."""
+    ``work``: float64 scratch of at least n. ``out`` may be ``x``, but then LLVM's run-time overlap check sends
+    every call down the scalar loop (2.7x slower at n = 84): give a separate ``out`` on hot paths."""
     xi = x.view(np.int64)
     wi = work.view(np.int64)
     for i in range(n):
@@ -246,12 +247,12 @@ def column_batch(q, z, half, split, n, out, work):
         r = np.sqrt(qi * qi + ai * ai)
         rr[i] = r
         arg[i] = (ai + r) / qi if qi > _TINY_Q else 1.0
-    log_batch(arg, n, arg, work[n:2 * n])
+    log_batch(arg, n, out, work[n:2 * n])  # asinh(|z| / q) into out: not in place (that runs scalar, log_batch)
     for i in range(n):
         qi = q[i]
         r = rr[i]
         h = half[i]
-        f = h if r >= RADKERN else _half_line_in(qi * qi, abs(z[i]), r, arg[i], h, split[i])
+        f = h if r >= RADKERN else _half_line_in(qi * qi, abs(z[i]), r, out[i], h, split[i])
         g_neg = C_NORM * (h - f)
         out[i] = C_NORM * (h + f) if z[i] >= 0.0 else (g_neg if g_neg > 0.0 else 0.0)
 
