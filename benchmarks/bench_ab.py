@@ -10,19 +10,27 @@ functions do not accept are dropped (a new option then falls back to the old beh
 seconds of each, the ratio of the minima, and the largest relative difference of tau between the two (a change that
 should not move results shows ~1e-15 or 0).
 
+``--module sphtau`` compares the whole package instead: the old tree ``src/sphtau`` is unpacked under another
+name (its imports are relative) and called with the same particles and sinks rebuilt as its own types. That is the
+way to compare a change in a module other numba functions compile against (``sphtau.kernel``: a swapped function
+does not reach callers compiled with the current one).
+
 Cases: ``--smooth-wind N`` (bench_tau's issue-18 wind) or ``--dump PATH`` (a PHANTOM dump, sinks 1 and 2).
 Run:  python benchmarks/bench_ab.py --old c4b788b --module sphtau.integrate.overlaps --smooth-wind 1e6 --orders 3,4,5
       python benchmarks/bench_ab.py --old c4b788b --module sphtau.integrate.overlaps --dump tests/data/windbin_00004
+      python benchmarks/bench_ab.py --old 4d2f51e --module sphtau --dump tests/data/windbin_00004 --threads 1
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import importlib
 import importlib.util
 import inspect
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +40,7 @@ import numpy as np
 
 from sphtau import api
 from sphtau.io import read_phantom
+from sphtau.particles import Particles
 from sphtau.threads import set_threads
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -55,6 +64,39 @@ def old_module(module: str, rev: str, workdir: Path) -> ModuleType:
     sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+OLD_PACKAGE = "_ab_old_sphtau"
+
+
+def old_package(rev: str, workdir: Path) -> ModuleType:
+    """The whole package ``src/sphtau`` as it was at git revision ``rev``, imported as ``OLD_PACKAGE``."""
+    archive = workdir / "old.tar"
+    try:
+        subprocess.run(["git", "archive", "-o", str(archive), rev, "src/sphtau"], cwd=ROOT, check=True,
+                       capture_output=True, text=True)
+    except subprocess.CalledProcessError as err:
+        raise SystemExit(f"--old: git archive {rev} src/sphtau failed: {err.stderr.strip()}")
+    with tarfile.open(archive) as tar:
+        tar.extractall(workdir, filter="data")
+    (workdir / "src" / "sphtau").rename(workdir / OLD_PACKAGE)
+    sys.path.insert(0, str(workdir))
+    return importlib.import_module(OLD_PACKAGE)
+
+
+def in_package(obj, package: ModuleType):
+    """``obj`` (Particles, a dataclass such as Sink or UnitSystem, or anything else) rebuilt as the type of the same
+    name in ``package`` (the old copy), so that its type checks accept it; other objects as they are."""
+    if isinstance(obj, Particles):
+        cls = importlib.import_module(f"{package.__name__}.particles").Particles
+        return cls(obj.positions, obj.h, obj.masses, obj.kappa, in_package(obj.units, package))
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        module = type(obj).__module__
+        if module == "sphtau" or module.startswith("sphtau."):
+            cls = getattr(importlib.import_module(package.__name__ + module[len("sphtau"):]), type(obj).__name__)
+            return cls(**{f.name: in_package(getattr(obj, f.name), package)
+                          for f in dataclasses.fields(obj) if f.init})
+    return obj
 
 
 def _accepting(func):
@@ -102,15 +144,16 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--old", required=True, help="git revision of the old module (e.g. a commit hash)")
     ap.add_argument("--module", required=True,
-                    help="dotted module(s) of the tau pipeline, comma-separated, e.g. sphtau.integrate.sweep")
+                    help="dotted module(s) of the tau pipeline, comma-separated, e.g. sphtau.integrate.sweep; or "
+                         "sphtau: the whole package")
     ap.add_argument("--smooth-wind", default="1e6", help="particles of the smooth wind (ignored with --dump)")
     ap.add_argument("--dump", help="a PHANTOM dump instead of the smooth wind")
     ap.add_argument("--orders", default="3,4,5")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=5, help="alternated calls of each version per order")
     ap.add_argument("--call", choices=("optical_depth", "tau_at_particles"), default="optical_depth",
-                    help="what is timed: the whole call, or only the interpolation of one trace (made once, by the "
-                         "current code) to the particles")
+                    help="what is timed: the whole call, or only the interpolation of one trace (made once per "
+                         "version, outside the timing) to the particles")
     args = ap.parse_args(argv)
     if args.repeat < 1 or args.threads < 1:
         ap.error("--repeat and --threads: at least 1")
@@ -118,14 +161,15 @@ def main(argv=None):
         orders = [int(o) for o in args.orders.split(",")]
     except ValueError:
         ap.error(f"--orders: comma-separated integers, got {args.orders!r}")
+    whole = args.module.strip() == "sphtau"
     news = []
-    for name in args.module.split(","):
+    for name in ([] if whole else args.module.split(",")):
         try:
             news.append(importlib.import_module(name.strip()))
         except ImportError as err:
             ap.error(f"--module: {err}")
-    for new in news:   # the old sources exist, before any work
-        path = "src/" + new.__name__.replace(".", "/") + ".py"
+    paths = ["src/sphtau/api.py"] if whole else ["src/" + new.__name__.replace(".", "/") + ".py" for new in news]
+    for path in paths:   # the old sources exist, before any work
         found = subprocess.run(["git", "cat-file", "-e", f"{args.old}:{path}"], cwd=ROOT, capture_output=True)
         if found.returncode:
             ap.error(f"--old/--module: {args.old}:{path} not found in the repository")
@@ -138,37 +182,54 @@ def main(argv=None):
         api.optical_depth(p, model.star, method="exact", order=order, companion=model.companion)
     with tempfile.TemporaryDirectory() as tmp:
         table = []
-        for new in news:
-            table += swaps(new, old_module(new.__name__, args.old, Path(tmp)))
-        if not table:
-            raise SystemExit(f"--module: no function of {args.module} is called through the package")
-        print(f"{label}, {p.n_alive:,} live particles; {args.module} at {args.old} vs the working tree; "
-              f"{len(table)} references swapped; {args.call}, {args.threads} threads, wall s")
-        for order in orders:
-            if args.call == "optical_depth":
-                def run():
-                    return api.optical_depth(p, model.star, method="exact", order=order, companion=model.companion)
-            else:
-                trace = api.trace_for_particles(p, model.star, method="exact", order=order, companion=model.companion)
+        if whole:
+            old = old_package(args.old, Path(tmp))
+            importlib.import_module(f"{OLD_PACKAGE}.threads").set_threads(args.threads)
+            inputs = {"new": (api, model.particles, model.star, model.companion),
+                      "old": (importlib.import_module(f"{OLD_PACKAGE}.api"),
+                              *(in_package(x, old) for x in (model.particles, model.star, model.companion)))}
+            what = "the whole package"
+        else:
+            for new in news:
+                table += swaps(new, old_module(new.__name__, args.old, Path(tmp)))
+            if not table:
+                raise SystemExit(f"--module: no function of {args.module} is called through the package")
+            inputs = {v: (api, model.particles, model.star, model.companion) for v in ("old", "new")}
+            what = f"{len(table)} references swapped"
 
-                def run():
-                    return api.tau_at_particles(p, trace)
+        def select(which):
+            """Point the package at ``which`` version; its (api, particles, star, companion)."""
+            for holder, attr, cur, repl in table:
+                setattr(holder, attr, repl if which == "old" else cur)
+            return inputs[which]
+
+        print(f"{label}, {p.n_alive:,} live particles; {args.module} at {args.old} vs the working tree; "
+              f"{what}; {args.call}, {args.threads} threads, wall s")
+        for order in orders:
+            traces = {}
+            for which in ("new", "old"):   # compile both first (the current one before any swap)
+                a, pp, star, comp = select(which)
+                if args.call == "tau_at_particles":
+                    traces[which] = a.trace_for_particles(pp, star, method="exact", order=order, companion=comp)
+                else:
+                    a.optical_depth(pp, star, method="exact", order=order, companion=comp)
+
+            def run(which):
+                a, pp, star, comp = select(which)
+                if args.call == "tau_at_particles":
+                    return a.tau_at_particles(pp, traces[which])
+                return a.optical_depth(pp, star, method="exact", order=order, companion=comp)
+
             times = {"old": [], "new": []}
             taus = {}
-            for which in ("new", "old"):   # compile both first (the current one before any swap)
-                for holder, attr, cur, repl in table:
-                    setattr(holder, attr, repl if which == "old" else cur)
-                run()
             for rep in range(args.repeat):
                 for which in (("old", "new") if rep % 2 == 0 else ("new", "old")):   # ABBA: the second call of a
                     # pair runs measurably slower on this machine (fresh pages?), so neither version is always second
-                    for holder, attr, cur, repl in table:
-                        setattr(holder, attr, repl if which == "old" else cur)
+                    select(which)
                     t0 = time.perf_counter()
-                    taus[which] = run()
+                    taus[which] = run(which)
                     times[which].append(time.perf_counter() - t0)
-            for holder, attr, cur, _ in table:
-                setattr(holder, attr, cur)
+            select("new")
             a, b = taus["old"], taus["new"]
             ok = np.isfinite(a) & (a > 0)
             diff = float(np.max(np.abs(b[ok] - a[ok]) / a[ok])) if ok.any() else 0.0
