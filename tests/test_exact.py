@@ -317,6 +317,32 @@ def test_trace_samples_equal_exact_points():
         assert np.all(np.abs(np.interp(s, d, tau) - ref_s) <= 2 * (DEFAULT_RTOL * ref_s + DEFAULT_ATOL)), i
 
 
+
+def test_kernels_left_behind_inside_the_window_count_once():
+    """The sweep's window is a contiguous entry-ordered range: a wide kernel entered first holds it open while
+    small kernels inside its chord are entered and left; each left-behind one adds its full column exactly once
+    (evaluated in place), at every sample and at the end."""
+    rays = uniform_rays(2)
+    i = 37
+    u = rays.directions[i]
+    big = 6.0 * u                                      # h = 2: chord [2, 10] along the ray
+    small = np.array([3.0 + 0.5 * k for k in range(12)])[:, None] * u + 0.01 * np.array([0.0, 0.0, 1.0])
+    pos = np.vstack([big, small])
+    h = np.r_[2.0, np.full(12, 0.1)]
+    m = np.r_[5.0, np.linspace(0.5, 2.0, 12)]
+    p = Particles(pos, h, m, 1.0, AU_MSUN)
+    rt = trace_exact(p, np.zeros(3), 1.0, rays)
+    d, tau = rt.ray(i)
+    ref = exact_tau_points(p, np.zeros(3), 1.0, d[:, None] * u[None, :])
+    assert np.all(np.abs(tau - ref) <= 2 * (DEFAULT_RTOL * ref + DEFAULT_ATOL) + 1e-13 * ref.max())
+    t = pos @ u   # every kernel is crossed whole: the end holds the sum of their full columns
+    q = np.sqrt(np.maximum((pos * pos).sum(1) - t * t, 0.0)) / h
+    full = sum(m[k] / h[k] ** 2 * column_kernel(q[k]) for k in range(h.size)) * AU_MSUN.column_to_cgs
+    assert tau[-1] == pytest.approx(full, rel=1e-12)
+    s = np.random.default_rng(3).uniform(d[0], d[-1], 200)
+    ref_s = exact_tau_points(p, np.zeros(3), 1.0, s[:, None] * u[None, :])
+    assert np.all(np.abs(np.interp(s, d, tau) - ref_s) <= 2 * (DEFAULT_RTOL * ref_s + DEFAULT_ATOL))
+
 def test_particles_on_rays_get_their_exact_tau():
     # particles placed exactly on ray directions: interpolating their ray at their distance = exact_tau_at
     rng = np.random.default_rng(4)

@@ -56,31 +56,20 @@ CAP_PER_OVERLAP = 0.5      #   rays needing more are redone with their exact cou
 
 
 @njit(cache=True)
-def _evaluate(s, win, nw, t, ih, q, A, split, half, g0, done, scratch):
-    """Exact tau(s) (= done + window contributions), kappa*rho(s) and d(kappa*rho)/ds at s on the ray
-    (per code length, per code length^2), and the scale of the window's columns (sets the rounding floor). The
-    window's columns are evaluated together (``sphtau.kernel.column_batch``, vectorised); ``scratch``: float64 of
-    at least 11 nw."""
-    bq = scratch[:nw]
-    bz = scratch[nw:2 * nw]
-    bh = scratch[2 * nw:3 * nw]
-    bs = scratch[3 * nw:4 * nw]
-    bA = scratch[4 * nw:5 * nw]
-    bih = scratch[5 * nw:6 * nw]
-    bg0 = scratch[6 * nw:7 * nw]
-    g = scratch[7 * nw:8 * nw]
-    work = scratch[8 * nw:11 * nw]
-    for w in range(nw):
-        j = win[w]
-        bq[w] = q[j]
-        bz[w] = (s - t[j]) * ih[j]
-        bh[w] = half[j]
-        bs[w] = split[j]
-        bA[w] = A[j]
-        bih[w] = ih[j]
-        bg0[w] = g0[j]
-    column_batch(bq, bz, bh, bs, nw, g, work)
-    tau, rate, curv, scale = _window_sums(nw, g, work[2 * nw:3 * nw], bz, bh, bA, bih, bg0)
+def _evaluate(s, lo, hi, t, ih, q, A, split, half, g0, done, scratch):
+    """Exact tau(s) (= done + the contributions of the kernels lo..hi-1), kappa*rho(s) and d(kappa*rho)/ds at s on
+    the ray (per code length, per code length^2), and the scale of those kernels' columns (sets the rounding floor).
+    The kernels are a contiguous range of the entry-ordered arrays, evaluated together (``sphtau.kernel.column_batch``,
+    vectorised) in place: one the ray has left adds its full column, one not yet entered nothing. ``scratch``:
+    float64 of at least 5 (hi - lo)."""
+    n = hi - lo
+    z = scratch[:n]
+    g = scratch[n:2 * n]
+    work = scratch[2 * n:5 * n]
+    for k in range(n):
+        z[k] = (s - t[lo + k]) * ih[lo + k]
+    column_batch(q[lo:hi], z, half[lo:hi], split[lo:hi], n, g, work)
+    tau, rate, curv, scale = _window_sums(n, g, work[2 * n:3 * n], z, half[lo:hi], A[lo:hi], ih[lo:hi], g0[lo:hi])
     return done + tau, rate, curv, scale
 
 
@@ -255,17 +244,17 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
         ux, uy, uz, s0, s1, plist, rel, r2, h, weight, full_table, split_table)
     s_end = s1 if s1 < np.inf else s_last
     cap = out_d.size
-    win = np.empty(m, np.int64)
-    scratch = np.empty(11 * m)
-    nw = 0
+    scratch = np.empty(5 * m)
+    # the window: the kernels lo..nxt-1 in entry order, those before lo (all left behind) summed in done; a kernel
+    # the ray has left inside the window stays in it until every kernel before it has left too (evaluating its full
+    # column costs less than gathering the window's members for every node: ~20% more columns, none copied)
+    lo = 0
     nxt = 0
     done = 0.0
     a = s0
     while nxt < m and ent[nxt] < a:
-        win[nw] = nxt
-        nw += 1
         nxt += 1
-    tau_a, r1_a, r2_a, _ = _evaluate(a, win, nw, t, ih, q, A, split, half, g0, done, scratch)
+    tau_a, r1_a, r2_a, _ = _evaluate(a, lo, nxt, t, ih, q, A, split, half, g0, done, scratch)
     if cap > 0:
         out_d[0] = a
         out_t[0] = tau_a
@@ -279,28 +268,19 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
             kind = END_TAU_MAX
             break
         while nxt < m and ent[nxt] <= a:
-            win[nw] = nxt
-            nw += 1
             nxt += 1
-        # drop the kernels the ray has left; find the smallest active h and the next entry
+        while lo < nxt and ext[lo] <= a:   # the window's leading kernels the ray has left join done
+            done += A[lo] * (full[lo] - g0[lo])
+            lo += 1
+        # the smallest h of the kernels covering a; the next entry (the window keeps entry order)
         hmin = np.inf
-        emin = np.inf
-        nw2 = 0
-        for w in range(nw):
-            j = win[w]
-            if ext[j] <= a:
-                done += A[j] * (full[j] - g0[j])
-                continue
-            win[nw2] = j
-            nw2 += 1
-            if ent[j] <= a:
-                if hh[j] < hmin:
-                    hmin = hh[j]
-            elif ent[j] < emin:
-                emin = ent[j]
-        nw = nw2
-        if nxt < m and ent[nxt] < emin:
-            emin = ent[nxt]
+        for k in range(lo, nxt):
+            if ent[k] <= a and ext[k] > a and hh[k] < hmin:
+                hmin = hh[k]
+        k = nxt
+        while k > lo and ent[k - 1] > a:
+            k -= 1
+        emin = ent[k] if k < m else np.inf
         if hmin == np.inf:
             # no kernel covers a: tau stays constant up to the next entry (or the end)
             b = emin if emin < s_end else s_end
@@ -323,23 +303,20 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
             if b >= s_end:
                 b = s_end
             while nxt < m and ent[nxt] < b:
-                win[nw] = nxt
-                nw += 1
                 nxt += 1
             # no step longer than MAX_STEP_H h of any kernel it crosses: those covering a (hmin) and those entered
-            # in (a, b), which sit at the window's end (it keeps entry order)
+            # in (a, b), which sit at the window's end
             hcross = hmin
-            for w in range(nw - 1, -1, -1):
-                j = win[w]
-                if not ent[j] > a:
+            for k in range(nxt - 1, lo - 1, -1):
+                if not ent[k] > a:
                     break
-                if ent[j] < b and hh[j] < hcross:
-                    hcross = hh[j]
+                if ent[k] < b and hh[k] < hcross:
+                    hcross = hh[k]
             if b - a > MAX_STEP_H * hcross and step > MAX_STEP_H * hcross and MAX_STEP_H * hcross > dl_min:
                 step = MAX_STEP_H * hcross
                 continue
-            tau_b, r1_b, r2_b, scale = _evaluate(b, win, nw, t, ih, q, A, split, half, g0, done, scratch)
-            n_eval += nw
+            tau_b, r1_b, r2_b, scale = _evaluate(b, lo, nxt, t, ih, q, A, split, half, g0, done, scratch)
+            n_eval += nxt - lo
             n_node += 1
             dl = b - a
             err = _hermite_error(tau_a, tau_b, dl * r1_a, dl * r1_b, dl * dl * r2_a, dl * dl * r2_b)
@@ -384,7 +361,6 @@ def _subsample(a, b, p0, p1, m0, m1, c0, c1, rtol, atol, out_d, out_t, ns):
     a4 = -15.0 * dp + 8.0 * m0 + 7.0 * m1 + 1.5 * c0 - c1
     a5 = 6.0 * dp - 3.0 * m0 - 3.0 * m1 - 0.5 * c0 + 0.5 * c1
     cap = out_d.size
-    lo = min(p0, p1)
     hi = max(p0, p1)
     x = 0.0
     v = p0
@@ -404,7 +380,7 @@ def _subsample(a, b, p0, p1, m0, m1, c0, c1, rtol, atol, out_d, out_t, ns):
         w = p0 + x * (m0 + x * (a2 + x * (a3 + x * (a4 + x * a5))))
         if w > hi:
             w = hi
-        if w > v:  # monotonic (and >= lo, since v starts at p0 = lo)
+        if w > v:  # monotonic (and >= p0 = min(p0, p1), where v starts)
             v = w
         if ns < cap:
             out_d[ns] = a + x * (b - a)
