@@ -317,3 +317,19 @@ def test_tau_of_a_few_particles_with_the_field_checked_once():
         optical_depth_of(p, m.star, near, order=4, companion=m.companion, checked=chk)
     with pytest.raises(InputError, match="r_start"):
         check_field(p, m.star.position, 3, r_start=1e3 * float(r.max()))
+
+
+def test_optical_depth_reuses_the_traces_direction_pixels_bit_for_bit(monkeypatch):
+    """optical_depth hands the trace's direction pixels of the particles to their interpolation (the sampled exact
+    path, forced here); tau_at_particles on the same trace computes them afresh (the particles may have moved since):
+    the same tau, bit for bit."""
+    from sphtau import api
+    from sphtau.models import binary_wind
+
+    monkeypatch.setattr(api, "READS_PER_CROSSING", 0.0)
+    m = binary_wind(3000, seed=4)
+    trace = api.trace_for_particles(m.particles, m.star, method="exact", order=3, companion=m.companion)
+    assert trace.pixels is not None and not trace.sparse
+    a = api.optical_depth(m.particles, m.star, method="exact", order=3, companion=m.companion)
+    b = api.tau_at_particles(m.particles, trace)
+    assert np.isfinite(a).sum() > 2000 and np.array_equal(a, b, equal_nan=True)

@@ -16,7 +16,7 @@ from sphtau.integrate.overlaps import (BUFFER_EXTRA, BUFFER_SLACK, DESCENT_MAX_O
                                        find_overlaps_and_members)
 from sphtau.integrate.sweep import DEFAULT_ATOL, DEFAULT_RTOL, trace_exact
 from sphtau.inward.exact import exact_tau_at, exact_tau_points
-from sphtau.kernel import C_NORM, COLUMN_KERNEL_0, column_kernel, kernel_f
+from sphtau.kernel import C_NORM, COLUMN_KERNEL_0, column_kernel
 from sphtau.rays import RaySet, uniform_rays
 
 GAUSS_NODES = 8  # Gauss-Legendre nodes per smooth piece of the brute-force quadrature
@@ -238,6 +238,38 @@ def test_ring_scan_equals_brute_force_and_the_descent(order):
     assert _ring_tables(order, rays.ray_pixel, frame, off)[3].size == 1                     # ... not off the centres
     fine = DESCENT_MAX_ORDER + 1                                       # ... nor above the descent's finest tables
     assert _ring_tables(fine, np.arange(3), np.eye(3), pix2vec(fine, np.arange(3)))[3].size == 1
+
+
+def test_member_keys_from_given_direction_pixels_are_the_computed_ones(monkeypatch):
+    """``pixels`` (each particle's direction pixel at the lookup order, ``healpix.direction_pixels``): the overlap
+    search sorts its members by them, coarsened to its sort order, with the same result as computing its own keys,
+    at a lookup order at and above the sort order (lowered to 3 here); a source-centred and a dead particle
+    included."""
+    from sphtau.healpix import direction_pixels
+    from sphtau.integrate import overlaps
+
+    monkeypatch.setattr(overlaps, "SORT_ORDER", 3)
+
+    p = random_cloud(500, 31, spread=(0.02, 1.0), box=3.0)
+    pos = p.positions.copy()
+    pos[0] = 0.0
+    h = p.h.copy()
+    h[1] = -1.0
+    p = Particles(pos, h, p.masses, p.kappa, p.units)
+    src = np.zeros(3)
+    for order in (3, 5):
+        frame = _random_frame(order)
+        rays = uniform_rays(order, frame)
+        ends = np.full(rays.nray, np.inf)
+        _, s0, rel, hh, w = column_inputs(p, src, 0.05)
+        pix = direction_pixels(order, p.positions, src, frame)
+        a = find_overlaps_and_members(rel, hh, w, rays.directions, frame, order, s0, ends, ray_pixels=rays.ray_pixel)
+        b = find_overlaps_and_members(rel, hh, w, rays.directions, frame, order, s0, ends, ray_pixels=rays.ray_pixel,
+                                      pixels=pix)
+        for x, y in zip(a[:3], b[:3]):
+            assert np.array_equal(x, y)
+        for x, y in zip(a[3], b[3]):
+            assert np.array_equal(x, y)
 
 
 @pytest.mark.parametrize("order", [1, 3])

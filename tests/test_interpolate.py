@@ -119,6 +119,25 @@ def test_bad_interpolation_parameters():
         interpolate_to_points(np.ones((1, 3)), np.zeros(3), rs, rt, weight_power=5)
 
 
+def test_given_direction_pixels_give_the_same_values():
+    """``pixels`` (the points' direction pixels at the rays' order, e.g. from the trace) replace the interpolation's
+    own: bitwise the same values in a rotated frame, dead and inner points included; a wrong length is refused."""
+    from sphtau.geometry import companion_frame
+    from sphtau.healpix import direction_pixels
+
+    rng = np.random.default_rng(5)
+    rs = uniform_rays(ORDER, companion_frame(np.array([0.3, -1.0, 2.0])))
+    rt = linear_raytau(rs, rng.uniform(0.5, 2.0, rs.nray))
+    src = np.array([0.1, -0.2, 0.05])
+    pts = src + rng.normal(size=(3000, 3)) * rng.uniform(0.2, 4.0, (3000, 1))
+    alive = rng.random(3000) > 0.05
+    pix = direction_pixels(ORDER, pts, src, rs.frame)
+    a = interpolate_to_points(pts, src, rs, rt, alive=alive)
+    b = interpolate_to_points(pts, src, rs, rt, alive=alive, pixels=pix)
+    assert np.array_equal(a, b, equal_nan=True)
+    with pytest.raises(InputError, match="pixels"):
+        interpolate_to_points(pts, src, rs, rt, pixels=pix[:-1])
+
 def test_grouped_interpolation_is_the_per_point_one_in_any_point_order():
     """The uniform path groups the points by pixel and moves a cursor along each ray (``_interpolate_sorted``):
     bitwise the values of the per-point candidate search + bisection (``_uniform_candidates``, ``locate_candidates``,

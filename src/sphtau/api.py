@@ -5,6 +5,9 @@ callers must not re-derive: which methods walk a kd-tree (``needs_tree``), when 
 at the radii the interpolation reads (``uses_reads``, ``trace_for_particles``), and how tau is evaluated at
 arbitrary points, e.g. a held tau between traced steps (``tau_at_points``). Units: particle arrays in the code
 units of ``particles.units``; kappa in cm^2/g; the returned tau is dimensionless.
+
+Over 600 lines: the public entry points share these checks and decisions, so that each lives in one place; the
+stages themselves are in their own modules.
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import SourceGeometry, cloud_cone, in_shadow, make_geometry, ray_ends, source_view
+from .healpix import direction_pixels
 from .integrate.base import RayTau
 from .interpolate import check_interpolation, interpolate_to_points
 from .particles import DEAD_TAU, Particles, Sink
@@ -101,6 +105,8 @@ class RayTrace:
     adaptive: object = None  # method "adaptive": the sphtau.adaptive.AdaptiveTrace (passes, rays traced, times)
     read_by: object = None  # trace_rays(read_by=...): tau only at the radii these Particles read ...
     read_rays: int = 0      # ... in an interpolation with this many rays
+    pixels: object = None   # the traced particles' direction pixels at the rays' order at trace time (int64, N;
+                            # optical_depth's interpolation reuses them, tau_at_particles not: particles may move)
 
     @property
     def sparse(self) -> bool:
@@ -307,7 +313,13 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
     else:
         from .integrate.sweep import trace_exact
 
-        raytau = trace_exact(particles, geometry.position, geometry.r_start, rays, ends, tau_max=tau_max)
+        # the particles' direction pixels at the trace order, once: the overlap search sorts its members by them and
+        # the interpolation of these particles buckets them by them (one vec2pix per particle instead of two)
+        pixels = direction_pixels(rays.lookup_order, particles.positions, geometry.position, rays.frame) \
+            if rayset is None else None
+        raytau = trace_exact(particles, geometry.position, geometry.r_start, rays, ends, tau_max=tau_max,
+                             pixels=pixels)
+        return RayTrace(geometry, rays, raytau, method, pixels=pixels)
     return RayTrace(geometry, rays, raytau, method)
 
 
@@ -350,6 +362,12 @@ def tau_at_particles(particles: Particles, trace: RayTrace, *, rays: int = DEFAU
                      weight_power: int = DEFAULT_WEIGHT_POWER,
                      shadow_value: float = SHADOW_TAU) -> np.ndarray:
     """Interpolate tau from the rays of ``trace`` to every particle (stage 4); dead particles get DEAD_TAU."""
+    return _tau_at(particles, trace, rays, weight_power, shadow_value, None)
+
+
+def _tau_at(particles, trace, rays, weight_power, shadow_value, pixels):
+    """``tau_at_particles``; ``pixels``: the particles' direction pixels at the trace order when known for their
+    present positions (``optical_depth``, straight after its trace: ``RayTrace.pixels``), else None."""
     check_interpolation(rays, weight_power)
     shadow_value = check_shadow_value(shadow_value)
     if trace.sparse and (particles is not trace.read_by or rays != trace.read_rays):
@@ -358,7 +376,7 @@ def tau_at_particles(particles: Particles, trace: RayTrace, *, rays: int = DEFAU
     shadow = in_shadow(particles.positions, trace.geometry)
     return interpolate_to_points(particles.positions, trace.geometry.position, trace.rays, trace.tau, rays=rays,
                                  weight_power=weight_power, alive=particles.alive, shadow=shadow,
-                                 shadow_value=shadow_value, dead_value=DEAD_TAU)
+                                 shadow_value=shadow_value, dead_value=DEAD_TAU, pixels=pixels)
 
 
 def sample_indices(particles: Particles, sample, seed: int = 0) -> np.ndarray:
@@ -489,7 +507,8 @@ def optical_depth(particles, source=None, *, method: str = DEFAULT_METHOD, order
                                     companion=companion, r_start=r_start, companion_radius=companion_radius,
                                     tree=tree, min_order=min_order, max_order=max_order, criterion=criterion,
                                     tolerance=tolerance)
-        return tau_at_particles(particles, trace, rays=rays, weight_power=weight_power, shadow_value=shadow_value)
+        # straight after the trace: the particles have not moved, so its direction pixels hold for them
+        return _tau_at(particles, trace, rays, weight_power, shadow_value, trace.pixels)
     given = [k for k, v in dict(min_order=min_order, max_order=max_order, criterion=criterion,
                                 tolerance=tolerance).items() if v is not None]
     if given:

@@ -349,6 +349,18 @@ def _vec2pix_kernel(nside, vec, out):
 
 
 @njit(parallel=True, cache=True)
+def _frame_vec2pix_kernel(nside, points, ox, oy, oz, frame, out):
+    for i in prange(points.shape[0]):
+        rx = points[i, 0] - ox
+        ry = points[i, 1] - oy
+        rz = points[i, 2] - oz
+        x = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
+        y = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
+        z = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
+        out[i] = vec2pix_nest(nside, x, y, z)
+
+
+@njit(parallel=True, cache=True)
 def _neighbours_kernel(nside, ipix, out):
     for i in prange(ipix.shape[0]):
         neighbours_nest(nside, ipix[i], out[i])
@@ -486,6 +498,23 @@ def vec2pix(order: int, vectors) -> np.ndarray:
         raise InputError(f"vectors: zero-length vector at index {i}")
     out = np.empty(vec.shape[0], dtype=np.int64)
     _vec2pix_kernel(np.int64(2 ** order), vec, out)
+    return out
+
+
+def direction_pixels(order: int, points, origin, frame) -> np.ndarray:
+    """Nested pixel (n,) int64 at ``order`` of the direction of each of ``points`` (n, 3) seen from ``origin`` (3,)
+    (e.g. particles from a source), in the HEALPix frame ``frame`` (3, 3; rows: the frame's axes, ``RaySet.frame``);
+    -1 for a point at the origin or a non-finite one. The pixel arithmetic of the overlap search's member sort and of
+    the interpolation's buckets, bit for bit, so that one pass serves both (``sphtau.api.trace_rays``); no
+    temporary arrays (fresh memory is slow to touch)."""
+    order = _check_order(order)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"points: expected shape (n, 3), got {pts.shape}")
+    o = np.asarray(origin, dtype=np.float64).reshape(3)
+    out = np.empty(pts.shape[0], dtype=np.int64)
+    _frame_vec2pix_kernel(np.int64(2 ** order), pts, o[0], o[1], o[2], np.ascontiguousarray(frame, dtype=np.float64),
+                          out)
     return out
 
 

@@ -229,14 +229,20 @@ def _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
 
 @njit(parallel=True, cache=True)
 def _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside, out, key,
-                 rad):
+                 rad, pixels):
     """Per point: its distance from the source and its pixel at ``nside`` (key -1 for points that need no ray: their
-    value goes to out here)."""
+    value goes to out here), read off ``pixels`` when it holds one per point (else computed)."""
+    given = pixels.size == positions.shape[0]
     for i in prange(positions.shape[0]):
         rx, ry, rz, r, todo = _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
                                            dead_value, out)
         rad[i] = r
-        key[i] = _direction_pixel(rx, ry, rz, frame, nside) if todo else -1
+        if not todo:
+            key[i] = -1
+        elif given:
+            key[i] = pixels[i]
+        else:
+            key[i] = _direction_pixel(rx, ry, rz, frame, nside)
 
 
 @njit(parallel=True, cache=True)
@@ -343,7 +349,7 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
 
 
 def _interpolate_uniform(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside,
-                         lookup, directions, offsets, distance, tau, end, end_kind, n_use, power):
+                         lookup, directions, offsets, distance, tau, end, end_kind, n_use, power, pixels):
     """Uniform ray sets: the points grouped by their pixel and sorted by radius within it (O(N + pixels) and small
     sorts), copied into that order, interpolated there (consecutive points read the same few rays, along which a
     cursor moves outwards) and scattered back; the order of the points changes no value (tests). 10^6 points of
@@ -353,7 +359,8 @@ def _interpolate_uniform(positions, sx, sy, sz, r_start, alive, shadow, shadow_v
     out = np.empty(n)
     key = np.empty(n, dtype=np.int64)
     rad = np.empty(n)
-    _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside, out, key, rad)
+    _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside, out, key, rad,
+                 pixels)
     npix = 12 * int(nside) * int(nside)
     order = counting_argsort(key, npix + 1)
     count = np.bincount(key[key >= 0], minlength=npix).astype(np.int64)
@@ -502,14 +509,27 @@ def check_interpolation(rays: int, weight_power) -> None:
         raise InputError(f"weight_power: k in the 1/d^k weights must be one of {ALLOWED_WEIGHT_POWERS}, got {weight_power!r}")
 
 
+def _point_pixels(pixels, n):
+    """``pixels`` as int64 (n,), or an empty array (compute them) when None."""
+    if pixels is None:
+        return np.zeros(0, dtype=np.int64)
+    pix = np.ascontiguousarray(pixels, dtype=np.int64)
+    if pix.shape != (n,):
+        raise InputError(f"pixels: expected one direction pixel per point ({n}), got shape {pix.shape}")
+    return pix
+
+
 def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, rayset: RaySet, raytau: RayTau, *,
                           rays: int = 4, weight_power: int = 2, alive: np.ndarray | None = None,
                           shadow: np.ndarray | None = None, shadow_value: float = np.inf,
-                          dead_value: float = np.nan) -> np.ndarray:
+                          dead_value: float = np.nan, pixels: np.ndarray | None = None) -> np.ndarray:
     """tau at points (N, 3, code units, world frame) from rays cast from ``source_position``.
 
     ``alive`` (bool, N) marks points to evaluate (others get ``dead_value``); ``shadow`` (bool, N) marks points in
-    the companion's geometric shadow (they get ``shadow_value``). See the module docstring for edge cases.
+    the companion's geometric shadow (they get ``shadow_value``). ``pixels`` (int64, N; uniform ray sets): each
+    point's direction pixel at ``rayset.lookup_order`` in ``rayset.frame`` (``sphtau.healpix.direction_pixels`` of
+    the points from the source) when already known, e.g. from the trace; the same result. See the module docstring
+    for edge cases.
     """
     check_interpolation(rays, weight_power)
     n = positions.shape[0]
@@ -531,4 +551,4 @@ def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, ra
                                 float(shadow_value), float(dead_value), rayset.frame,
                                 np.int64(1) << rayset.lookup_order, rayset.lookup, rayset.directions, raytau.offsets,
                                 raytau.distance, raytau.tau, raytau.end, raytau.end_kind, int(rays),
-                                float(weight_power))
+                                float(weight_power), _point_pixels(pixels, n))

@@ -367,13 +367,15 @@ def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
 
 
 def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end, buffer_slack=BUFFER_SLACK,
-                   buffer_extra=BUFFER_EXTRA, ray_pixels=None):
+                   buffer_extra=BUFFER_EXTRA, ray_pixels=None, pixels=None):
     """find_overlaps, also returning the members' (rel, r2, h, weight) in members order. ``buffer_slack``,
     ``buffer_extra``: sizing of the per-chunk hit buffers (tests force the no-buffer fallback with 0, 0).
     ``ray_pixels`` (nray,): when ray i lies at the centre of nested pixel ray_pixels[i] of ``lookup_order`` (uniform
     ray sets, group centres), the candidate rays are read off the HEALPix rings (``_ring_scan``) instead of the pixel
     descent: the same pairs in the same order, this whole function ~2x faster (10^6 particles of the smooth wind, one
-    thread, in-process alternated: 0.457 -> 0.230, 0.661 -> 0.291, 1.241 -> 0.608 s at orders 3, 4, 5)."""
+    thread, in-process alternated: 0.457 -> 0.230, 0.661 -> 0.291, 1.241 -> 0.608 s at orders 3, 4, 5).
+    ``pixels`` (n_all,): each particle's direction pixel at ``lookup_order`` in ``frame`` (``sphtau.healpix.
+    direction_pixels`` of the positions from the source): the members' sort keys are read off it, not computed."""
     nray = dirs.shape[0]
     far = float(np.max(ray_end)) if nray else 0.0
     n_all = rel.shape[0]
@@ -385,8 +387,11 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
             np.int64(2 ** gap_order if gap.any() else 0), _gap_cosines(gap))   # nside 0: nothing to prune
     members = np.flatnonzero(cosc_all <= 1.0).astype(np.int64)
     sort_order = min(int(lookup_order), SORT_ORDER)
-    key = np.empty(members.size, dtype=np.int64)
-    _direction_keys(rel, r2, members, frame, np.int64(2 ** sort_order), key)
+    if pixels is None:
+        key = np.empty(members.size, dtype=np.int64)
+        _direction_keys(rel, r2, members, frame, np.int64(2 ** sort_order), key)
+    else:   # the same pixels, coarsened to the sort order (members lie off the source: no -1)
+        key = np.asarray(pixels, dtype=np.int64)[members] >> (2 * (int(lookup_order) - sort_order))
     members = members[counting_argsort(key, 12 * 4 ** sort_order + 1)]
     n = members.size
     vdir = np.empty((n, 3))

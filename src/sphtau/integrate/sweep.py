@@ -430,7 +430,8 @@ def _check_tolerances(rtol, atol, tau_max):
 
 
 def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, ray_end=None, *,
-                tau_max: float = np.inf, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> RayTau:
+                tau_max: float = np.inf, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
+                pixels=None) -> RayTau:
     """Exact tau along every ray of ``rayset`` (method "exact"), as RayTau samples.
 
     particles : sphtau.Particles (code units, kappa in cm^2/g); source_position : (3,) code length units;
@@ -440,6 +441,8 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     tau_max : stop a ray once tau reaches it (END_TAU_MAX). rtol, atol : accuracy of linear interpolation
     between the stored samples (relative to tau, absolute in tau). Samples hold the exact column sum.
     Free rays end at the last kernel exit (END_FREE); finite ``ray_end`` gives END_SHADOW, end = ray_end.
+    pixels : optional (N,) direction pixel of every particle at ``rayset.lookup_order`` in ``rayset.frame``
+    (``sphtau.healpix.direction_pixels`` of the positions from the source), reused by the overlap search; same result.
     """
     src, r_start, rel, h, weight = column_inputs(particles, source_position, r_start)
     _check_tolerances(rtol, atol, tau_max)
@@ -448,7 +451,7 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
     ray_off, parts, members, (rel, r2, h, weight) = find_overlaps_and_members(
         rel, h, weight, dirs, frame, int(rayset.lookup_order), r_start, ray_end,
-        ray_pixels=rayset.ray_pixel if rayset.is_uniform else None)
+        ray_pixels=rayset.ray_pixel if rayset.is_uniform else None, pixels=pixels)
     n_ov = np.diff(ray_off)
     caps = CAP_BASE + (n_ov * CAP_PER_OVERLAP).astype(np.int64)
     cum = np.cumsum(caps)
