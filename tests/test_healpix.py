@@ -111,6 +111,21 @@ def test_vec2pix_boundaries_and_poles(order):
         np.testing.assert_array_equal(H.vec2pix(order, corners), _hp_vec2pix(order, corners))
 
 
+def test_direction_pixels_seen_from_an_origin_in_a_frame(random_vectors):
+    """direction_pixels(order, points, origin, frame): healpy's pixel of each (point - origin) rotated into the frame
+    (rows: its axes); -1 at the origin; a bad shape refused."""
+    q, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))
+    origin = np.array([0.4, -1.1, 2.5])
+    pts = origin + random_vectors[:5000] * 3.0
+    pts[7] = origin
+    for order in (0, 4, 13):
+        got = H.direction_pixels(order, pts, origin, q)
+        want = _hp_vec2pix(order, np.delete(pts - origin, 7, axis=0) @ q.T)
+        np.testing.assert_array_equal(np.delete(got, 7), want)
+        assert got[7] == -1
+    with pytest.raises(InputError, match="points"):
+        H.direction_pixels(3, pts[:, :2], origin, q)
+
 def test_vec2pix_scale_invariant(random_vectors):
     """Power-of-two scaling is exact, so even extreme lengths (squares under/overflow) give the same pixel."""
     v = random_vectors[:20000]
