@@ -121,7 +121,8 @@ def test_bad_interpolation_parameters():
 
 def test_given_direction_pixels_give_the_same_values():
     """``pixels`` (the points' direction pixels at the rays' order, e.g. from the trace) replace the interpolation's
-    own: bitwise the same values in a rotated frame, dead and inner points included; a wrong length is refused."""
+    own: bitwise the same values in a rotated frame, dead and inner points included; a wrong length, or pixels for a
+    mixed-order ray set, refused."""
     from sphtau.geometry import companion_frame
     from sphtau.healpix import direction_pixels
 
@@ -137,6 +138,12 @@ def test_given_direction_pixels_give_the_same_values():
     assert np.array_equal(a, b, equal_nan=True)
     with pytest.raises(InputError, match="pixels"):
         interpolate_to_points(pts, src, rs, rt, pixels=pix[:-1])
+    from sphtau.rays.mixed import mixed_rays
+
+    mixed = mixed_rays(np.r_[np.ones(4, dtype=np.int64), np.zeros(11, dtype=np.int64)],   # base pixel 0 refined
+                       np.r_[np.arange(4), np.arange(1, 12)])
+    with pytest.raises(InputError, match="uniform"):
+        interpolate_to_points(pts, src, mixed, linear_raytau(mixed, np.ones(mixed.nray)), pixels=pix)
 
 def test_grouped_interpolation_is_the_per_point_one_in_any_point_order():
     """The uniform path groups the points by pixel and moves a cursor along each ray (``_interpolate_sorted``):

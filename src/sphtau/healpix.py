@@ -348,16 +348,20 @@ def _vec2pix_kernel(nside, vec, out):
         out[i] = vec2pix_nest(nside, vec[i, 0], vec[i, 1], vec[i, 2])
 
 
+@njit(cache=True)
+def frame_pixel(nside, frame, rx, ry, rz):
+    """Nested pixel at ``nside`` of the direction (rx, ry, rz) (world frame) in the HEALPix ``frame`` (rows: its
+    axes): the one rotation every per-particle pixel lookup uses, so that they agree bit for bit."""
+    x = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
+    y = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
+    z = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
+    return vec2pix_nest(nside, x, y, z)
+
+
 @njit(parallel=True, cache=True)
 def _frame_vec2pix_kernel(nside, points, ox, oy, oz, frame, out):
     for i in prange(points.shape[0]):
-        rx = points[i, 0] - ox
-        ry = points[i, 1] - oy
-        rz = points[i, 2] - oz
-        x = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
-        y = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
-        z = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
-        out[i] = vec2pix_nest(nside, x, y, z)
+        out[i] = frame_pixel(nside, frame, points[i, 0] - ox, points[i, 1] - oy, points[i, 2] - oz)
 
 
 @njit(parallel=True, cache=True)
@@ -504,9 +508,9 @@ def vec2pix(order: int, vectors) -> np.ndarray:
 def direction_pixels(order: int, points, origin, frame) -> np.ndarray:
     """Nested pixel (n,) int64 at ``order`` of the direction of each of ``points`` (n, 3) seen from ``origin`` (3,)
     (e.g. particles from a source), in the HEALPix frame ``frame`` (3, 3; rows: the frame's axes, ``RaySet.frame``);
-    -1 for a point at the origin or a non-finite one. The pixel arithmetic of the overlap search's member sort and of
-    the interpolation's buckets, bit for bit, so that one pass serves both (``sphtau.api.trace_rays``); no
-    temporary arrays (fresh memory is slow to touch)."""
+    -1 for a point at the origin or a non-finite one. ``frame_pixel``, as the overlap search's member sort and the
+    interpolation's buckets use it, so that one pass serves both (``sphtau.api.trace_rays``); no temporary arrays
+    (fresh memory is slow to touch)."""
     order = _check_order(order)
     pts = np.ascontiguousarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:

@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import InputError
-from .healpix import neighbours_nest, vec2pix_nest
+from .healpix import frame_pixel, neighbours_nest, vec2pix_nest
 from .integrate.base import END_SHADOW, RayTau
 from .integrate.overlaps import counting_argsort
 from .rays.base import RaySet
@@ -161,19 +161,10 @@ def _rank_candidates(rx, ry, rz, r, directions, rays, cand, cdist, slot):
 
 
 @njit(cache=True)
-def _direction_pixel(rx, ry, rz, frame, nside):
-    """Nested pixel at ``nside`` of the direction (rx, ry, rz) (relative to the source) in the HEALPix ``frame``."""
-    vx = frame[0, 0] * rx + frame[0, 1] * ry + frame[0, 2] * rz
-    vy = frame[1, 0] * rx + frame[1, 1] * ry + frame[1, 2] * rz
-    vz = frame[2, 0] * rx + frame[2, 1] * ry + frame[2, 2] * rz
-    return vec2pix_nest(nside, vx, vy, vz)
-
-
-@njit(cache=True)
 def _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb, rays, slot):
     """The rays of the pixel of (rx, ry, rz) (relative to the source, at distance r) and of its 8 neighbours,
     ranked (``_rank_candidates``); returns their number. ``rays`` (9), ``slot`` (18): int64 scratch."""
-    _pixel_rays(nside, _direction_pixel(rx, ry, rz, frame, nside), lookup, nb, rays)
+    _pixel_rays(nside, frame_pixel(nside, frame, rx, ry, rz), lookup, nb, rays)
     return _rank_candidates(rx, ry, rz, r, directions, rays, cand, cdist, slot)
 
 
@@ -242,7 +233,7 @@ def _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, de
         elif given:
             key[i] = pixels[i]
         else:
-            key[i] = _direction_pixel(rx, ry, rz, frame, nside)
+            key[i] = frame_pixel(nside, frame, rx, ry, rz)
 
 
 @njit(parallel=True, cache=True)
@@ -537,6 +528,8 @@ def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, ra
     shadow = np.zeros(n, dtype=bool) if shadow is None else shadow
     s = np.asarray(source_position, dtype=np.float64)
     if not rayset.is_uniform:
+        if pixels is not None:
+            raise InputError("pixels: only for uniform ray sets (a mixed-order set looks points up at its own orders)")
         omin, node_off, node_rays = node_table(rayset)
         omax = int(rayset.lookup_order)
         return _interpolate_mixed_all(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2],

@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ..healpix import TWO_THIRDS, max_pixel_radius, pixel_centres, ring_layout, vec2pix, vec2pix_nest
+from ..healpix import TWO_THIRDS, frame_pixel, max_pixel_radius, pixel_centres, ring_layout, vec2pix, vec2pix_nest
 from ..kernel import RADKERN, RADKERN2
 from ..linalg import rows_times
 from .columns import numba_threads
@@ -512,10 +512,7 @@ def _direction_keys(rel, r2, members, frame, nside, key):
     for k in prange(members.size):
         j = members[k]
         if r2[j] > 0.0:
-            x = frame[0, 0] * rel[j, 0] + frame[0, 1] * rel[j, 1] + frame[0, 2] * rel[j, 2]
-            y = frame[1, 0] * rel[j, 0] + frame[1, 1] * rel[j, 1] + frame[1, 2] * rel[j, 2]
-            z = frame[2, 0] * rel[j, 0] + frame[2, 1] * rel[j, 1] + frame[2, 2] * rel[j, 2]
-            key[k] = vec2pix_nest(nside, x, y, z)
+            key[k] = frame_pixel(nside, frame, rel[j, 0], rel[j, 1], rel[j, 2])
         else:
             key[k] = -1
 
