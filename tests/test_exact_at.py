@@ -129,6 +129,32 @@ def test_results_independent_of_thread_count():
     assert np.array_equal(a, b, equal_nan=True)
 
 
+def test_results_independent_of_the_ray_runs(monkeypatch):
+    """The rays are dealt out to the chunks in runs of consecutive ones (``columns.ray_run``): scheduling only, every
+    run length gives the same samples bit for bit (with a shadowed ray and rays nobody reads in the set)."""
+    import sphtau.integrate.reads as reads
+    from sphtau.integrate.columns import RAY_RUN_MAX, ray_run
+
+    runs = [ray_run(n, c) for n in (1, 100, 768, 3072, 12288, 10**6) for c in (8, 16)]
+    assert all(1 <= r <= RAY_RUN_MAX and r & (r - 1) == 0 for r in runs) and ray_run(10**6, 16) == RAY_RUN_MAX
+    assert ray_run(768, 16) * 16 * 8 <= 768 < 2 * ray_run(768, 16) * 16 * 8   # >= 8 runs per chunk, each as long
+                                                                             # as that allows
+    p = random_cloud(1500, 12, spread=(0.02, 0.4), box=3.0)
+    rays = uniform_rays(3)
+    rng = np.random.default_rng(2)
+    ends = np.full(rays.nray, np.inf)
+    ends[7] = 1.5
+    radii = [np.unique(rng.uniform(0.31, 2.5, c)) for c in rng.integers(0, 4, rays.nray)]
+    q_off = np.zeros(rays.nray + 1, dtype=np.int64)
+    np.cumsum([r.size for r in radii], out=q_off[1:])
+    out = []
+    for run in (1, 3, 64):
+        monkeypatch.setattr(reads, "ray_run", lambda nray, nchunk, run=run: run)
+        out.append(trace_exact_at(p, np.zeros(3), 0.3, rays, ends, q_off, np.concatenate(radii)))
+    for rt in out[1:]:
+        assert np.array_equal(rt.tau, out[0].tau) and np.array_equal(rt.end, out[0].end)
+
+
 def test_bad_query_radii():
     p = random_cloud(50, 1)
     rays = uniform_rays(0)

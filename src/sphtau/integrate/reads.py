@@ -25,7 +25,7 @@ from ..kernel import (RADKERN, RADKERN2, batch_constants, column_at, column_batc
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, RayTau
-from .columns import RAY_CHUNKS_PER_THREAD, check_rays, column_inputs, numba_threads
+from .columns import RAY_CHUNKS_PER_THREAD, check_rays, column_inputs, numba_threads, ray_run
 from .overlaps import ANGLE_MARGIN, find_overlaps_and_members
 
 READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
@@ -169,41 +169,44 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
 
 
 @njit(parallel=True, cache=True)
-def _trace_reads(nchunk, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
+def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
                  dist, tau, ends, full_table, split_table, max_radii, max_cand):
     """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
-    candidates of ray i are the particles listed for its group ``group_of[i]``."""
+    candidates of ray i are the particles listed for its group ``group_of[i]``. Rays in runs of ``run`` consecutive
+    ones (a group's rays together) dealt out round-robin over ``nchunk`` chunks (``columns.ray_run``)."""
     nray = dirs.shape[0]
+    nrun = (nray + run - 1) // run
     for c in prange(nchunk):
         diff = np.empty(max_radii + 1)
         lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
         batch = np.empty(BATCH_ROWS * PARTIAL_BATCH)
         geo = np.empty(3 * max_cand)
-        for i in range(c, nray, nchunk):
-            a = offsets[i]
-            qa = q_off[i]
-            nq = q_off[i + 1] - qa
-            dist[a] = s0
-            tau[a] = 0.0
-            s1 = ray_end[i]
-            shadowed = s1 < np.inf
-            end_sample = shadowed and s1 > s0
-            for k in range(nq):
-                dist[a + 1 + k] = q_r[qa + k]
-            if end_sample:
-                dist[a + 1 + nq] = s1
-            nr = nq + 1 if end_sample else nq
-            if nr == 0:  # a free ray nobody reads: no samples beyond s0, no kernels (its group may be unsearched)
-                ends[i] = s0
-                continue
-            g = group_of[i]
-            s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel, r2,
-                                  h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
-                                  split_table, diff, lut, batch, geo)
-            if shadowed:
-                ends[i] = s1
-            else:
-                ends[i] = max(s_last, dist[a + nr]) if nr else max(s_last, s0)
+        for u in range(c, nrun, nchunk):
+            for i in range(u * run, min(nray, (u + 1) * run)):
+                a = offsets[i]
+                qa = q_off[i]
+                nq = q_off[i + 1] - qa
+                dist[a] = s0
+                tau[a] = 0.0
+                s1 = ray_end[i]
+                shadowed = s1 < np.inf
+                end_sample = shadowed and s1 > s0
+                for k in range(nq):
+                    dist[a + 1 + k] = q_r[qa + k]
+                if end_sample:
+                    dist[a + 1 + nq] = s1
+                nr = nq + 1 if end_sample else nq
+                if nr == 0:  # a free ray nobody reads: no samples beyond s0, no kernels (group maybe unsearched)
+                    ends[i] = s0
+                    continue
+                g = group_of[i]
+                s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel,
+                                      r2, h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
+                                      split_table, diff, lut, batch, geo)
+                if shadowed:
+                    ends[i] = s1
+                else:
+                    ends[i] = max(s_last, dist[a + nr]) if nr else max(s_last, s0)
 
 
 def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GROUP_LEVELS, need=None):
@@ -290,8 +293,8 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     tau = np.empty(offsets[-1])
     ends = np.empty(nray)
     nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
-    _trace_reads(nchunk, dirs, r_start, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
-                 dist, tau, ends, full_column_table(), split_column_table(), int(counts.max()) if nray else 0,
-                 int(np.diff(g_off).max()) if g_off.size > 1 else 0)
+    _trace_reads(nchunk, ray_run(nray, nchunk), dirs, r_start, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight,
+                 q_off, q_r, offsets, dist, tau, ends, full_column_table(), split_column_table(),
+                 int(counts.max()) if nray else 0, int(np.diff(g_off).max()) if g_off.size > 1 else 0)
     kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
     return RayTau(offsets, dist, tau, ends, kinds, r_start)
