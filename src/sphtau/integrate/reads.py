@@ -81,7 +81,8 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
     ``full_table``; error < 3e-15 of a central column) to every radius beyond its exit, through the difference
     array ``diff``; one around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of
     PARTIAL_BATCH (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``full_table`` and
-    ``split_table`` as ``column_at``). ``lut`` (scratch) locates a distance among the radii in O(1); ``batch``
+    ``split_table`` as ``column_at``), the radii inside a chord visited from the last one down; one entered before
+    s0 subtracts its column up to s0 from every radius (diff[0]). ``lut`` (scratch) locates a distance among the radii in O(1); ``batch``
     (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch) 3 x the candidates. ih = 1/h, weight =
     m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last kernel exit (code lengths)."""
     nr = radii.size
@@ -139,13 +140,12 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
             if kb < nr:
                 diff[kb] += A * full
             continue
-        ka = kb  # first radius > entry: the radii inside the chord lie just below kb
-        while ka > 0 and radii[ka - 1] > ent:
-            ka -= 1
         half, split = batch_constants(qj, full, split_table)
-        # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form), so ``split`` serves both
-        g0 = column_at(qj, (s0 - t) * ihj, full, split) if ent < s0 else 0.0
-        for k in range(ka, kb):
+        if ent < s0:  # entered before s0: minus its column up to s0 at every radius (all lie beyond its entry)
+            # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form), so ``split`` serves both
+            diff[0] -= A * column_at(qj, (s0 - t) * ihj, full, split)
+        k = kb - 1  # the radii inside the chord, from the last one down
+        while k >= 0 and radii[k] > ent:
             if ne == cap:
                 _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
                 ne = 0
@@ -156,10 +156,9 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
             bA[ne] = A
             bk[ne] = k
             ne += 1
-            if g0 != 0.0:
-                out[k] -= A * g0
+            k -= 1
         if kb < nr:
-            diff[kb] += A * (full - g0)
+            diff[kb] += A * full
     _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
     acc = 0.0
     for k in range(nr):
