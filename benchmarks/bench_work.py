@@ -11,7 +11,8 @@ one column (``kernel.column_batch`` in batches of the mean window for the sweep,
 reads, measured here with ``bench_columns``' random (q, z)), divided by the threads. "trace s" is the integrator's
 inner loop as run, "call s" the whole ``optical_depth`` (min of --repeat, wall clock). With the issue's two cases
 (``--dump tests/data/windbin_00004``, the stand-in for the issue's 22.7k dump, and ``--smooth-wind 1e6``) PHANTOM's
-quiet-machine seconds (issue 18, 2 threads) and the target ratio are printed beside them: "eval/PH" is the floor the columns alone set on the ratio.
+quiet-machine seconds (issue 18, 2 threads) and the target ratio are printed beside them: "eval/PH" is the floor
+the columns alone set on the ratio.
 Run:  python benchmarks/bench_work.py --dump tests/data/windbin_00004 --smooth-wind 1e6 --orders 3,4,5,6 --threads 2
 """
 from __future__ import annotations

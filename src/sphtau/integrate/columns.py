@@ -18,7 +18,7 @@ def ray_run(nray: int, nchunk: int) -> int:
     """Length of the runs of consecutive rays the chunks take in turn: the largest power of two <= RAY_RUN_MAX that
     still gives every one of ``nchunk`` chunks RAY_RUNS_PER_CHUNK runs of the ``nray`` rays (1 for few rays).
     Scheduling only: every ray is integrated alone, so no result depends on it. The read path (``reads``, whose
-    rays share their group's candidates) on the 22.7k dump, one thread, in-process alternated with ray by ray: 1.02
+    rays share their group's candidates) on windbin_00004, one thread, in-process alternated with ray by ray: 1.02
     / 1.03 / 1.05 / 1.08x at orders 3-6; the sweep at 10^6 gained nothing (0.99-1.00), so it stays ray by ray."""
     run = RAY_RUN_MAX
     while run > 1 and nray < run * nchunk * RAY_RUNS_PER_CHUNK:

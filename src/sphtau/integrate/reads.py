@@ -82,9 +82,10 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
     array ``diff``; one around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of
     PARTIAL_BATCH (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``full_table`` and
     ``split_table`` as ``column_at``), the radii inside a chord visited from the last one down; one entered before
-    s0 subtracts its column up to s0 from every radius (diff[0]). ``lut`` (scratch) locates a distance among the radii in O(1); ``batch``
-    (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch) 3 x the candidates. ih = 1/h, weight =
-    m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last kernel exit (code lengths)."""
+    s0 subtracts its column up to s0 from every radius (diff[0]). ``lut`` (scratch) locates a distance among the
+    radii in O(1); ``batch`` (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch) 3 x the
+    candidates. ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last
+    kernel exit (code lengths)."""
     nr = radii.size
     for k in range(nr + 1):
         diff[k] = 0.0
@@ -168,8 +169,8 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
 
 
 @njit(parallel=True, cache=True)
-def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r, offsets,
-                 dist, tau, ends, full_table, split_table, max_radii, max_cand):
+def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r,
+                 offsets, dist, tau, ends, full_table, split_table, max_radii, max_cand):
     """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
     candidates of ray i are the particles listed for its group ``group_of[i]``. Rays in runs of ``run`` consecutive
     ones (a group's rays together) dealt out round-robin over ``nchunk`` chunks (``columns.ray_run``)."""
