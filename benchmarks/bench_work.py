@@ -13,11 +13,13 @@ inner loop as run, "call s" the whole ``optical_depth`` (min of --repeat, wall c
 (``--dump tests/data/windbin_00004``, the stand-in for the issue's 22.7k dump, and ``--smooth-wind 1e6``) PHANTOM's
 quiet-machine seconds (issue 18, 2 threads) and the target ratio are printed beside them: "eval/PH" is the floor
 the columns alone set on the ratio.
+The counters read ``_trace_block``'s and ``_trace_reads``' arguments by their parameter names.
 Run:  python benchmarks/bench_work.py --dump tests/data/windbin_00004 --smooth-wind 1e6 --orders 3,4,5,6 --threads 2
 """
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 import time
 from pathlib import Path
@@ -40,6 +42,11 @@ from bench_tau import smooth_wind  # noqa: E402
 PHANTOM_QUIET = {"dump": {3: 0.038, 4: 0.123, 5: 0.453, 6: 1.64}, "smooth": {3: 0.46, 4: 1.03, 5: 3.58, 6: 11.15}}
 TARGET = {"dump": {3: 0.5, 4: 0.2, 5: 0.2, 6: 0.2}, "smooth": {3: 0.5, 4: 0.25, 5: 0.25}}
 ISSUE_DUMP = "windbin_00004"  # stands in for the issue's hidden 22,706-particle dump (21,037 live; docs/benchmarks)
+
+
+SWEEP_WORK_ARGS = ("rays", "dirs", "s0", "ray_end", "tau_max", "rtol", "atol", "ray_off", "parts", "rel", "r2", "h",
+                   "weight", "full_table", "split_table", "cap_off", "out_d", "out_t")   # of sweep._trace_block
+READ_WORK_ARGS = ("dirs", "s0", "ray_end", "group_of", "g_off", "gparts", "rel", "r2", "h", "offsets", "dist")
 
 
 @njit(cache=True)
@@ -117,16 +124,18 @@ def column_ns(batch, columns=1 << 22, repeat=5):
 
 
 def watched(model, order):
-    """Run optical_depth once, keeping the arguments of every ``_trace_block`` / ``_trace_reads`` call."""
+    """Run optical_depth once, keeping the arguments of every ``_trace_block`` / ``_trace_reads`` call (``args``:
+    the tuple, ``named``: by parameter name)."""
     seen = {"block": [], "reads": []}
     originals = (sweep._trace_block, reads._trace_reads)
+    names = [list(inspect.signature(f.py_func).parameters) for f in originals]
 
     def block(*a):
-        seen["block"].append(a)
+        seen["block"].append(SimpleNamespace(args=a, named=dict(zip(names[0], a, strict=True))))
         return originals[0](*a)
 
     def read(*a):
-        seen["reads"].append(a)
+        seen["reads"].append(SimpleNamespace(args=a, named=dict(zip(names[1], a, strict=True))))
         return originals[1](*a)
 
     sweep._trace_block, reads._trace_reads = block, read
@@ -141,9 +150,9 @@ def inner_seconds(seen):
     """Wall seconds of the watched inner loops run again as they were called."""
     t0 = time.perf_counter()
     for a in seen["block"]:
-        sweep._trace_block(*a)
+        sweep._trace_block(*a.args)
     for a in seen["reads"]:
-        reads._trace_reads(*a)
+        reads._trace_reads(*a.args)
     return time.perf_counter() - t0
 
 
@@ -180,18 +189,16 @@ def main(argv=None):
         for order in orders:
             seen = watched(model, order)
             if seen["reads"]:
-                a = seen["reads"][0]
-                (_, _, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, _, _, _, _, offsets, dist) = a[:17]
-                n_ray, n_read, n_cand, n_live, n_col = read_work(dirs, s0, ray_end, group_of, g_off, gparts, rel,
-                                                                 r2, h, offsets, dist)
+                a = seen["reads"][0].named
+                n_ray, n_read, n_cand, n_live, n_col = read_work(*(a[k] for k in READ_WORK_ARGS))
                 path, pairs, per_ray, per = "reads", n_live / max(n_ray, 1), n_read / max(n_ray, 1), "per read"
                 batch = reads.PARTIAL_BATCH
                 n_unit = n_read
             else:
                 tot = np.zeros(4, dtype=np.int64)
-                counted = np.zeros(seen["block"][0][2].shape[0], dtype=bool)
+                counted = np.zeros(seen["block"][0].named["dirs"].shape[0], dtype=bool)
                 for a in seen["block"]:
-                    tot += np.array(sweep_work(a[0], *a[2:16], a[16], a[17], a[18], counted))
+                    tot += np.array(sweep_work(*(a.named[k] for k in SWEEP_WORK_ARGS), counted))
                 n_ray = int(counted.sum())
                 n_ov, n_node, n_col, _ = (int(x) for x in tot)
                 path, pairs, per_ray, per = "sweep", n_ov / max(n_ray, 1), n_node / max(n_ray, 1), "per node"
