@@ -272,6 +272,21 @@ def test_member_keys_from_given_direction_pixels_are_the_computed_ones(monkeypat
             assert np.array_equal(x, y)
 
 
+def test_trace_exact_refuses_pixels_of_the_wrong_length():
+    """``trace_exact(pixels=)`` must hold one direction pixel per particle: a shorter array is refused with a clear
+    error, not read out of bounds in the member sort."""
+    from sphtau.healpix import direction_pixels
+
+    p = random_cloud(200, 5)
+    rays = uniform_rays(2)
+    pix = direction_pixels(2, p.positions, np.zeros(3), rays.frame)
+    with pytest.raises(InputError, match="pixels: expected one direction pixel per particle"):
+        trace_exact(p, np.zeros(3), 0.1, rays, pixels=pix[:-1])
+    a = trace_exact(p, np.zeros(3), 0.1, rays)
+    b = trace_exact(p, np.zeros(3), 0.1, rays, pixels=pix)
+    assert np.array_equal(a.tau, b.tau) and np.array_equal(a.distance, b.distance)
+
+
 @pytest.mark.parametrize("order", [1, 3])
 def test_ring_scan_on_adversarial_directions(order):
     """Particles exactly on ray directions, midway between two rays of a ring, on ring latitudes and halfway

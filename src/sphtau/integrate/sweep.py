@@ -447,6 +447,11 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     src, r_start, rel, h, weight = column_inputs(particles, source_position, r_start)
     _check_tolerances(rtol, atol, tau_max)
     dirs, ray_end = check_rays(rayset, ray_end, r_start)
+    if pixels is not None:
+        pixels = np.ascontiguousarray(pixels, dtype=np.int64)
+        if pixels.shape != (particles.n,):
+            raise InputError(f"pixels: expected one direction pixel per particle ({particles.n}), got shape "
+                             f"{pixels.shape}")
     nray = dirs.shape[0]
     frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
     ray_off, parts, members, (rel, r2, h, weight) = find_overlaps_and_members(
