@@ -196,8 +196,9 @@ def _loc2pix_nest(nside, z, phi, sth, have_sth):
         temp2 = nside * (z * 0.75)
         jp = np.int64(temp1 - temp2)  # ascending edge line index
         jm = np.int64(temp1 + temp2)  # descending edge line index
-        ifp = jp // nside  # in {0, 4}
-        ifm = jm // nside
+        lg = _order_of(nside)  # jp, jm >= 0 and nside = 2**lg: // nside as a shift (10% of a vec2pix)
+        ifp = jp >> lg  # in {0, 4}
+        ifm = jm >> lg
         if ifp == ifm:
             face = ifp | 4
         elif ifp < ifm:
