@@ -138,6 +138,11 @@ def test_given_direction_pixels_give_the_same_values():
     assert np.array_equal(a, b, equal_nan=True)
     with pytest.raises(InputError, match="pixels"):
         interpolate_to_points(pts, src, rs, rt, pixels=pix[:-1])
+    with pytest.raises(InputError, match=f"pixels: pixel {rs.nray} at index 3 is not a pixel of order {ORDER}"):
+        interpolate_to_points(pts, src, rs, rt, pixels=np.where(np.arange(3000) == 3, rs.nray, pix))
+    # a -1 (a point at the source) given for a point that needs rays: it is looked up, not left without a value
+    c = interpolate_to_points(pts, src, rs, rt, alive=alive, pixels=np.where(np.arange(3000) % 7 == 0, -1, pix))
+    assert np.array_equal(a, c, equal_nan=True)
     from sphtau.rays.mixed import mixed_rays
 
     mixed = mixed_rays(np.r_[np.ones(4, dtype=np.int64), np.zeros(11, dtype=np.int64)],   # base pixel 0 refined

@@ -523,6 +523,26 @@ def direction_pixels(order: int, points, origin, frame) -> np.ndarray:
     return out
 
 
+def check_direction_pixels(pixels, order: int, n: int, name: str = "pixels", per: str = "point") -> np.ndarray:
+    """``pixels`` given for n points (``per``: what they are, for the message) as ``direction_pixels`` at ``order``
+    gives them: int64 (n,), each a nested pixel of that order or -1 (a point at the origin). A wrong length, dtype
+    or value is an InputError naming ``name`` (the overlap search and the interpolation index tables with them,
+    unchecked)."""
+    arr = np.asarray(pixels)
+    if arr.shape != (n,):
+        raise InputError(f"{name}: expected one direction pixel per {per} ({n}), got shape {arr.shape}")
+    if arr.dtype.kind not in "iu" and arr.size:
+        raise InputError(f"{name}: pixel indices must be integers, got dtype {arr.dtype}")
+    arr = np.ascontiguousarray(arr, dtype=np.int64)
+    n_pix = npix(order)
+    bad = (arr < -1) | (arr >= n_pix)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{name}: pixel {arr[i]} at index {i} is not a pixel of order {order} (0 .. {n_pix - 1}, "
+                         f"or -1 for a point at the origin)")
+    return arr
+
+
 def neighbours(order: int, ipix=None) -> np.ndarray:
     """Neighbours (n, 8) int64 of nested pixels in healpy order SW, W, NW, N, NE, E, SE, S; -1 where none.
 

@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import InputError
-from .healpix import frame_pixel, neighbours_nest, vec2pix_nest
+from .healpix import check_direction_pixels, frame_pixel, neighbours_nest, vec2pix_nest
 from .integrate.base import END_SHADOW, RayTau
 from .integrate.overlaps import counting_argsort
 from .rays.base import RaySet
@@ -230,7 +230,7 @@ def _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, de
         rad[i] = r
         if not todo:
             key[i] = -1
-        elif given:
+        elif given and pixels[i] >= 0:   # a -1 given for a point that needs rays: its own pixel
             key[i] = pixels[i]
         else:
             key[i] = frame_pixel(nside, frame, rx, ry, rz)
@@ -500,14 +500,9 @@ def check_interpolation(rays: int, weight_power) -> None:
         raise InputError(f"weight_power: k in the 1/d^k weights must be one of {ALLOWED_WEIGHT_POWERS}, got {weight_power!r}")
 
 
-def _point_pixels(pixels, n):
-    """``pixels`` as int64 (n,), or an empty array (compute them) when None."""
-    if pixels is None:
-        return np.zeros(0, dtype=np.int64)
-    pix = np.ascontiguousarray(pixels, dtype=np.int64)
-    if pix.shape != (n,):
-        raise InputError(f"pixels: expected one direction pixel per point ({n}), got shape {pix.shape}")
-    return pix
+def _point_pixels(pixels, order, n):
+    """``pixels`` checked (``check_direction_pixels``), or an empty array (compute them) when None."""
+    return np.zeros(0, dtype=np.int64) if pixels is None else check_direction_pixels(pixels, order, n)
 
 
 def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, rayset: RaySet, raytau: RayTau, *,
@@ -544,4 +539,4 @@ def interpolate_to_points(positions: np.ndarray, source_position: np.ndarray, ra
                                 float(shadow_value), float(dead_value), rayset.frame,
                                 np.int64(1) << rayset.lookup_order, rayset.lookup, rayset.directions, raytau.offsets,
                                 raytau.distance, raytau.tau, raytau.end, raytau.end_kind, int(rays),
-                                float(weight_power), _point_pixels(pixels, n))
+                                float(weight_power), _point_pixels(pixels, int(rayset.lookup_order), n))

@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import InputError
+from ..healpix import check_direction_pixels
 from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, batch_constants, column_batch,
                       full_column_table, line_rates, q_lookup, split_column_table)
 from ..particles import Particles
@@ -448,10 +449,7 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     _check_tolerances(rtol, atol, tau_max)
     dirs, ray_end = check_rays(rayset, ray_end, r_start)
     if pixels is not None:
-        pixels = np.ascontiguousarray(pixels, dtype=np.int64)
-        if pixels.shape != (particles.n,):
-            raise InputError(f"pixels: expected one direction pixel per particle ({particles.n}), got shape "
-                             f"{pixels.shape}")
+        pixels = check_direction_pixels(pixels, int(rayset.lookup_order), particles.n, per="particle")
     nray = dirs.shape[0]
     frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
     ray_off, parts, members, (rel, r2, h, weight) = find_overlaps_and_members(
