@@ -289,15 +289,15 @@ def test_trace_exact_refuses_pixels_of_the_wrong_length():
 
 def test_trace_exact_refuses_pixels_that_are_not_pixels_of_the_order():
     """A pixel beyond the order's last (pixels of a finer order, say) or a float array would index the member sort's
-    table out of bounds: refused with an InputError naming the index and the order."""
+    table out of bounds: refused with an InputError naming the index and the valid range."""
     from sphtau.healpix import direction_pixels
 
     p = random_cloud(200, 5)
     rays = uniform_rays(2)
     fine = direction_pixels(4, p.positions, np.zeros(3), rays.frame)
-    with pytest.raises(InputError, match=r"pixels: pixel \d+ at index \d+ is not a pixel of order 2 \(0 \.\. 191"):
+    with pytest.raises(InputError, match=r"pixels: pixel index \d+ at index \d+ outside \[-1, 192\)"):
         trace_exact(p, np.zeros(3), 0.1, rays, pixels=np.where(fine >= 192, fine, 192))
-    with pytest.raises(InputError, match="pixels: pixel -2 at index 7"):
+    with pytest.raises(InputError, match=r"pixels: pixel index -2 at index 7 outside \[-1, 192\)"):
         trace_exact(p, np.zeros(3), 0.1, rays, pixels=np.where(np.arange(200) == 7, -2, 0))
     with pytest.raises(InputError, match="pixels: pixel indices must be integers, got dtype float64"):
         trace_exact(p, np.zeros(3), 0.1, rays, pixels=np.zeros(200))

@@ -138,7 +138,7 @@ def test_given_direction_pixels_give_the_same_values():
     assert np.array_equal(a, b, equal_nan=True)
     with pytest.raises(InputError, match="pixels"):
         interpolate_to_points(pts, src, rs, rt, pixels=pix[:-1])
-    with pytest.raises(InputError, match=f"pixels: pixel {rs.nray} at index 3 is not a pixel of order {ORDER}"):
+    with pytest.raises(InputError, match=rf"pixels: pixel index {rs.nray} at index 3 outside \[-1, {rs.nray}\)"):
         interpolate_to_points(pts, src, rs, rt, pixels=np.where(np.arange(3000) == 3, rs.nray, pix))
     # a -1 (a point at the source) given for a point that needs rays: it is looked up, not left without a value
     c = interpolate_to_points(pts, src, rs, rt, alive=alive, pixels=np.where(np.arange(3000) % 7 == 0, -1, pix))

@@ -394,15 +394,15 @@ def nside_of(order: int) -> int:
     return 2 ** _check_order(order)
 
 
-def _check_ipix(ipix, n_pix: int | None, name="ipix") -> np.ndarray:
+def _check_ipix(ipix, n_pix: int | None, name="ipix", lo: int = 0) -> np.ndarray:
     arr = np.asarray(ipix)
     if arr.dtype.kind not in "iu" and arr.size > 0:
         raise InputError(f"{name}: pixel indices must be integers, got dtype {arr.dtype}")
     arr = np.ascontiguousarray(arr.reshape(-1), dtype=np.int64)
-    bad = arr < 0 if n_pix is None else (arr < 0) | (arr >= n_pix)
+    bad = arr < lo if n_pix is None else (arr < lo) | (arr >= n_pix)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        rng = "[0, inf)" if n_pix is None else f"[0, {n_pix})"
+        rng = f"[{lo}, inf)" if n_pix is None else f"[{lo}, {n_pix})"
         raise InputError(f"{name}: pixel index {arr[i]} at index {i} outside {rng}")
     return arr
 
@@ -523,24 +523,12 @@ def direction_pixels(order: int, points, origin, frame) -> np.ndarray:
     return out
 
 
-def check_direction_pixels(pixels, order: int, n: int, name: str = "pixels", per: str = "point") -> np.ndarray:
-    """``pixels`` given for n points (``per``: what they are, for the message) as ``direction_pixels`` at ``order``
-    gives them: int64 (n,), each a nested pixel of that order or -1 (a point at the origin). A wrong length, dtype
-    or value is an InputError naming ``name`` (the overlap search and the interpolation index tables with them,
-    unchecked)."""
-    arr = np.asarray(pixels)
-    if arr.shape != (n,):
-        raise InputError(f"{name}: expected one direction pixel per {per} ({n}), got shape {arr.shape}")
-    if arr.dtype.kind not in "iu" and arr.size:
-        raise InputError(f"{name}: pixel indices must be integers, got dtype {arr.dtype}")
-    arr = np.ascontiguousarray(arr, dtype=np.int64)
-    n_pix = npix(order)
-    bad = (arr < -1) | (arr >= n_pix)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{name}: pixel {arr[i]} at index {i} is not a pixel of order {order} (0 .. {n_pix - 1}, "
-                         f"or -1 for a point at the origin)")
-    return arr
+def check_direction_pixels(pixels, order: int, n: int, per: str = "point") -> np.ndarray:
+    """``pixels`` given for n points (``per``: what they are) as ``direction_pixels`` at ``order`` gives them:
+    int64 (n,), pixels of that order or -1 (a point at the origin); else an InputError (they index tables unchecked)."""
+    if np.shape(pixels) != (n,):
+        raise InputError(f"pixels: expected one direction pixel per {per} ({n}), got shape {np.shape(pixels)}")
+    return _check_ipix(pixels, npix(order), "pixels", lo=NO_PIXEL)
 
 
 def neighbours(order: int, ipix=None) -> np.ndarray:
