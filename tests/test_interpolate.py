@@ -150,6 +150,49 @@ def test_given_direction_pixels_give_the_same_values():
     with pytest.raises(InputError, match="uniform"):
         interpolate_to_points(pts, src, mixed, linear_raytau(mixed, np.ones(mixed.nray)), pixels=pix)
 
+def test_cursor_seek_finds_the_last_sample_from_any_cursor():
+    """``_seek`` (the grouped interpolation's cursor: points of a pixel arrive in radius bins, unsorted within a bin)
+    returns the largest j in [first, last] with distance[j] <= s whichever cursor it starts from, forwards or back,
+    ties in the distances included."""
+    from sphtau.interpolate import _seek
+
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        n = int(rng.integers(2, 60))
+        d = np.sort(rng.choice(np.arange(3 * n) * 0.5, n))   # repeated values on purpose
+        d[rng.random(n) < 0.1] = d[0]
+        d = np.sort(d)
+        for _ in range(20):
+            s = rng.uniform(d[0], d[-1])
+            if not s < d[-1]:
+                continue
+            want = int(np.searchsorted(d, s, side="right")) - 1
+            lo = int(rng.integers(0, n - 1))
+            assert _seek(d, 0, lo, n - 2, s) == want, (trial, lo, s)
+
+
+def test_grouped_interpolation_does_not_depend_on_the_radius_bins(monkeypatch):
+    """The points of a pixel are ordered by bins of radius (``POINTS_PER_RADIUS_BIN``); one bin per pixel (no order
+    within a pixel at all) and one point per bin give bitwise the same values."""
+    import sphtau.interpolate as ip
+
+    rng = np.random.default_rng(3)
+    rs = uniform_rays(2)
+    counts = rng.integers(2, 50, rs.nray)
+    offsets = np.zeros(rs.nray + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    dist = np.concatenate([np.sort(rng.uniform(1.0, 10.0, c)) for c in counts])
+    tau = np.concatenate([np.cumsum(rng.random(c)) for c in counts])
+    rt = RayTau(offsets, dist, tau, np.full(rs.nray, np.inf), np.full(rs.nray, END_FREE, np.int8), 1.0)
+    u = rng.normal(size=(5000, 3))
+    pts = u / np.linalg.norm(u, axis=1)[:, None] * rng.uniform(0.5, 11.0, 5000)[:, None]
+    got = {}
+    for per_bin in (1, 4, 10**9):
+        monkeypatch.setattr(ip, "POINTS_PER_RADIUS_BIN", per_bin)
+        got[per_bin] = interpolate_to_points(pts, np.zeros(3), rs, rt)
+    assert np.array_equal(got[1], got[4]) and np.array_equal(got[4], got[10**9])
+
+
 def test_grouped_interpolation_is_the_per_point_one_in_any_point_order():
     """The uniform path groups the points by pixel and moves a cursor along each ray (``_interpolate_sorted``):
     bitwise the values of the per-point candidate search + bisection (``_uniform_candidates``, ``locate_candidates``,

@@ -95,6 +95,22 @@ def _gallop(distance, lo, last, s):
 
 
 @njit(cache=True)
+def _seek(distance, first, lo, last, s):
+    """The largest j in [first, last] with distance[j] <= s, from a cursor lo in [first, last], given distance[first]
+    <= s < distance[last + 1]: ``_gallop`` forward when distance[lo] <= s, else steps 1, 2, 4, ... back, then
+    bisects. The points of a pixel come in bins of radius, unsorted within a bin, so the cursor moves mostly
+    forward by a few samples and sometimes back by a few; the index found does not depend on the path."""
+    if distance[lo] <= s:
+        return _gallop(distance, lo, last, s)
+    hi = lo   # distance[hi] > s
+    step = 1
+    while hi - step > first and distance[hi - step] > s:
+        hi -= step
+        step *= 2
+    return _last_sample(distance, max(hi - step, first), hi, s)
+
+
+@njit(cache=True)
 def tau_on_ray(offsets, distance, tau, end, end_kind, ray, s):
     """tau at distance ``s`` along ``ray`` by linear interpolation; returns (value, ok); ok is False when
     ``s`` lies beyond the end of a ray stopped at the companion (no value there)."""
@@ -236,15 +252,18 @@ def _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, de
             key[i] = frame_pixel(nside, frame, rx, ry, rz)
 
 
+POINTS_PER_RADIUS_BIN = 4   # the points of a pixel are put in radius bins of about this many (one counting sort)
+
+
 @njit(parallel=True, cache=True)
-def _radius_order(order, start, count, rad):
-    """Sort each bucket order[start[b]:start[b] + count[b]] by radius (the buckets independently)."""
-    for bkt in prange(start.size):
-        a = start[bkt]
-        n = count[bkt]
-        if n > 1:
-            seg = order[a:a + n].copy()
-            order[a:a + n] = seg[np.argsort(rad[seg])]
+def _sort_keys(key, rad, r0, scale, nbin, out):
+    """out[i] = key[i] * nbin + the bin of rad[i] on nbin bins from r0 (width 1 / scale; -1 where key is -1)."""
+    for i in prange(key.size):
+        if key[i] < 0:
+            out[i] = -1
+        else:
+            b = int((rad[i] - r0) * scale)
+            out[i] = key[i] * nbin + min(max(b, 0), nbin - 1)
 
 
 @njit(parallel=True, cache=True)
@@ -269,9 +288,9 @@ def _scatter_sorted(order, k0, vals, out):
 @njit(parallel=True, cache=True)
 def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, distance, tau, end, end_kind, n_use,
                         power, nchunk, out):
-    """The points (rel: relative to the source; grouped by pixel ``key``, by radius within a pixel): each pixel's 9
-    candidate rays are found once, with each ray's first and last samples and end, and on each ray a cursor moves
-    outwards with the points (``_gallop``) instead of a search per point. A point whose nearest rays all give a
+    """The points (rel: relative to the source; grouped by pixel ``key``, in bins of radius within a pixel): each
+    pixel's 9 candidate rays are found once, with each ray's first and last samples and end, and on each ray a
+    cursor follows the points (``_seek``: mostly a few samples outwards) instead of a search per point. A point whose nearest rays all give a
     value is combined here, with ``combine_candidates``' arithmetic in its order (bitwise the same value); one on
     a ray, or reading a ray beyond the companion, goes through ``combine_candidates`` itself."""
     m = rel.shape[0]
@@ -282,7 +301,8 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
         nb = np.empty(8, dtype=np.int64)
         rays = np.empty(9, dtype=np.int64)
         cur = np.empty(9, dtype=np.int64)
-        last = np.empty(9, dtype=np.int64)      # the cursor's bound: the ray's last sample but one
+        first = np.empty(9, dtype=np.int64)     # the cursor's bounds: the ray's first sample ...
+        last = np.empty(9, dtype=np.int64)      # ... and its last but one
         d_first = np.empty(9)                    # tau = 0 at or before it (inf: a ray without samples)
         d_last = np.empty(9)                     # tau = t_last at or beyond it ...
         t_last = np.empty(9)
@@ -300,6 +320,7 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
                     ra = offsets[ray]
                     rb = offsets[ray + 1]
                     cur[q] = ra
+                    first[q] = ra
                     last[q] = rb - 2
                     d_first[q] = distance[ra] if rb > ra else np.inf
                     d_last[q] = distance[rb - 1] if rb > ra else np.inf
@@ -321,7 +342,7 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
                         break
                     val = t_last[q]
                 else:
-                    cur[q] = _gallop(distance, cur[q], last[q], r)
+                    cur[q] = _seek(distance, first[q], cur[q], last[q], r)
                     val = _between(distance, tau, cur[q], r)
                 d = np.sqrt(cdist[u])
                 wt = 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power
@@ -334,18 +355,20 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
                 q = slot[u]
                 ray = cand[u]
                 if _inside(offsets, distance, ray, r):
-                    cur[q] = _gallop(distance, cur[q], offsets[ray + 1] - 2, r)
+                    cur[q] = _seek(distance, first[q], cur[q], last[q], r)
                 lo[u] = cur[q]
             out[k] = combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau, end, end_kind, lo)
 
 
 def _interpolate_uniform(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside,
                          lookup, directions, offsets, distance, tau, end, end_kind, n_use, power, pixels):
-    """Uniform ray sets: the points grouped by their pixel and sorted by radius within it (O(N + pixels) and small
-    sorts), copied into that order, interpolated there (consecutive points read the same few rays, along which a
-    cursor moves outwards) and scattered back; the order of the points changes no value (tests). 10^6 points of
-    the smooth wind, one thread, best of 3: 0.38 -> 0.30 s with 768 rays, 0.73 -> 0.37 s with 12,288 rays of 339
-    samples (67 MB of ray data, which the per-point searches fetched from memory; issue 18)."""
+    """Uniform ray sets: the points grouped by their pixel and, within it, by bins of radius of about
+    POINTS_PER_RADIUS_BIN points (one counting sort on (pixel, bin), O(N + N / POINTS_PER_RADIUS_BIN)), copied into
+    that order, interpolated there (consecutive points read the same few rays, along which a cursor follows them)
+    and scattered back; the order of the points changes no value (tests). 10^6 points of the smooth wind, one
+    thread, best of 3: 0.38 -> 0.30 s with 768 rays, 0.73 -> 0.37 s with 12,288 rays of 339 samples (67 MB of ray
+    data, which the per-point searches fetched from memory; issue 18); the radius bins instead of a sort by radius
+    within each pixel: 0.155 -> 0.125 s at 768 rays (docs/benchmarks.md, fourteenth session)."""
     n = positions.shape[0]
     out = np.empty(n)
     key = np.empty(n, dtype=np.int64)
@@ -353,15 +376,15 @@ def _interpolate_uniform(positions, sx, sy, sz, r_start, alive, shadow, shadow_v
     _bucket_keys(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, frame, nside, out, key, rad,
                  pixels)
     npix = 12 * int(nside) * int(nside)
-    order = counting_argsort(key, npix + 1)
-    count = np.bincount(key[key >= 0], minlength=npix).astype(np.int64)
-    k0 = n - int(count.sum())             # the points with key -1 come first
-    start = np.empty(npix, dtype=np.int64)
-    start[0] = k0
-    np.cumsum(count[:-1], out=start[1:])
-    start[1:] += k0
-    _radius_order(order, start, count, rad)
-    m = n - k0
+    todo = key >= 0
+    m = int(np.count_nonzero(todo))
+    k0 = n - m                            # the points with key -1 come first
+    nbin = max(1, m // (npix * POINTS_PER_RADIUS_BIN))
+    r_max = float(np.max(rad, where=todo, initial=r_start))
+    scale = nbin / (r_max - r_start) if r_max > r_start else 0.0
+    sort_key = np.empty(n, dtype=np.int64)
+    _sort_keys(key, rad, r_start, scale, nbin, sort_key)
+    order = counting_argsort(sort_key, npix * nbin + 1)
     rel_s = np.empty((m, 3))
     key_s = np.empty(m, dtype=np.int64)
     rad_s = np.empty(m)
