@@ -90,20 +90,20 @@ def segment_meets(x, y, z, r2, ux, uy, uz, s0, s1, R2):
 
 
 @njit(cache=True, inline="always")
-def _particle(j, v, rel, r2, h, c, hist, pos, curs, cend):
+def _particle(j, v, rel, r2, h, c, hist, pos, cend):
     """What ``_descend`` and ``_ring_scan`` read of particle j and of its chunk c: its direction, position, |.|^2,
-    support^2, the chunk's rows of ``hist`` and ``pos``, its buffer cursor and the buffer's end."""
+    support^2, the chunk's rows of ``hist`` and ``pos`` and its buffer's end."""
     return (v[0], v[1], v[2], rel[j, 0], rel[j, 1], rel[j, 2], r2[j], RADKERN2 * h[j] * h[j], hist[c], pos[c],
-            curs[c], cend[c])
+            cend[c])
 
 
 @njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
 def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays,
-             thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts, buf, curs, cend):
+             thr, thr_in, stack_o, stack_p, mode, c, hist, pos, parts, buf, cur, cend):
     """Every ray of the pixels at the finest level whose centre lies within (cap + pixel radius) of the
     particle's direction ``v``, tested exactly. Mode 1: write j to ``parts`` at ``pos[c, ray]``; mode 2: count
-    the hit in ``hist[c, ray]`` and append the ray to ``buf`` at ``curs[c]`` while below ``cend[c]``.
-    Returns the number of hits."""
+    the hit in ``hist[c, ray]`` and append the ray to ``buf`` at the chunk's cursor ``cur`` while below ``cend[c]``.
+    Returns (the number of hits, the cursor after them)."""
     L = cos_r.size - 1
     sinc = math.sqrt(max(0.0, 1.0 - cosc * cosc))
     theta = math.acos(max(-1.0, min(1.0, cosc)))
@@ -119,7 +119,7 @@ def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r
             thr_in[o] = cosc * cos_r[o] + sinc * sin_r[o] + COS_MARGIN
         else:
             thr_in[o] = 2.0
-    vx, vy, vz, x, y, z, rr, R2, hrow, prow, cur, cend_c = _particle(j, v, rel, r2, h, c, hist, pos, curs, cend)
+    vx, vy, vz, x, y, z, rr, R2, hrow, prow, cend_c = _particle(j, v, rel, r2, h, c, hist, pos, cend)
     sp = 0
     for p in range(11, -1, -1):
         stack_o[sp] = 0
@@ -146,8 +146,7 @@ def _descend(j, v, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r
             hit, cur = _record(pix_rays[q], j, x, y, z, rr, R2, dirs, s0, ray_end, mode, parts, prow, hrow, buf, cur,
                                cend_c)
             hits += hit
-    curs[c] = cur
-    return hits
+    return hits, cur
 
 
 @njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
@@ -180,13 +179,13 @@ def _ring_coordinate(nside, z):
 
 @njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
 def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_sin, ring_start, ring_phi0, ring_inv,
-               ring_dirs, ring_rays, mode, c, hist, pos, parts, buf, curs, cend):
+               ring_dirs, ring_rays, mode, c, hist, pos, parts, buf, cur, cend):
     """``_descend`` for rays at the centres of the pixels of one order (``ring_rays``: the ray of each pixel in
     ring order, -1 for none; ``ring_dirs``: the pixel centres, HEALPix frame). On a ring the angle to ``v`` grows
     with |phi - phi_v|, so the pixels in the cap (cos(angle) >= cosc - COS_MARGIN) form one arc around phi_v: from
     the two pixels that bracket phi_v a walk goes outwards each way until a pixel leaves the cap; the rays of the
-    arc's pixels are tested exactly. Rings out of the cap's latitude range are skipped. Returns the number of hits."""
-    vx, vy, vz, x, y, z, rr, R2, hrow, prow, cur, cend_c = _particle(j, v, rel, r2, h, c, hist, pos, curs, cend)
+    arc's pixels are tested exactly. Rings out of the cap's latitude range are skipped. Returns (hits, cursor)."""
+    vx, vy, vz, x, y, z, rr, R2, hrow, prow, cend_c = _particle(j, v, rel, r2, h, c, hist, pos, cend)
     nring = ring_z.size
     cm = cosc - COS_MARGIN
     sv = math.sqrt(vx * vx + vy * vy)
@@ -228,8 +227,7 @@ def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_si
                     mm = mm - 1 if mm > 0 else n - 1
                 else:
                     mm = mm + 1 if mm < n - 1 else 0
-    curs[c] = cur
-    return hits
+    return hits, cur
 
 
 @njit(parallel=True, cache=True)
@@ -249,15 +247,17 @@ def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_en
         thr_in = np.empty(L + 1)
         stack_o = np.empty(12 + 4 * (L + 1), np.int64)
         stack_p = np.empty(12 + 4 * (L + 1), np.int64)
+        cur = curs[c]   # the chunk's buffer cursor, kept local: curs is one cache line shared by the threads' chunks
         for j in range(c * n // nchunk, (c + 1) * n // nchunk):
             if by_ring:
-                pcount[j] = _ring_scan(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_sin,
-                                       ring_start, ring_phi0, ring_inv, ring_dirs, ring_rays, mode, c, hist, pos,
-                                       parts, buf, curs, cend)
+                pcount[j], cur = _ring_scan(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, nside, ring_z,
+                                            ring_sin, ring_start, ring_phi0, ring_inv, ring_dirs, ring_rays, mode, c,
+                                            hist, pos, parts, buf, cur, cend)
             else:
-                pcount[j] = _descend(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
-                                     sin_r, pix_off, pix_rays, thr, thr_in, stack_o, stack_p, mode, c, hist, pos,
-                                     parts, buf, curs, cend)
+                pcount[j], cur = _descend(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad,
+                                          cos_r, sin_r, pix_off, pix_rays, thr, thr_in, stack_o, stack_p, mode, c,
+                                          hist, pos, parts, buf, cur, cend)
+        curs[c] = cur
 
 
 @njit(parallel=True, cache=True)
