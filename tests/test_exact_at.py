@@ -22,13 +22,16 @@ from sphtau.rays import uniform_rays
 from test_exact import random_cloud
 
 
-@pytest.mark.parametrize("order, spread, n, rotated, rtol", [(2, (0.1, 1.0), 400, False, 1e-12),
-                                                            (0, (0.1, 1.0), 300, False, 1e-12),
-                                                            (4, (0.005, 0.05), 3000, True, 1e-9),
-                                                            (3, (0.02, 0.4), 1500, True, 1e-10)])
-def test_samples_are_the_exact_column_at_the_query_radii(order, spread, n, rotated, rtol):
+@pytest.mark.parametrize("order, spread, n, rotated, rtol, most", [(2, (0.1, 1.0), 400, False, 1e-12, 6),
+                                                                  (0, (0.1, 1.0), 300, False, 1e-12, 6),
+                                                                  (4, (0.005, 0.05), 3000, True, 1e-9, 6),
+                                                                  (3, (0.02, 0.4), 1500, True, 1e-10, 6),
+                                                                  (2, (0.05, 0.5), 1500, True, 1e-10, 60)])
+def test_samples_are_the_exact_column_at_the_query_radii(order, spread, n, rotated, rtol, most):
     """Every stored value against the kd-tree oracle, for ray orders 0-4 (candidates listed per group of four rays
-    from order 1 up), large and tiny kernels (the groups' widened supports must not drop a pair), rotated frames.
+    from order 1 up), large and tiny kernels (the groups' widened supports must not drop a pair), rotated frames,
+    up to ``most`` - 1 radii per ray (rays with more than READ_COUNT_MAX radii locate them by a table, the others
+    count them).
     Tolerance: rounding of sums of ~1e3 columns up to ~1e4 (the oracle itself is monotonic along a ray only to
     ~1e-10 there)."""
     p = random_cloud(n, 3, spread=spread, box=3.0)
@@ -39,7 +42,7 @@ def test_samples_are_the_exact_column_at_the_query_radii(order, spread, n, rotat
     rng = np.random.default_rng(5)
     ends = np.full(rays.nray, np.inf)
     ends[::5] = rng.uniform(1.0, 3.0, ends[::5].size)
-    counts = rng.integers(0, 6, rays.nray)
+    counts = rng.integers(0, most, rays.nray)
     radii = [np.unique(rng.uniform(r_start, min(e, 6.0), c)) for e, c in zip(ends, counts)]
     radii = [r[r > r_start] for r in radii]
     q_off = np.zeros(rays.nray + 1, dtype=np.int64)

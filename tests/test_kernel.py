@@ -116,6 +116,22 @@ def test_full_column_lookup_matches_the_closed_form():
     assert np.abs(got - want).max() < 1e-14 * COLUMN_KERNEL_0
 
 
+def test_pair_constants_are_the_two_lookups_bit_for_bit():
+    """``pair_constants`` (the read path's one lookup of both tables) returns exactly q_lookup of the full column and
+    batch_constants of it, across [0, RADKERN], at the split's closed-form threshold and the table's ends."""
+    from sphtau.kernel import (SPLIT_TABLE_MIN_Q, batch_constants, column_table_pairs, full_column_table,
+                               pair_constants, q_lookup, split_column_table)
+
+    full_t, split_t, pairs = full_column_table(), split_column_table(), column_table_pairs()
+    rng = np.random.default_rng(4)
+    eps = np.finfo(float).eps
+    q = np.r_[0.0, SPLIT_TABLE_MIN_Q * (1 - eps), SPLIT_TABLE_MIN_Q, 1.0, 2.0 * (1 - eps), 2.0, 2.5,
+              rng.uniform(0.0, 2.0, 20000), rng.uniform(0.0, 0.12, 2000)]
+    for x in q:
+        full = q_lookup(x, full_t)
+        assert pair_constants(x, pairs) == (full, *batch_constants(x, full, split_t)), x
+
+
 def test_column_at_matches_column_setup_and_eval():
     """The tabulated-constant partial column (one log) equals the closed form with column_setup (three logs), on
     random points, near the r = 1 and r = 2 edges, at q -> 0, q -> 1, q -> 2 and outside the chord."""

@@ -308,6 +308,16 @@ def full_column_table() -> np.ndarray:
     return _table("full", _fill_full_column_table)
 
 
+def column_table_pairs() -> np.ndarray:
+    """``full_column_table`` and ``split_column_table`` side by side, (FULL_COLUMN_TABLE_INTERVALS + 1, 2)
+    (read-only, computed once): for ``pair_constants``, which reads both for one kernel from one cache line."""
+    if "pairs" not in _TABLES:
+        t = np.ascontiguousarray(np.stack([full_column_table(), split_column_table()], axis=1))
+        t.flags.writeable = False
+        _TABLES["pairs"] = t
+    return _TABLES["pairs"]
+
+
 def split_column_table() -> np.ndarray:
     """D(q) = int_0^za (f_inner - f_outer)(sqrt(q^2 + z^2)) dz = int_0^za (r - 1)^3 dz (0 for q >= 1), on the grid
     of ``full_column_table``: the constant joining the inner and outer antiderivatives at r = 1, for
@@ -347,6 +357,34 @@ def batch_constants(q, full, split_table):
         za, zb, pin, pout, half = column_setup(q)
         return half, pin - pout
     return full * (0.5 / C_NORM), q_lookup(q, split_table)
+
+
+@njit(cache=True)
+def pair_constants(q, pairs):
+    """(full, half, split) of a kernel at impact q from ``column_table_pairs``: one index computation for both
+    tables, bit for bit ``q_lookup(q, full_column_table())`` and ``batch_constants`` of it (the same arithmetic on
+    each column; tests)."""
+    n = pairs.shape[0] - 1
+    x = q * (n / RADKERN)
+    if not x < n:
+        return 0.0, 0.0, 0.0
+    i0 = int(x) - 1
+    if i0 < 0:
+        i0 = 0
+    elif i0 > n - 3:
+        i0 = n - 3
+    t = x - i0
+    t1 = t - 1.0
+    t2 = t - 2.0
+    t3 = t - 3.0
+    full = (t2 * t3 * (pairs[i0 + 1, 0] * (0.5 * t) - pairs[i0, 0] * (_SIXTH * t1))
+            + t * t1 * (pairs[i0 + 3, 0] * (_SIXTH * t2) - pairs[i0 + 2, 0] * (0.5 * t3)))
+    if q < SPLIT_TABLE_MIN_Q:
+        za, zb, pin, pout, half = column_setup(q)
+        return full, half, pin - pout
+    split = (t2 * t3 * (pairs[i0 + 1, 1] * (0.5 * t) - pairs[i0, 1] * (_SIXTH * t1))
+             + t * t1 * (pairs[i0 + 3, 1] * (_SIXTH * t2) - pairs[i0 + 2, 1] * (0.5 * t3)))
+    return full, full * (0.5 / C_NORM), split
 
 
 @njit(cache=True)

@@ -20,8 +20,8 @@ from numba import njit, prange
 from ..errors import InputError
 from ..healpix import pixel_centres
 from ..linalg import rows_times
-from ..kernel import (RADKERN, RADKERN2, batch_constants, column_at, column_batch, full_column_table, q_lookup,
-                      split_column_table)
+from ..kernel import (RADKERN, RADKERN2, column_at, column_batch, column_table_pairs, full_column_table,
+                      pair_constants, q_lookup)
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, RayTau
@@ -30,7 +30,8 @@ from .overlaps import ANGLE_MARGIN, find_overlaps_and_members
 
 READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
 READ_LUT_BINS_PER_READ = 16  # and located among a ray's radii by a table of this many bins per radius ...
-READ_LUT_MAX_BINS = 1 << 16   # ... at most this many
+READ_LUT_MAX_BINS = 1 << 16   # ... at most this many; rays with at most READ_COUNT_MAX radii count them instead
+READ_COUNT_MAX = 12           #   (a branch-free count over a few radii beats the table's lookup and step loop)
 PARTIAL_BATCH = 1024          # (read, kernel) partial columns evaluated together (``column_batch``, vectorised)
 BATCH_ROWS = 10               # scratch per batch entry: q, z, half, split, weight, read index, G, 3 of work
 
@@ -73,18 +74,20 @@ def _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work):
 
 
 @njit(cache=True)
-def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, full_table, split_table, diff,
+def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, full_table, pairs, diff,
                  lut, batch, geo):
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
     the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
     sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated,
     ``full_table``; error < 3e-15 of a central column) to every radius beyond its exit, through the difference
     array ``diff``; one around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of
-    PARTIAL_BATCH (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``full_table`` and
-    ``split_table`` as ``column_at``), the radii inside a chord visited from the last one down; one entered before
-    s0 subtracts its column up to s0 from every radius (diff[0]). ``lut`` (scratch) locates a distance among the
-    radii in O(1); ``batch`` (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch) 3 x the
-    candidates. ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last
+    PARTIAL_BATCH (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``pairs``,
+    ``sphtau.kernel.pair_constants``, as ``column_at``), the radii inside a chord visited from the last one down;
+    one entered before s0 subtracts its column up to s0 from every radius (diff[0]). The candidates' geometry is
+    computed first (no branch: vectorised), the live ones (support on the segment, entered before the last radius)
+    listed without a branch, then classified. ``lut`` (scratch) locates a distance among more than
+    READ_COUNT_MAX radii in O(1); ``batch`` (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch)
+    4 x the candidates. ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last
     kernel exit (code lengths)."""
     nr = radii.size
     for k in range(nr + 1):
@@ -92,7 +95,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
     for k in range(nr):
         out[k] = 0.0
     rmax = radii[nr - 1] if nr else s0
-    nb, scale = _read_lut(s0, radii, lut) if nr else (0, 0.0)
+    nb, scale = _read_lut(s0, radii, lut) if nr > READ_COUNT_MAX else (0, 0.0)
     cap = batch.size // BATCH_ROWS
     bq = batch[:cap]
     bz = batch[cap:2 * cap]
@@ -117,31 +120,41 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
         ct[kk] = t
         cb2[kk] = b2 if b2 > 0.0 else 0.0
         cc[kk] = np.sqrt(R2 - b2) if b2 < R2 else -1.0   # -1: the ray misses the support
-    for kk in range(nc):
+    live = geo[3 * nc:4 * nc].view(np.int64)
+    nl = 0
+    for kk in range(nc):   # the live ones listed, no branch (half the candidates miss the ray: unpredictable)
         c = cc[kk]
-        if c < 0.0:
-            continue
-        j = cand[kk]
         t = ct[kk]
-        b2 = cb2[kk]
         ent = t - c
         ext = t + c
-        if ext <= s0 or ent >= s1:
-            continue
-        if ext > s_last:
-            s_last = ext
-        if not ent < rmax:
-            continue
-        kb = nr if ext > rmax else _first_read_beyond(ext, s0, radii, lut, nb, scale)  # first radius >= exit
+        on = (c >= 0.0) & (ext > s0) & (ent < s1)   # the support meets the segment (c = -1: misses the ray)
+        s_last = ext if on & (ext > s_last) else s_last
+        live[nl] = kk
+        nl += on & (ent < rmax)
+    counted = nr <= READ_COUNT_MAX
+    for m in range(nl):
+        kk = live[m]
+        c = cc[kk]
+        j = cand[kk]
+        t = ct[kk]
+        ent = t - c
+        ext = t + c
+        if ext > rmax:   # kb: the first radius >= exit
+            kb = nr
+        elif counted:
+            kb = 0
+            for k in range(nr):
+                kb += radii[k] < ext
+        else:
+            kb = _first_read_beyond(ext, s0, radii, lut, nb, scale)
         ihj = ih[j]
-        qj = math.sqrt(b2) * ihj
+        qj = math.sqrt(cb2[kk]) * ihj
         A = weight[j]
-        full = q_lookup(qj, full_table)
         if ent >= s0 and (kb == 0 or radii[kb - 1] <= ent):  # passed whole between two radii
             if kb < nr:
-                diff[kb] += A * full
+                diff[kb] += A * q_lookup(qj, full_table)
             continue
-        half, split = batch_constants(qj, full, split_table)
+        full, half, split = pair_constants(qj, pairs)
         if ent < s0:  # entered before s0: minus its column up to s0 at every radius (all lie beyond its entry)
             # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form), so ``split`` serves both
             diff[0] -= A * column_at(qj, (s0 - t) * ihj, full, split)
@@ -170,7 +183,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
 
 @njit(parallel=True, cache=True)
 def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r,
-                 offsets, dist, tau, ends, full_table, split_table, max_radii, max_cand):
+                 offsets, dist, tau, ends, full_table, pairs, max_radii, max_cand):
     """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
     candidates of ray i are the particles listed for its group ``group_of[i]``. Rays in runs of ``run`` consecutive
     ones (a group's rays together) dealt out round-robin over ``nchunk`` chunks (``columns.ray_run``)."""
@@ -180,7 +193,7 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
         diff = np.empty(max_radii + 1)
         lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
         batch = np.empty(BATCH_ROWS * PARTIAL_BATCH)
-        geo = np.empty(3 * max_cand)
+        geo = np.empty(4 * max_cand)
         for u in range(c, nrun, nchunk):
             for i in range(u * run, min(nray, (u + 1) * run)):
                 a = offsets[i]
@@ -202,7 +215,7 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
                 g = group_of[i]
                 s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel,
                                       r2, h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
-                                      split_table, diff, lut, batch, geo)
+                                      pairs, diff, lut, batch, geo)
                 if shadowed:
                     ends[i] = s1
                 else:
@@ -294,7 +307,7 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     ends = np.empty(nray)
     nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
     _trace_reads(nchunk, ray_run(nray, nchunk), dirs, r_start, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight,
-                 q_off, q_r, offsets, dist, tau, ends, full_column_table(), split_column_table(),
+                 q_off, q_r, offsets, dist, tau, ends, full_column_table(), column_table_pairs(),
                  int(counts.max()) if nray else 0, int(np.diff(g_off).max()) if g_off.size > 1 else 0)
     kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
     return RayTau(offsets, dist, tau, ends, kinds, r_start)
