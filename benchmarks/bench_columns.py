@@ -15,19 +15,19 @@ import numpy as np
 from numba import njit
 
 from sphtau.integrate.reads import PARTIAL_BATCH
-from sphtau.kernel import (COLUMN_KERNEL_0, batch_constants, column_at, column_batch, full_column_table, q_lookup,
-                           split_column_table)
+from sphtau.kernel import (COLUMN_KERNEL_0, column_at, column_batch, column_table_pairs, full_column_table,
+                           pair_constants, q_lookup, split_column_table)
 from sphtau.threads import set_threads
 
 
 @njit(cache=True)
-def constants(q, full_t, split_t, full, split_tab, half, split):
+def constants(q, full_t, split_t, pairs, full, split_tab, half, split):
     """full = G(q) and split_tab = D(q) from the tables (``column_at``'s arguments); half, split as the read path
     hands them to ``column_batch`` (closed form below SPLIT_TABLE_MIN_Q)."""
     for i in range(q.size):
         full[i] = q_lookup(q[i], full_t)
         split_tab[i] = q_lookup(q[i], split_t)
-        half[i], split[i] = batch_constants(q[i], full[i], split_t)
+        _, half[i], split[i] = pair_constants(q[i], pairs)
 
 
 @njit(cache=True)
@@ -67,7 +67,7 @@ def main(argv=None):
     q = 2.1 * np.sqrt(rng.random(n))
     z = rng.uniform(-2.2, 2.2, n)
     full, split_col, half, split = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    constants(q, full_column_table(), split_column_table(), full, split_col, half, split)
+    constants(q, full_column_table(), split_column_table(), column_table_pairs(), full, split_col, half, split)
     a, b = np.empty(n), np.empty(n)
     work = np.empty(3 * args.batch)
     scalar(q, z, full, split_col, a)

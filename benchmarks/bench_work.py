@@ -31,7 +31,7 @@ from numba import njit
 from sphtau import api
 from sphtau.integrate import reads, sweep
 from sphtau.io import read_phantom
-from sphtau.kernel import RADKERN2, column_batch, full_column_table, split_column_table
+from sphtau.kernel import RADKERN2, column_batch, column_table_pairs, full_column_table, split_column_table
 from sphtau.threads import set_threads
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -45,13 +45,13 @@ ISSUE_DUMP = "windbin_00004"  # stands in for the issue's hidden 22,706-particle
 
 
 SWEEP_WORK_ARGS = ("rays", "dirs", "s0", "ray_end", "tau_max", "rtol", "atol", "ray_off", "parts", "rel", "r2", "h",
-                   "weight", "full_table", "split_table", "cap_off", "out_d", "out_t")   # of sweep._trace_block
+                   "weight", "pairs", "cap_off", "out_d", "out_t")   # of sweep._trace_block
 READ_WORK_ARGS = ("dirs", "s0", "ray_end", "group_of", "g_off", "gparts", "rel", "r2", "h", "offsets", "dist")
 
 
 @njit(cache=True)
-def sweep_work(rays, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel, r2, h, weight, full_table,
-               split_table, cap_off, out_d, out_t, counted):
+def sweep_work(rays, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel, r2, h, weight, pairs, cap_off,
+               out_d, out_t, counted):
     """(overlaps, trial nodes, columns, samples) of the rays ``rays`` of one ``_trace_block`` call, those not yet
     ``counted`` (a ray redone with a longer buffer counts once)."""
     n_ov = n_node = n_col = n_smp = 0
@@ -63,7 +63,7 @@ def sweep_work(rays, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel
         a, b = cap_off[k], cap_off[k + 1]
         ns, _, _, nn, ne = sweep.integrate_ray(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], tau_max, rtol,
                                                atol, parts[ray_off[i]:ray_off[i + 1]], rel, r2, h, weight,
-                                               out_d[a:b], out_t[a:b], full_table, split_table)
+                                               out_d[a:b], out_t[a:b], pairs)
         n_ov += ray_off[i + 1] - ray_off[i]
         n_node += nn
         n_col += ne
@@ -112,7 +112,7 @@ def column_ns(batch, columns=1 << 22, repeat=5):
     q = 2.1 * np.sqrt(rng.random(batch))
     z = rng.uniform(-2.2, 2.2, batch)
     full, split_col, half, split = np.empty(batch), np.empty(batch), np.empty(batch), np.empty(batch)
-    constants(q, full_column_table(), split_column_table(), full, split_col, half, split)
+    constants(q, full_column_table(), split_column_table(), column_table_pairs(), full, split_col, half, split)
     out, work = np.empty(batch), np.empty(3 * batch)
     reps = max(1, columns // batch)
     best = np.inf

@@ -117,9 +117,9 @@ def test_full_column_lookup_matches_the_closed_form():
 
 
 def test_pair_constants_are_the_two_lookups_bit_for_bit():
-    """``pair_constants`` (the read path's one lookup of both tables) returns exactly q_lookup of the full column and
-    batch_constants of it, across [0, RADKERN], at the split's closed-form threshold and the table's ends."""
-    from sphtau.kernel import (SPLIT_TABLE_MIN_Q, batch_constants, column_table_pairs, full_column_table,
+    """``pair_constants`` (one lookup of both tables) returns exactly q_lookup of each table, with the closed-form
+    constants below SPLIT_TABLE_MIN_Q, across [0, RADKERN], at the threshold and at the table's ends."""
+    from sphtau.kernel import (C_NORM, SPLIT_TABLE_MIN_Q, column_setup, column_table_pairs, full_column_table,
                                pair_constants, q_lookup, split_column_table)
 
     full_t, split_t, pairs = full_column_table(), split_column_table(), column_table_pairs()
@@ -129,7 +129,12 @@ def test_pair_constants_are_the_two_lookups_bit_for_bit():
               rng.uniform(0.0, 2.0, 20000), rng.uniform(0.0, 0.12, 2000)]
     for x in q:
         full = q_lookup(x, full_t)
-        assert pair_constants(x, pairs) == (full, *batch_constants(x, full, split_t)), x
+        if x < SPLIT_TABLE_MIN_Q:
+            _, _, pin, pout, half = column_setup(x)
+            want = (full, half, pin - pout)
+        else:
+            want = (full, full * (0.5 / C_NORM), q_lookup(x, split_t))
+        assert pair_constants(x, pairs) == want, x
 
 
 def test_column_at_matches_column_setup_and_eval():

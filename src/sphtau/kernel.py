@@ -349,21 +349,11 @@ def q_lookup(q, table):
 
 
 @njit(cache=True)
-def batch_constants(q, full, split_table):
-    """(half, split) of a kernel at impact q for ``column_batch``, given full = G(q) (``q_lookup`` of
-    ``full_column_table``): from ``split_column_table`` for q >= SPLIT_TABLE_MIN_Q, the closed form
-    (``column_setup``) below it, as ``column_at`` chooses."""
-    if q < SPLIT_TABLE_MIN_Q:
-        za, zb, pin, pout, half = column_setup(q)
-        return half, pin - pout
-    return full * (0.5 / C_NORM), q_lookup(q, split_table)
-
-
-@njit(cache=True)
 def pair_constants(q, pairs):
-    """(full, half, split) of a kernel at impact q from ``column_table_pairs``: one index computation for both
-    tables, bit for bit ``q_lookup(q, full_column_table())`` and ``batch_constants`` of it (the same arithmetic on
-    each column; tests)."""
+    """(full, half, split) of a kernel at impact q for ``column_batch``, from ``column_table_pairs`` (one index
+    computation for both tables; the same arithmetic on each column as ``q_lookup``, so bit for bit its values):
+    full = G(q); half = full / (2 C_NORM) and split = D(q) from the tables for q >= SPLIT_TABLE_MIN_Q, the closed
+    form (``column_setup``) below it, as ``column_at`` chooses."""
     n = pairs.shape[0] - 1
     x = q * (n / RADKERN)
     if not x < n:
