@@ -118,6 +118,24 @@ def test_query_radii_cover_every_read():
         query_radii(p.positions, geo.position, mixed, np.full(mixed.nray, np.inf), geo.r_start)
 
 
+def test_rows_sorted_and_made_unique_in_place():
+    """``read_radii._sort_unique_rows``: each CSR row sorted with its distinct values first, for rows short (insertion
+    sort, <= SMALL_ROW) and long (np.sort), empty, and full of repeated values."""
+    from sphtau.read_radii import SMALL_ROW, _sort_unique_rows
+
+    rng = np.random.default_rng(2)
+    lengths = np.r_[0, 1, 2, SMALL_ROW, SMALL_ROW + 1, rng.integers(0, 3 * SMALL_ROW, 200)]
+    rows = [rng.choice(np.linspace(0.5, 9.0, int(rng.integers(1, 40))), n) for n in lengths]
+    offsets = np.zeros(len(rows) + 1, dtype=np.int64)
+    np.cumsum([r.size for r in rows], out=offsets[1:])
+    values = np.concatenate(rows)
+    count = np.empty(len(rows), dtype=np.int64)
+    _sort_unique_rows(offsets, values, count)
+    for i, r in enumerate(rows):
+        u = np.unique(r)
+        assert count[i] == u.size and np.array_equal(values[offsets[i]:offsets[i] + u.size], u)
+
+
 def test_results_independent_of_thread_count():
     p = random_cloud(2000, 41, spread=(0.05, 0.6), box=3.0)
     star = Sink(np.zeros(3), 1.0, 0.2, 1.0)

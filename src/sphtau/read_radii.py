@@ -66,6 +66,9 @@ def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup,
             pair_r[i] = r
 
 
+SMALL_ROW = 32   # rows up to this long are sorted by insertion (in place), longer ones by np.sort
+
+
 @njit(parallel=True, cache=True)
 def _sort_unique_rows(offsets, values, count):
     """Sort each CSR row of values in place and move its distinct values to the row's front (count[i] of them)."""
@@ -75,12 +78,20 @@ def _sort_unique_rows(offsets, values, count):
         if b == a:
             count[i] = 0
             continue
-        row = np.sort(values[a:b])
+        if b - a <= SMALL_ROW:   # a few radii per ray at order >= 4: no allocation
+            for k in range(a + 1, b):
+                v = values[k]
+                m = k
+                while m > a and values[m - 1] > v:
+                    values[m] = values[m - 1]
+                    m -= 1
+                values[m] = v
+        else:
+            values[a:b] = np.sort(values[a:b])
         n = 1
-        values[a] = row[0]
-        for k in range(1, row.size):
-            if row[k] > values[a + n - 1]:
-                values[a + n] = row[k]
+        for k in range(a + 1, b):
+            if values[k] > values[a + n - 1]:
+                values[a + n] = values[k]
                 n += 1
         count[i] = n
 
