@@ -355,6 +355,9 @@ def test_ray_gaps_bound_the_angle_to_the_nearest_ray():
     assert np.all(gap[vec2pix(3, dirs @ frame.T)] == 0.0)
     many = np.ascontiguousarray(np.tile(dirs, (GAP_TABLE_ENTRIES // 768 + 1, 1)))
     assert not ray_gaps(3, frame, many).any()
+    for order in (3, 4):   # rays at the centres of every pixel of order >= 3: no gap anywhere (find_overlaps skips
+        rs = uniform_rays(order, frame)   # the table then)
+        assert not ray_gaps(3, rs.frame, np.ascontiguousarray(rs.directions)).any()
 
 
 # ----------------------------------------------------------------------------------------------- (c) rays vs inward

@@ -382,7 +382,11 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     r2 = np.empty(n_all)
     cosc_all = np.empty(n_all)
     gap_order = min(int(lookup_order), GAP_ORDER)
-    gap = ray_gaps(gap_order, frame, dirs)
+    if ray_pixels is not None and int(lookup_order) >= gap_order and np.unique(
+            np.asarray(ray_pixels, dtype=np.int64) >> (2 * (int(lookup_order) - gap_order))).size == 12 * 4 ** gap_order:
+        gap = np.zeros(12 * 4 ** gap_order)   # a ray in every gap pixel (its centre's): ray_gaps would give all 0
+    else:
+        gap = ray_gaps(gap_order, frame, dirs)
     _select(rel, h, weight, float(r_start), far, r2, cosc_all, np.ascontiguousarray(frame, dtype=np.float64),
             np.int64(2 ** gap_order if gap.any() else 0), _gap_cosines(gap))   # nside 0: nothing to prune
     members = np.flatnonzero(cosc_all <= 1.0).astype(np.int64)
