@@ -79,6 +79,25 @@ def random_cloud(n, seed, units=CGS, spread=(0.05, 1.5), box=4.0):
     return Particles(pos, h, m, kap, units)
 
 
+def test_column_inputs_are_the_masked_formula():
+    """``column_inputs`` (one numba pass): positions relative to the source, h and m kappa column_to_cgs / h^2 for
+    live particles, 0 / -1 / 0 for dead ones (h <= 0, NaN positions allowed there), bit for bit numpy's formula."""
+    p = random_cloud(500, 3, units=AU_MSUN)
+    h = p.h.copy()
+    pos = p.positions.copy()
+    h[::7] = -h[::7]
+    pos[::14] = np.nan
+    q = Particles(pos, h, p.masses, p.kappa, AU_MSUN)
+    src = np.array([0.3, -0.2, 0.1])
+    _, _, rel, hh, w = column_inputs(q, src, 0.2)
+    live = h > 0
+    assert np.array_equal(rel[live], pos[live] - src) and not rel[~live].any()
+    assert np.array_equal(hh, np.where(live, h, -1.0))
+    want = np.zeros(q.n)
+    want[live] = p.masses[live] * p.kappa[live] * AU_MSUN.column_to_cgs / h[live] ** 2
+    assert np.array_equal(w, want)
+
+
 # ----------------------------------------------------------------------------------------------- (a) oracle
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_exact_inward_matches_brute_force_quadrature(seed):

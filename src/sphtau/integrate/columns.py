@@ -4,6 +4,7 @@ by. Code units; kappa in cm^2/g; weights carry ``column_to_cgs`` so that tau is 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
 from ..errors import InputError
 from ..particles import Particles, as_float_array
@@ -43,14 +44,36 @@ def column_inputs(particles, source_position, r_start):
         raise InputError(f"r_start: expected a number (code length units), got {r_start!r}") from None
     if not (np.isfinite(r_start) and r_start >= 0.0):
         raise InputError(f"r_start: must be finite and >= 0 (code length units), got {r_start!r}")
-    rel = np.ascontiguousarray(particles.positions - src)
-    alive = particles.alive
-    h = np.where(alive, particles.h, -1.0)
-    rel[~alive] = 0.0
-    weight = np.zeros(particles.n)
-    weight[alive] = (particles.masses[alive] * particles.kappa[alive] * particles.units.column_to_cgs
-                     / particles.h[alive] ** 2)
-    return src, r_start, rel, np.ascontiguousarray(h), weight
+    n = particles.n
+    rel = np.empty((n, 3))
+    h = np.empty(n)
+    weight = np.empty(n)
+    _relative_inputs(np.ascontiguousarray(particles.positions, dtype=np.float64), src[0], src[1], src[2],
+                     np.ascontiguousarray(particles.alive, dtype=np.bool_),
+                     np.ascontiguousarray(particles.h, dtype=np.float64),
+                     np.ascontiguousarray(particles.masses, dtype=np.float64),
+                     np.ascontiguousarray(particles.kappa, dtype=np.float64), float(particles.units.column_to_cgs),
+                     rel, h, weight)
+    return src, r_start, rel, h, weight
+
+
+@njit(parallel=True, cache=True)
+def _relative_inputs(pos, sx, sy, sz, alive, h_in, m, kappa, to_cgs, rel, h, weight):
+    """``column_inputs``' arrays in one pass (the numpy version with masks made five temporaries of N)."""
+    for j in prange(pos.shape[0]):
+        if alive[j]:
+            rel[j, 0] = pos[j, 0] - sx
+            rel[j, 1] = pos[j, 1] - sy
+            rel[j, 2] = pos[j, 2] - sz
+            hj = h_in[j]
+            h[j] = hj
+            weight[j] = m[j] * kappa[j] * to_cgs / (hj * hj)
+        else:
+            rel[j, 0] = 0.0
+            rel[j, 1] = 0.0
+            rel[j, 2] = 0.0
+            h[j] = -1.0
+            weight[j] = 0.0
 
 
 def check_rays(rayset, ray_end, r_start):
