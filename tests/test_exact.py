@@ -252,7 +252,7 @@ def test_ring_scan_equals_brute_force_and_the_descent(order):
                                                            ray_pixels=rays.ray_pixel)
     got = {(i, int(j)) for i in range(rays.nray) for j in members[parts[ray_off[i]:ray_off[i + 1]]]}
     assert got == brute_overlaps(rel, h, off, s0, ends)
-    from sphtau.integrate.overlaps import _ring_tables
+    from sphtau.integrate.pixel_tables import _ring_tables
     assert _ring_tables(order, rays.ray_pixel, frame, rays.directions)[3].size > 1          # the rings are used ...
     assert _ring_tables(order, rays.ray_pixel, frame, off)[3].size == 1                     # ... not off the centres
     fine = DESCENT_MAX_ORDER + 1                                       # ... nor above the descent's finest tables
@@ -357,11 +357,40 @@ def test_ring_scan_on_adversarial_directions(order):
     assert len(want) > u.shape[0] and got == want
 
 
+@pytest.mark.parametrize("order", [0, 1, 3, 4])
+def test_neighbourhood_gaps_bound_the_angle_to_the_centres_beyond(order):
+    """``pixel_tables._neighbourhoods``: each pixel and its distinct neighbours, and a lower bound on the angle from
+    any direction in the pixel to any pixel centre outside that 3x3 neighbourhood (random directions; the overlap
+    search tests only the 9 rays of a member whose cap is narrower; test_ring_scan_* covers both searches)."""
+    from sphtau.healpix import npix, vec2pix
+    from sphtau.integrate.pixel_tables import _neighbourhoods
+
+    near, cos_outer = _neighbourhoods(order)
+    n = npix(order)
+    assert near.shape == (n, 9) and np.array_equal(near[:, 0], np.arange(n))
+    for row in near:
+        assert len(set(row[row >= 0].tolist())) == (row >= 0).sum()
+    v = np.random.default_rng(order).normal(size=(20000, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    pix = vec2pix(order, v)
+    cen = pix2vec(order, np.arange(n))
+    dots = v @ cen.T
+    outside = np.ones((v.shape[0], n), dtype=bool)
+    for k in range(9):
+        ok = near[pix, k] >= 0
+        outside[np.flatnonzero(ok), near[pix[ok], k]] = False
+    best = np.where(outside, dots, -2.0).max(axis=1)     # the nearest centre beyond the neighbourhood
+    bounded = cos_outer[pix] <= 1.0
+    assert np.all(best[bounded] <= cos_outer[pix[bounded]])
+    if order >= 3:
+        assert bounded.all()
+
+
 def test_ray_gaps_bound_the_angle_to_the_nearest_ray():
     """ray_gaps: a lower bound on the angle from any direction of a pixel to the nearest ray (checked on random
     directions), 0 where a ray lies in the pixel, all zeros when the table would be too large."""
     from sphtau.healpix import vec2pix
-    from sphtau.integrate.overlaps import GAP_TABLE_ENTRIES, ray_gaps
+    from sphtau.integrate.pixel_tables import GAP_TABLE_ENTRIES, ray_gaps
 
     frame = _random_frame(7)
     dirs = np.ascontiguousarray(pix2vec(2, np.array([0, 17, 100])) @ frame)

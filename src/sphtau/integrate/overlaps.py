@@ -21,29 +21,25 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ..healpix import TWO_THIRDS, frame_pixel, max_pixel_radius, pixel_centres, ring_layout, vec2pix, vec2pix_nest
+from ..healpix import TWO_THIRDS, frame_pixel, vec2pix_nest
 from ..kernel import RADKERN, RADKERN2
-from ..linalg import rows_times
 from .columns import numba_threads
+from .pixel_tables import (ANGLE_MARGIN, DESCENT_MAX_ORDER, _gap_cosines, _near_tables, _pixel_tables, _ring_tables,
+                           ray_gaps)
 
-ANGLE_MARGIN = 1e-9           # rad added to every cap: the HEALPix pruning never drops a pair the exact test keeps
 COS_MARGIN = 1e-12            # and this much on the cosine thresholds of the descent
 CHUNKS_PER_THREAD = 4         # particle chunks of the counting sort (contiguous in direction order) per thread,
 MAX_CHUNKS = 64               #   at most this many
 BUFFER_SLACK = 1.25           # per-chunk hit buffer: BUFFER_SLACK * expected rays in each cap + BUFFER_EXTRA
 BUFFER_EXTRA = 8
 SORT_ORDER = 8                # particles are ordered by their HEALPix pixel at min(lookup_order, this)
-DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, this) (tables: 25 MB at order 8)
 CHUNK_TABLE_ENTRIES = 1 << 25  # cap on chunks * nray (int64 per-chunk ray histograms: 256 MB)
 _COS_MARGIN_ANGLE = math.cos(ANGLE_MARGIN)
 _SIN_MARGIN_ANGLE = math.sin(ANGLE_MARGIN)
 RING_EPS = 1e-6               # rings (in ring units) added to each end of a cap's ring range: covers the rounding of
                               #   the inverted ring formula (< 1e-11 at order 8)
-CENTRE_TOLERANCE = 1e-13      # rad: rays this close to their pixel centres are found ring by ring (``_ring_scan``;
-                              #   its cosine margin COS_MARGIN covers 1e-12 rad)
 GAP_ORDER = 3                 # particles whose cap is narrower than the angle from their pixel at this order to the
-GAP_TABLE_ENTRIES = 1 << 22   #   nearest ray take no part (a few rays: a trace for a few readers); table cost
-                              #   pixels * rays, skipped above this
+                              #   nearest ray take no part (a few rays: a trace for a few readers; ``ray_gaps``)
 
 
 @njit(cache=True)
@@ -230,17 +226,42 @@ def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_si
     return hits, cur
 
 
+@njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
+def _nine_scan(j, v, cosc, p, rel, r2, h, dirs, s0, ray_end, near, cen, ray_of_pixel, mode, c, hist, pos, parts, buf,
+               cur, cend):
+    """``_ring_scan`` for a member whose widened cap lies inside its pixel p's 3x3 neighbourhood (``near[p]``: p and
+    its neighbours, -1 for none): the rays of those pixels whose centre ``cen`` lies in the cap, tested exactly.
+    Returns (hits, cursor)."""
+    vx, vy, vz, x, y, z, rr, R2, hrow, prow, cend_c = _particle(j, v, rel, r2, h, c, hist, pos, cend)
+    cm = cosc - COS_MARGIN
+    hits = 0
+    for k in range(9):
+        q = near[p, k]
+        if q < 0:
+            continue
+        i = ray_of_pixel[q]
+        if i < 0 or cen[q, 0] * vx + cen[q, 1] * vy + cen[q, 2] * vz < cm:
+            continue
+        hit, cur = _record(i, j, x, y, z, rr, R2, dirs, s0, ray_end, mode, parts, prow, hrow, buf, cur, cend_c)
+        hits += hit
+    return hits, cur
+
+
 @njit(parallel=True, cache=True)
 def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
-                  sin_r, pix_off, pix_rays, rings, hist, pos, parts, buf, curs, cend, pcount):
+                  sin_r, pix_off, pix_rays, rings, near9, hist, pos, parts, buf, curs, cend, pcount):
     """Overlaps of the particles of the listed chunks (contiguous ranges of the direction-sorted particles):
     mode 2 counts them per (chunk, ray) and buffers each particle's rays; mode 1 writes them ray-major. ``rings``
     (nside, z, sin, start, phi0, 1/dphi, centres, rays; ``_ring_tables``): rays at pixel centres, found ring by ring
-    (``_ring_scan``); with an empty ``start`` the pixel descent (``_descend``) finds them."""
+    (``_ring_scan``); with an empty ``start`` the pixel descent (``_descend``) finds them. ``near9`` (member pixels,
+    3x3 neighbourhoods, nested centres, ray of each pixel, cosine of each pixel's outer gap; ``_near_tables``): a
+    member whose cap is narrower than its pixel's gap tests its 9 rays only (``_nine_scan``); empty: never."""
     n = vdir.shape[0]
     L = cos_r.size - 1
     nside, ring_z, ring_sin, ring_start, ring_phi0, ring_inv, ring_dirs, ring_rays = rings
+    mpix, near, cen_nest, ray_of_pixel, cos_outer = near9
     by_ring = ring_start.size > 1
+    by_nine = by_ring and cos_outer.size > 0
     for ic in prange(chunks.size):
         c = chunks[ic]
         thr = np.empty(L + 1)
@@ -249,7 +270,10 @@ def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_en
         stack_p = np.empty(12 + 4 * (L + 1), np.int64)
         cur = curs[c]   # the chunk's buffer cursor, kept local: curs is one cache line shared by the threads' chunks
         for j in range(c * n // nchunk, (c + 1) * n // nchunk):
-            if by_ring:
+            if by_nine and mpix[j] >= 0 and cosc[j] - COS_MARGIN > cos_outer[mpix[j]]:
+                pcount[j], cur = _nine_scan(j, vdir[j], cosc[j], mpix[j], rel, r2, h, dirs, s0, ray_end, near,
+                                            cen_nest, ray_of_pixel, mode, c, hist, pos, parts, buf, cur, cend)
+            elif by_ring:
                 pcount[j], cur = _ring_scan(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, nside, ring_z,
                                             ring_sin, ring_start, ring_phi0, ring_inv, ring_dirs, ring_rays, mode, c,
                                             hist, pos, parts, buf, cur, cend)
@@ -296,62 +320,7 @@ def _chunk_positions(hist, ray_off, pos):
         for c in range(nchunk):
             pos[c, i] = p
             p += hist[c, i]
-
-
-def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
-    """Pixel centres of every level 0..order (flat, per-level offsets), pixel radii, and the CSR map from
-    a pixel at ``order`` to the rays whose direction it holds. The radius of the finest level is the largest
-    angle between a ray and its pixel's centre (0 for rays at pixel centres, the pixel radius for rays finer
-    than ``order``), not the pixel's own radius."""
-    lev_off = np.zeros(order + 2, dtype=np.int64)
-    for o in range(order + 1):
-        lev_off[o + 1] = lev_off[o] + 12 * 4 ** o
-    cen = np.empty((lev_off[-1], 3))
-    for o in range(order + 1):
-        cen[lev_off[o]:lev_off[o + 1]] = pixel_centres(o)
-    rad = np.array([max_pixel_radius(o) for o in range(order + 1)])
-    local = rows_times(dirs, frame.T)  # rows: frame @ d
-    home = vec2pix(order, local)
-    if dirs.shape[0]:
-        c = cen[lev_off[order] + home]
-        offset = np.arctan2(np.linalg.norm(np.cross(c, local), axis=1), np.einsum("ij,ij->i", c, local))
-        rad[order] = min(rad[order], float(offset.max()))
-    rad = np.minimum(rad + ANGLE_MARGIN, math.pi)
-    npx = 12 * 4 ** order
-    pix_off = np.zeros(npx + 1, dtype=np.int64)
-    np.cumsum(np.bincount(home, minlength=npx), out=pix_off[1:])
-    pix_rays = np.argsort(home, kind="stable").astype(np.int64)
-    return cen, lev_off, rad, np.cos(rad), np.sin(rad), pix_off, pix_rays
-
-
-def _at_centres(order: int, ray_pixels: np.ndarray, frame: np.ndarray, dirs: np.ndarray) -> bool:
-    """Whether every ray i lies within CENTRE_TOLERANCE of the centre of its pixel ray_pixels[i] at ``order``."""
-    if dirs.shape[0] == 0:
-        return True
-    local = rows_times(dirs, np.asarray(frame, dtype=np.float64).T)
-    sin_off = np.linalg.norm(np.cross(local, pixel_centres(order)[ray_pixels]), axis=1)
-    return bool(sin_off.max() <= CENTRE_TOLERANCE)
-
-
-def _ring_tables(order: int, ray_pixels, frame: np.ndarray, dirs: np.ndarray):
-    """The arguments ``rings`` of ``_overlap_pass``: for rays at the centres of the nested pixels ``ray_pixels`` of
-    ``order`` (ray i at pixel ray_pixels[i]), the HEALPix ring layout of that order with each pixel's ray (-1: none);
-    empty tables (the pixel descent is used) for ``ray_pixels`` None, rays away from those centres, or orders above
-    DESCENT_MAX_ORDER (the tables hold 32 B per pixel: 400 MB at order 10, where the descent stops at order 8)."""
-    nray = dirs.shape[0]
-    if ray_pixels is not None:
-        ray_pixels = np.asarray(ray_pixels, dtype=np.int64)
-    if (ray_pixels is None or order > DESCENT_MAX_ORDER or ray_pixels.shape != (nray,)
-            or not _at_centres(order, ray_pixels, frame, dirs)):
-        e = np.zeros(0)
-        return (np.int64(0), e, e, np.zeros(1, dtype=np.int64), e, e, np.zeros((0, 3)), np.zeros(0, dtype=np.int64))
-    rl = ring_layout(order)
-    ray_of_pixel = np.full(12 * 4 ** order, -1, dtype=np.int64)
-    ray_of_pixel[ray_pixels] = np.arange(nray, dtype=np.int64)
-    return (np.int64(2 ** order), rl.z, rl.sin, rl.start, rl.phi0, 1.0 / rl.dphi,
-            np.ascontiguousarray(pixel_centres(order)[rl.pixels]), np.ascontiguousarray(ray_of_pixel[rl.pixels]))
-
-
+_NEAR = {}
 def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
     """The (ray, particle) pairs whose ray segment [r_start, ray_end[i]] meets the particle's support 2h.
 
@@ -382,8 +351,9 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     r2 = np.empty(n_all)
     cosc_all = np.empty(n_all)
     gap_order = min(int(lookup_order), GAP_ORDER)
-    if ray_pixels is not None and int(lookup_order) >= gap_order and np.unique(
-            np.asarray(ray_pixels, dtype=np.int64) >> (2 * (int(lookup_order) - gap_order))).size == 12 * 4 ** gap_order:
+    coarse = None if ray_pixels is None or int(lookup_order) < gap_order else \
+        np.asarray(ray_pixels, dtype=np.int64) >> (2 * (int(lookup_order) - gap_order))
+    if coarse is not None and np.unique(coarse).size == 12 * 4 ** gap_order:
         gap = np.zeros(12 * 4 ** gap_order)   # a ray in every gap pixel (its centre's): ray_gaps would give all 0
     else:
         gap = ray_gaps(gap_order, frame, dirs)
@@ -396,7 +366,8 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
         _direction_keys(rel, r2, members, frame, np.int64(2 ** sort_order), key)
     else:   # the same pixels, coarsened to the sort order (members lie off the source: no -1)
         key = np.asarray(pixels, dtype=np.int64)[members] >> (2 * (int(lookup_order) - sort_order))
-    members = members[counting_argsort(key, 12 * 4 ** sort_order + 1)]
+    by_key = counting_argsort(key, 12 * 4 ** sort_order + 1)
+    members = members[by_key]
     n = members.size
     vdir = np.empty((n, 3))
     cosc = np.empty(n)
@@ -406,6 +377,7 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     m_w = np.empty(n)
     _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
     rings = _ring_tables(int(lookup_order), ray_pixels, frame, dirs)
+    near9 = _near_tables(int(lookup_order) if sort_order == int(lookup_order) else 99, rings, ray_pixels, key[by_key])
     if rings[3].size == 1:
         cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
                                                                             frame, dirs)
@@ -428,7 +400,7 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     no_pos = np.zeros((nchunk, 0), dtype=np.int64)
     no_parts = np.zeros(0, dtype=np.int32)
     args = (vdir, cosc, m_rel, m_r2, m_h, dirs, float(r_start), ray_end, cen, lev_off, rad, cos_r, sin_r,
-            pix_off, pix_rays, rings)
+            pix_off, pix_rays, rings, near9)
     all_chunks = np.arange(nchunk, dtype=np.int64)
     _overlap_pass(2, all_chunks, nchunk, *args, hist, no_pos, no_parts, buf, curs, cend, pcount)
     counts = hist.sum(axis=0)
@@ -445,41 +417,6 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
         _overlap_pass(1, all_chunks[~fits], nchunk, *args, np.zeros((nchunk, 0), dtype=np.int64), pos, parts,
                       np.zeros(0, dtype=np.int32), curs, cend, pcount)
     return ray_off, parts, members, (m_rel, m_r2, m_h, m_w)
-
-
-def ray_gaps(order: int, frame: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    """Per nested pixel at ``order`` (in the HEALPix ``frame``), a lower bound [rad] on the angle from any direction
-    in it to the nearest of the rays ``dirs`` (world frame): angle(centre, nearest ray) - pixel radius, >= 0. A
-    particle in that pixel whose cap is narrower meets no ray. All zeros (no pruning) when the table would cost
-    more than GAP_TABLE_ENTRIES pixel-ray pairs."""
-    npix = 12 * 4 ** order
-    nray = dirs.shape[0]
-    if nray == 0 or npix * nray > GAP_TABLE_ENTRIES:
-        return np.zeros(npix)
-    local = np.ascontiguousarray(rows_times(dirs, np.asarray(frame, dtype=np.float64).T))  # rays, HEALPix frame
-    best = np.empty(npix)
-    _nearest_cosines(pixel_centres(order), local, best)        # cosine to the nearest ray
-    ang = np.arccos(np.clip(best, -1.0, 1.0)) - max_pixel_radius(order) - ANGLE_MARGIN
-    return np.ascontiguousarray(np.maximum(ang, 0.0))
-
-
-@njit(parallel=True, cache=True)
-def _nearest_cosines(cen, dirs, out):
-    """out[p] = max over the rays of cen[p] . dirs[k] (unit vectors)."""
-    for p in prange(cen.shape[0]):
-        best = -2.0
-        for k in range(dirs.shape[0]):
-            c = cen[p, 0] * dirs[k, 0] + cen[p, 1] * dirs[k, 1] + cen[p, 2] * dirs[k, 2]
-            if c > best:
-                best = c
-        out[p] = best
-
-
-def _gap_cosines(gap: np.ndarray) -> np.ndarray:
-    """cos(gap) where gap > 0, and 2 (no pruning) where it is 0: a cap cosine above it is narrower than the gap."""
-    return np.ascontiguousarray(np.where(gap > 0.0, np.cos(gap), 2.0))
-
-
 @njit(parallel=True, cache=True)
 def _select(rel, h, weight, s0, far, r2, cosc, frame, nside, cos_gap):
     """|rel|^2 and the cap cosine of every particle; cosc = 2 (> 1) for those taking no part: dead, zero
