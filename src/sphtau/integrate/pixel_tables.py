@@ -19,12 +19,12 @@ ANGLE_MARGIN = 1e-9           # rad added to every cap: the HEALPix pruning neve
 DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, this) (tables: 25 MB at order 8)
 CENTRE_TOLERANCE = 1e-13      # rad: rays this close to their pixel centres are found ring by ring (``_ring_scan``;
                               #   its cosine margin COS_MARGIN covers 1e-12 rad)
-NEIGHBOURHOOD_MAX_ORDER = 4   # up to this lookup order a member whose cap is narrower than the angle from its pixel
-                              #   to every pixel centre beyond its 3x3 neighbourhood tests those 9 rays only
+NEIGHBOURHOOD_MAX_ORDER = 3   # up to this lookup order a member whose cap is narrower than the angle from its pixel
+                              #   to every pixel centre beyond its 3x3 neighbourhood tests those 9 rays only (at
+                              #   order 4 only ~20% of the 10^6 wind's members qualify, 1.07x on the search, and the
+                              #   brute-force bound costs 70 ms per process)
 GAP_TABLE_ENTRIES = 1 << 22   # ``ray_gaps`` costs pixels * rays: skipped (all zeros: no pruning) above this
 _NEAR = {}
-
-
 
 
 def _pixel_tables(order: int, frame: np.ndarray, dirs: np.ndarray):
@@ -84,7 +84,7 @@ def _ring_tables(order: int, ray_pixels, frame: np.ndarray, dirs: np.ndarray):
 @njit(parallel=True, cache=True)
 def _outer_cosines(cen, near, out):
     """out[p] = the largest cosine between pixel p's centre and the centre of a pixel outside near[p] (p and its 8
-    neighbours): brute force over all pixels (orders <= NEIGHBOURHOOD_MAX_ORDER: 9.4M products at order 4)."""
+    neighbours): brute force over all pixels (590k products at order 3, 9.4M at order 4)."""
     npix = cen.shape[0]
     for p in prange(npix):
         best = -2.0
@@ -96,8 +96,6 @@ def _outer_cosines(cen, near, out):
             if not inside and d > best:
                 best = d
         out[p] = best
-
-
 
 
 def _neighbourhoods(order: int):
@@ -129,8 +127,6 @@ def _near_tables(order: int, rings, ray_pixels, key):
     ray_of_pixel = np.full(12 * 4 ** order, -1, dtype=np.int64)
     ray_of_pixel[np.asarray(ray_pixels, dtype=np.int64)] = np.arange(len(ray_pixels), dtype=np.int64)
     return np.ascontiguousarray(key), near, pixel_centres(order), ray_of_pixel, cos_outer
-
-
 
 
 def ray_gaps(order: int, frame: np.ndarray, dirs: np.ndarray) -> np.ndarray:
