@@ -357,6 +357,23 @@ def test_ring_scan_on_adversarial_directions(order):
     assert len(want) > u.shape[0] and got == want
 
 
+def test_counting_argsort_is_a_stable_argsort_within_bounds():
+    """``counting_argsort(key, nkeys)``: numpy's stable argsort for keys in [-1, nkeys), the largest key included,
+    with every array access bounds-checked (numba boundscheck; query_radii sorts ray indices 0..nray - 1 with nkeys =
+    nray, which wrote one slot past the count array before keys up to nkeys - 1 were allowed)."""
+    import numba
+
+    from sphtau.integrate.overlaps import counting_argsort
+
+    checked = numba.njit(boundscheck=True)(counting_argsort.py_func)
+    rng = np.random.default_rng(9)
+    for nkeys in (1, 2, 7, 768):
+        key = rng.integers(-1, nkeys, 5000)
+        key[:3] = (nkeys - 1, -1, nkeys - 1)
+        assert np.array_equal(checked(key, nkeys), np.argsort(key, kind="stable"))
+        assert np.array_equal(counting_argsort(key, nkeys), np.argsort(key, kind="stable"))
+
+
 @pytest.mark.parametrize("order", [0, 1, 3, 4])
 def test_neighbourhood_gaps_bound_the_angle_to_the_centres_beyond(order):
     """``pixel_tables._neighbourhoods``: each pixel and its distinct neighbours, and a lower bound on the angle from

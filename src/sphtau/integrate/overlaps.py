@@ -460,11 +460,11 @@ def _direction_keys(rel, r2, members, frame, nside, key):
 
 @njit(cache=True)
 def counting_argsort(key, nkeys):
-    """Stable argsort of integer keys in [-1, nkeys - 1) (O(n + nkeys))."""
-    count = np.zeros(nkeys + 1, np.int64)
+    """Stable argsort of integer keys in [-1, nkeys) (O(n + nkeys))."""
+    count = np.zeros(nkeys + 2, np.int64)
     for i in range(key.size):
         count[key[i] + 2] += 1
-    for b in range(nkeys):
+    for b in range(nkeys + 1):
         count[b + 1] += count[b]
     order = np.empty(key.size, np.int64)
     for i in range(key.size):
