@@ -320,7 +320,6 @@ def _chunk_positions(hist, ray_off, pos):
         for c in range(nchunk):
             pos[c, i] = p
             p += hist[c, i]
-_NEAR = {}
 def find_overlaps(rel, h, weight, dirs, frame, lookup_order, r_start, ray_end):
     """The (ray, particle) pairs whose ray segment [r_start, ray_end[i]] meets the particle's support 2h.
 
@@ -377,7 +376,7 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     m_w = np.empty(n)
     _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
     rings = _ring_tables(int(lookup_order), ray_pixels, frame, dirs)
-    near9 = _near_tables(int(lookup_order) if sort_order == int(lookup_order) else 99, rings, ray_pixels, key[by_key])
+    near9 = _near_tables(int(lookup_order), rings, ray_pixels, key[by_key] if sort_order == int(lookup_order) else None)
     if rings[3].size == 1:
         cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
                                                                             frame, dirs)

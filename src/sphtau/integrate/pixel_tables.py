@@ -117,10 +117,10 @@ def _neighbourhoods(order: int):
 
 def _near_tables(order: int, rings, ray_pixels, key):
     """The argument ``near9`` of ``_overlap_pass``: for rays found ring by ring at lookup orders up to
-    NEIGHBOURHOOD_MAX_ORDER, the members' pixels (``key``, their sort keys at this order, in members order), the
-    order's 3x3 neighbourhoods and outer-gap cosines (``_neighbourhoods``), its nested pixel centres and the ray of
-    each pixel; empty tables otherwise."""
-    if rings[3].size == 1 or order > NEIGHBOURHOOD_MAX_ORDER:
+    NEIGHBOURHOOD_MAX_ORDER, the members' pixels (``key``, their sort keys at this order, in members order; None when
+    the members are sorted at a coarser order), the order's 3x3 neighbourhoods and outer-gap cosines
+    (``_neighbourhoods``), its nested pixel centres and the ray of each pixel; empty tables otherwise."""
+    if rings[3].size == 1 or order > NEIGHBOURHOOD_MAX_ORDER or key is None:
         e, ei = np.zeros(0), np.zeros(0, dtype=np.int64)
         return ei, np.zeros((0, 9), dtype=np.int64), np.zeros((0, 3)), ei, e
     near, cos_outer = _neighbourhoods(order)
