@@ -219,8 +219,9 @@ def test_overlaps_equal_brute_force(case):
 def test_ring_scan_equals_brute_force_and_the_descent(order):
     """Rays at pixel centres are found ring by ring (``_ring_scan``): the same pairs as brute force, in the same
     order as the pixel descent, for small and sky-wide caps, particles on the poles' axis and around the source, a
-    rotated frame, rays stopped short; a subset of the pixels (group centres of the read path) and rays moved off
-    their centres (the descent takes over) too."""
+    rotated frame, rays stopped short, with and without the hit buffers; a subset of the pixels (group centres of the
+    read path) and rays moved off their centres (the descent takes over) too. Small caps at orders <= 3 take the
+    3x3-neighbourhood test instead of the rings (65-93% of these particles at orders 0-2)."""
     p = random_cloud(400, 12 + order, spread=(0.01, 2.0), box=3.0)
     pos = p.positions.copy()
     pos[:6] = [[0, 0, 1.3], [0, 0, -2.0], [1e-9, 0, 0.9], [0.05, 0.0, 0.0], [0, 0, 0], [0.3, -0.2, 0.1]]
@@ -235,8 +236,10 @@ def test_ring_scan_equals_brute_force_and_the_descent(order):
     want = brute_overlaps(rel, h, rays.directions, s0, ends)
     ring = find_overlaps_and_members(rel, h, w, rays.directions, frame, order, s0, ends, ray_pixels=rays.ray_pixel)
     desc = find_overlaps_and_members(rel, h, w, rays.directions, frame, order, s0, ends)
-    for a, b in zip(ring[:3], desc[:3]):
-        assert np.array_equal(a, b)
+    direct = find_overlaps_and_members(rel, h, w, rays.directions, frame, order, s0, ends, 0.0, 0.0,
+                                       ray_pixels=rays.ray_pixel)   # no buffers: every chunk written ray-major
+    for a, b, c in zip(ring[:3], desc[:3], direct[:3]):
+        assert np.array_equal(a, b) and np.array_equal(a, c)
     ray_off, parts, members, _ = ring
     got = {(i, int(j)) for i in range(rays.nray) for j in members[parts[ray_off[i]:ray_off[i + 1]]]}
     assert got == want and len(got) == ray_off[-1]
