@@ -326,54 +326,54 @@ def split_column_table() -> np.ndarray:
     return _table("split", _fill_split_column_table)
 
 
+@njit(cache=True)   # not inline="always": inlined at numba IR level the sweep's tau moved in the last bits
+def _stencil(q, n):
+    """(i0, t) of the 4-point Lagrange stencil of q on a table of n intervals over [0, RADKERN]: nodes i0..i0 + 3,
+    t = position in node units from i0; i0 = -1 for q >= RADKERN (outside the support)."""
+    x = q * (n / RADKERN)
+    if not x < n:
+        return -1, 0.0
+    i0 = int(x) - 1
+    if i0 < 0:
+        i0 = 0
+    elif i0 > n - 3:
+        i0 = n - 3
+    return i0, x - i0
+
+
+@njit(cache=True)
+def _lagrange4(a0, a1, a2, a3, t):
+    """The cubic through (0, a0) .. (3, a3) at t: the four Lagrange weights, factored, with multiplications only."""
+    t1 = t - 1.0
+    t2 = t - 2.0
+    t3 = t - 3.0
+    return t2 * t3 * (a1 * (0.5 * t) - a0 * (_SIXTH * t1)) + t * t1 * (a3 * (_SIXTH * t2) - a2 * (0.5 * t3))
+
+
 @njit(cache=True)
 def q_lookup(q, table):
     """A function of q tabulated by ``full_column_table()`` or ``split_column_table()``, by 4-point Lagrange
     interpolation (absolute error < 3e-15, no log); 0 for q >= RADKERN."""
-    n = table.size - 1
-    x = q * (n / RADKERN)
-    if not x < n:
-        return 0.0
-    i0 = int(x) - 1
+    i0, t = _stencil(q, table.size - 1)
     if i0 < 0:
-        i0 = 0
-    elif i0 > n - 3:
-        i0 = n - 3
-    t = x - i0
-    t1 = t - 1.0
-    t2 = t - 2.0
-    t3 = t - 3.0
-    # the four Lagrange weights, factored, with multiplications only
-    return (t2 * t3 * (table[i0 + 1] * (0.5 * t) - table[i0] * (_SIXTH * t1))
-            + t * t1 * (table[i0 + 3] * (_SIXTH * t2) - table[i0 + 2] * (0.5 * t3)))
+        return 0.0
+    return _lagrange4(table[i0], table[i0 + 1], table[i0 + 2], table[i0 + 3], t)
 
 
 @njit(cache=True)
 def pair_constants(q, pairs):
-    """(full, half, split) of a kernel at impact q for ``column_batch``, from ``column_table_pairs`` (one index
-    computation for both tables; the same arithmetic on each column as ``q_lookup``, so bit for bit its values):
-    full = G(q); half = full / (2 C_NORM) and split = D(q) from the tables for q >= SPLIT_TABLE_MIN_Q, the closed
-    form (``column_setup``) below it, as ``column_at`` chooses."""
-    n = pairs.shape[0] - 1
-    x = q * (n / RADKERN)
-    if not x < n:
-        return 0.0, 0.0, 0.0
-    i0 = int(x) - 1
+    """(full, half, split) of a kernel at impact q for ``column_batch``, from ``column_table_pairs`` (one stencil
+    for both tables, so bit for bit ``q_lookup`` of each): full = G(q); half = full / (2 C_NORM) and split = D(q)
+    from the tables for q >= SPLIT_TABLE_MIN_Q, the closed form (``column_setup``) below it, as ``column_at``
+    chooses."""
+    i0, t = _stencil(q, pairs.shape[0] - 1)
     if i0 < 0:
-        i0 = 0
-    elif i0 > n - 3:
-        i0 = n - 3
-    t = x - i0
-    t1 = t - 1.0
-    t2 = t - 2.0
-    t3 = t - 3.0
-    full = (t2 * t3 * (pairs[i0 + 1, 0] * (0.5 * t) - pairs[i0, 0] * (_SIXTH * t1))
-            + t * t1 * (pairs[i0 + 3, 0] * (_SIXTH * t2) - pairs[i0 + 2, 0] * (0.5 * t3)))
+        return 0.0, 0.0, 0.0
+    full = _lagrange4(pairs[i0, 0], pairs[i0 + 1, 0], pairs[i0 + 2, 0], pairs[i0 + 3, 0], t)
     if q < SPLIT_TABLE_MIN_Q:
         za, zb, pin, pout, half = column_setup(q)
         return full, half, pin - pout
-    split = (t2 * t3 * (pairs[i0 + 1, 1] * (0.5 * t) - pairs[i0, 1] * (_SIXTH * t1))
-             + t * t1 * (pairs[i0 + 3, 1] * (_SIXTH * t2) - pairs[i0 + 2, 1] * (0.5 * t3)))
+    split = _lagrange4(pairs[i0, 1], pairs[i0 + 1, 1], pairs[i0 + 2, 1], pairs[i0 + 3, 1], t)
     return full, full * (0.5 / C_NORM), split
 
 
