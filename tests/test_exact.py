@@ -220,8 +220,9 @@ def test_ring_scan_equals_brute_force_and_the_descent(order):
     """Rays at pixel centres are found ring by ring (``_ring_scan``): the same pairs as brute force, in the same
     order as the pixel descent, for small and sky-wide caps, particles on the poles' axis and around the source, a
     rotated frame, rays stopped short, with and without the hit buffers; a subset of the pixels (group centres of the
-    read path) and rays moved off their centres (the descent takes over) too. Small caps at orders <= 3 take the
-    3x3-neighbourhood test instead of the rings (65-93% of these particles at orders 0-2)."""
+    read path) and rays moved off their centres (the descent takes over) too. Small caps take the test of their
+    pixel's block of neighbours instead of the rings (``_block_scan``; 3x3 at orders <= 3, 5x5 at 4: 93 / 83 / 65 /
+    51% of these particles at orders 0 / 1 / 2 / 4; order 5's 7x7: test_block_scan_at_order_5_equals_the_descent)."""
     p = random_cloud(400, 12 + order, spread=(0.01, 2.0), box=3.0)
     pos = p.positions.copy()
     pos[:6] = [[0, 0, 1.3], [0, 0, -2.0], [1e-9, 0, 0.9], [0.05, 0.0, 0.0], [0, 0, 0], [0.3, -0.2, 0.1]]
@@ -260,6 +261,28 @@ def test_ring_scan_equals_brute_force_and_the_descent(order):
     assert _ring_tables(order, rays.ray_pixel, frame, off)[3].size == 1                     # ... not off the centres
     fine = DESCENT_MAX_ORDER + 1                                       # ... nor above the descent's finest tables
     assert _ring_tables(fine, np.arange(3), np.eye(3), pix2vec(fine, np.arange(3)))[3].size == 1
+
+
+def test_block_scan_at_order_5_equals_the_descent():
+    """At lookup order 5 a member whose cap fits its pixel's 7x7 block tests those <= 49 rays (``_block_scan``), the
+    others take the ring scan: the same pairs in the same order as the pixel descent, which test_ring_scan_* checks
+    against brute force (caps from a tenth of a pixel to four pixels: 65% take the block test)."""
+    order = 5
+    p = random_cloud(3000, 17, spread=(0.01, 2.0), box=3.0)
+    u = p.positions / np.linalg.norm(p.positions, axis=1)[:, None]
+    r = np.random.default_rng(5).uniform(1.0, 3.0, p.n)
+    h = np.sqrt(4 * np.pi / (12 * 4 ** order)) * r * np.random.default_rng(6).uniform(0.05, 2.0, p.n)
+    p = Particles(u * r[:, None], h, p.masses, p.kappa, p.units)
+    frame = _random_frame(order)
+    rays = uniform_rays(order, frame)
+    ends = np.full(rays.nray, np.inf)
+    ends[::3] = 2.0
+    _, s0, rel, hh, w = column_inputs(p, np.zeros(3), 0.5)
+    block = find_overlaps_and_members(rel, hh, w, rays.directions, frame, order, s0, ends, ray_pixels=rays.ray_pixel)
+    desc = find_overlaps_and_members(rel, hh, w, rays.directions, frame, order, s0, ends)
+    assert block[0][-1] > 5 * p.n
+    for a, b in zip(block[:3], desc[:3]):
+        assert np.array_equal(a, b)
 
 
 def test_member_keys_from_given_direction_pixels_are_the_computed_ones(monkeypatch):
@@ -377,33 +400,56 @@ def test_counting_argsort_is_a_stable_argsort_within_bounds():
         assert np.array_equal(counting_argsort(key, nkeys), np.argsort(key, kind="stable"))
 
 
-@pytest.mark.parametrize("order", [0, 1, 3, 4])
+@pytest.mark.parametrize("order", [0, 1, 3, 4, 5])
 def test_neighbourhood_gaps_bound_the_angle_to_the_centres_beyond(order):
-    """``pixel_tables._neighbourhoods``: each pixel and its distinct neighbours, and a lower bound on the angle from
-    any direction in the pixel to any pixel centre outside that 3x3 neighbourhood (random directions; the overlap
-    search tests only the 9 rays of a member whose cap is narrower; test_ring_scan_* covers both searches)."""
-    from sphtau.healpix import npix, vec2pix
-    from sphtau.integrate.pixel_tables import _neighbourhoods
+    """``pixel_tables._neighbourhoods``: each pixel's block (itself and the pixels within NEIGHBOURHOOD_RINGS[order]
+    neighbour steps: 3x3 up to order 3, 5x5 at 4, 7x7 at 5), each listed once, and a lower bound on the angle from
+    any direction in the pixel to any pixel centre outside the block (random directions; the overlap search tests
+    only the block's rays of a member whose cap is narrower; test_ring_scan_* covers both searches). The bound's
+    ring-by-ring search gives the brute-force maximum over all pixels bit for bit."""
+    from sphtau.healpix import neighbours, npix, pixel_centres, ring_layout, vec2pix
+    from sphtau.integrate.pixel_tables import NEIGHBOURHOOD_RINGS, _neighbourhoods, _outer_cosines
 
     near, cos_outer = _neighbourhoods(order)
     n = npix(order)
-    assert near.shape == (n, 9) and np.array_equal(near[:, 0], np.arange(n))
-    for row in near:
-        assert len(set(row[row >= 0].tolist())) == (row >= 0).sum()
-    v = np.random.default_rng(order).normal(size=(20000, 3))
-    v /= np.linalg.norm(v, axis=1)[:, None]
-    pix = vec2pix(order, v)
+    rings = NEIGHBOURHOOD_RINGS[order]
+    assert near.shape == (n, (2 * rings + 1) ** 2) and np.array_equal(near[:, 0], np.arange(n))
+    nb = neighbours(order)
+    for p in range(0, n, max(1, n // 200)):
+        row = near[p][near[p] >= 0].tolist()
+        block = {p}
+        for _ in range(rings):
+            block |= {int(q) for x in block for q in nb[x] if q >= 0}
+        assert len(set(row)) == len(row) and set(row) == block
     cen = pix2vec(order, np.arange(n))
-    dots = v @ cen.T
-    outside = np.ones((v.shape[0], n), dtype=bool)
-    for k in range(9):
-        ok = near[pix, k] >= 0
-        outside[np.flatnonzero(ok), near[pix[ok], k]] = False
-    best = np.where(outside, dots, -2.0).max(axis=1)     # the nearest centre beyond the neighbourhood
-    bounded = cos_outer[pix] <= 1.0
-    assert np.all(best[bounded] <= cos_outer[pix[bounded]])
-    if order >= 3:
-        assert bounded.all()
+    rl = ring_layout(order)
+    ring_of = np.empty(n, dtype=np.int64)
+    ring_of[rl.pixels] = np.repeat(np.arange(rl.z.size), np.diff(rl.start))
+    fast = np.empty(n)
+    _outer_cosines(pixel_centres(order), near, rl.z, rl.sin, rl.start, rl.pixels, ring_of, fast)
+    if n <= 3072:   # the brute-force maximum over all pixels, with the same arithmetic (one product after another)
+        outside_all = np.ones((n, n), dtype=bool)
+        for k in range(near.shape[1]):
+            ok = near[:, k] >= 0
+            outside_all[np.flatnonzero(ok), near[ok, k]] = False
+        c = pixel_centres(order)
+        dots = c[:, 0:1] * c[:, 0][None, :] + c[:, 1:2] * c[:, 1][None, :] + c[:, 2:3] * c[:, 2][None, :]
+        assert np.array_equal(np.where(outside_all, dots, -2.0).max(axis=1), fast)
+    rng = np.random.default_rng(order)
+    for _ in range(4):
+        v = rng.normal(size=(5000, 3))
+        v /= np.linalg.norm(v, axis=1)[:, None]
+        pix = vec2pix(order, v)
+        dots = v @ cen.T
+        outside = np.ones((v.shape[0], n), dtype=bool)
+        for k in range(near.shape[1]):
+            ok = near[pix, k] >= 0
+            outside[np.flatnonzero(ok), near[pix[ok], k]] = False
+        best = np.where(outside, dots, -2.0).max(axis=1)     # the nearest centre beyond the block
+        bounded = cos_outer[pix] <= 1.0
+        assert np.all(best[bounded] <= cos_outer[pix[bounded]])
+        if order >= 3:
+            assert bounded.all()
 
 
 def test_ray_gaps_bound_the_angle_to_the_nearest_ray():

@@ -227,15 +227,15 @@ def _ring_scan(j, v, cosc, rel, r2, h, dirs, s0, ray_end, nside, ring_z, ring_si
 
 
 @njit(cache=True, inline="always")  # called per particle / pair: a call costs more than its body
-def _nine_scan(j, v, cosc, p, rel, r2, h, dirs, s0, ray_end, near, cen, ray_of_pixel, mode, c, hist, pos, parts, buf,
-               cur, cend):
-    """``_ring_scan`` for a member whose widened cap lies inside its pixel p's 3x3 neighbourhood (``near[p]``: p and
-    its neighbours, -1 for none): the rays of those pixels whose centre ``cen`` lies in the cap, tested exactly.
-    Returns (hits, cursor)."""
+def _block_scan(j, v, cosc, p, rel, r2, h, dirs, s0, ray_end, near, cen, ray_of_pixel, mode, c, hist, pos, parts, buf,
+                cur, cend):
+    """``_ring_scan`` for a member whose widened cap lies inside its pixel p's block of neighbours (``near[p]``: p and
+    the pixels around it, -1 for none; ``pixel_tables._neighbourhoods``): the rays of those pixels whose centre
+    ``cen`` lies in the cap, tested exactly. Returns (hits, cursor)."""
     vx, vy, vz, x, y, z, rr, R2, hrow, prow, cend_c = _particle(j, v, rel, r2, h, c, hist, pos, cend)
     cm = cosc - COS_MARGIN
     hits = 0
-    for k in range(9):
+    for k in range(near.shape[1]):
         q = near[p, k]
         if q < 0:
             continue
@@ -249,19 +249,19 @@ def _nine_scan(j, v, cosc, p, rel, r2, h, dirs, s0, ray_end, near, cen, ray_of_p
 
 @njit(parallel=True, cache=True)
 def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_end, cen, lev_off, rad, cos_r,
-                  sin_r, pix_off, pix_rays, rings, near9, hist, pos, parts, buf, curs, cend, pcount):
+                  sin_r, pix_off, pix_rays, rings, blocks, hist, pos, parts, buf, curs, cend, pcount):
     """Overlaps of the particles of the listed chunks (contiguous ranges of the direction-sorted particles):
     mode 2 counts them per (chunk, ray) and buffers each particle's rays; mode 1 writes them ray-major. ``rings``
     (nside, z, sin, start, phi0, 1/dphi, centres, rays; ``_ring_tables``): rays at pixel centres, found ring by ring
-    (``_ring_scan``); with an empty ``start`` the pixel descent (``_descend``) finds them. ``near9`` (member pixels,
-    3x3 neighbourhoods, nested centres, ray of each pixel, cosine of each pixel's outer gap; ``_near_tables``): a
-    member whose cap is narrower than its pixel's gap tests its 9 rays only (``_nine_scan``); empty: never."""
+    (``_ring_scan``); with an empty ``start`` the pixel descent (``_descend``) finds them. ``blocks`` (member pixels,
+    neighbour blocks, nested centres, ray of each pixel, cosine of each pixel's outer gap; ``_near_tables``): a
+    member whose cap is narrower than its pixel's gap tests its block's rays only (``_block_scan``); empty: never."""
     n = vdir.shape[0]
     L = cos_r.size - 1
     nside, ring_z, ring_sin, ring_start, ring_phi0, ring_inv, ring_dirs, ring_rays = rings
-    mpix, near, cen_nest, ray_of_pixel, cos_outer = near9
+    mpix, near, cen_nest, ray_of_pixel, cos_outer = blocks
     by_ring = ring_start.size > 1
-    by_nine = by_ring and cos_outer.size > 0
+    by_block = by_ring and cos_outer.size > 0
     for ic in prange(chunks.size):
         c = chunks[ic]
         thr = np.empty(L + 1)
@@ -270,9 +270,9 @@ def _overlap_pass(mode, chunks, nchunk, vdir, cosc, rel, r2, h, dirs, s0, ray_en
         stack_p = np.empty(12 + 4 * (L + 1), np.int64)
         cur = curs[c]   # the chunk's buffer cursor, kept local: curs is one cache line shared by the threads' chunks
         for j in range(c * n // nchunk, (c + 1) * n // nchunk):
-            if by_nine and mpix[j] >= 0 and cosc[j] - COS_MARGIN > cos_outer[mpix[j]]:
-                pcount[j], cur = _nine_scan(j, vdir[j], cosc[j], mpix[j], rel, r2, h, dirs, s0, ray_end, near,
-                                            cen_nest, ray_of_pixel, mode, c, hist, pos, parts, buf, cur, cend)
+            if by_block and mpix[j] >= 0 and cosc[j] - COS_MARGIN > cos_outer[mpix[j]]:
+                pcount[j], cur = _block_scan(j, vdir[j], cosc[j], mpix[j], rel, r2, h, dirs, s0, ray_end, near,
+                                             cen_nest, ray_of_pixel, mode, c, hist, pos, parts, buf, cur, cend)
             elif by_ring:
                 pcount[j], cur = _ring_scan(j, vdir[j], cosc[j], rel, r2, h, dirs, s0, ray_end, nside, ring_z,
                                             ring_sin, ring_start, ring_phi0, ring_inv, ring_dirs, ring_rays, mode, c,
@@ -376,7 +376,7 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     m_w = np.empty(n)
     _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
     rings = _ring_tables(int(lookup_order), ray_pixels, frame, dirs)
-    near9 = _near_tables(int(lookup_order), rings, ray_pixels, key[by_key] if sort_order == int(lookup_order) else None)
+    blocks = _near_tables(int(lookup_order), rings, ray_pixels, key[by_key] if sort_order == int(lookup_order) else None)
     if rings[3].size == 1:
         cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
                                                                             frame, dirs)
@@ -399,7 +399,7 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     no_pos = np.zeros((nchunk, 0), dtype=np.int64)
     no_parts = np.zeros(0, dtype=np.int32)
     args = (vdir, cosc, m_rel, m_r2, m_h, dirs, float(r_start), ray_end, cen, lev_off, rad, cos_r, sin_r,
-            pix_off, pix_rays, rings, near9)
+            pix_off, pix_rays, rings, blocks)
     all_chunks = np.arange(nchunk, dtype=np.int64)
     _overlap_pass(2, all_chunks, nchunk, *args, hist, no_pos, no_parts, buf, curs, cend, pcount)
     counts = hist.sum(axis=0)

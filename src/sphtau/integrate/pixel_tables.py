@@ -1,7 +1,7 @@
 """The HEALPix tables the overlap search (``sphtau.integrate.overlaps``) reads, one builder per way it finds a
 particle's rays: the pixel centres of every level with the rays homed in each finest pixel (the descent), the ring
-layout with each pixel's ray (the ring scan, rays at pixel centres), each pixel's 3x3 neighbourhood with the angle
-beyond it (the 9-ray test), and the angle from each pixel to its nearest ray (pruning particles that meet no ray).
+layout with each pixel's ray (the ring scan, rays at pixel centres), each pixel's block of neighbours (3x3 or 5x5)
+with the angle beyond it (the block test), and the angle from each pixel to its nearest ray (pruning particles that meet no ray).
 Directions in the HEALPix frame (world-frame rays rotated into it by the RaySet's ``frame``); angles in rad. The
 tables that depend on the order alone are computed once per order.
 """
@@ -19,10 +19,14 @@ ANGLE_MARGIN = 1e-9           # rad added to every cap: the HEALPix pruning neve
 DESCENT_MAX_ORDER = 8         # the pixel descent stops at min(lookup_order, this) (tables: 25 MB at order 8)
 CENTRE_TOLERANCE = 1e-13      # rad: rays this close to their pixel centres are found ring by ring (``_ring_scan``;
                               #   its cosine margin COS_MARGIN covers 1e-12 rad)
-NEIGHBOURHOOD_MAX_ORDER = 3   # up to this lookup order a member whose cap is narrower than the angle from its pixel
-                              #   to every pixel centre beyond its 3x3 neighbourhood tests those 9 rays only (at
-                              #   order 4 only ~20% of the 10^6 wind's members qualify, 1.07x on the search, and the
-                              #   brute-force bound costs 70 ms per process)
+NEIGHBOURHOOD_RINGS = (1, 1, 1, 1, 2, 3)  # per lookup order: a member whose cap is narrower than the angle from
+                              #   its pixel to every pixel centre beyond its block of this many rings of neighbours
+                              #   (1: 3x3, 2: 5x5, 3: 7x7) tests that block's rays only; above the last order, never.
+                              #   The 10^6 wind's members that fit: 90% at order 3 (3x3), 91% at order 4 (5x5; 22% in
+                              #   3x3), 74% at order 5 (7x7; 23% in 5x5; the reads' order-5 groups at lookup order 6:
+                              #   48%); the bound costs 7 / 47 ms once per process at orders 4 / 5 (``_outer_cosines``)
+NEIGHBOURHOOD_MAX_ORDER = len(NEIGHBOURHOOD_RINGS) - 1
+RING_PRUNE_MARGIN = 1e-12    # a ring is skipped in ``_outer_cosines`` only this far below the best cosine (rounding)
 GAP_TABLE_ENTRIES = 1 << 22   # ``ray_gaps`` costs pixels * rays: skipped (all zeros: no pruning) above this
 _NEAR = {}
 
@@ -82,43 +86,89 @@ def _ring_tables(order: int, ray_pixels, frame: np.ndarray, dirs: np.ndarray):
 
 
 @njit(parallel=True, cache=True)
-def _outer_cosines(cen, near, out):
-    """out[p] = the largest cosine between pixel p's centre and the centre of a pixel outside near[p] (p and its 8
-    neighbours): brute force over all pixels (590k products at order 3, 9.4M at order 4)."""
-    npix = cen.shape[0]
-    for p in prange(npix):
+def _outer_cosines(cen, near, ring_z, ring_sin, ring_start, ring_pixels, ring_of, out):
+    """out[p] = the largest cosine between pixel p's centre and the centre of a pixel outside its block near[p]:
+    the pixels ring by ring (``ring_layout``) outwards from p's ring, stopping at a ring whose colatitude differs
+    from p's by more than the angle found (every centre on it and beyond is farther), so the same maximum as over
+    all pixels; the block looked up only for a cosine above the best so far."""
+    nring = ring_z.size
+    for p in prange(cen.shape[0]):
         best = -2.0
-        for q in range(npix):
-            inside = False
-            for k in range(9):
-                inside |= near[p, k] == q
-            d = cen[p, 0] * cen[q, 0] + cen[p, 1] * cen[q, 1] + cen[p, 2] * cen[q, 2]
-            if not inside and d > best:
-                best = d
+        kp = ring_of[p]
+        zp = ring_z[kp]
+        sp = ring_sin[kp]
+        for step in (1, -1):
+            k = kp if step == 1 else kp - 1
+            while 0 <= k < nring and zp * ring_z[k] + sp * ring_sin[k] >= best - RING_PRUNE_MARGIN:
+                for e in range(ring_start[k], ring_start[k + 1]):
+                    q = ring_pixels[e]
+                    d = cen[p, 0] * cen[q, 0] + cen[p, 1] * cen[q, 1] + cen[p, 2] * cen[q, 2]
+                    if d > best:
+                        inside = False
+                        for f in range(near.shape[1]):
+                            inside |= near[p, f] == q
+                        if not inside:
+                            best = d
+                k += step
         out[p] = best
 
 
+@njit(cache=True)
+def _blocks(nb, rings, near):
+    """near[p] = pixel p, its neighbours nb[p] (-1 for none or a repeat, in place), then ring by ring the neighbours
+    of the last ring's pixels not yet listed, in order, -1 after the last: the (2 rings + 1)^2 block around p."""
+    for p in range(nb.shape[0]):
+        near[p, :] = -1
+        near[p, 0] = p
+        for k in range(8):
+            q = nb[p, k]
+            seen = False
+            for e in range(k + 1):
+                seen |= near[p, e] == q
+            if q >= 0 and not seen:
+                near[p, k + 1] = q
+        lo = 1
+        n = 9
+        for _ in range(rings - 1):
+            hi = n
+            for e in range(lo, hi):
+                a = near[p, e]
+                if a < 0:
+                    continue
+                for k in range(8):
+                    q = nb[a, k]
+                    seen = q < 0
+                    for f in range(n):
+                        seen |= near[p, f] == q
+                    if not seen:
+                        near[p, n] = q
+                        n += 1
+            lo = hi
+
+
 def _neighbourhoods(order: int):
-    """(near (npix, 9): each nested pixel and its neighbours, -1 for none or a repeat; cos_outer (npix,): cosine
-    of a lower bound on the angle from any direction in the pixel to any pixel centre outside near, 2 where there
-    is no such bound). HEALPix frame, so computed once per order."""
+    """(near (npix, 9 or 25): each nested pixel's block of NEIGHBOURHOOD_RINGS[order] rings of neighbours, the pixel
+    first, -1 for none or a repeat; cos_outer (npix,): cosine of a lower bound on the angle from any direction in
+    the pixel to any pixel centre outside its block, 2 where there is no such bound). HEALPix frame, so computed
+    once per order."""
     if order not in _NEAR:
-        nb = neighbours(order)
-        near = np.concatenate([np.arange(nb.shape[0], dtype=np.int64)[:, None], nb], axis=1)
-        for k in range(1, 9):   # at the lowest orders a neighbour can repeat: keep its first appearance
-            near[:, k] = np.where((near[:, :k] == near[:, k:k + 1]).any(axis=1), -1, near[:, k])
-        cen = pixel_centres(order)
+        rings = NEIGHBOURHOOD_RINGS[order]
+        near = np.empty((12 * 4 ** order, (2 * rings + 1) ** 2), dtype=np.int64)
+        _blocks(neighbours(order), rings, near)
+        rl = ring_layout(order)
+        ring_of = np.empty(near.shape[0], dtype=np.int64)
+        ring_of[rl.pixels] = np.repeat(np.arange(rl.z.size), np.diff(rl.start))
         best = np.empty(near.shape[0])
-        _outer_cosines(cen, near, best)
+        _outer_cosines(pixel_centres(order), near, rl.z, rl.sin, rl.start, rl.pixels, ring_of, best)
         gap = np.arccos(np.clip(best, -1.0, 1.0)) - max_pixel_radius(order) - ANGLE_MARGIN
-        _NEAR[order] = (np.ascontiguousarray(near), np.where(gap > 0.0, np.cos(np.maximum(gap, 0.0)), 2.0))
+        _NEAR[order] = (near, np.where(gap > 0.0, np.cos(np.maximum(gap, 0.0)), 2.0))
     return _NEAR[order]
 
 
 def _near_tables(order: int, rings, ray_pixels, key):
-    """The argument ``near9`` of ``_overlap_pass``: for rays found ring by ring at lookup orders up to
+    """The argument ``blocks`` of ``_overlap_pass``: for rays found ring by ring at lookup orders up to
     NEIGHBOURHOOD_MAX_ORDER, the members' pixels (``key``, their sort keys at this order, in members order; None when
-    the members are sorted at a coarser order), the order's 3x3 neighbourhoods and outer-gap cosines
+    the members are sorted at a coarser order), the order's neighbour blocks and outer-gap cosines
     (``_neighbourhoods``), its nested pixel centres and the ray of each pixel; empty tables otherwise."""
     if rings[3].size == 1 or order > NEIGHBOURHOOD_MAX_ORDER or key is None:
         e, ei = np.zeros(0), np.zeros(0, dtype=np.int64)
