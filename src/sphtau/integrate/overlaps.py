@@ -376,7 +376,8 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     m_w = np.empty(n)
     _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
     rings = _ring_tables(int(lookup_order), ray_pixels, frame, dirs)
-    blocks = _near_tables(int(lookup_order), rings, ray_pixels, key[by_key] if sort_order == int(lookup_order) else None)
+    blocks = _near_tables(int(lookup_order), rings, ray_pixels,
+                          key[by_key] if sort_order == int(lookup_order) else None)
     if rings[3].size == 1:
         cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
                                                                             frame, dirs)
