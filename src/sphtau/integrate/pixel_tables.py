@@ -2,8 +2,8 @@
 particle's rays: the pixel centres of every level with the rays homed in each finest pixel (the descent), the ring
 layout with each pixel's ray (the ring scan, rays at pixel centres), each pixel's block of neighbours (3x3 to 7x7)
 with the angle beyond it (the block test), and the angle from each pixel to its nearest ray (pruning particles that
-meet no ray). Directions in the HEALPix frame (world-frame rays rotated into it by the RaySet's ``frame``); angles in rad. The
-tables that depend on the order alone are computed once per order.
+meet no ray). Directions in the HEALPix frame (world-frame rays rotated into it by the RaySet's ``frame``); angles in
+rad. The tables that depend on the order alone are computed once per order.
 """
 from __future__ import annotations
 
