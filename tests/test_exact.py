@@ -400,6 +400,24 @@ def test_counting_argsort_is_a_stable_argsort_within_bounds():
         assert np.array_equal(counting_argsort(key, nkeys), np.argsort(key, kind="stable"))
 
 
+def test_entry_sort_is_a_stable_argsort():
+    """``sweep._sort_by_key`` (a ray's kernels by entry: counting bins, then insertion within a bin on a copy of the
+    keys): numpy's stable argsort for uniform, clustered, tied, constant and tiny inputs, every access
+    bounds-checked."""
+    import numba
+
+    from sphtau.integrate.sweep import _sort_by_key
+
+    checked = numba.njit(boundscheck=True)(_sort_by_key.py_func)
+    rng = np.random.default_rng(3)
+    cases = [rng.uniform(-1, 5, 1440), rng.normal(0, 1, 3000) ** 3, np.repeat(rng.uniform(0, 1, 40), 25),
+             np.round(rng.uniform(0, 1, 500), 2), np.full(7, 2.5), np.zeros(0), np.array([1.0]), np.array([2.0, 1.0]),
+             np.r_[np.zeros(100), 1e-300, 1.0]]
+    for key in cases:
+        want = np.argsort(key, kind="stable")
+        assert np.array_equal(checked(key), want) and np.array_equal(_sort_by_key(key), want)
+
+
 @pytest.mark.parametrize("order", [0, 1, 3, 4, 5])
 def test_neighbourhood_gaps_bound_the_angle_to_the_centres_beyond(order):
     """``pixel_tables._neighbourhoods``: each pixel's block (itself and the pixels within NEIGHBOURHOOD_RINGS[order]

@@ -118,9 +118,10 @@ def test_full_column_lookup_matches_the_closed_form():
 
 def test_pair_constants_are_the_two_lookups_bit_for_bit():
     """``pair_constants`` (one lookup of both tables) returns exactly q_lookup of each table, with the closed-form
-    constants below SPLIT_TABLE_MIN_Q, across [0, RADKERN], at the threshold and at the table's ends."""
+    constants below SPLIT_TABLE_MIN_Q, across [0, RADKERN], at the threshold and at the table's ends; and
+    ``pair_constants_batch`` (the sweep's, branch-free over the tables) returns exactly ``pair_constants``."""
     from sphtau.kernel import (C_NORM, SPLIT_TABLE_MIN_Q, column_setup, column_table_pairs, full_column_table,
-                               pair_constants, q_lookup, split_column_table)
+                               pair_constants, pair_constants_batch, q_lookup, split_column_table)
 
     full_t, split_t, pairs = full_column_table(), split_column_table(), column_table_pairs()
     rng = np.random.default_rng(4)
@@ -135,6 +136,9 @@ def test_pair_constants_are_the_two_lookups_bit_for_bit():
         else:
             want = (full, full * (0.5 / C_NORM), q_lookup(x, split_t))
         assert pair_constants(x, pairs) == want, x
+    out = np.empty((3, q.size))                      # the batch: every kernel's triple, bit for bit
+    pair_constants_batch(q, pairs, out[0], out[1], out[2])
+    assert all(tuple(out[:, k]) == pair_constants(x, pairs) for k, x in enumerate(q))
 
 
 def test_column_at_matches_column_setup_and_eval():

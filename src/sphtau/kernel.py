@@ -342,6 +342,14 @@ def _stencil(q, n):
 
 
 @njit(cache=True)
+def _stencil_clamped(q, n):
+    """``_stencil`` without its q >= RADKERN exit (nodes clamped into the table): the same (i0, t) below RADKERN."""
+    x = q * (n / RADKERN)
+    i0 = min(max(int(x) - 1, 0), n - 3)
+    return i0, x - i0
+
+
+@njit(cache=True)
 def _lagrange4(a0, a1, a2, a3, t):
     """The cubic through (0, a0) .. (3, a3) at t: the four Lagrange weights, factored, with multiplications only."""
     t1 = t - 1.0
@@ -375,6 +383,23 @@ def pair_constants(q, pairs):
         return full, half, pin - pout
     split = _lagrange4(pairs[i0, 1], pairs[i0 + 1, 1], pairs[i0 + 2, 1], pairs[i0 + 3, 1], t)
     return full, full * (0.5 / C_NORM), split
+
+
+@njit(cache=True)
+def pair_constants_batch(q, pairs, full, half, split):
+    """``pair_constants`` of every q[k] into full[k], half[k], split[k], bit for bit: one pass reads the tables for
+    every kernel without a branch (it pipelines), a second takes ``pair_constants`` itself where q < SPLIT_TABLE_MIN_Q
+    (the closed form) or q >= RADKERN (zeros)."""
+    n = pairs.shape[0] - 1
+    for k in range(q.size):
+        i0, t = _stencil_clamped(q[k], n)
+        f = _lagrange4(pairs[i0, 0], pairs[i0 + 1, 0], pairs[i0 + 2, 0], pairs[i0 + 3, 0], t)
+        full[k] = f
+        half[k] = f * (0.5 / C_NORM)
+        split[k] = _lagrange4(pairs[i0, 1], pairs[i0 + 1, 1], pairs[i0 + 2, 1], pairs[i0 + 3, 1], t)
+    for k in range(q.size):
+        if not (q[k] >= SPLIT_TABLE_MIN_Q and q[k] < RADKERN):
+            full[k], half[k], split[k] = pair_constants(q[k], pairs)
 
 
 @njit(cache=True)

@@ -26,7 +26,7 @@ from numba import njit, prange
 from ..errors import InputError
 from ..healpix import check_direction_pixels
 from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_batch, column_table_pairs, line_rates,
-                      pair_constants)
+                      pair_constants_batch)
 from ..particles import Particles
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
@@ -49,6 +49,7 @@ SUBSAMPLE_ITER = 8    # step halvings tried when spacing the samples between nod
 SUBSAMPLE_CURVATURE_MARGIN = 1.25  # ... probed at both ends and the middle of a step, with this margin
 SUBSAMPLE_MERGE = 0.25  # a last sample closer than this fraction of a step to the node is dropped
 SUBSAMPLE_MAX = 4096  # at most this many samples between two nodes (only reached with atol = 0 at tau = 0)
+SORT_BINS_PER_KEY = 4  # the kernels of a ray are sorted by entry through this many counting bins per kernel
 
 # --- output buffers ---------------------------------------------------------------------------------------
 BLOCK_SAMPLES = 1 << 22    # sample slots reserved per block of rays (bounds the scratch memory, 64 MB)
@@ -97,7 +98,9 @@ def _window_sums(nw, g, r, z, half, A, ih, g0):
 @njit(cache=True)
 def _sort_by_key(key):
     """Stable argsort of a float array in O(n) expected time for smooth distributions: a counting sort into
-    n equal-width bins, then an insertion sort (elements only move within their bin)."""
+    SORT_BINS_PER_KEY * n equal-width bins (the keys copied along), then an insertion sort on that copy (elements
+    only move within their bin). 10^6 wind, order 4, ~1440 entries per ray: 9.8 -> 7.0 ns per key (fewer keys share a
+    bin than with n bins: 2.5 per key there; no indirect compares)."""
     n = key.size
     order = np.empty(n, np.int64)
     if n == 0:
@@ -108,24 +111,35 @@ def _sort_by_key(key):
         for i in range(n):
             order[i] = i
         return order
-    scale = (n - 1) / (hi - lo)
-    count = np.zeros(n + 1, np.int64)
-    for i in range(n):
-        count[int((key[i] - lo) * scale) + 1] += 1
-    for b in range(n):
-        count[b + 1] += count[b]
+    nb = SORT_BINS_PER_KEY * n
+    scale = (nb - 1) / (hi - lo)
+    count = np.zeros(nb + 1, np.int64)
+    bins = np.empty(n, np.int64)
     for i in range(n):
         b = int((key[i] - lo) * scale)
-        order[count[b]] = i
-        count[b] += 1
+        bins[i] = b
+        count[b + 1] += 1
+    for b in range(nb):
+        count[b + 1] += count[b]
+    sk = np.empty(n)
+    for i in range(n):
+        b = bins[i]
+        p = count[b]
+        order[p] = i
+        sk[p] = key[i]
+        count[b] = p + 1
     for i in range(1, n):
+        v = sk[i]
+        if not sk[i - 1] > v:
+            continue
         o = order[i]
-        v = key[o]
         k = i - 1
-        while k >= 0 and key[order[k]] > v:
+        while k >= 0 and sk[k] > v:
             order[k + 1] = order[k]
+            sk[k + 1] = sk[k]
             k -= 1
         order[k + 1] = o
+        sk[k + 1] = v
     return order
 
 
@@ -208,9 +222,9 @@ def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, pairs):
     full = G(q, inf): (m, t, h, 1/h, q, A, entry, exit, split, half, g0, full, s_last)."""
     m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
     split, half, full, g0 = np.empty(m), np.empty(m), np.empty(m), np.zeros(m)
+    pair_constants_batch(q, pairs, full, half, split)
     n0 = 0   # kernels entered before s0 (sorted by entry: the first ones)
     for k in range(m):
-        full[k], half[k], split[k] = pair_constants(q[k], pairs)
         if q[k] < SPLIT_TABLE_MIN_Q:   # the closed-form half: full as the window's G(q, z) beyond the support
             full[k] = 2.0 * C_NORM * half[k]
         if ent[k] < s0:
