@@ -358,15 +358,13 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
         gap = ray_gaps(gap_order, frame, dirs)
     _select(rel, h, weight, float(r_start), far, r2, cosc_all, np.ascontiguousarray(frame, dtype=np.float64),
             np.int64(2 ** gap_order if gap.any() else 0), _gap_cosines(gap))   # nside 0: nothing to prune
-    members = np.flatnonzero(cosc_all <= 1.0).astype(np.int64)
     sort_order = min(int(lookup_order), SORT_ORDER)
-    if pixels is None:
-        key = np.empty(members.size, dtype=np.int64)
-        _direction_keys(rel, r2, members, frame, np.int64(2 ** sort_order), key)
-    else:   # the same pixels, coarsened to the sort order (members lie off the source: no -1)
-        key = np.asarray(pixels, dtype=np.int64)[members] >> (2 * (int(lookup_order) - sort_order))
-    by_key = counting_argsort(key, 12 * 4 ** sort_order + 1)
-    members = members[by_key]
+    key_all = np.empty(n_all, dtype=np.int64)   # members by (pixel at the sort order, index); the others first (-1)
+    _member_keys(cosc_all, rel, r2, frame, np.int64(2 ** sort_order),
+                 np.zeros(0, dtype=np.int64) if pixels is None else np.asarray(pixels, dtype=np.int64),
+                 np.int64(2 * (int(lookup_order) - sort_order)), key_all)
+    order = counting_argsort(key_all, 12 * 4 ** sort_order + 1)
+    members = order[n_all - int(np.count_nonzero(cosc_all <= 1.0)):]
     n = members.size
     vdir = np.empty((n, 3))
     cosc = np.empty(n)
@@ -377,7 +375,7 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
     rings = _ring_tables(int(lookup_order), ray_pixels, frame, dirs)
     blocks = _near_tables(int(lookup_order), rings, ray_pixels,
-                          key[by_key] if sort_order == int(lookup_order) else None)
+                          key_all[members] - 1 if sort_order == int(lookup_order) else None)
     if rings[3].size == 1:
         cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
                                                                             frame, dirs)
@@ -448,14 +446,20 @@ def _select(rel, h, weight, s0, far, r2, cosc, frame, nside, cos_gap):
 
 
 @njit(parallel=True, cache=True)
-def _direction_keys(rel, r2, members, frame, nside, key):
-    """Nested pixel at nside of each member's direction in the HEALPix frame (-1 at the source)."""
-    for k in prange(members.size):
-        j = members[k]
-        if r2[j] > 0.0:
-            key[k] = frame_pixel(nside, frame, rel[j, 0], rel[j, 1], rel[j, 2])
+def _member_keys(cosc, rel, r2, frame, nside, pixels, shift, key):
+    """key[j] = 1 + the nested pixel at nside of particle j's direction in the HEALPix frame (0 at the source) for
+    the members (cosc <= 1), -1 for the others; the pixel read off ``pixels`` (one per particle, at the lookup order:
+    coarsened by ``shift`` bits) when given, else computed."""
+    given = pixels.size == cosc.size
+    for j in prange(cosc.size):
+        if not cosc[j] <= 1.0:
+            key[j] = -1
+        elif given:
+            key[j] = (pixels[j] >> shift) + 1
+        elif r2[j] > 0.0:
+            key[j] = frame_pixel(nside, frame, rel[j, 0], rel[j, 1], rel[j, 2]) + 1
         else:
-            key[k] = -1
+            key[j] = 0
 
 
 @njit(cache=True)
