@@ -372,10 +372,11 @@ def find_overlaps_and_members(rel, h, weight, dirs, frame, lookup_order, r_start
     m_r2 = np.empty(n)
     m_h = np.empty(n)
     m_w = np.empty(n)
-    _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w)
+    m_pix = np.empty(n, dtype=np.int64)
+    _gather_members(rel, r2, h, weight, cosc_all, key_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w, m_pix)
     rings = _ring_tables(int(lookup_order), ray_pixels, frame, dirs)
     blocks = _near_tables(int(lookup_order), rings, ray_pixels,
-                          key_all[members] - 1 if sort_order == int(lookup_order) else None)
+                          m_pix if sort_order == int(lookup_order) else None)
     if rings[3].size == 1:
         cen, lev_off, rad, cos_r, sin_r, pix_off, pix_rays = _pixel_tables(min(int(lookup_order), DESCENT_MAX_ORDER),
                                                                             frame, dirs)
@@ -479,10 +480,12 @@ def counting_argsort(key, nkeys):
 
 
 @njit(parallel=True, cache=True)
-def _gather_members(rel, r2, h, weight, cosc_all, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w):
-    """Member arrays in members order, with each member's unit direction in the HEALPix frame (0 at the source)."""
+def _gather_members(rel, r2, h, weight, cosc_all, key, frame, members, vdir, cosc, m_rel, m_r2, m_h, m_w, m_pix):
+    """Member arrays in members order, with each member's unit direction in the HEALPix frame (0 at the source) and
+    its pixel at the sort order (key - 1: ``_member_keys``)."""
     for k in prange(members.size):
         j = members[k]
+        m_pix[k] = key[j] - 1
         x = rel[j, 0]
         y = rel[j, 1]
         z = rel[j, 2]
