@@ -418,6 +418,22 @@ def test_entry_sort_is_a_stable_argsort():
         assert np.array_equal(checked(key), want) and np.array_equal(_sort_by_key(key), want)
 
 
+@numba.njit(parallel=True)
+def _brute_outer_cosines(cen, near, out):
+    """The largest cosine from each pixel's centre to a centre outside its block, over all pixels."""
+    for p in numba.prange(cen.shape[0]):
+        best = -2.0
+        for q in range(cen.shape[0]):
+            d = cen[p, 0] * cen[q, 0] + cen[p, 1] * cen[q, 1] + cen[p, 2] * cen[q, 2]
+            if d > best:
+                inside = False
+                for k in range(near.shape[1]):
+                    inside |= near[p, k] == q
+                if not inside:
+                    best = d
+        out[p] = best
+
+
 @pytest.mark.parametrize("order", [0, 1, 3, 4, 5])
 def test_neighbourhood_gaps_bound_the_angle_to_the_centres_beyond(order):
     """``pixel_tables._neighbourhoods``: each pixel's block (itself and the pixels within NEIGHBOURHOOD_RINGS[order]
@@ -426,7 +442,7 @@ def test_neighbourhood_gaps_bound_the_angle_to_the_centres_beyond(order):
     only the block's rays of a member whose cap is narrower; test_ring_scan_* covers both searches). The bound's
     ring-by-ring search gives the brute-force maximum over all pixels bit for bit."""
     from sphtau.healpix import neighbours, npix, pixel_centres, ring_layout, vec2pix
-    from sphtau.integrate.pixel_tables import NEIGHBOURHOOD_RINGS, _neighbourhoods, _outer_cosines
+    from sphtau.integrate.pixel_tables import NEIGHBOURHOOD_RINGS, _neighbourhoods, _outer_cosines, _ring_positions
 
     near, cos_outer = _neighbourhoods(order)
     n = npix(order)
@@ -441,18 +457,13 @@ def test_neighbourhood_gaps_bound_the_angle_to_the_centres_beyond(order):
         assert len(set(row)) == len(row) and set(row) == block
     cen = pix2vec(order, np.arange(n))
     rl = ring_layout(order)
-    ring_of = np.empty(n, dtype=np.int64)
-    ring_of[rl.pixels] = np.repeat(np.arange(rl.z.size), np.diff(rl.start))
+    ring_of, ring_pos = _ring_positions(rl)
     fast = np.empty(n)
-    _outer_cosines(pixel_centres(order), near, rl.z, rl.sin, rl.start, rl.pixels, ring_of, fast)
-    if n <= 3072:   # the brute-force maximum over all pixels, with the same arithmetic (one product after another)
-        outside_all = np.ones((n, n), dtype=bool)
-        for k in range(near.shape[1]):
-            ok = near[:, k] >= 0
-            outside_all[np.flatnonzero(ok), near[ok, k]] = False
-        c = pixel_centres(order)
-        dots = c[:, 0:1] * c[:, 0][None, :] + c[:, 1:2] * c[:, 1][None, :] + c[:, 2:3] * c[:, 2][None, :]
-        assert np.array_equal(np.where(outside_all, dots, -2.0).max(axis=1), fast)
+    _outer_cosines(pixel_centres(order), near, rl.z, rl.sin, rl.start, rl.phi0, rl.dphi, rl.pixels, ring_of, ring_pos,
+                   fast)
+    brute = np.empty(n)
+    _brute_outer_cosines(pixel_centres(order), near, brute)
+    assert np.array_equal(brute, fast)
     rng = np.random.default_rng(order)
     for _ in range(4):
         v = rng.normal(size=(5000, 3))

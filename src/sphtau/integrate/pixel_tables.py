@@ -24,8 +24,9 @@ NEIGHBOURHOOD_RINGS = (1, 1, 1, 1, 2, 3)  # per lookup order: a member whose cap
                               #   (1: 3x3, 2: 5x5, 3: 7x7) tests that block's rays only; above the last order, never.
                               #   The 10^6 wind's members that fit: 90% at order 3 (3x3), 91% at order 4 (5x5; 22% in
                               #   3x3), 74% at order 5 (7x7; 23% in 5x5; the reads' order-5 groups at lookup order 6:
-                              #   48%); the bound costs 7 / 47 ms once per process at orders 4 / 5 (``_outer_cosines``)
+                              #   48%); the tables cost 3 / 15 ms once per process at orders 4 / 5
 NEIGHBOURHOOD_MAX_ORDER = len(NEIGHBOURHOOD_RINGS) - 1
+OUTER_CHUNKS = 64             # ``_outer_cosines``: pixels in this many chunks (one block-mark table each)
 RING_PRUNE_MARGIN = 1e-12    # a ring is skipped in ``_outer_cosines`` only this far below the best cosine (rounding)
 GAP_TABLE_ENTRIES = 1 << 22   # ``ray_gaps`` costs pixels * rays: skipped (all zeros: no pruning) above this
 _NEAR = {}
@@ -85,48 +86,71 @@ def _ring_tables(order: int, ray_pixels, frame: np.ndarray, dirs: np.ndarray):
             np.ascontiguousarray(pixel_centres(order)[rl.pixels]), np.ascontiguousarray(ray_of_pixel[rl.pixels]))
 
 
-@njit(parallel=True, cache=True)
-def _outer_cosines(cen, near, ring_z, ring_sin, ring_start, ring_pixels, ring_of, out):
-    """out[p] = the largest cosine between pixel p's centre and the centre of a pixel outside its block near[p]:
-    the pixels ring by ring (``ring_layout``) outwards from p's ring, stopping at a ring whose colatitude differs
-    from p's by more than the angle found (every centre on it and beyond is farther), so the same maximum as over
-    all pixels; the block looked up only for a cosine above the best so far."""
+@njit(cache=True)
+def _outer_cosine(p, cen, mark, ring_z, ring_sin, ring_start, ring_phi0, ring_dphi, ring_pixels, ring_of, ring_pos):
+    """The largest cosine between pixel p's centre and a pixel centre q outside its block (mark[q] != p), over the
+    rings outwards from p's while their colatitude can still beat it, on each the longitudes that can (a window
+    widened by RING_PRUNE_MARGIN and one pixel each side): the maximum over all pixels, bit for bit."""
     nring = ring_z.size
-    for p in prange(cen.shape[0]):
-        best = -2.0
-        kp = ring_of[p]
-        zp = ring_z[kp]
-        sp = ring_sin[kp]
-        for step in (1, -1):
-            k = kp if step == 1 else kp - 1
-            while 0 <= k < nring and zp * ring_z[k] + sp * ring_sin[k] >= best - RING_PRUNE_MARGIN:
-                for e in range(ring_start[k], ring_start[k + 1]):
-                    q = ring_pixels[e]
-                    d = cen[p, 0] * cen[q, 0] + cen[p, 1] * cen[q, 1] + cen[p, 2] * cen[q, 2]
-                    if d > best:
-                        inside = False
-                        for f in range(near.shape[1]):
-                            inside |= near[p, f] == q
-                        if not inside:
-                            best = d
-                k += step
-        out[p] = best
+    best = -2.0
+    kp = ring_of[p]
+    zp = ring_z[kp]
+    sp = ring_sin[kp]
+    php = ring_phi0[kp] + ring_pos[p] * ring_dphi[kp]
+    for step in (1, -1):
+        k = kp if step == 1 else kp - 1
+        while 0 <= k < nring and zp * ring_z[k] + sp * ring_sin[k] >= best - RING_PRUNE_MARGIN:
+            a = ring_start[k]
+            npr = ring_start[k + 1] - a
+            lo = 0
+            cnt = npr
+            c = (best - RING_PRUNE_MARGIN - zp * ring_z[k]) / (sp * ring_sin[k])
+            if best > -1.0 and c > -1.0:   # only longitudes with cos(dphi) >= c can reach best
+                w = (math.acos(min(c, 1.0)) + RING_PRUNE_MARGIN) / ring_dphi[k]
+                mid = (php - ring_phi0[k]) / ring_dphi[k]
+                lo = int(math.floor(mid - w)) - 1
+                cnt = min(npr, int(math.ceil(mid + w)) + 2 - lo)
+            for e in range(cnt):
+                q = ring_pixels[a + (lo + e) % npr]
+                d = cen[p, 0] * cen[q, 0] + cen[p, 1] * cen[q, 1] + cen[p, 2] * cen[q, 2]
+                if d > best and mark[q] != p:
+                    best = d
+            k += step
+    return best
+
+
+@njit(parallel=True, cache=True)
+def _outer_cosines(cen, near, ring_z, ring_sin, ring_start, ring_phi0, ring_dphi, ring_pixels, ring_of, ring_pos,
+                   out):
+    """out[p] = the largest cosine between pixel p's centre and the centre of a pixel outside its block near[p]
+    (``_outer_cosine``; each chunk of pixels marks the blocks in a table of its own): the maximum over all pixels,
+    10 ms at order 5 (brute force over all pixels: 151M products, 1.5 s at order 6)."""
+    npix = cen.shape[0]
+    nchunk = min(npix, OUTER_CHUNKS)
+    for ch in prange(nchunk):
+        mark = np.full(npix, -1, np.int64)   # mark[q] == p: q lies in p's block
+        for p in range(ch * npix // nchunk, (ch + 1) * npix // nchunk):
+            for f in range(near.shape[1]):
+                if near[p, f] >= 0:
+                    mark[near[p, f]] = p
+            out[p] = _outer_cosine(p, cen, mark, ring_z, ring_sin, ring_start, ring_phi0, ring_dphi, ring_pixels,
+                                   ring_of, ring_pos)
 
 
 @njit(cache=True)
 def _blocks(nb, rings, near):
     """near[p] = pixel p, its neighbours nb[p] (-1 for none or a repeat, in place), then ring by ring the neighbours
     of the last ring's pixels not yet listed, in order, -1 after the last: the (2 rings + 1)^2 block around p."""
+    mark = np.full(nb.shape[0], -1, np.int64)   # mark[q] == p: q listed for p
     for p in range(nb.shape[0]):
         near[p, :] = -1
         near[p, 0] = p
+        mark[p] = p
         for k in range(8):
             q = nb[p, k]
-            seen = False
-            for e in range(k + 1):
-                seen |= near[p, e] == q
-            if q >= 0 and not seen:
+            if q >= 0 and mark[q] != p:
                 near[p, k + 1] = q
+                mark[q] = p
         lo = 1
         n = 9
         for _ in range(rings - 1):
@@ -137,13 +161,22 @@ def _blocks(nb, rings, near):
                     continue
                 for k in range(8):
                     q = nb[a, k]
-                    seen = q < 0
-                    for f in range(n):
-                        seen |= near[p, f] == q
-                    if not seen:
+                    if q >= 0 and mark[q] != p:
                         near[p, n] = q
+                        mark[q] = p
                         n += 1
             lo = hi
+
+
+def _ring_positions(rl):
+    """(ring_of, ring_pos): each nested pixel's ring and its place on it in ``rl`` (a ``ring_layout``)."""
+    n = rl.pixels.size
+    ring_of = np.empty(n, dtype=np.int64)
+    ring_pos = np.empty(n, dtype=np.int64)
+    sizes = np.diff(rl.start)
+    ring_of[rl.pixels] = np.repeat(np.arange(rl.z.size), sizes)
+    ring_pos[rl.pixels] = np.arange(n) - np.repeat(rl.start[:-1], sizes)
+    return ring_of, ring_pos
 
 
 def _neighbourhoods(order: int):
@@ -156,10 +189,10 @@ def _neighbourhoods(order: int):
         near = np.empty((12 * 4 ** order, (2 * rings + 1) ** 2), dtype=np.int64)
         _blocks(neighbours(order), rings, near)
         rl = ring_layout(order)
-        ring_of = np.empty(near.shape[0], dtype=np.int64)
-        ring_of[rl.pixels] = np.repeat(np.arange(rl.z.size), np.diff(rl.start))
+        ring_of, ring_pos = _ring_positions(rl)
         best = np.empty(near.shape[0])
-        _outer_cosines(pixel_centres(order), near, rl.z, rl.sin, rl.start, rl.pixels, ring_of, best)
+        _outer_cosines(pixel_centres(order), near, rl.z, rl.sin, rl.start, rl.phi0, rl.dphi, rl.pixels, ring_of,
+                       ring_pos, best)
         gap = np.arccos(np.clip(best, -1.0, 1.0)) - max_pixel_radius(order) - ANGLE_MARGIN
         _NEAR[order] = (near, np.where(gap > 0.0, np.cos(np.maximum(gap, 0.0)), 2.0))
     return _NEAR[order]
