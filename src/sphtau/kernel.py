@@ -330,15 +330,9 @@ def split_column_table() -> np.ndarray:
 def _stencil(q, n):
     """(i0, t) of the 4-point Lagrange stencil of q on a table of n intervals over [0, RADKERN]: nodes i0..i0 + 3,
     t = position in node units from i0; i0 = -1 for q >= RADKERN (outside the support)."""
-    x = q * (n / RADKERN)
-    if not x < n:
+    if not q * (n / RADKERN) < n:
         return -1, 0.0
-    i0 = int(x) - 1
-    if i0 < 0:
-        i0 = 0
-    elif i0 > n - 3:
-        i0 = n - 3
-    return i0, x - i0
+    return _stencil_clamped(q, n)
 
 
 @njit(cache=True)

@@ -180,8 +180,8 @@ def _ring_positions(rl):
 
 
 def _neighbourhoods(order: int):
-    """(near (npix, 9 or 25): each nested pixel's block of NEIGHBOURHOOD_RINGS[order] rings of neighbours, the pixel
-    first, -1 for none or a repeat; cos_outer (npix,): cosine of a lower bound on the angle from any direction in
+    """(near (npix, (2 rings + 1)^2), rings = NEIGHBOURHOOD_RINGS[order]: each nested pixel's block of neighbours, the
+    pixel first, -1 for none or a repeat; cos_outer (npix,): cosine of a lower bound on the angle from any direction in
     the pixel to any pixel centre outside its block, 2 where there is no such bound). HEALPix frame, so computed
     once per order."""
     if order not in _NEAR:
