@@ -1,7 +1,7 @@
 """Integrators: optical depth along each ray (stage 3 of the pipeline), as RayTau.
 
 ``walk``      the thesis walk (tree neighbours, trapezoids);
-``overlaps``  which kernels each ray crosses (HEALPix descent, rings, 3x3 neighbourhoods), for the exact integrators;
+``overlaps``  which kernels each ray crosses (HEALPix descent, rings, neighbour blocks), for the exact integrators;
 ``pixel_tables`` the HEALPix tables those searches read;
 ``sweep``     exact kernel columns sampled along whole rays (``trace_exact``);
 ``reads``     exact kernel columns at the radii an interpolation reads (``trace_exact_at``);
