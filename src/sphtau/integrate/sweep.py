@@ -514,6 +514,7 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
         i0 = i1
     offsets = np.zeros(nray + 1, dtype=np.int64)
     np.cumsum(counts, out=offsets[1:])
-    distance = np.concatenate(pieces_d) if pieces_d else np.zeros(0)
-    tau = np.concatenate(pieces_t) if pieces_t else np.zeros(0)
+    # one block (sample slots within BLOCK_SAMPLES, e.g. the 10^6 wind at order 4): its samples as they are
+    distance = pieces_d[0] if len(pieces_d) == 1 else np.concatenate(pieces_d) if pieces_d else np.zeros(0)
+    tau = pieces_t[0] if len(pieces_t) == 1 else np.concatenate(pieces_t) if pieces_t else np.zeros(0)
     return RayTau(offsets, distance, tau, ends, kinds, r_start)
