@@ -20,8 +20,7 @@ from numba import njit, prange
 from ..errors import InputError
 from ..healpix import pixel_centres
 from ..linalg import rows_times
-from ..kernel import (RADKERN, RADKERN2, column_at, column_batch, column_table_pairs, full_column_table,
-                      pair_constants, q_lookup)
+from ..kernel import RADKERN, RADKERN2, column_at, column_batch, column_table_pairs, pair_constants_batch
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, RayTau
@@ -31,9 +30,10 @@ from .overlaps import ANGLE_MARGIN, find_overlaps_and_members
 READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
 READ_LUT_BINS_PER_READ = 16  # and located among a ray's radii by a table of this many bins per radius ...
 READ_LUT_MAX_BINS = 1 << 16   # ... at most this many; rays with at most READ_COUNT_MAX radii count them instead
-READ_COUNT_MAX = 12           #   (a branch-free count over a few radii beats the table's lookup and step loop)
+READ_COUNT_MAX = 32           #   (a count across the kernels, radius by radius, vectorises: 1.08x at order 4)
 PARTIAL_BATCH = 1024          # (read, kernel) partial columns evaluated together (``column_batch``, vectorised)
 BATCH_ROWS = 10               # scratch per batch entry: q, z, half, split, weight, read index, G, 3 of work
+GEO_ROWS = 14                 # scratch per candidate: its geometry and live index (4), 10 per live kernel
 
 
 @njit(cache=True)
@@ -74,20 +74,19 @@ def _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work):
 
 
 @njit(cache=True)
-def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, full_table, pairs, diff,
-                 lut, batch, geo):
+def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, pairs, diff, lut, batch, geo):
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
     the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
-    sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated,
-    ``full_table``; error < 3e-15 of a central column) to every radius beyond its exit, through the difference
+    sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated, ``pairs``;
+    error < 3e-15 of a central column) to every radius beyond its exit, through the difference
     array ``diff``; one around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of
     PARTIAL_BATCH (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``pairs``,
     ``sphtau.kernel.pair_constants``, as ``column_at``), the radii inside a chord visited from the last one down;
     one entered before s0 subtracts its column up to s0 from every radius (diff[0]). The candidates' geometry is
     computed first (no branch: vectorised), the live ones (support on the segment, entered before the last radius)
-    listed without a branch, then classified. ``lut`` (scratch) locates a distance among more than
-    READ_COUNT_MAX radii in O(1); ``batch`` (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch)
-    4 x the candidates. ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last
+    listed without a branch, their chords, exits' radii and constants computed in vectorised passes, then each
+    classified in turn. ``lut`` (scratch) locates a distance among more than READ_COUNT_MAX radii in O(1); ``batch``
+    (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch, float64) GEO_ROWS x the candidates. ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last
     kernel exit (code lengths)."""
     nr = radii.size
     for k in range(nr + 1):
@@ -131,30 +130,56 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
         s_last = ext if on & (ext > s_last) else s_last
         live[nl] = kk
         nl += on & (ent < rmax)
-    counted = nr <= READ_COUNT_MAX
+    # per live kernel, in passes that vectorise: the chord, 1/h, q, the weight; kb, the first radius >= exit (a
+    # count over the radii, radius by radius across the kernels, or the table); the constants (``pair_constants``)
+    lt = geo[4 * nc:5 * nc]
+    lent = geo[5 * nc:6 * nc]
+    lext = geo[6 * nc:7 * nc]
+    lih = geo[7 * nc:8 * nc]
+    lq = geo[8 * nc:9 * nc]
+    lA = geo[9 * nc:10 * nc]
+    lfull = geo[10 * nc:11 * nc]
+    lhalf = geo[11 * nc:12 * nc]
+    lsplit = geo[12 * nc:13 * nc]
+    lkb = geo[13 * nc:14 * nc].view(np.int64)
     for m in range(nl):
         kk = live[m]
-        c = cc[kk]
         j = cand[kk]
+        c = cc[kk]
         t = ct[kk]
-        ent = t - c
-        ext = t + c
-        if ext > rmax:   # kb: the first radius >= exit
-            kb = nr
-        elif counted:
-            kb = 0
-            for k in range(nr):
-                kb += radii[k] < ext
-        else:
-            kb = _first_read_beyond(ext, s0, radii, lut, nb, scale)
+        lt[m] = t
+        lent[m] = t - c
+        lext[m] = t + c
         ihj = ih[j]
-        qj = math.sqrt(cb2[kk]) * ihj
-        A = weight[j]
+        lih[m] = ihj
+        lq[m] = math.sqrt(cb2[kk]) * ihj
+        lA[m] = weight[j]
+    if nr <= READ_COUNT_MAX:
+        for m in range(nl):
+            lkb[m] = 0
+        for k in range(nr):
+            rk = radii[k]
+            for m in range(nl):
+                lkb[m] += rk < lext[m]
+    else:
+        for m in range(nl):
+            ext = lext[m]
+            lkb[m] = nr if ext > rmax else _first_read_beyond(ext, s0, radii, lut, nb, scale)
+    pair_constants_batch(lq[:nl], pairs, lfull[:nl], lhalf[:nl], lsplit[:nl])
+    for m in range(nl):   # then each kernel in turn (the sums' order is the live list's)
+        ent = lent[m]
+        kb = lkb[m]
+        A = lA[m]
+        full = lfull[m]
         if ent >= s0 and (kb == 0 or radii[kb - 1] <= ent):  # passed whole between two radii
             if kb < nr:
-                diff[kb] += A * q_lookup(qj, full_table)
+                diff[kb] += A * full
             continue
-        full, half, split = pair_constants(qj, pairs)
+        qj = lq[m]
+        t = lt[m]
+        ihj = lih[m]
+        half = lhalf[m]
+        split = lsplit[m]
         if ent < s0:  # entered before s0: minus its column up to s0 at every radius (all lie beyond its entry)
             # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form), so ``split`` serves both
             diff[0] -= A * column_at(qj, (s0 - t) * ihj, full, split)
@@ -183,7 +208,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, f
 
 @njit(parallel=True, cache=True)
 def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r,
-                 offsets, dist, tau, ends, full_table, pairs, max_radii, max_cand):
+                 offsets, dist, tau, ends, pairs, max_radii, max_cand):
     """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
     candidates of ray i are the particles listed for its group ``group_of[i]``. Rays in runs of ``run`` consecutive
     ones (a group's rays together) dealt out round-robin over ``nchunk`` chunks (``columns.ray_run``)."""
@@ -193,7 +218,7 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
         diff = np.empty(max_radii + 1)
         lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
         batch = np.empty(BATCH_ROWS * PARTIAL_BATCH)
-        geo = np.empty(4 * max_cand)
+        geo = np.empty(GEO_ROWS * max_cand)
         for u in range(c, nrun, nchunk):
             for i in range(u * run, min(nray, (u + 1) * run)):
                 a = offsets[i]
@@ -214,7 +239,7 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
                     continue
                 g = group_of[i]
                 s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel,
-                                      r2, h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], full_table,
+                                      r2, h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr],
                                       pairs, diff, lut, batch, geo)
                 if shadowed:
                     ends[i] = s1
@@ -307,7 +332,7 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     ends = np.empty(nray)
     nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
     _trace_reads(nchunk, ray_run(nray, nchunk), dirs, r_start, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight,
-                 q_off, q_r, offsets, dist, tau, ends, full_column_table(), column_table_pairs(),
+                 q_off, q_r, offsets, dist, tau, ends, column_table_pairs(),
                  int(counts.max()) if nray else 0, int(np.diff(g_off).max()) if g_off.size > 1 else 0)
     kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
     return RayTau(offsets, dist, tau, ends, kinds, r_start)
