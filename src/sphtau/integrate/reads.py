@@ -78,16 +78,17 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
     the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
     sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated, ``pairs``;
-    error < 3e-15 of a central column) to every radius beyond its exit, through the difference
-    array ``diff``; one around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of
-    PARTIAL_BATCH (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``pairs``,
-    ``sphtau.kernel.pair_constants``, as ``column_at``), the radii inside a chord visited from the last one down;
-    one entered before s0 subtracts its column up to s0 from every radius (diff[0]). The candidates' geometry is
-    computed first (no branch: vectorised), the live ones (support on the segment, entered before the last radius)
-    listed without a branch, their chords, exits' radii and constants computed in vectorised passes, then each
-    classified in turn. ``lut`` (scratch) locates a distance among more than READ_COUNT_MAX radii in O(1); ``batch``
-    (scratch, float64) holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch, float64) GEO_ROWS x the candidates. ih = 1/h, weight = m kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last
-    kernel exit (code lengths)."""
+    error < 3e-15 of a central column) to every radius beyond its exit, through the difference array ``diff``
+    (scratch of nr + 1: diff[nr] takes the columns of kernels that exit beyond the last radius, never summed); one
+    around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of PARTIAL_BATCH
+    (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``pairs``, ``sphtau.kernel.
+    pair_constants``, as ``column_at``), the radii inside a chord visited from the last one down; one entered before
+    s0 subtracts its column up to s0 from every radius (diff[0]). The candidates' geometry is computed first (no
+    branch: vectorised), the live ones (support on the segment, entered before the last radius) listed without a
+    branch, their chords, exits' radii and constants computed in vectorised passes, then each classified in turn.
+    ``lut`` (scratch) locates a distance among more than READ_COUNT_MAX radii in O(1); ``batch`` (scratch, float64)
+    holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch, float64) GEO_ROWS x the candidates. ih = 1/h, weight = m
+    kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last kernel exit (code lengths)."""
     nr = radii.size
     for k in range(nr + 1):
         diff[k] = 0.0
@@ -171,10 +172,6 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
         kb = lkb[m]
         A = lA[m]
         full = lfull[m]
-        if ent >= s0 and (kb == 0 or radii[kb - 1] <= ent):  # passed whole between two radii
-            if kb < nr:
-                diff[kb] += A * full
-            continue
         qj = lq[m]
         t = lt[m]
         ihj = lih[m]
@@ -183,7 +180,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
         if ent < s0:  # entered before s0: minus its column up to s0 at every radius (all lie beyond its entry)
             # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form), so ``split`` serves both
             diff[0] -= A * column_at(qj, (s0 - t) * ihj, full, split)
-        k = kb - 1  # the radii inside the chord, from the last one down
+        k = kb - 1  # the radii inside the chord, from the last one down (none: it passed whole between two)
         while k >= 0 and radii[k] > ent:
             if ne == cap:
                 _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
@@ -196,8 +193,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
             bk[ne] = k
             ne += 1
             k -= 1
-        if kb < nr:
-            diff[kb] += A * full
+        diff[kb] += A * full   # its column at every radius beyond its exit (kb = nr: diff[nr], never summed)
     _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
     acc = 0.0
     for k in range(nr):
@@ -251,8 +247,8 @@ def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GR
     """Candidate particles per group of rays (the rays of one nested HEALPix pixel ``levels`` orders above the
     uniform ``rayset``'s): every particle whose support may meet the segment [r_start, ray_end] of any ray of the
     group. The group's centre ray meets the support inflated by (r + 2h) * rho (rho: the largest angle between a
-    group centre and its rays) whenever one of its rays meets the support, so ``find_overlaps_and_members`` on the centre
-    rays with h -> h + (r + 2h) rho / 2 lists them all: ~3x fewer pairs than the rays' own at levels = 1
+    group centre and its rays) whenever one of its rays meets the support, so ``find_overlaps_and_members`` on the
+    centre rays with h -> h + (r + 2h) rho / 2 lists them all: ~3x fewer pairs than the rays' own at levels = 1
     (4x fewer groups, ~1.4x more candidates per ray than overlaps in the benchmark wind). ``need`` (bool, nray):
     only these rays take part (the others' segments are empty; groups without one are not searched at all).
     Returns (group_of (nray,), g_off, gparts, members, (rel, r2, h, 1/h, weight) of the members); code lengths."""
