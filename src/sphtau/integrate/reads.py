@@ -84,8 +84,9 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
     (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``pairs``, ``sphtau.kernel.
     pair_constants``, as ``column_at``), the radii inside a chord visited from the last one down; one entered before
     s0 subtracts its column up to s0 from every radius (diff[0]). The candidates' geometry is computed first (no
-    branch: vectorised), the live ones (support on the segment, entered before the last radius) listed without a
-    branch, their chords, exits' radii and constants computed in vectorised passes, then each classified in turn.
+    branch; its gathers from the particle arrays stay scalar, numba cannot vectorise them), the live ones (support
+    on the segment, entered before the last radius) listed without a branch, their chords, exits' radii and
+    constants computed in straight passes, then each classified in turn.
     ``lut`` (scratch) locates a distance among more than READ_COUNT_MAX radii in O(1); ``batch`` (scratch, float64)
     holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch, float64) GEO_ROWS x the candidates. ih = 1/h, weight = m
     kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last kernel exit (code lengths)."""
@@ -111,7 +112,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
     ct = geo[:nc]
     cb2 = geo[nc:2 * nc]
     cc = geo[2 * nc:3 * nc]
-    for kk in range(nc):   # the geometry of every candidate first: no branch, so it vectorises (gathers)
+    for kk in range(nc):   # the geometry of every candidate first: no branch, so it pipelines
         j = cand[kk]
         t = rel[j, 0] * ux + rel[j, 1] * uy + rel[j, 2] * uz
         hj = h[j]
@@ -131,8 +132,8 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
         s_last = ext if on & (ext > s_last) else s_last
         live[nl] = kk
         nl += on & (ent < rmax)
-    # per live kernel, in passes that vectorise: the chord, 1/h, q, the weight; kb, the first radius >= exit (a
-    # count over the radii, radius by radius across the kernels, or the table); the constants (``pair_constants``)
+    # per live kernel, in straight passes: the chord, 1/h, q, the weight; kb, the first radius >= exit (a count
+    # over the radii, radius by radius across the kernels: vectorised; or the table); the constants
     lt = geo[4 * nc:5 * nc]
     lent = geo[5 * nc:6 * nc]
     lext = geo[6 * nc:7 * nc]
