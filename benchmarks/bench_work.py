@@ -45,13 +45,13 @@ ISSUE_DUMP = "windbin_00004"  # stands in for the issue's hidden 22,706-particle
 
 
 SWEEP_WORK_ARGS = ("rays", "dirs", "s0", "ray_end", "tau_max", "rtol", "atol", "ray_off", "parts", "rel", "r2", "h",
-                   "weight", "pairs", "cap_off", "out_d", "out_t")   # of sweep._trace_block
+                   "weight", "cap_off", "out_d", "out_t")   # of sweep._trace_block
 READ_WORK_ARGS = ("dirs", "s0", "ray_end", "group_of", "g_off", "gparts", "rel", "r2", "h", "offsets", "dist")
 
 
 @njit(cache=True)
-def sweep_work(rays, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel, r2, h, weight, pairs, cap_off,
-               out_d, out_t, counted):
+def sweep_work(rays, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel, r2, h, weight, cap_off, out_d,
+               out_t, counted):
     """(overlaps, trial nodes, columns, samples) of the rays ``rays`` of one ``_trace_block`` call, those not yet
     ``counted`` (a ray redone with a longer buffer counts once)."""
     n_ov = n_node = n_col = n_smp = 0
@@ -63,7 +63,7 @@ def sweep_work(rays, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel
         a, b = cap_off[k], cap_off[k + 1]
         ns, _, _, nn, ne = sweep.integrate_ray(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], tau_max, rtol,
                                                atol, parts[ray_off[i]:ray_off[i + 1]], rel, r2, h, weight,
-                                               out_d[a:b], out_t[a:b], pairs)
+                                               out_d[a:b], out_t[a:b])
         n_ov += ray_off[i + 1] - ray_off[i]
         n_node += nn
         n_col += ne

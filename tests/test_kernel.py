@@ -137,8 +137,20 @@ def test_pair_constants_are_the_two_lookups_bit_for_bit():
             want = (full, full * (0.5 / C_NORM), q_lookup(x, split_t))
         assert pair_constants(x, pairs) == want, x
     out = np.empty((3, q.size))                      # the batch: every kernel's triple, bit for bit
-    pair_constants_batch(q, pairs, out[0], out[1], out[2])
+    pair_constants_batch(q, out[0], out[1], out[2])
     assert all(tuple(out[:, k]) == pair_constants(x, pairs) for k, x in enumerate(q))
+
+
+def test_the_stored_paired_tables_are_the_fill_bit_for_bit():
+    """``column_table_pairs`` is read from a file (``PAIRS_FILE``; numba compiles it into ``pair_constants_batch`` as
+    a constant): it must be exactly ``full_column_table`` and ``split_column_table`` side by side, read-only. After a
+    change to the kernel or the table size, ``sphtau.kernel.write_column_tables()`` rewrites it."""
+    from sphtau.kernel import column_table_pairs, full_column_table, split_column_table
+
+    pairs = column_table_pairs()
+    assert not pairs.flags.writeable and pairs.flags.c_contiguous
+    np.testing.assert_array_equal(pairs[:, 0], full_column_table())
+    np.testing.assert_array_equal(pairs[:, 1], split_column_table())
 
 
 def test_column_at_matches_column_setup_and_eval():

@@ -3,6 +3,8 @@
 ``W(r, h) = C_NORM / h^3 * f(r/h)`` with ``f(q) = 1 - 3/2 q^2 + 3/4 q^3`` (q < 1),
 ``1/4 (2 - q)^3`` (1 <= q < 2), 0 beyond; ``C_NORM = 1/pi``. Lengths in any consistent unit.
 """
+from pathlib import Path
+
 import numpy as np
 from numba import njit
 
@@ -308,14 +310,38 @@ def full_column_table() -> np.ndarray:
     return _table("full", _fill_full_column_table)
 
 
+PAIRS_FILE = Path(__file__).parent / "data" / "column_tables.npy"   # ``column_table_pairs``, stored
+
+
+def _load_pairs() -> np.ndarray:
+    t = np.load(PAIRS_FILE)
+    if t.shape != (FULL_COLUMN_TABLE_INTERVALS + 1, 2) or t.dtype != np.float64:
+        raise RuntimeError(f"{PAIRS_FILE}: expected ({FULL_COLUMN_TABLE_INTERVALS + 1}, 2) float64, got {t.shape} "
+                           f"{t.dtype}; rewrite it with sphtau.kernel.write_column_tables()")
+    t = np.ascontiguousarray(t)
+    t.flags.writeable = False
+    return t
+
+
+def write_column_tables(path=PAIRS_FILE):
+    """Compute ``full_column_table`` and ``split_column_table`` and store them side by side (``PAIRS_FILE``):
+    after a change to the kernel or to FULL_COLUMN_TABLE_INTERVALS (tests/test_kernel.py checks the stored copy
+    against the fill bit for bit; clear numba's caches afterwards, since the table is compiled in)."""
+    np.save(path, np.ascontiguousarray(np.stack([full_column_table(), split_column_table()], axis=1)))
+
+
+# The paired tables as a module global: numba compiles a global array into the code as a constant, and LLVM
+# vectorises gathers from constant memory only (a table passed as an argument might alias the outputs, and numba
+# marks no argument noalias): ``pair_constants_batch`` 3.6-4.4 vs 7.2-7.5 ns per kernel (docs/benchmarks.md,
+# sixteenth session). Stored, not filled at import: the fill's first call costs ~0.3 s (numba's cache loading).
+_PAIRS = _load_pairs()
+
+
 def column_table_pairs() -> np.ndarray:
     """``full_column_table`` and ``split_column_table`` side by side, (FULL_COLUMN_TABLE_INTERVALS + 1, 2)
-    (read-only, computed once): for ``pair_constants``, which reads both for one kernel from one cache line."""
-    if "pairs" not in _TABLES:
-        t = np.ascontiguousarray(np.stack([full_column_table(), split_column_table()], axis=1))
-        t.flags.writeable = False
-        _TABLES["pairs"] = t
-    return _TABLES["pairs"]
+    (read-only; the stored copy, bit for bit the fill): for ``pair_constants``, which reads both for one kernel from
+    one cache line, and the constant of ``pair_constants_batch``."""
+    return _PAIRS
 
 
 def split_column_table() -> np.ndarray:
@@ -380,20 +406,20 @@ def pair_constants(q, pairs):
 
 
 @njit(cache=True)
-def pair_constants_batch(q, pairs, full, half, split):
-    """``pair_constants`` of every q[k] into full[k], half[k], split[k], bit for bit: one pass reads the tables for
-    every kernel without a branch (it pipelines), a second takes ``pair_constants`` itself where q < SPLIT_TABLE_MIN_Q
-    (the closed form) or q >= RADKERN (zeros)."""
-    n = pairs.shape[0] - 1
+def pair_constants_batch(q, full, half, split):
+    """``pair_constants(q[k], column_table_pairs())`` of every q[k] into full[k], half[k], split[k], bit for bit:
+    one pass reads the tables (the global ``_PAIRS``: vectorised gathers) for every kernel without a branch, a second
+    takes ``pair_constants`` itself where q < SPLIT_TABLE_MIN_Q (the closed form) or q >= RADKERN (zeros)."""
+    n = _PAIRS.shape[0] - 1
     for k in range(q.size):
         i0, t = _stencil_clamped(q[k], n)
-        f = _lagrange4(pairs[i0, 0], pairs[i0 + 1, 0], pairs[i0 + 2, 0], pairs[i0 + 3, 0], t)
+        f = _lagrange4(_PAIRS[i0, 0], _PAIRS[i0 + 1, 0], _PAIRS[i0 + 2, 0], _PAIRS[i0 + 3, 0], t)
         full[k] = f
         half[k] = f * (0.5 / C_NORM)
-        split[k] = _lagrange4(pairs[i0, 1], pairs[i0 + 1, 1], pairs[i0 + 2, 1], pairs[i0 + 3, 1], t)
+        split[k] = _lagrange4(_PAIRS[i0, 1], _PAIRS[i0 + 1, 1], _PAIRS[i0 + 2, 1], _PAIRS[i0 + 3, 1], t)
     for k in range(q.size):
         if not (q[k] >= SPLIT_TABLE_MIN_Q and q[k] < RADKERN):
-            full[k], half[k], split[k] = pair_constants(q[k], pairs)
+            full[k], half[k], split[k] = pair_constants(q[k], _PAIRS)
 
 
 @njit(cache=True)

@@ -20,7 +20,7 @@ from numba import njit, prange
 from ..errors import InputError
 from ..healpix import pixel_centres
 from ..linalg import rows_times
-from ..kernel import RADKERN, RADKERN2, column_at, column_batch, column_table_pairs, pair_constants_batch
+from ..kernel import RADKERN, RADKERN2, column_at, column_batch, pair_constants_batch
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, RayTau
@@ -74,15 +74,15 @@ def _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work):
 
 
 @njit(cache=True)
-def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, pairs, diff, lut, batch, geo):
+def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, diff, lut, batch, geo):
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
     the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
-    sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated, ``pairs``;
-    error < 3e-15 of a central column) to every radius beyond its exit, through the difference array ``diff``
+    sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated: error <
+    3e-15 of a central column) to every radius beyond its exit, through the difference array ``diff``
     (scratch of nr + 1: diff[nr] takes the columns of kernels that exit beyond the last radius, never summed); one
     around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of PARTIAL_BATCH
-    (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``pairs``, ``sphtau.kernel.
-    pair_constants``, as ``column_at``), the radii inside a chord visited from the last one down; one entered before
+    (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``sphtau.kernel.pair_constants_batch``,
+    as ``column_at``), the radii inside a chord visited from the last one down; one entered before
     s0 subtracts its column up to s0 from every radius (diff[0]). The candidates' geometry is computed first (no
     branch; its gathers from the particle arrays stay scalar, numba cannot vectorise them), the live ones (support
     on the segment, entered before the last radius) listed without a branch, their chords, exits' radii and
@@ -167,7 +167,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
         for m in range(nl):
             ext = lext[m]
             lkb[m] = nr if ext > rmax else _first_read_beyond(ext, s0, radii, lut, nb, scale)
-    pair_constants_batch(lq[:nl], pairs, lfull[:nl], lhalf[:nl], lsplit[:nl])
+    pair_constants_batch(lq[:nl], lfull[:nl], lhalf[:nl], lsplit[:nl])
     for m in range(nl):   # then each kernel in turn (the sums' order is the live list's)
         ent = lent[m]
         kb = lkb[m]
@@ -205,7 +205,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, p
 
 @njit(parallel=True, cache=True)
 def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r,
-                 offsets, dist, tau, ends, pairs, max_radii, max_cand):
+                 offsets, dist, tau, ends, max_radii, max_cand):
     """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
     candidates of ray i are the particles listed for its group ``group_of[i]``. Rays in runs of ``run`` consecutive
     ones (a group's rays together) dealt out round-robin over ``nchunk`` chunks (``columns.ray_run``)."""
@@ -237,7 +237,7 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
                 g = group_of[i]
                 s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel,
                                       r2, h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr],
-                                      pairs, diff, lut, batch, geo)
+                                      diff, lut, batch, geo)
                 if shadowed:
                     ends[i] = s1
                 else:
@@ -329,7 +329,7 @@ def trace_exact_at(particles: Particles, source_position, r_start, rayset: RaySe
     ends = np.empty(nray)
     nchunk = RAY_CHUNKS_PER_THREAD * max(1, numba_threads())
     _trace_reads(nchunk, ray_run(nray, nchunk), dirs, r_start, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight,
-                 q_off, q_r, offsets, dist, tau, ends, column_table_pairs(),
-                 int(counts.max()) if nray else 0, int(np.diff(g_off).max()) if g_off.size > 1 else 0)
+                 q_off, q_r, offsets, dist, tau, ends, int(counts.max()) if nray else 0,
+                 int(np.diff(g_off).max()) if g_off.size > 1 else 0)
     kinds = np.where(shadowed, END_SHADOW, END_FREE).astype(np.int8)
     return RayTau(offsets, dist, tau, ends, kinds, r_start)

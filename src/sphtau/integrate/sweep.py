@@ -25,8 +25,7 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..healpix import check_direction_pixels
-from ..kernel import (C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_batch, column_table_pairs, line_rates,
-                      pair_constants_batch)
+from ..kernel import C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_batch, line_rates, pair_constants_batch
 from ..particles import Particles
 from ..rays.base import RaySet
 from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
@@ -215,14 +214,14 @@ def _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
 
 
 @njit(cache=True)
-def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, pairs):
+def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight):
     """``_ray_overlaps`` plus, per kernel, split = pin - pout and half of ``column_setup(q)`` (from the tables
-    ``column_table_pairs`` for q >= SPLIT_TABLE_MIN_Q, as ``column_at``: ``pair_constants``), g0 = G(q, (s0 - t)/h)
-    for kernels entered before s0 (else 0; by ``column_batch``, as every node, so that tau at s0 is exactly 0) and
+    ``column_table_pairs`` for q >= SPLIT_TABLE_MIN_Q, as ``column_at``: ``pair_constants_batch``), g0 = G(q, (s0 -
+    t)/h) for kernels entered before s0 (else 0; by ``column_batch``, as every node, so that tau at s0 is exactly 0) and
     full = G(q, inf): (m, t, h, 1/h, q, A, entry, exit, split, half, g0, full, s_last)."""
     m, t, hh, ih, q, A, ent, ext, s_last = _ray_overlaps(ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
     split, half, full, g0 = np.empty(m), np.empty(m), np.empty(m), np.zeros(m)
-    pair_constants_batch(q, pairs, full, half, split)
+    pair_constants_batch(q, full, half, split)
     n0 = 0   # kernels entered before s0 (sorted by entry: the first ones)
     for k in range(m):
         if q[k] < SPLIT_TABLE_MIN_Q:   # the closed-form half: full as the window's G(q, z) beyond the support
@@ -241,7 +240,7 @@ def _ray_kernels(ux, uy, uz, s0, s1, plist, rel, r2, h, weight, pairs):
 
 
 @njit(cache=True)
-def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, weight, out_d, out_t, pairs):
+def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, weight, out_d, out_t):
     """tau along one ray from s0 to s1 (inf: until the last kernel ends) through the particles ``plist``.
 
     weight[j] = m_j kappa_j column_to_cgs / h_j^2. Nodes: exact tau, kappa*rho and its derivative; a step is
@@ -254,7 +253,7 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
     this long".
     """
     m, t, hh, ih, q, A, ent, ext, split, half, g0, full, s_last = _ray_kernels(
-        ux, uy, uz, s0, s1, plist, rel, r2, h, weight, pairs)
+        ux, uy, uz, s0, s1, plist, rel, r2, h, weight)
     s_end = s1 if s1 < np.inf else s_last
     cap = out_d.size
     scratch = np.empty(5 * m)
@@ -407,15 +406,15 @@ def _subsample(a, b, p0, p1, m0, m1, c0, c1, rtol, atol, out_d, out_t, ns):
 
 @njit(parallel=True, cache=True)
 def _trace_block(rays, nchunk, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel, r2, h, weight,
-                 pairs, cap_off, out_d, out_t, n_out, kinds, ends):
+                 cap_off, out_d, out_t, n_out, kinds, ends):
     for c in prange(nchunk):
         for k in range(c, rays.size, nchunk):
             i = rays[k]
             a = cap_off[k]
             b = cap_off[k + 1]
-            ns, kind, end, _, _ = integrate_ray(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], tau_max, rtol, atol,
-                                          parts[ray_off[i]:ray_off[i + 1]], rel, r2, h, weight,
-                                          out_d[a:b], out_t[a:b], pairs)
+            ns, kind, end, _, _ = integrate_ray(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, ray_end[i], tau_max, rtol,
+                                                atol, parts[ray_off[i]:ray_off[i + 1]], rel, r2, h, weight,
+                                                out_d[a:b], out_t[a:b])
             n_out[k] = ns
             kinds[k] = kind
             ends[k] = end
@@ -476,8 +475,7 @@ def trace_exact(particles: Particles, source_position, r_start, rayset: RaySet, 
     ends = np.empty(nray)
     pieces_d, pieces_t = [], []
     i0 = 0
-    args = (dirs, r_start, ray_end, float(tau_max), float(rtol), float(atol), ray_off, parts, rel, r2, h, weight,
-            column_table_pairs())
+    args = (dirs, r_start, ray_end, float(tau_max), float(rtol), float(atol), ray_off, parts, rel, r2, h, weight)
     while i0 < nray:
         base = cum[i0 - 1] if i0 else 0
         i1 = int(np.searchsorted(cum, base + BLOCK_SAMPLES, side="right"))
