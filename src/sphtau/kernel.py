@@ -332,8 +332,8 @@ def write_column_tables(path=PAIRS_FILE):
 
 # The paired tables as a module global: numba compiles a global array into the code as a constant, and LLVM
 # vectorises gathers from constant memory only (a table passed as an argument might alias the outputs, and numba
-# marks no argument noalias): ``pair_constants_batch`` 3.6-4.4 vs 7.2-7.5 ns per kernel (docs/benchmarks.md,
-# sixteenth session). Stored, not filled at import: the fill's first call costs ~0.3 s (numba's cache loading).
+# marks no argument noalias), so ``pair_constants_batch`` runs as SIMD gathers (docs/benchmarks.md, sixteenth
+# session). Stored, not filled at import: the fill's first call loads numba's cache machinery, slow for an import.
 _PAIRS = _load_pairs()
 
 

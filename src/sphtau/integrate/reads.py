@@ -30,7 +30,7 @@ from .overlaps import ANGLE_MARGIN, find_overlaps_and_members
 READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
 READ_LUT_BINS_PER_READ = 16  # and located among a ray's radii by a table of this many bins per radius ...
 READ_LUT_MAX_BINS = 1 << 16   # ... at most this many; rays with at most READ_COUNT_MAX radii count them instead
-READ_COUNT_MAX = 32           #   (a count across the kernels, radius by radius, vectorises: 1.08x at order 4)
+READ_COUNT_MAX = 32           #   (a count across the kernels, radius by radius, vectorises)
 PARTIAL_BATCH = 1024          # (read, kernel) partial columns evaluated together (``column_batch``, vectorised)
 BATCH_ROWS = 10               # scratch per batch entry: q, z, half, split, weight, read index, G, 3 of work
 GEO_ROWS = 14                 # scratch per candidate: its geometry and live index (4), 10 per live kernel
