@@ -153,6 +153,21 @@ def test_the_stored_paired_tables_are_the_fill_bit_for_bit():
     np.testing.assert_array_equal(pairs[:, 1], split_column_table())
 
 
+def test_a_damaged_table_file_is_refused_with_the_remedy(tmp_path):
+    """A missing, truncated or reshaped table file: a RuntimeError naming the file and how to restore it, not a
+    crash in numba or silently wrong columns."""
+    from sphtau.kernel import PAIRS_FILE, _load_pairs
+
+    cut = tmp_path / "cut.npy"
+    cut.write_bytes(PAIRS_FILE.read_bytes()[:1000])
+    small = tmp_path / "small.npy"
+    np.save(small, np.zeros((10, 2)))
+    for bad, what in ((tmp_path / "none.npy", "cannot read"), (cut, "cannot read"), (small, r"got \(10, 2\)")):
+        with pytest.raises(RuntimeError, match=what) as err:
+            _load_pairs(bad)
+        assert str(bad) in str(err.value) and "write_column_tables" in str(err.value)
+
+
 def test_column_at_matches_column_setup_and_eval():
     """The tabulated-constant partial column (one log) equals the closed form with column_setup (three logs), on
     random points, near the r = 1 and r = 2 edges, at q -> 0, q -> 1, q -> 2 and outside the chord."""

@@ -313,11 +313,17 @@ def full_column_table() -> np.ndarray:
 PAIRS_FILE = Path(__file__).parent / "data" / "column_tables.npy"   # ``column_table_pairs``, stored
 
 
-def _load_pairs() -> np.ndarray:
-    t = np.load(PAIRS_FILE)
+def _load_pairs(path=PAIRS_FILE) -> np.ndarray:
+    """The stored paired tables, read-only; a RuntimeError naming the file and the remedy if it is missing,
+    unreadable or of another shape."""
+    fix = "reinstall sphtau, or rewrite the file with sphtau.kernel.write_column_tables()"
+    try:
+        t = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise RuntimeError(f"{path}: cannot read the stored column tables ({e}); {fix}") from None
     if t.shape != (FULL_COLUMN_TABLE_INTERVALS + 1, 2) or t.dtype != np.float64:
-        raise RuntimeError(f"{PAIRS_FILE}: expected ({FULL_COLUMN_TABLE_INTERVALS + 1}, 2) float64, got {t.shape} "
-                           f"{t.dtype}; rewrite it with sphtau.kernel.write_column_tables()")
+        raise RuntimeError(f"{path}: expected ({FULL_COLUMN_TABLE_INTERVALS + 1}, 2) float64 column tables, got "
+                           f"{t.shape} {t.dtype}; {fix}")
     t = np.ascontiguousarray(t)
     t.flags.writeable = False
     return t
