@@ -6,6 +6,8 @@ by the same interpolation: both paths read the same rays with the same weights, 
 tolerance, including the shadow rules (rays stopped at the companion, the fallbacks when every selected ray is
 shadowed).
 """
+from pathlib import Path
+
 import numba
 import numpy as np
 import pytest
@@ -118,22 +120,112 @@ def test_query_radii_cover_every_read():
         query_radii(p.positions, geo.position, mixed, np.full(mixed.nray, np.inf), geo.r_start)
 
 
-def test_rows_sorted_and_made_unique_in_place():
-    """``read_radii._sort_unique_rows``: each CSR row sorted with its distinct values first, for rows short (insertion
-    sort, <= SMALL_ROW) and long (np.sort), empty, and full of repeated values."""
-    from sphtau.read_radii import SMALL_ROW, _sort_unique_rows
+def test_rows_sorted_and_made_unique_with_each_pairs_place():
+    """``read_radii._rows``: the pairs grouped by ray, each ray's radii sorted and distinct (rows short: insertion
+    sort, <= SMALL_ROW; long: argsort; empty; full of repeats), and every pair's place in its ray's list."""
+    from sphtau.read_radii import SMALL_ROW, _rows
 
     rng = np.random.default_rng(2)
-    lengths = np.r_[0, 1, 2, SMALL_ROW, SMALL_ROW + 1, rng.integers(0, 3 * SMALL_ROW, 200)]
-    rows = [rng.choice(np.linspace(0.5, 9.0, int(rng.integers(1, 40))), n) for n in lengths]
-    offsets = np.zeros(len(rows) + 1, dtype=np.int64)
-    np.cumsum([r.size for r in rows], out=offsets[1:])
-    values = np.concatenate(rows)
-    count = np.empty(len(rows), dtype=np.int64)
-    _sort_unique_rows(offsets, values, count)
-    for i, r in enumerate(rows):
-        u = np.unique(r)
-        assert count[i] == u.size and np.array_equal(values[offsets[i]:offsets[i] + u.size], u)
+    nray, n, m = 40, 3000, 4
+    pair_ray = rng.integers(-1, nray, (n, m))
+    pair_ray[:, 1:][rng.random((n, m - 1)) < 0.5] = -1
+    pair_ray[pair_ray == 7] = 8           # ray 7 read by nobody
+    pair_ray[:5 * SMALL_ROW, 0] = 3        # ray 3: a long row
+    pair_r = rng.choice(np.linspace(0.5, 9.0, 200), n)   # repeated radii
+    offsets = np.empty(nray + 1, dtype=np.int64)
+    radii = np.empty(int((pair_ray >= 0).sum()))
+    local = np.full((n, m), -5, dtype=np.int32)
+    pair_ray = pair_ray.astype(np.int32)
+    nout = numba.njit(boundscheck=True)(_rows.py_func)(pair_ray, pair_r, nray, offsets, radii, local)  # in bounds
+    o2, r2, l2 = offsets.copy(), radii.copy(), local.copy()
+    assert _rows(pair_ray, pair_r, nray, o2, r2, l2) == nout   # the compiled one: the same
+    assert np.array_equal(o2, offsets) and np.array_equal(r2[:nout], radii[:nout]) and np.array_equal(l2, local)
+    assert offsets[0] == 0 and offsets[-1] == nout
+    for j in range(nray):
+        want = np.unique(pair_r[(pair_ray == j).any(axis=1)])
+        assert np.array_equal(radii[offsets[j]:offsets[j + 1]], want)
+    assert offsets[8] == offsets[7] and offsets[4] - offsets[3] > SMALL_ROW
+    used = pair_ray >= 0
+    i, k = np.nonzero(used)
+    assert np.array_equal(radii[offsets[pair_ray[i, k]] + local[i, k]], pair_r[i])
+
+
+@pytest.mark.parametrize("n_rays", [1, 4, 9])
+def test_a_sparse_trace_gives_its_particles_the_interpolations_values_bit_for_bit(n_rays):
+    """tau_at_particles on a sparse trace reads each particle's samples from the trace's ReadPlan: the values of
+    interpolate_to_points on the same trace bit for bit, for every weight power, with rays stopped at the companion
+    (and particles whose rays are all shadowed), particles on rays, dead ones and ones inside r_start."""
+    from sphtau.api import DEAD_TAU
+    from sphtau.interpolate import interpolate_to_points
+    from sphtau.geometry import in_shadow
+
+    star = Sink(np.zeros(3), 1.0, 0.25, 1.0)
+    comp = Sink([1.0, 0.6, -0.2], 0.5, 0.3, 0.0)
+    u = uniform_rays(2, make_geometry(star, None, comp, None).frame()).directions   # the trace's rays
+    exact = np.flatnonzero(np.sqrt(np.einsum("ij,ij->i", u, u)) == 1.0)   # 2u lies on the ray to the last bit
+    base = random_cloud(900, 23, spread=(0.1, 0.6), box=3.0)
+    rng = np.random.default_rng(8)
+    on = rng.choice(exact, 15, replace=False)
+    pos = np.concatenate([base.positions, 2.0 * u[on], [[0.05, 0.0, 0.1]]])
+    k = on.size + 1
+    h = np.r_[base.h, rng.uniform(0.1, 0.4, k)]
+    h[rng.choice(base.n, 20, replace=False)] = -1.0   # dead
+    p = Particles(pos, h, np.r_[base.masses, np.ones(k)], np.r_[base.kappa, np.ones(k)])
+    tr = trace_rays(p, star, method="exact", order=2, companion=comp, read_by=p, read_rays=n_rays)
+    assert tr.plan is not None and (tr.tau.end_kind == END_SHADOW).any()
+    shadow = in_shadow(p.positions, tr.geometry)
+    modes = np.bincount(tr.plan.mode[p.alive & ~shadow], minlength=3)
+    assert modes[0] > 0 and modes[1] > 0   # MEAN, DIRECT (on a ray, or the nearest unshadowed beyond n_use)
+    for power in (1, 2, 3, 4):
+        got = tau_at_particles(p, tr, rays=n_rays, weight_power=power, shadow_value=7.5)
+        want = interpolate_to_points(p.positions, tr.geometry.position, tr.rays, tr.tau, rays=n_rays,
+                                     weight_power=power, alive=p.alive, shadow=shadow, shadow_value=7.5,
+                                     dead_value=DEAD_TAU)
+        assert np.array_equal(got, want, equal_nan=True)
+    assert np.isnan(got[~p.alive]).all() and got[-1] == 0.0 and (got == 7.5).any()
+
+
+@pytest.mark.parametrize("n_rays", [1, 4, 9])
+def test_reads_of_rays_stopped_short_combine_as_the_interpolation(n_rays):
+    """Rays stopped at arbitrary distances (ray_end), most before the particles: every combine rule of the plan,
+    AT_END (every candidate stopped: the nearest one's last sample) included, is the interpolation's bit for bit."""
+    from sphtau.interpolate import interpolate_to_points
+    from sphtau.read_radii import AT_END, DIRECT, MEAN, read_plan, tau_from_reads
+
+    p = random_cloud(1500, 5, spread=(0.1, 0.6), box=3.0)
+    rays = uniform_rays(1)
+    rng = np.random.default_rng(1)
+    ends = np.where(rng.random(rays.nray) < 0.85, rng.uniform(0.3, 1.0, rays.nray), np.inf)
+    src, r0 = np.zeros(3), 0.25
+    plan = read_plan(p.positions, src, rays, ends, r0, rays=n_rays)
+    # DIRECT: the nearest unshadowed ray beyond the n_use nearest (none beyond with 9 rays)
+    assert all((plan.mode == m).any() for m in ((MEAN, DIRECT, AT_END) if n_rays < 9 else (MEAN, AT_END)))
+    raytau = trace_exact_at(p, src, r0, rays, ends, plan.offsets, plan.radii)
+    for power in (1, 2, 4):
+        got = tau_from_reads(plan, p.positions, src, raytau, weight_power=power)
+        want = interpolate_to_points(p.positions, src, rays, raytau, rays=n_rays, weight_power=power)
+        assert np.array_equal(got, want)
+    with pytest.raises(InputError, match="plan was made for 1500 points"):
+        tau_from_reads(plan, p.positions[:10], src, raytau)
+
+
+def test_the_dump_read_off_its_plan_is_the_interpolation_bit_for_bit():
+    """The real binary-wind dump at the orders of the read path: a particle's tau read off the plan is the
+    interpolation's, bit for bit (with the companion; every path of combine_candidates that the dump takes)."""
+    from sphtau.api import DEAD_TAU
+    from sphtau.interpolate import interpolate_to_points
+    from sphtau.geometry import in_shadow
+    from sphtau.io import read_phantom
+
+    snap = read_phantom(Path(__file__).resolve().parent / "data" / "windbin_00004")
+    p = snap.particles
+    for order in (4, 5):
+        tr = trace_rays(p, snap.source, method="exact", order=order, companion=snap.companion, read_by=p, read_rays=4)
+        shadow = in_shadow(p.positions, tr.geometry)
+        got = tau_at_particles(p, tr, rays=4)
+        want = interpolate_to_points(p.positions, tr.geometry.position, tr.rays, tr.tau, rays=4, alive=p.alive,
+                                     shadow=shadow, dead_value=DEAD_TAU)
+        assert np.array_equal(got, want, equal_nan=True)
 
 
 def test_results_independent_of_thread_count():
@@ -284,8 +376,6 @@ def test_the_crossover_keeps_the_choices_on_the_real_dump():
     """On windbin_00004 (21,038 particles, ~390 crossings per ray) the crossings rule picks what the fixed
     64 reads per ray picked at orders 0-7 (sampled up to order 3, reads from order 4), so optical_depth's results
     there are bitwise those before it."""
-    from pathlib import Path
-
     from sphtau import api
     from sphtau.io import read_phantom
 

@@ -107,6 +107,7 @@ class RayTrace:
     read_rays: int = 0      # ... in an interpolation with this many rays
     pixels: object = None   # the traced particles' direction pixels at the rays' order at trace time (int64, N;
                             # optical_depth's interpolation reuses them, tau_at_particles not: particles may move)
+    plan: object = None     # read_by: the sphtau.read_radii.ReadPlan (which sample each particle reads per ray)
 
     @property
     def sparse(self) -> bool:
@@ -301,15 +302,15 @@ def trace_rays(particles: Particles, source, *, method: str = DEFAULT_METHOD, or
         raytau = trace_walk(particles, tree, geometry.position, geometry.r_start, rays, ends, tau_max)
     elif read_by is not None:
         from .integrate.reads import trace_exact_at
-        from .read_radii import query_radii
+        from .read_radii import read_plan
 
         _check_particles(read_by)
         check_interpolation(read_rays, 2)
         evaluate = read_by.alive & ~in_shadow(read_by.positions, geometry)
-        q_off, q_r = query_radii(read_by.positions, geometry.position, rays, ends, geometry.r_start,
-                                 rays=read_rays, evaluate=evaluate)
-        raytau = trace_exact_at(particles, geometry.position, geometry.r_start, rays, ends, q_off, q_r)
-        return RayTrace(geometry, rays, raytau, method, read_by=read_by, read_rays=int(read_rays))
+        plan = read_plan(read_by.positions, geometry.position, rays, ends, geometry.r_start, rays=read_rays,
+                         evaluate=evaluate)
+        raytau = trace_exact_at(particles, geometry.position, geometry.r_start, rays, ends, plan.offsets, plan.radii)
+        return RayTrace(geometry, rays, raytau, method, read_by=read_by, read_rays=int(read_rays), plan=plan)
     else:
         from .integrate.sweep import trace_exact
 
@@ -374,6 +375,12 @@ def _tau_at(particles, trace, rays, weight_power, shadow_value, pixels):
         raise InputError(f"trace: made with read_by for other particles or rays={trace.read_rays}; a sparse trace "
                          "serves only the interpolation it was made for (trace_rays without read_by samples whole rays)")
     shadow = in_shadow(particles.positions, trace.geometry)
+    if trace.plan is not None:   # a sparse trace: each particle's samples are known, no search (the same values)
+        from .read_radii import tau_from_reads
+
+        return tau_from_reads(trace.plan, particles.positions, trace.geometry.position, trace.tau,
+                              weight_power=weight_power, alive=particles.alive, shadow=shadow,
+                              shadow_value=shadow_value, dead_value=DEAD_TAU)
     return interpolate_to_points(particles.positions, trace.geometry.position, trace.rays, trace.tau, rays=rays,
                                  weight_power=weight_power, alive=particles.alive, shadow=shadow,
                                  shadow_value=shadow_value, dead_value=DEAD_TAU, pixels=pixels)
