@@ -47,11 +47,12 @@ SMOOTH_R_OUT = 20.0       # au
 # (label, module, function) of the stages --breakdown times; each is called from Python, once or a few times per trace
 STAGES = (("ovl", "sphtau.integrate.sweep", "find_overlaps_and_members"),
           ("sweep", "sphtau.integrate.sweep", "_trace_block"),
-          ("query", "sphtau.read_radii", "query_radii"),
+          ("query", "sphtau.read_radii", "read_plan"),
           ("groups", "sphtau.integrate.reads", "read_groups"),
           ("reads", "sphtau.integrate.reads", "_trace_reads"),
           ("shadow", "sphtau.api", "in_shadow"),
-          ("interp", "sphtau.api", "interpolate_to_points"))
+          ("interp", "sphtau.api", "interpolate_to_points"),
+          ("interp", "sphtau.read_radii", "tau_from_reads"))   # a sparse trace: its particles read off the plan
 STAGE_TIMES: dict = {}
 
 
