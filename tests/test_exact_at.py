@@ -154,7 +154,8 @@ def test_rows_sorted_and_made_unique_with_each_pairs_place():
 def test_a_sparse_trace_gives_its_particles_the_interpolations_values_bit_for_bit(n_rays):
     """tau_at_particles on a sparse trace reads each particle's samples from the trace's ReadPlan: the values of
     interpolate_to_points on the same trace bit for bit, for every weight power, with rays stopped at the companion
-    (and particles whose rays are all shadowed), particles on rays, dead ones and ones inside r_start."""
+    (particles reading an unshadowed ray beyond their n_use nearest), particles on rays (to the last bit), dead ones
+    and ones inside r_start. Every candidate shadowed (AT_END): the next test."""
     from sphtau.api import DEAD_TAU
     from sphtau.interpolate import interpolate_to_points
     from sphtau.geometry import in_shadow
