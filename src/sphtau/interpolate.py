@@ -22,6 +22,9 @@ Defined values (documented in ``optical_depth``):
   the weighted mean; if every selected ray is left out, the nearest unshadowed candidate is used, and if
   there is none, the tau of the nearest ray at the companion's surface;
 - particles in the companion's geometric shadow get ``shadow_value`` (they are never interpolated).
+
+Over 600 lines: the uniform and the mixed-order interpolation share the candidate ranking, the sample cursors and
+the combining rules, which must stay one copy so that both (and ``sphtau.read_radii``) give bitwise the same values.
 """
 from __future__ import annotations
 
@@ -285,12 +288,51 @@ def _scatter_sorted(order, k0, vals, out):
         out[order[k0 + j]] = vals[j]
 
 
+RANK_BLOCK = 256   # points of one pixel whose 9 candidate rays are ranked together (``_block_ranks``)
+
+
+@njit(cache=True)
+def _block_ranks(rel, rad, b, nb, directions, rays, d2, rank):
+    """``_rank_candidates`` for the nb points b.. of one pixel at once: d2[q, p], the squared distance of point b + p
+    to ray rays[q] at its radius (the same arithmetic), and rank[q, p], that ray's place among the point's candidates
+    by (d2, ray index); rays[q] = -1 (none) gets d2 = inf and a rank never read. Loops over the points innermost, so
+    that LLVM vectorises them."""
+    for q in range(9):
+        ray = rays[q]
+        if ray < 0:
+            for p in range(nb):
+                d2[q, p] = np.inf
+            continue
+        ux = directions[ray, 0]
+        uy = directions[ray, 1]
+        uz = directions[ray, 2]
+        for p in range(nb):
+            r = rad[b + p]
+            dx = rel[b + p, 0] - r * ux
+            dy = rel[b + p, 1] - r * uy
+            dz = rel[b + p, 2] - r * uz
+            d2[q, p] = dx * dx + dy * dy + dz * dz
+    for q in range(9):
+        for p in range(nb):
+            rank[q, p] = 0
+        for j in range(9):
+            if j == q:
+                continue
+            if rays[j] < rays[q]:   # a tie goes to the smaller ray index
+                for p in range(nb):
+                    rank[q, p] += d2[j, p] <= d2[q, p]
+            else:
+                for p in range(nb):
+                    rank[q, p] += d2[j, p] < d2[q, p]
+
+
 @njit(parallel=True, cache=True)
 def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, distance, tau, end, end_kind, n_use,
                         power, nchunk, out):
     """The points (rel: relative to the source; grouped by pixel ``key``, in bins of radius within a pixel): each
-    pixel's 9 candidate rays are found once, with each ray's first and last samples and end, and on each ray a
-    cursor follows the points (``_seek``: mostly a few samples outwards) instead of a search per point. A point
+    pixel's 9 candidate rays are found once, with each ray's first and last samples and end, ranked for up to
+    RANK_BLOCK of its points at once (``_block_ranks``), and on each ray a cursor follows the points (``_seek``: mostly
+    a few samples outwards) instead of a search per point. A point
     whose nearest rays all give a value is combined here, with ``combine_candidates``' arithmetic in its order
     (bitwise the same value); one on a ray, or reading a ray beyond the companion, goes through
     ``combine_candidates`` itself."""
@@ -309,8 +351,14 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
         t_last = np.empty(9)
         cut = np.empty(9)                        # ... up to here (a ray stopped at the companion: its end)
         lo = np.empty(9, dtype=np.int64)
+        d2 = np.empty((9, RANK_BLOCK))
+        rank = np.empty((9, RANK_BLOCK), dtype=np.int64)
+        b0 = 0   # the block of ranked points: b0 .. b1 - 1 (one pixel's)
+        b1 = 0
+        nvalid = 0
         prev = -1
-        for k in range(c * m // nchunk, (c + 1) * m // nchunk):
+        k_end = (c + 1) * m // nchunk
+        for k in range(c * m // nchunk, k_end):
             if key[k] != prev:
                 prev = key[k]
                 _pixel_rays(nside, prev, lookup, nb, rays)
@@ -327,8 +375,24 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
                     d_last[q] = distance[rb - 1] if rb > ra else np.inf
                     t_last[q] = tau[rb - 1] if rb > ra else 0.0
                     cut[q] = end[ray] if end_kind[ray] == END_SHADOW else np.inf
+                nvalid = 0
+                for q in range(9):
+                    nvalid += rays[q] >= 0
+                b1 = k   # a new pixel: a new block
+            if k >= b1:
+                b0 = k
+                b1 = k + 1
+                while b1 < min(k + RANK_BLOCK, k_end) and key[b1] == prev:
+                    b1 += 1
+                _block_ranks(rel, rad, b0, b1 - b0, directions, rays, d2, rank)
             r = rad[k]
-            nc = _rank_candidates(rel[k, 0], rel[k, 1], rel[k, 2], r, directions, rays, cand, cdist, slot)
+            for q in range(9):   # the candidates sorted, as _rank_candidates leaves them
+                if rays[q] >= 0:
+                    u = rank[q, k - b0]
+                    cand[u] = rays[q]
+                    cdist[u] = d2[q, k - b0]
+                    slot[u] = q
+            nc = nvalid
             nuse = min(n_use, nc)
             fast = nuse > 0 and cdist[0] != 0.0
             num = 0.0
