@@ -193,15 +193,16 @@ def test_grouped_interpolation_does_not_depend_on_the_radius_bins(monkeypatch):
     assert np.array_equal(got[1], got[4]) and np.array_equal(got[4], got[10**9])
 
 
-def test_grouped_interpolation_is_the_per_point_one_in_any_point_order():
-    """The uniform path groups the points by pixel and moves a cursor along each ray (``_interpolate_sorted``):
-    bitwise the values of the per-point candidate search + bisection (``_uniform_candidates``, ``locate_candidates``,
-    ``combine_candidates``), and bitwise the same for the points shuffled; rays of irregular samples, some shadowed
-    (stopping early), points on rays and beyond the last samples."""
-    from sphtau.interpolate import _uniform_candidates, combine_candidates, locate_candidates
+@pytest.mark.parametrize("order", [2, 0])
+def test_grouped_interpolation_is_the_per_point_one_in_any_point_order(order):
+    """The uniform path groups the points by pixel, ranks their candidate rays in blocks (``_block_ranks``) and moves
+    a cursor along each ray (``_interpolate_sorted``): bitwise the values of the per-point candidate search +
+    bisection (``_uniform_candidates``, ``locate_candidates``, ``combine_candidates``), and bitwise the same for the
+    points shuffled; rays of irregular samples, some shadowed (stopping early), points on rays and beyond the last
+    samples. Order 0: ~330 points per pixel, so a pixel's points span more than one block of RANK_BLOCK."""
+    from sphtau.interpolate import RANK_BLOCK, _uniform_candidates, combine_candidates, locate_candidates
 
     rng = np.random.default_rng(11)
-    order = 2
     rs = uniform_rays(order)
     nray = rs.nray
     counts = rng.integers(0, 40, nray)
@@ -221,6 +222,7 @@ def test_grouped_interpolation_is_the_per_point_one_in_any_point_order():
     r[:500] = r[500:1000]                               # ties in radius
     pts = u * r[:, None]
     pts[1000:1050] = rs.directions[rng.integers(0, nray, 50)] * rng.uniform(2, 9, 50)[:, None]   # on rays
+    assert order != 0 or n / nray > RANK_BLOCK   # order 0: a pixel's points fill more than one block
     for rays, k in ((4, 2), (1, 1), (9, 3)):
         got = interpolate_to_points(pts, np.zeros(3), rs, rt, rays=rays, weight_power=k)
         want = np.empty(n)
