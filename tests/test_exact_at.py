@@ -208,6 +208,15 @@ def test_reads_of_rays_stopped_short_combine_as_the_interpolation(n_rays):
         assert np.array_equal(got, want)
     with pytest.raises(InputError, match="plan was made for 1500 points"):
         tau_from_reads(plan, p.positions[:10], src, raytau)
+    other = trace_exact_at(p, src, r0, uniform_rays(0), np.full(12, np.inf), np.zeros(13, dtype=np.int64),
+                           np.zeros(0))
+    with pytest.raises(InputError, match="raytau: not a trace of this plan"):
+        tau_from_reads(plan, p.positions, src, other)
+    skipped = np.ones(p.n, dtype=bool)
+    skipped[:7] = False
+    part = read_plan(p.positions, src, rays, ends, r0, rays=n_rays, evaluate=skipped)
+    with pytest.raises(InputError, match="7 points to evaluate read nothing"):
+        tau_from_reads(part, p.positions, src, trace_exact_at(p, src, r0, rays, ends, part.offsets, part.radii))
 
 
 def test_the_dump_read_off_its_plan_is_the_interpolation_bit_for_bit():

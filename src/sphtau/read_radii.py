@@ -205,13 +205,19 @@ def query_radii(positions: np.ndarray, source_position: np.ndarray, rayset: RayS
 @njit(parallel=True, cache=True)
 def _combine(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_value, ray, local, d2, mode, end_ray,
              offsets, tau, power, nchunk, out):
+    """``tau_from_reads``; returns the number of points to evaluate for which the plan lists nothing (NaN there)."""
     n = positions.shape[0]
     m = ray.shape[1]
+    missing = np.zeros(nchunk, dtype=np.int64)
     for c in prange(nchunk):
         for i in range(c * n // nchunk, (c + 1) * n // nchunk):
             _, _, _, _, todo = _point_state(positions, i, sx, sy, sz, r_start, alive, shadow, shadow_value,
                                             dead_value, out)
             if not todo:
+                continue
+            if mode[i] != AT_END and ray[i, 0] < 0:   # a point the plan skipped (other alive/shadow than its own)
+                out[i] = np.nan
+                missing[c] += 1
                 continue
             if mode[i] == AT_END:
                 out[i] = tau[offsets[end_ray[i] + 1] - 1]
@@ -230,6 +236,7 @@ def _combine(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_v
                 num += wt * tau[offsets[j] + 1 + local[i, k]]
                 den += wt
             out[i] = num / den
+    return missing.sum()
 
 
 def tau_from_reads(plan: ReadPlan, positions: np.ndarray, source_position: np.ndarray, raytau, *,
@@ -238,17 +245,25 @@ def tau_from_reads(plan: ReadPlan, positions: np.ndarray, source_position: np.nd
     """tau at the points of ``plan`` (the same ``positions``, N x 3) from a trace that holds tau at the plan's radii
     (``trace_exact_at(..., plan.offsets, plan.radii)``: a sample at r_start, one per radius, then maybe one at the
     ray's end): what ``interpolate_to_points`` with ``plan.rays`` rays gives on that trace, bit for bit (tests),
-    read off the samples directly. Arguments as ``interpolate_to_points``."""
+    read off the samples directly. Arguments as ``interpolate_to_points``; ``alive`` and ``shadow`` must select the
+    points the plan was made for (its ``evaluate``)."""
     check_interpolation(plan.rays, weight_power)
     n = positions.shape[0]
     if plan.ray.shape[0] != n:
         raise InputError(f"positions: the plan was made for {plan.ray.shape[0]} points, got {n}")
+    extra = np.diff(raytau.offsets) - 1 - np.diff(plan.offsets) if raytau.offsets.size == plan.offsets.size else None
+    if extra is None or np.any((extra != 0) & (extra != 1)):
+        raise InputError("raytau: not a trace of this plan's radii (trace_exact_at(..., plan.offsets, plan.radii) "
+                         "holds a sample at r_start, one per radius and maybe one at the ray's end)")
     alive = np.ones(n, dtype=bool) if alive is None else alive
     shadow = np.zeros(n, dtype=bool) if shadow is None else shadow
     s = np.asarray(source_position, dtype=np.float64)
     out = np.empty(n)
-    _combine(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], float(raytau.r_start),
-             np.ascontiguousarray(alive, dtype=np.bool_), np.ascontiguousarray(shadow, dtype=np.bool_),
-             float(shadow_value), float(dead_value), plan.ray, plan.local, plan.d2, plan.mode, plan.end_ray,
-             raytau.offsets, raytau.tau, float(weight_power), point_chunks(n), out)
+    missing = _combine(np.ascontiguousarray(positions, dtype=np.float64), s[0], s[1], s[2], float(raytau.r_start),
+                       np.ascontiguousarray(alive, dtype=np.bool_), np.ascontiguousarray(shadow, dtype=np.bool_),
+                       float(shadow_value), float(dead_value), plan.ray, plan.local, plan.d2, plan.mode,
+                       plan.end_ray, raytau.offsets, raytau.tau, float(weight_power), point_chunks(n), out)
+    if missing:
+        raise InputError(f"alive/shadow: {missing} points to evaluate read nothing in this plan (it was made for "
+                         "other points: read_plan's evaluate)")
     return out
