@@ -331,11 +331,10 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
                         power, nchunk, out):
     """The points (rel: relative to the source; grouped by pixel ``key``, in bins of radius within a pixel): each
     pixel's 9 candidate rays are found once, with each ray's first and last samples and end, ranked for up to
-    RANK_BLOCK of its points at once (``_block_ranks``), and on each ray a cursor follows the points (``_seek``: mostly
-    a few samples outwards) instead of a search per point. A point
-    whose nearest rays all give a value is combined here, with ``combine_candidates``' arithmetic in its order
-    (bitwise the same value); one on a ray, or reading a ray beyond the companion, goes through
-    ``combine_candidates`` itself."""
+    RANK_BLOCK of its points at once (``_block_ranks``), and on each ray a cursor follows the points (``_seek``:
+    mostly a few samples outwards) instead of a search per point. A point whose nearest rays all give a value is
+    combined here, with ``combine_candidates``' arithmetic in its order (bitwise the same value); one on a ray, or
+    reading a ray beyond the companion, goes through ``combine_candidates`` itself."""
     m = rel.shape[0]
     for c in prange(nchunk):
         cand = np.empty(18, dtype=np.int64)

@@ -29,12 +29,13 @@ AT_END = 2   #   every candidate shadowed: the last sample of its nearest ray (`
 def _reads(cand, cdist, nc, n_use, r, ray_end, out, out_d2):
     """The rays ``combine_candidates`` reads at radius r (into out, their squared distances into out_d2), knowing
     only where each ray stops: a ray read beyond a finite ray_end (the companion) gives no value. Mirrors
-    ``combine_candidates``'s rules. Returns (their number, MEAN / DIRECT / AT_END: how they combine)."""
+    ``combine_candidates``'s rules; the slots of out beyond them keep their -1. Returns how they combine (MEAN /
+    DIRECT / AT_END)."""
     nuse = min(n_use, nc)
     if cdist[0] == 0.0 and not r > ray_end[cand[0]]:
         out[0] = cand[0]
         out_d2[0] = 0.0
-        return 1, DIRECT
+        return DIRECT
     k = 0
     for m in range(nuse):
         if not r > ray_end[cand[m]]:
@@ -42,13 +43,13 @@ def _reads(cand, cdist, nc, n_use, r, ray_end, out, out_d2):
             out_d2[k] = cdist[m]
             k += 1
     if k:
-        return k, MEAN
+        return MEAN
     for m in range(nuse, nc):
         if not r > ray_end[cand[m]]:
             out[0] = cand[m]
             out_d2[0] = cdist[m]
-            return 1, DIRECT
-    return 0, AT_END  # every candidate shadowed: combine_candidates reads cand[0] at its end (every such ray has one)
+            return DIRECT
+    return AT_END  # every candidate shadowed: combine_candidates reads cand[0] at its end (every such ray has one)
 
 
 @njit(parallel=True, cache=True)
@@ -73,7 +74,7 @@ def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup,
             if r <= r_start:
                 continue
             nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb, rays, slot)
-            _, mode[i] = _reads(cand, cdist, nc, n_use, r, ray_end, pair_ray[i], pair_d2[i])
+            mode[i] = _reads(cand, cdist, nc, n_use, r, ray_end, pair_ray[i], pair_d2[i])
             end_ray[i] = cand[0]
             pair_r[i] = r
 
@@ -188,7 +189,7 @@ def read_plan(positions: np.ndarray, source_position: np.ndarray, rayset: RaySet
     radii = np.empty(int(np.count_nonzero(pair_ray >= 0)))
     local = np.zeros((n, int(rays)), dtype=np.int32)
     nout = _rows(pair_ray, pair_r, nray, offsets, radii, local)
-    return ReadPlan(offsets, radii[:nout].copy(), pair_ray, local, pair_d2, mode, end_ray, int(rays))
+    return ReadPlan(offsets, radii[:nout], pair_ray, local, pair_d2, mode, end_ray, int(rays))
 
 
 def query_radii(positions: np.ndarray, source_position: np.ndarray, rayset: RaySet, ray_end: np.ndarray,
