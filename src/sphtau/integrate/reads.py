@@ -74,21 +74,22 @@ def _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work):
 
 
 @njit(cache=True)
-def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, diff, lut, batch, geo):
+def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, out, diff, lut, batch, geo):
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
-    the particles ``cand`` whose support meets it: the sum of the kernels' partial columns there, no nodes, no
+    the nc candidate particles whose support meets it: the sum of the kernels' partial columns there, no nodes, no
     sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated: error <
     3e-15 of a central column) to every radius beyond its exit, through the difference array ``diff``
     (scratch of nr + 1: diff[nr] takes the columns of kernels that exit beyond the last radius, never summed); one
     around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of PARTIAL_BATCH
     (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``sphtau.kernel.pair_constants_batch``,
     as ``column_at``), the radii inside a chord visited from the last one down; one entered before
-    s0 subtracts its column up to s0 from every radius (diff[0]). The candidates' geometry is computed first (no
-    branch; its gathers from the particle arrays stay scalar, numba cannot vectorise them), the live ones (support
-    on the segment, entered before the last radius) listed without a branch, their chords, exits' radii and
-    constants computed in straight passes, then each classified in turn.
+    s0 subtracts its column up to s0 from every radius (diff[0]). The candidates come as contiguous arrays (their
+    position relative to the source gx, gy, gz, r^2, h, 1/h, weight: ``_gather_group``, shared by the rays of a
+    group), so that their geometry is computed first in one vectorised pass; then the live ones (support on the
+    segment, entered before the last radius) are listed without a branch, their chords, exits' radii and constants
+    computed in straight passes, and each classified in turn.
     ``lut`` (scratch) locates a distance among more than READ_COUNT_MAX radii in O(1); ``batch`` (scratch, float64)
-    holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch, float64) GEO_ROWS x the candidates. ih = 1/h, weight = m
+    holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch, float64) GEO_ROWS x the candidates. gih = 1/h, gw = m
     kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last kernel exit (code lengths)."""
     nr = radii.size
     for k in range(nr + 1):
@@ -108,16 +109,14 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, d
     work = batch[7 * cap:]
     ne = 0
     s_last = s0
-    nc = cand.size
     ct = geo[:nc]
     cb2 = geo[nc:2 * nc]
     cc = geo[2 * nc:3 * nc]
-    for kk in range(nc):   # the geometry of every candidate first: no branch, so it pipelines
-        j = cand[kk]
-        t = rel[j, 0] * ux + rel[j, 1] * uy + rel[j, 2] * uz
-        hj = h[j]
+    for kk in range(nc):   # the geometry of every candidate first: contiguous, no branch, so it vectorises
+        t = gx[kk] * ux + gy[kk] * uy + gz[kk] * uz
+        hj = gh[kk]
         R2 = RADKERN2 * hj * hj
-        b2 = r2[j] - t * t
+        b2 = gr2[kk] - t * t
         ct[kk] = t
         cb2[kk] = b2 if b2 > 0.0 else 0.0
         cc[kk] = np.sqrt(R2 - b2) if b2 < R2 else -1.0   # -1: the ray misses the support
@@ -146,16 +145,15 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, d
     lkb = geo[13 * nc:14 * nc].view(np.int64)
     for m in range(nl):
         kk = live[m]
-        j = cand[kk]
         c = cc[kk]
         t = ct[kk]
         lt[m] = t
         lent[m] = t - c
         lext[m] = t + c
-        ihj = ih[j]
+        ihj = gih[kk]
         lih[m] = ihj
         lq[m] = math.sqrt(cb2[kk]) * ihj
-        lA[m] = weight[j]
+        lA[m] = gw[kk]
     if nr <= READ_COUNT_MAX:
         for m in range(nl):
             lkb[m] = 0
@@ -203,12 +201,28 @@ def tau_at_reads(ux, uy, uz, s0, s1, cand, rel, r2, h, ih, weight, radii, out, d
     return s_last
 
 
+@njit(cache=True)
+def _gather_group(parts, rel, r2, h, ih, weight, gx, gy, gz, gr2, gh, gih, gw):
+    """The candidates ``parts`` of one group copied into contiguous arrays (``tau_at_reads``' gx .. gw)."""
+    for kk in range(parts.size):
+        j = parts[kk]
+        gx[kk] = rel[j, 0]
+        gy[kk] = rel[j, 1]
+        gz[kk] = rel[j, 2]
+        gr2[kk] = r2[j]
+        gh[kk] = h[j]
+        gih[kk] = ih[j]
+        gw[kk] = weight[j]
+    return parts.size
+
+
 @njit(parallel=True, cache=True)
 def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, ih, weight, q_off, q_r,
                  offsets, dist, tau, ends, max_radii, max_cand):
     """Per ray: a sample at s0 (tau 0), the exact tau at its query radii, and (shadowed rays) at the end; the
-    candidates of ray i are the particles listed for its group ``group_of[i]``. Rays in runs of ``run`` consecutive
-    ones (a group's rays together) dealt out round-robin over ``nchunk`` chunks (``columns.ray_run``)."""
+    candidates of ray i are the particles listed for its group ``group_of[i]``, copied once for consecutive rays of
+    one group (``_gather_group``). Rays in runs of ``run`` consecutive ones (a group's rays together) dealt out
+    round-robin over ``nchunk`` chunks (``columns.ray_run``)."""
     nray = dirs.shape[0]
     nrun = (nray + run - 1) // run
     for c in prange(nchunk):
@@ -216,6 +230,10 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
         lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
         batch = np.empty(BATCH_ROWS * PARTIAL_BATCH)
         geo = np.empty(GEO_ROWS * max_cand)
+        gx, gy, gz, gr2 = np.empty(max_cand), np.empty(max_cand), np.empty(max_cand), np.empty(max_cand)
+        gh, gih, gw = np.empty(max_cand), np.empty(max_cand), np.empty(max_cand)
+        held = -1   # the group whose candidates gx .. gw hold
+        nc = 0
         for u in range(c, nrun, nchunk):
             for i in range(u * run, min(nray, (u + 1) * run)):
                 a = offsets[i]
@@ -235,9 +253,12 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
                     ends[i] = s0
                     continue
                 g = group_of[i]
-                s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, gparts[g_off[g]:g_off[g + 1]], rel,
-                                      r2, h, ih, weight, dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr],
-                                      diff, lut, batch, geo)
+                if g != held:
+                    nc = _gather_group(gparts[g_off[g]:g_off[g + 1]], rel, r2, h, ih, weight, gx, gy, gz, gr2, gh,
+                                       gih, gw)
+                    held = g
+                s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw,
+                                      dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], diff, lut, batch, geo)
                 if shadowed:
                     ends[i] = s1
                 else:
