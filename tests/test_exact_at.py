@@ -28,10 +28,11 @@ from test_exact import random_cloud
                                                                   (0, (0.1, 1.0), 300, False, 1e-12, 6),
                                                                   (4, (0.005, 0.05), 3000, True, 1e-9, 6),
                                                                   (3, (0.02, 0.4), 1500, True, 1e-10, 6),
-                                                                  (2, (0.05, 0.5), 1500, True, 1e-10, 60)])
+                                                                  (2, (0.05, 0.5), 1500, True, 1e-10, 60),
+                                                                  (5, (0.005, 0.05), 3000, True, 1e-9, 6)])
 def test_samples_are_the_exact_column_at_the_query_radii(order, spread, n, rotated, rtol, most):
-    """Every stored value against the kd-tree oracle, for ray orders 0-4 (candidates listed per group of four rays
-    from order 1 up), large and tiny kernels (the groups' widened supports must not drop a pair), rotated frames,
+    """Every stored value against the kd-tree oracle, for ray orders 0-5 (candidates listed per group of four rays
+    from order 1 up, of sixteen from order 5: ``read_group_levels``), large and tiny kernels (the groups' widened supports must not drop a pair), rotated frames,
     up to ``most`` - 1 radii per ray (rays with more than READ_COUNT_MAX radii locate them by a table, the others
     count them).
     Tolerance: rounding of sums of ~1e3 columns up to ~1e4 (the oracle itself is monotonic along a ray only to

@@ -1,11 +1,11 @@
 """Exact tau at the radii an interpolation will read (method "exact" while reads per ray are few): ``trace_exact_at``.
 
 Only the distances ``sphtau.read_radii.query_radii`` lists are evaluated, on uniform rays. Candidates are listed
-per group of 4**READ_GROUP_LEVELS rays (``read_groups``: the overlap search of ``sphtau.integrate.overlaps`` on
-the groups' centre rays with supports widened by the group's angular radius, ~3x fewer pairs), then each ray takes
-its group's candidates in one pass, no sorting: a kernel with no read radius inside its chord adds its tabulated
-full column to the radii beyond its exit (difference array), one around a radius is evaluated there in closed form
-(one log).
+per group of 4**levels rays (``read_groups``, ``read_group_levels``: the overlap search of
+``sphtau.integrate.overlaps`` on the groups' centre rays with supports widened by the group's angular radius, ~3x
+fewer pairs at one level), then each ray takes its group's candidates in one pass, no sorting: a kernel with no read
+radius inside its chord adds its tabulated full column to the radii beyond its exit (difference array), one around
+a radius is evaluated there in closed form (one log).
 
 Units: positions, h in code length units, masses in code mass units, kappa in cm^2/g; the factor
 ``particles.units.column_to_cgs`` makes tau dimensionless. Results do not depend on the number of threads.
@@ -27,7 +27,8 @@ from .base import END_FREE, END_SHADOW, RayTau
 from .columns import RAY_CHUNKS_PER_THREAD, check_rays, column_inputs, numba_threads, ray_run
 from .overlaps import ANGLE_MARGIN, find_overlaps_and_members
 
-READ_GROUP_LEVELS = 1         # tau at query radii: candidates listed per group of 4**this rays (one coarser pixel)
+READ_GROUP_LEVELS = (1, 1, 1, 1, 1, 2)  # candidates listed per group of 4**levels rays (one coarser pixel),
+                              #   levels by the rays' order (index; the last for finer orders; ``read_group_levels``)
 READ_LUT_BINS_PER_READ = 16  # and located among a ray's radii by a table of this many bins per radius ...
 READ_LUT_MAX_BINS = 1 << 16   # ... at most this many; rays with at most READ_COUNT_MAX radii count them instead
 READ_COUNT_MAX = 32           #   (a count across the kernels, radius by radius, vectorises)
@@ -265,7 +266,15 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
                     ends[i] = max(s_last, dist[a + nr]) if nr else max(s_last, s0)
 
 
-def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GROUP_LEVELS, need=None):
+def read_group_levels(order: int) -> int:
+    """Levels of the read path's ray groups for rays of HEALPix ``order``: READ_GROUP_LEVELS[order] (the last entry
+    beyond). Larger groups share one search and one copy of their candidates among more rays but list more that
+    miss each ray, more so where kernels are small: 2 from order 5 (at order 7 level 3 is faster on the 21k-particle
+    dump, slower at 10^6; docs/benchmarks.md, eighteenth session)."""
+    return READ_GROUP_LEVELS[min(max(int(order), 0), len(READ_GROUP_LEVELS) - 1)]
+
+
+def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=None, need=None):
     """Candidate particles per group of rays (the rays of one nested HEALPix pixel ``levels`` orders above the
     uniform ``rayset``'s): every particle whose support may meet the segment [r_start, ray_end] of any ray of the
     group. The group's centre ray meets the support inflated by (r + 2h) * rho (rho: the largest angle between a
@@ -273,9 +282,10 @@ def read_groups(rel, h, weight, rayset: RaySet, r_start, ray_end, levels=READ_GR
     centre rays with h -> h + (r + 2h) rho / 2 lists them all: ~3x fewer pairs than the rays' own at levels = 1
     (4x fewer groups, ~1.4x more candidates per ray than overlaps in the benchmark wind). ``need`` (bool, nray):
     only these rays take part (the others' segments are empty; groups without one are not searched at all).
-    Returns (group_of (nray,), g_off, gparts, members, (rel, r2, h, 1/h, weight) of the members); code lengths."""
+    ``levels``: None for ``read_group_levels`` of the rays' order. Returns (group_of (nray,), g_off, gparts, members,
+    (rel, r2, h, 1/h, weight) of the members); code lengths."""
     order = int(rayset.lookup_order)
-    go = max(0, order - int(levels))
+    go = max(0, order - int(read_group_levels(order) if levels is None else levels))
     group_of = (np.asarray(rayset.ray_pixel, dtype=np.int64) >> (2 * (order - go))).astype(np.int64)
     ngroup = 12 * 4 ** go
     frame = np.ascontiguousarray(rayset.frame, dtype=np.float64)
