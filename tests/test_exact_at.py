@@ -255,7 +255,8 @@ def test_results_independent_of_thread_count():
 
 def test_results_independent_of_the_ray_runs(monkeypatch):
     """The rays are dealt out to the chunks in runs of consecutive ones (``columns.ray_run``): scheduling only, every
-    run length gives the same samples bit for bit (with a shadowed ray and rays nobody reads in the set)."""
+    run length gives the same samples bit for bit (with a shadowed ray and rays nobody reads in the set; runs of 1 and
+    3 split the groups of 4 rays, whose candidates are then copied again, ``reads._gather_group``)."""
     import sphtau.integrate.reads as reads
     from sphtau.integrate.columns import RAY_RUN_MAX, ray_run
 
