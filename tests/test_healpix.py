@@ -111,6 +111,26 @@ def test_vec2pix_boundaries_and_poles(order):
         np.testing.assert_array_equal(H.vec2pix(order, corners), _hp_vec2pix(order, corners))
 
 
+@pytest.mark.parametrize("order", [1, 3, 5, 8, 13, 29])
+def test_fast_vec2pix_near_pixel_edges(order):
+    """``_vec2pix_block`` (the vectorised vec2pix: a polynomial atan, both branches) agrees bit for bit with
+    healpy wherever it claims a pixel (ok), on directions 1e-16 .. 1e-8 off pixel corners and edge midpoints of
+    random pixels, where its floors are closest to integers; the others are left to ``vec2pix_nest`` (so vec2pix
+    is exact everywhere, test_vec2pix_*). It claims almost every random direction (it is there for speed)."""
+    nside = 2 ** order
+    rng = np.random.default_rng(SEED + 100 + order)
+    pix = rng.integers(0, H.npix(order), 3000)
+    corners = hp.boundaries(nside, pix, step=2, nest=True).transpose(0, 2, 1).reshape(-1, 3)   # corners, midpoints
+    off = rng.normal(size=corners.shape) * 10.0 ** rng.uniform(-16, -8, (corners.shape[0], 1))
+    v = np.concatenate([corners, corners + off, rng.normal(size=(20000, 3))])
+    x, y, z = (np.ascontiguousarray(v[:, i]) for i in range(3))
+    out = np.empty(v.shape[0], dtype=np.int64)
+    ok = np.empty(v.shape[0], dtype=np.bool_)
+    H._vec2pix_block(np.int64(nside), np.int64(order), x, y, z, v.shape[0], out, ok)
+    np.testing.assert_array_equal(out[ok], _hp_vec2pix(order, v[ok]))
+    assert ok[-20000:].mean() > (0.99 if order == 29 else 0.9999)
+
+
 def test_direction_pixels_seen_from_an_origin_in_a_frame(random_vectors):
     """direction_pixels(order, points, origin, frame): healpy's pixel of each (point - origin) rotated into the frame
     (rows: its axes); -1 at the origin; a bad shape refused."""

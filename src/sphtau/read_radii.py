@@ -17,7 +17,8 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import InputError
-from .interpolate import _point_state, _uniform_candidates, check_interpolation, point_chunks
+from .healpix import FAST_BLOCK, frame_pixel_block
+from .interpolate import _pixel_rays, _point_state, _rank_candidates, check_interpolation, point_chunks
 from .rays.base import RaySet
 
 MEAN = 0     # how a point combines its reads (``ReadPlan.mode``): the 1/d^k mean of its listed rays,
@@ -62,21 +63,35 @@ def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup,
         slot = np.empty(18, dtype=np.int64)
         nb = np.empty(8, dtype=np.int64)
         rays = np.empty(9, dtype=np.int64)
-        for i in range(c * n // nchunk, (c + 1) * n // nchunk):
-            for k in range(n_use):
-                pair_ray[i, k] = -1
-            if not evaluate[i]:
-                continue
-            rx = positions[i, 0] - sx
-            ry = positions[i, 1] - sy
-            rz = positions[i, 2] - sz
-            r = np.sqrt(rx * rx + ry * ry + rz * rz)  # as _point_state computes it: the reads hit the samples
-            if r <= r_start:
-                continue
-            nc = _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb, rays, slot)
-            mode[i] = _reads(cand, cdist, nc, n_use, r, ray_end, pair_ray[i], pair_d2[i])
-            end_ray[i] = cand[0]
-            pair_r[i] = r
+        rel = np.empty((3, FAST_BLOCK))   # a block of points: their pixels together (frame_pixel_block)
+        scratch = np.empty((3, FAST_BLOCK))
+        ok = np.empty(FAST_BLOCK, dtype=np.bool_)
+        pix = np.empty(FAST_BLOCK, dtype=np.int64)
+        i1 = (c + 1) * n // nchunk
+        for lo in range(c * n // nchunk, i1, FAST_BLOCK):
+            m = min(i1, lo + FAST_BLOCK) - lo
+            for k in range(m):
+                rel[0, k] = positions[lo + k, 0] - sx
+                rel[1, k] = positions[lo + k, 1] - sy
+                rel[2, k] = positions[lo + k, 2] - sz
+            frame_pixel_block(nside, frame, rel[0], rel[1], rel[2], m, pix, scratch, ok)
+            for k in range(m):
+                i = lo + k
+                for u in range(n_use):
+                    pair_ray[i, u] = -1
+                if not evaluate[i]:
+                    continue
+                rx = rel[0, k]
+                ry = rel[1, k]
+                rz = rel[2, k]
+                r = np.sqrt(rx * rx + ry * ry + rz * rz)  # as _point_state computes it: the reads hit the samples
+                if r <= r_start:
+                    continue
+                _pixel_rays(nside, pix[k], lookup, nb, rays)   # _uniform_candidates, its pixel from the block
+                nc = _rank_candidates(rx, ry, rz, r, directions, rays, cand, cdist, slot)
+                mode[i] = _reads(cand, cdist, nc, n_use, r, ray_end, pair_ray[i], pair_d2[i])
+                end_ray[i] = cand[0]
+                pair_r[i] = r
 
 
 SMALL_ROW = 32   # rows up to this long are sorted by insertion (no allocation), longer ones by np.argsort

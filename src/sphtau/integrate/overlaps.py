@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ..healpix import TWO_THIRDS, frame_pixel, vec2pix_nest
+from ..healpix import FAST_BLOCK, TWO_THIRDS, frame_pixel_block, vec2pix_nest
 from ..kernel import RADKERN, RADKERN2
 from .columns import numba_threads
 from .pixel_tables import (ANGLE_MARGIN, DESCENT_MAX_ORDER, _gap_cosines, _near_tables, _pixel_tables, _ring_tables,
@@ -452,15 +452,29 @@ def _member_keys(cosc, rel, r2, frame, nside, pixels, shift, key):
     the members (cosc <= 1), -1 for the others; the pixel read off ``pixels`` (one per particle, at the lookup order:
     coarsened by ``shift`` bits) when given, else computed."""
     given = pixels.size == cosc.size
-    for j in prange(cosc.size):
-        if not cosc[j] <= 1.0:
-            key[j] = -1
-        elif given:
-            key[j] = (pixels[j] >> shift) + 1
-        elif r2[j] > 0.0:
-            key[j] = frame_pixel(nside, frame, rel[j, 0], rel[j, 1], rel[j, 2]) + 1
-        else:
-            key[j] = 0
+    n = cosc.size
+    for b in prange((n + FAST_BLOCK - 1) // FAST_BLOCK):   # blocks: their pixels together (frame_pixel_block)
+        lo = b * FAST_BLOCK
+        m = min(n, lo + FAST_BLOCK) - lo
+        if not given:
+            v = np.empty((3, FAST_BLOCK))
+            scratch = np.empty((3, FAST_BLOCK))
+            ok = np.empty(FAST_BLOCK, dtype=np.bool_)
+            for k in range(m):
+                v[0, k] = rel[lo + k, 0]
+                v[1, k] = rel[lo + k, 1]
+                v[2, k] = rel[lo + k, 2]
+            frame_pixel_block(nside, frame, v[0], v[1], v[2], m, key[lo:lo + m], scratch, ok)
+        for k in range(m):
+            j = lo + k
+            if not cosc[j] <= 1.0:
+                key[j] = -1
+            elif given:
+                key[j] = (pixels[j] >> shift) + 1
+            elif r2[j] > 0.0:
+                key[j] += 1
+            else:
+                key[j] = 0
 
 
 @njit(cache=True)
