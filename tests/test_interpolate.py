@@ -200,6 +200,7 @@ def test_grouped_interpolation_is_the_per_point_one_in_any_point_order(order):
     bisection (``_uniform_candidates``, ``locate_candidates``, ``combine_candidates``), and bitwise the same for the
     points shuffled; rays of irregular samples, some shadowed (stopping early), points on rays and beyond the last
     samples. Order 0: ~330 points per pixel, so a pixel's points span more than one block of RANK_BLOCK."""
+    from sphtau.healpix import frame_pixel
     from sphtau.interpolate import RANK_BLOCK, _uniform_candidates, combine_candidates, locate_candidates
 
     rng = np.random.default_rng(11)
@@ -235,9 +236,10 @@ def test_grouped_interpolation_is_the_per_point_one_in_any_point_order(order):
             if rr <= 1.0:
                 want[i] = 0.0
                 continue
-            nc = _uniform_candidates(pts[i, 0], pts[i, 1], pts[i, 2], rr, rs.frame, np.int64(1) << order, rs.lookup,
-                                     rs.directions, cand, cdist, np.empty(8, dtype=np.int64),
-                                     np.empty(9, dtype=np.int64), slot)
+            nside = np.int64(1) << order
+            pix = frame_pixel(nside, rs.frame, pts[i, 0], pts[i, 1], pts[i, 2])
+            nc = _uniform_candidates(pts[i, 0], pts[i, 1], pts[i, 2], rr, pix, nside, rs.lookup, rs.directions, cand,
+                                     cdist, np.empty(8, dtype=np.int64), np.empty(9, dtype=np.int64), slot)
             locate_candidates(cand, min(rays, nc), offsets, dist, rr, lo)
             want[i] = combine_candidates(cand, cdist, nc, rays, float(k), rr, offsets, dist, tau, ends, kinds, lo)
         assert np.array_equal(got, want)

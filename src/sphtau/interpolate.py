@@ -180,11 +180,20 @@ def _rank_candidates(rx, ry, rz, r, directions, rays, cand, cdist, slot):
 
 
 @njit(cache=True)
-def _uniform_candidates(rx, ry, rz, r, frame, nside, lookup, directions, cand, cdist, nb, rays, slot):
-    """The rays of the pixel of (rx, ry, rz) (relative to the source, at distance r) and of its 8 neighbours,
-    ranked (``_rank_candidates``); returns their number. ``rays`` (9), ``slot`` (18): int64 scratch."""
-    _pixel_rays(nside, frame_pixel(nside, frame, rx, ry, rz), lookup, nb, rays)
+def _uniform_candidates(rx, ry, rz, r, pix, nside, lookup, directions, cand, cdist, nb, rays, slot):
+    """The rays of the pixel ``pix`` of (rx, ry, rz) (relative to the source, at distance r; ``frame_pixel``, or
+    ``frame_pixel_block`` for many points) and of its 8 neighbours, ranked (``_rank_candidates``); returns their
+    number. ``rays`` (9), ``slot`` (18): int64 scratch."""
+    _pixel_rays(nside, pix, lookup, nb, rays)
     return _rank_candidates(rx, ry, rz, r, directions, rays, cand, cdist, slot)
+
+
+@njit(cache=True, inline="always")
+def _weight(d2, power):
+    """The interpolation weight 1/d^power of a ray at squared distance d2 (power 2: the product, correctly rounded,
+    as pow)."""
+    d = np.sqrt(d2)
+    return 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power
 
 
 @njit(cache=True)
@@ -203,8 +212,7 @@ def combine_candidates(cand, cdist, nc, n_use, power, r, offsets, distance, tau,
         val, ok = _ray_value(offsets, distance, tau, end, end_kind, cand[m], r, lo[m])
         if not ok:
             continue
-        d = np.sqrt(cdist[m])
-        w = 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power   # k = 2: the product (correctly rounded, = pow)
+        w = _weight(cdist[m], power)
         num += w * val
         den += w
     if den > 0.0:
@@ -408,8 +416,7 @@ def _interpolate_sorted(rel, key, rad, nside, lookup, directions, offsets, dista
                 else:
                     cur[q] = _seek(distance, first[q], cur[q], last[q], r)
                     val = _between(distance, tau, cur[q], r)
-                d = np.sqrt(cdist[u])
-                wt = 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power
+                wt = _weight(cdist[u], power)
                 num += wt * val
                 den += wt
             if fast:

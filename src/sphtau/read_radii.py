@@ -3,11 +3,11 @@ evaluates when it traces tau only where it is read (``sphtau.integrate.reads.tra
 ``sphtau.api.uses_reads``), and how each point then combines them (``tau_from_reads``).
 
 For each point the candidate rays and the rays actually combined follow ``sphtau.interpolate`` exactly
-(``_uniform_candidates``; ``_reads`` mirrors ``combine_candidates``' rules, knowing only where each ray stops), so a
-trace holding tau at these radii makes the interpolation exact on every ray it reads. The plan keeps, per point,
-which sample each of its rays is read at and the squared distance that weights it, so ``tau_from_reads`` gives the
-interpolation's values bit for bit without searching the candidates or the samples again. Uniform ray sets only.
-Code length units.
+(``_uniform_candidates``, the pixels located in blocks; ``_reads`` mirrors ``combine_candidates``' rules, knowing only
+where each ray stops), so a trace holding tau at these radii makes the interpolation exact on every ray it reads.
+The plan keeps, per point, which sample each of its rays is read at and the squared distance that weights it, so
+``tau_from_reads`` gives the interpolation's values bit for bit without searching the candidates or the samples
+again. Uniform ray sets only. Code length units.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from numba import njit, prange
 
 from .errors import InputError
 from .healpix import FAST_BLOCK, frame_pixel_block
-from .interpolate import _pixel_rays, _point_state, _rank_candidates, check_interpolation, point_chunks
+from .interpolate import _point_state, _uniform_candidates, _weight, check_interpolation, point_chunks
 from .rays.base import RaySet
 
 MEAN = 0     # how a point combines its reads (``ReadPlan.mode``): the 1/d^k mean of its listed rays,
@@ -87,8 +87,7 @@ def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup,
                 r = np.sqrt(rx * rx + ry * ry + rz * rz)  # as _point_state computes it: the reads hit the samples
                 if r <= r_start:
                     continue
-                _pixel_rays(nside, pix[k], lookup, nb, rays)   # _uniform_candidates, its pixel from the block
-                nc = _rank_candidates(rx, ry, rz, r, directions, rays, cand, cdist, slot)
+                nc = _uniform_candidates(rx, ry, rz, r, pix[k], nside, lookup, directions, cand, cdist, nb, rays, slot)
                 mode[i] = _reads(cand, cdist, nc, n_use, r, ray_end, pair_ray[i], pair_d2[i])
                 end_ray[i] = cand[0]
                 pair_r[i] = r
@@ -247,8 +246,7 @@ def _combine(positions, sx, sy, sz, r_start, alive, shadow, shadow_value, dead_v
                 j = ray[i, k]
                 if j < 0:
                     break
-                d = np.sqrt(d2[i, k])
-                wt = 1.0 / (d * d) if power == 2.0 else 1.0 / d ** power
+                wt = _weight(d2[i, k], power)
                 num += wt * tau[offsets[j] + 1 + local[i, k]]
                 den += wt
             out[i] = num / den
