@@ -2,9 +2,9 @@
 the vectorised batch (``kernel.column_batch`` with its branch-free ``log_batch``), side by side in one run.
 
 4M random (q, z) in the support (q < 2.1, |z| < 2.2), the kernel constants precomputed as the read path does, one
-numba thread, batches of ``--batch`` (the read path uses ``sphtau.integrate.reads.PARTIAL_BATCH``); best of
-``--repeat``. Prints ns per column and the largest difference between the two in units of G(0).
-Run:  python benchmarks/bench_columns.py [--batch 1024] [--repeat 5]
+numba thread, batches of ``--batch`` (the read path's passes hold one kernel each of those along a ray: a few
+hundred); best of ``--repeat``. Prints ns per column and the largest difference between the two in units of G(0).
+Run:  python benchmarks/bench_columns.py [--batch 400] [--repeat 5]
 """
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ import time
 import numpy as np
 from numba import njit
 
-from sphtau.integrate.reads import PARTIAL_BATCH
 from sphtau.kernel import (COLUMN_KERNEL_0, column_at, column_batch, column_table_pairs, full_column_table,
                            pair_constants, q_lookup, split_column_table)
 from sphtau.threads import set_threads
@@ -54,7 +53,7 @@ def best(f, *a, repeat=5):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--batch", type=int, default=PARTIAL_BATCH)
+    ap.add_argument("--batch", type=int, default=400)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--n", type=int, default=1 << 22)
     args = ap.parse_args(argv)

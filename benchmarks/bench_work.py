@@ -7,8 +7,8 @@ arguments kept), and the work they did is counted again from those arguments:
 - read radii (``sphtau.integrate.reads``): reads, candidates, the kernels that meet a ray up to its last read
   ("live"), and the (read, kernel) partial columns (every read inside a live kernel's chord).
 The columns are the part no evaluation of exact kernel integrals avoids; "eval s" is their count times the price of
-one column (``kernel.column_batch`` in batches of the mean window for the sweep, of ``reads.PARTIAL_BATCH`` for the
-reads, measured here with ``bench_columns``' random (q, z)), divided by the threads. "trace s" is the integrator's
+one column (``kernel.column_batch`` in batches of the mean window for the sweep, of the mean pass for the reads,
+measured here with ``bench_columns``' random (q, z)), divided by the threads. "trace s" is the integrator's
 inner loop as run, "call s" the whole ``optical_depth`` (min of --repeat, wall clock). With the issue's two cases
 (``--dump tests/data/windbin_00004``, the stand-in for the issue's 22.7k dump, and ``--smooth-wind 1e6``) PHANTOM's
 quiet-machine seconds (issue 18, 2 threads) and the target ratio are printed beside them: "eval/PH" is the floor
@@ -73,9 +73,10 @@ def sweep_work(rays, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel
 
 @njit(cache=True)
 def read_work(dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, offsets, dist):
-    """(rays read, reads, candidates, live kernels, partial columns) of one ``_trace_reads`` call: its rays'
-    radii dist[offsets[i] + 1:offsets[i + 1]] against their groups' candidates, as ``reads.tau_at_reads`` meets them."""
-    n_ray = n_read = n_cand = n_live = n_part = 0
+    """(rays read, reads, candidates, live kernels, partial columns, passes) of one ``_trace_reads`` call: its rays'
+    radii dist[offsets[i] + 1:offsets[i + 1]] against their groups' candidates, as ``reads.tau_at_reads`` meets them
+    (a ray takes as many passes as the most radii inside one kernel's chord)."""
+    n_ray = n_read = n_cand = n_live = n_part = n_pass = 0
     for i in range(dirs.shape[0]):
         radii = dist[offsets[i] + 1:offsets[i + 1]]
         nr = radii.size
@@ -85,6 +86,7 @@ def read_work(dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, offsets, d
         n_read += nr
         cand = gparts[g_off[group_of[i]]:g_off[group_of[i] + 1]]
         n_cand += cand.size
+        most = 0
         for j in cand:
             t = rel[j, 0] * dirs[i, 0] + rel[j, 1] * dirs[i, 1] + rel[j, 2] * dirs[i, 2]
             b2 = max(r2[j] - t * t, 0.0)
@@ -95,8 +97,11 @@ def read_work(dirs, s0, ray_end, group_of, g_off, gparts, rel, r2, h, offsets, d
             if t + c <= s0 or t - c >= ray_end[i] or not t - c < radii[nr - 1]:
                 continue
             n_live += 1
-            n_part += np.searchsorted(radii, t + c) - np.searchsorted(radii, t - c, side="right")
-    return n_ray, n_read, n_cand, n_live, n_part
+            inside = np.searchsorted(radii, t + c) - np.searchsorted(radii, t - c, side="right")
+            n_part += inside
+            most = max(most, inside)
+        n_pass += most
+    return n_ray, n_read, n_cand, n_live, n_part, n_pass
 
 
 @njit(cache=True)
@@ -190,9 +195,9 @@ def main(argv=None):
             seen = watched(model, order)
             if seen["reads"]:
                 a = seen["reads"][0].named
-                n_ray, n_read, n_cand, n_live, n_col = read_work(*(a[k] for k in READ_WORK_ARGS))
+                n_ray, n_read, n_cand, n_live, n_col, n_pass = read_work(*(a[k] for k in READ_WORK_ARGS))
                 path, pairs, per_ray, per = "reads", n_live / max(n_ray, 1), n_read / max(n_ray, 1), "per read"
-                batch = reads.PARTIAL_BATCH
+                batch = max(1, int(round(n_col / max(n_pass, 1))))   # the mean pass
                 n_unit = n_read
             else:
                 tot = np.zeros(4, dtype=np.int64)

@@ -10,7 +10,7 @@ PKG = SRC / "sphtau"
 
 # stage of each module (longest matching dotted prefix wins): a module may import its own stage and below
 STAGES = {
-    "errors": 0, "units": 0, "validate": 0, "threads": 0, "kernel": 0, "healpix": 0, "linalg": 0,
+    "errors": 0, "units": 0, "validate": 0, "threads": 0, "kernel": 0, "healpix": 0, "linalg": 0, "refcount": 0,
     "particles": 1, "tree": 1, "opacity": 1,
     "geometry": 2, "fields": 2,
     "rays": 3,

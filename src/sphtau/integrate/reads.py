@@ -3,9 +3,10 @@
 Only the distances ``sphtau.read_radii.query_radii`` lists are evaluated, on uniform rays. Candidates are listed
 per group of 4**levels rays (``read_groups``, ``read_group_levels``: the overlap search of
 ``sphtau.integrate.overlaps`` on the groups' centre rays with supports widened by the group's angular radius, ~3x
-fewer pairs at one level), then each ray takes its group's candidates in one pass, no sorting: a kernel with no read
-radius inside its chord adds its tabulated full column to the radii beyond its exit (difference array), one around
-a radius is evaluated there in closed form (one log).
+fewer pairs at one level), then each ray takes its group's candidates in straight passes: every kernel adds its
+tabulated full column to the radii beyond its exit (difference array) and its partial column, in closed form (one
+log), at each radius inside its chord, the kernels ordered by their number of such radii so that the j-th radius of
+every kernel is evaluated in one vectorised pass (``tau_at_reads``).
 
 Units: positions, h in code length units, masses in code mass units, kappa in cm^2/g; the factor
 ``particles.units.column_to_cgs`` makes tau dimensionless. Results do not depend on the number of threads.
@@ -23,6 +24,7 @@ from ..linalg import rows_times
 from ..kernel import RADKERN, RADKERN2, column_at, column_batch, pair_constants_batch
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
+from ..refcount import keep_alive, unmanaged
 from .base import END_FREE, END_SHADOW, RayTau
 from .columns import RAY_CHUNKS_PER_THREAD, check_rays, column_inputs, numba_threads, ray_run
 from .overlaps import ANGLE_MARGIN, find_overlaps_and_members
@@ -32,9 +34,7 @@ READ_GROUP_LEVELS = (1, 1, 1, 1, 1, 2)  # candidates listed per group of 4**leve
 READ_LUT_BINS_PER_READ = 16  # and located among a ray's radii by a table of this many bins per radius ...
 READ_LUT_MAX_BINS = 1 << 16   # ... at most this many; rays with at most READ_COUNT_MAX radii count them instead
 READ_COUNT_MAX = 32           #   (a count across the kernels, radius by radius, vectorises)
-PARTIAL_BATCH = 1024          # (read, kernel) partial columns evaluated together (``column_batch``, vectorised)
-BATCH_ROWS = 10               # scratch per batch entry: q, z, half, split, weight, read index, G, 3 of work
-GEO_ROWS = 14                 # scratch per candidate: its geometry and live index (4), 10 per live kernel
+GEO_ROWS = 29                 # scratch per candidate: its geometry and live index (4), 25 per live kernel
 
 
 @njit(cache=True)
@@ -67,31 +67,37 @@ def _first_read_beyond(x, s0, radii, lut, nb, scale):
 
 
 @njit(cache=True)
-def _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work):
-    """out[bk[e]] += bA[e] * G(bq[e], bz[e]) for the ne buffered partial columns, in buffer order."""
-    column_batch(bq, bz, bhalf, bsplit, ne, g, work)
-    for e in range(ne):
-        out[bk[e]] += bA[e] * g[e]
+def _first_read_after(x, s0, radii, lut, nb, scale):
+    """Index of the first of the increasing ``radii`` > x, for x in (s0, radii[-1]) (``_read_lut``'s table)."""
+    nr = radii.size
+    b = int((x - s0) * scale) - 1
+    k = lut[min(max(b, 0), nb)]
+    while k < nr and radii[k] <= x:
+        k += 1
+    return k
 
 
 @njit(cache=True)
-def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, out, diff, lut, batch, geo):
+def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, out, diff, lut, hist, geo):
     """Exact tau at the increasing distances ``radii`` (s0 < radii <= s1) along one ray (unit u) through those of
     the nc candidate particles whose support meets it: the sum of the kernels' partial columns there, no nodes, no
-    sampling. A kernel with no radius inside its chord [entry, exit) adds its whole column (tabulated: error <
-    3e-15 of a central column) to every radius beyond its exit, through the difference array ``diff``
-    (scratch of nr + 1: diff[nr] takes the columns of kernels that exit beyond the last radius, never summed); one
-    around a radius is evaluated there in closed form, the (radius, kernel) pairs in batches of PARTIAL_BATCH
-    (``sphtau.kernel.column_batch``, vectorised; the kernel's constants from ``sphtau.kernel.pair_constants_batch``,
-    as ``column_at``), the radii inside a chord visited from the last one down; one entered before
-    s0 subtracts its column up to s0 from every radius (diff[0]). The candidates come as contiguous arrays (their
-    position relative to the source gx, gy, gz, r^2, h, 1/h, weight: ``_gather_group``, shared by the rays of a
-    group), so that their geometry is computed first in one vectorised pass; then the live ones (support on the
-    segment, entered before the last radius) are listed without a branch, their chords, exits' radii and constants
-    computed in straight passes, and each classified in turn.
-    ``lut`` (scratch) locates a distance among more than READ_COUNT_MAX radii in O(1); ``batch`` (scratch, float64)
-    holds BATCH_ROWS x PARTIAL_BATCH, ``geo`` (scratch, float64) GEO_ROWS x the candidates. gih = 1/h, gw = m
-    kappa column_to_cgs / h^2. Writes out[k] = tau(radii[k]); returns the last kernel exit (code lengths)."""
+    sampling. A kernel adds its whole column (tabulated: error < 3e-15 of a central column) to every radius beyond
+    its exit, through the difference array ``diff`` (scratch of nr + 1: diff[nr] takes the columns of kernels that
+    exit beyond the last radius, never summed), and its partial column, in closed form (one log), to each of the
+    radii ka .. kb - 1 inside its chord; one entered before s0 subtracts its column up to s0 from every radius
+    (diff[0]).
+    The candidates come as contiguous arrays (their position relative to the source gx, gy, gz, r^2, h, 1/h,
+    weight: ``_gather_group``, shared by the rays of a group). In straight passes, most of them vectorised: the
+    geometry of every candidate; the live ones (support on the segment, entered before the last radius) listed
+    without a branch; their chords, q, weights, constants (``sphtau.kernel.pair_constants_batch``, as
+    ``column_at``), ka and kb (a count over the radii, radius by radius across the kernels, or ``lut``, a table that
+    locates a distance among more than READ_COUNT_MAX radii in O(1)); the full columns into ``diff``. The kernels
+    with radii inside are then ordered by their number n = kb - ka, most first (a counting sort, ``hist``: scratch
+    of nr + 2), so that pass j evaluates the partial column of every kernel with n > j at its radius ka + j in one
+    call of ``sphtau.kernel.column_batch`` over a prefix of that order (vectorised, no per-pair bookkeeping).
+    ``geo`` (scratch, float64) holds GEO_ROWS x the candidates. gih = 1/h, gw = m kappa column_to_cgs / h^2.
+    Writes out[k] = tau(radii[k]), summed in a fixed order (the result does not depend on the scratch or the
+    threads); returns the last kernel exit (code lengths)."""
     nr = radii.size
     for k in range(nr + 1):
         diff[k] = 0.0
@@ -99,16 +105,6 @@ def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, ou
         out[k] = 0.0
     rmax = radii[nr - 1] if nr else s0
     nb, scale = _read_lut(s0, radii, lut) if nr > READ_COUNT_MAX else (0, 0.0)
-    cap = batch.size // BATCH_ROWS
-    bq = batch[:cap]
-    bz = batch[cap:2 * cap]
-    bhalf = batch[2 * cap:3 * cap]
-    bsplit = batch[3 * cap:4 * cap]
-    bA = batch[4 * cap:5 * cap]
-    bk = batch[5 * cap:6 * cap].view(np.int64)
-    g = batch[6 * cap:7 * cap]
-    work = batch[7 * cap:]
-    ne = 0
     s_last = s0
     ct = geo[:nc]
     cb2 = geo[nc:2 * nc]
@@ -132,10 +128,8 @@ def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, ou
         s_last = ext if on & (ext > s_last) else s_last
         live[nl] = kk
         nl += on & (ent < rmax)
-    # per live kernel, in straight passes: the chord, 1/h, q, the weight; kb, the first radius >= exit (a count
-    # over the radii, radius by radius across the kernels: vectorised; or the table); the constants
-    lt = geo[4 * nc:5 * nc]
-    lent = geo[5 * nc:6 * nc]
+    lt = geo[4 * nc:5 * nc]                   # per live kernel, in live order: centre, chord, 1/h, q, weight,
+    lent = geo[5 * nc:6 * nc]                 #   the constants, its radii ka .. kb - 1
     lext = geo[6 * nc:7 * nc]
     lih = geo[7 * nc:8 * nc]
     lq = geo[8 * nc:9 * nc]
@@ -143,7 +137,20 @@ def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, ou
     lfull = geo[10 * nc:11 * nc]
     lhalf = geo[11 * nc:12 * nc]
     lsplit = geo[12 * nc:13 * nc]
-    lkb = geo[13 * nc:14 * nc].view(np.int64)
+    lka = geo[13 * nc:14 * nc].view(np.int64)
+    lkb = geo[14 * nc:15 * nc].view(np.int64)
+    inside = geo[15 * nc:16 * nc].view(np.int64)   # the live kernels with radii inside their chord ...
+    order = geo[16 * nc:17 * nc].view(np.int64)    # ... and in the order by their number of radii n = kb - ka:
+    st = geo[17 * nc:18 * nc]                      #   centre, 1/h, q, weight, ka and the constants
+    sih = geo[18 * nc:19 * nc]
+    sq = geo[19 * nc:20 * nc]
+    sA = geo[20 * nc:21 * nc]
+    ska = geo[21 * nc:22 * nc].view(np.int64)
+    shalf = geo[22 * nc:23 * nc]
+    ssplit = geo[23 * nc:24 * nc]
+    bz = geo[24 * nc:25 * nc]                      # a pass: z of its pairs, their columns, column_batch's scratch
+    g = geo[25 * nc:26 * nc]
+    work = geo[26 * nc:29 * nc]
     for m in range(nl):
         kk = live[m]
         c = cc[kk]
@@ -155,46 +162,68 @@ def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, ou
         lih[m] = ihj
         lq[m] = math.sqrt(cb2[kk]) * ihj
         lA[m] = gw[kk]
-    if nr <= READ_COUNT_MAX:
+    if nr <= READ_COUNT_MAX:   # ka = radii <= entry, kb = radii < exit
         for m in range(nl):
+            lka[m] = 0
             lkb[m] = 0
         for k in range(nr):
             rk = radii[k]
             for m in range(nl):
+                lka[m] += rk <= lent[m]
                 lkb[m] += rk < lext[m]
     else:
         for m in range(nl):
+            ent = lent[m]
             ext = lext[m]
+            lka[m] = 0 if ent <= s0 else _first_read_after(ent, s0, radii, lut, nb, scale)
             lkb[m] = nr if ext > rmax else _first_read_beyond(ext, s0, radii, lut, nb, scale)
     pair_constants_batch(lq[:nl], lfull[:nl], lhalf[:nl], lsplit[:nl])
-    for m in range(nl):   # then each kernel in turn (the sums' order is the live list's)
-        ent = lent[m]
-        kb = lkb[m]
-        A = lA[m]
-        full = lfull[m]
-        qj = lq[m]
-        t = lt[m]
-        ihj = lih[m]
-        half = lhalf[m]
-        split = lsplit[m]
-        if ent < s0:  # entered before s0: minus its column up to s0 at every radius (all lie beyond its entry)
+    for m in range(nl):
+        diff[lkb[m]] += lA[m] * lfull[m]   # its column beyond its exit (kb = nr: diff[nr], never summed)
+    for m in range(nl):
+        if lent[m] < s0:  # entered before s0: minus its column up to s0 at every radius (all lie beyond its entry)
             # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form), so ``split`` serves both
-            diff[0] -= A * column_at(qj, (s0 - t) * ihj, full, split)
-        k = kb - 1  # the radii inside the chord, from the last one down (none: it passed whole between two)
-        while k >= 0 and radii[k] > ent:
-            if ne == cap:
-                _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
-                ne = 0
-            bq[ne] = qj
-            bz[ne] = (radii[k] - t) * ihj
-            bhalf[ne] = half
-            bsplit[ne] = split
-            bA[ne] = A
-            bk[ne] = k
-            ne += 1
-            k -= 1
-        diff[kb] += A * full   # its column at every radius beyond its exit (kb = nr: diff[nr], never summed)
-    _flush_partials(ne, bq, bz, bhalf, bsplit, bA, bk, out, g, work)
+            diff[0] -= lA[m] * column_at(lq[m], (s0 - lt[m]) * lih[m], lfull[m], lsplit[m])
+    ni = 0   # those with radii inside, listed without a branch (at high orders most have none)
+    maxn = 0
+    for m in range(nl):
+        n = lkb[m] - lka[m]
+        inside[ni] = m
+        ni += n > 0
+        maxn = n if n > maxn else maxn
+    for n in range(maxn + 1):
+        hist[n] = 0
+    for i in range(ni):
+        m = inside[i]
+        hist[lkb[m] - lka[m]] += 1
+    pos = 0   # a counting sort by n, most radii first (in live order within one n)
+    for n in range(maxn, 0, -1):
+        c = hist[n]
+        hist[n] = pos
+        pos += c
+    for i in range(ni):
+        m = inside[i]
+        n = lkb[m] - lka[m]
+        p = hist[n]
+        hist[n] = p + 1
+        order[p] = m
+    # hist[n] is now the number of kernels with n or more radii inside (n >= 1): the length of pass n - 1
+    for p in range(ni):
+        m = order[p]
+        st[p] = lt[m]
+        sih[p] = lih[m]
+        sq[p] = lq[m]
+        sA[p] = lA[m]
+        ska[p] = lka[m]
+        shalf[p] = lhalf[m]
+        ssplit[p] = lsplit[m]
+    for j in range(maxn):   # pass j: every kernel with more than j radii inside, at its radius ka + j
+        nj = hist[j + 1]
+        for p in range(nj):
+            bz[p] = (radii[ska[p] + j] - st[p]) * sih[p]
+        column_batch(sq, bz, shalf, ssplit, nj, g, work)
+        for p in range(nj):
+            out[ska[p] + j] += sA[p] * g[p]
     acc = 0.0
     for k in range(nr):
         acc += diff[k]
@@ -226,13 +255,24 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
     round-robin over ``nchunk`` chunks (``columns.ray_run``)."""
     nray = dirs.shape[0]
     nrun = (nray + run - 1) // run
+    # the inputs and outputs every chunk slices, without reference counts (shared by the threads: ``refcount``)
+    gparts, dist, tau = unmanaged(gparts), unmanaged(dist), unmanaged(tau)
+    rel, r2, h, ih, weight = unmanaged(rel), unmanaged(r2), unmanaged(h), unmanaged(ih), unmanaged(weight)
     for c in prange(nchunk):
-        diff = np.empty(max_radii + 1)
-        lut = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1, np.int64)
-        batch = np.empty(BATCH_ROWS * PARTIAL_BATCH)
-        geo = np.empty(GEO_ROWS * max_cand)
-        gx, gy, gz, gr2 = np.empty(max_cand), np.empty(max_cand), np.empty(max_cand), np.empty(max_cand)
-        gh, gih, gw = np.empty(max_cand), np.empty(max_cand), np.empty(max_cand)
+        scratch = np.empty(GEO_ROWS * max_cand + 7 * max_cand + max_radii + 1)   # kept alive below
+        ints = np.empty(min(READ_LUT_BINS_PER_READ * max_radii, READ_LUT_MAX_BINS) + 1 + max_radii + 2, np.int64)
+        us, ui = unmanaged(scratch), unmanaged(ints)
+        geo = us[:GEO_ROWS * max_cand]
+        gx = us[GEO_ROWS * max_cand:(GEO_ROWS + 1) * max_cand]   # the candidates of the group held
+        gy = us[(GEO_ROWS + 1) * max_cand:(GEO_ROWS + 2) * max_cand]
+        gz = us[(GEO_ROWS + 2) * max_cand:(GEO_ROWS + 3) * max_cand]
+        gr2 = us[(GEO_ROWS + 3) * max_cand:(GEO_ROWS + 4) * max_cand]
+        gh = us[(GEO_ROWS + 4) * max_cand:(GEO_ROWS + 5) * max_cand]
+        gih = us[(GEO_ROWS + 5) * max_cand:(GEO_ROWS + 6) * max_cand]
+        gw = us[(GEO_ROWS + 6) * max_cand:(GEO_ROWS + 7) * max_cand]
+        diff = us[(GEO_ROWS + 7) * max_cand:]
+        hist = ui[:max_radii + 2]
+        lut = ui[max_radii + 2:]
         held = -1   # the group whose candidates gx .. gw hold
         nc = 0
         for u in range(c, nrun, nchunk):
@@ -259,11 +299,12 @@ def _trace_reads(nchunk, run, dirs, s0, ray_end, group_of, g_off, gparts, rel, r
                                        gih, gw)
                     held = g
                 s_last = tau_at_reads(dirs[i, 0], dirs[i, 1], dirs[i, 2], s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw,
-                                      dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], diff, lut, batch, geo)
+                                      dist[a + 1:a + 1 + nr], tau[a + 1:a + 1 + nr], diff, lut, hist, geo)
                 if shadowed:
                     ends[i] = s1
                 else:
                     ends[i] = max(s_last, dist[a + nr]) if nr else max(s_last, s0)
+        keep_alive(scratch, ints)
 
 
 def read_group_levels(order: int) -> int:

@@ -28,6 +28,7 @@ from ..healpix import check_direction_pixels
 from ..kernel import C_NORM, RADKERN, RADKERN2, SPLIT_TABLE_MIN_Q, column_batch, line_rates, pair_constants_batch
 from ..particles import Particles
 from ..rays.base import RaySet
+from ..refcount import keep_alive, unmanaged
 from .base import END_FREE, END_SHADOW, END_TAU_MAX, RayTau
 from .columns import RAY_CHUNKS_PER_THREAD, check_rays, column_inputs, numba_threads
 from .overlaps import find_overlaps_and_members
@@ -257,6 +258,9 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
     s_end = s1 if s1 < np.inf else s_last
     cap = out_d.size
     scratch = np.empty(5 * m)
+    # what every node slices, without reference counts (``sphtau.refcount``; the arrays kept alive below)
+    ut, uih, uq, uA, usplit, uhalf, ug0, usc = (unmanaged(t), unmanaged(ih), unmanaged(q), unmanaged(A),
+                                                unmanaged(split), unmanaged(half), unmanaged(g0), unmanaged(scratch))
     # the window: the kernels lo..nxt-1 in entry order, those before lo (all left behind) summed in done; a kernel
     # the ray has left inside the window stays in it until every kernel before it has left too (evaluating its full
     # column costs less than gathering the window's members for every node: ~20% more columns, none copied)
@@ -266,7 +270,7 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
     a = s0
     while nxt < m and ent[nxt] < a:
         nxt += 1
-    tau_a, r1_a, r2_a, _ = _evaluate(a, lo, nxt, t, ih, q, A, split, half, g0, done, scratch)
+    tau_a, r1_a, r2_a, _ = _evaluate(a, lo, nxt, ut, uih, uq, uA, usplit, uhalf, ug0, done, usc)
     if cap > 0:
         out_d[0] = a
         out_t[0] = tau_a
@@ -327,7 +331,7 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
             if b - a > MAX_STEP_H * hcross and step > MAX_STEP_H * hcross and MAX_STEP_H * hcross > dl_min:
                 step = MAX_STEP_H * hcross
                 continue
-            tau_b, r1_b, r2_b, scale = _evaluate(b, lo, nxt, t, ih, q, A, split, half, g0, done, scratch)
+            tau_b, r1_b, r2_b, scale = _evaluate(b, lo, nxt, ut, uih, uq, uA, usplit, uhalf, ug0, done, usc)
             n_eval += nxt - lo
             n_node += 1
             dl = b - a
@@ -349,6 +353,7 @@ def integrate_ray(ux, uy, uz, s0, s1, tau_max, rtol, atol, plist, rel, r2, h, we
         tau_a = tau_b
         r1_a = r1_b
         r2_a = r2_b
+    keep_alive(t, ih, q, A, split, half, g0, scratch)
     if kind == END_SHADOW:
         a = s1
     return ns, kind, a, n_node, n_eval
@@ -407,6 +412,9 @@ def _subsample(a, b, p0, p1, m0, m1, c0, c1, rtol, atol, out_d, out_t, ns):
 @njit(parallel=True, cache=True)
 def _trace_block(rays, nchunk, dirs, s0, ray_end, tau_max, rtol, atol, ray_off, parts, rel, r2, h, weight,
                  cap_off, out_d, out_t, n_out, kinds, ends):
+    # the inputs and outputs every chunk slices, without reference counts (shared by the threads: ``refcount``)
+    parts, rel, r2, h, weight = unmanaged(parts), unmanaged(rel), unmanaged(r2), unmanaged(h), unmanaged(weight)
+    out_d, out_t = unmanaged(out_d), unmanaged(out_t)
     for c in prange(nchunk):
         for k in range(c, rays.size, nchunk):
             i = rays[k]
