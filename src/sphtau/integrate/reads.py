@@ -198,9 +198,9 @@ def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, ou
         hist[lkb[m] - lka[m]] += 1
     pos = 0   # a counting sort by n, most radii first (in live order within one n)
     for n in range(maxn, 0, -1):
-        c = hist[n]
+        cnt = hist[n]
         hist[n] = pos
-        pos += c
+        pos += cnt
     for i in range(ni):
         m = inside[i]
         n = lkb[m] - lka[m]
