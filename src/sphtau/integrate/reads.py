@@ -21,7 +21,7 @@ from numba import njit, prange
 from ..errors import InputError
 from ..healpix import pixel_centres
 from ..linalg import rows_times
-from ..kernel import RADKERN, RADKERN2, column_at, column_batch, pair_constants_batch
+from ..kernel import RADKERN, RADKERN2, column_batch, pair_constants_batch
 from ..particles import Particles, as_float_array
 from ..rays.base import RaySet
 from ..refcount import keep_alive, unmanaged
@@ -180,10 +180,19 @@ def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, ou
     pair_constants_batch(lq[:nl], lfull[:nl], lhalf[:nl], lsplit[:nl])
     for m in range(nl):
         diff[lkb[m]] += lA[m] * lfull[m]   # its column beyond its exit (kb = nr: diff[nr], never summed)
-    for m in range(nl):
-        if lent[m] < s0:  # entered before s0: minus its column up to s0 at every radius (all lie beyond its entry)
-            # below SPLIT_TABLE_MIN_Q column_at finds its own split (the closed form), so ``split`` serves both
-            diff[0] -= lA[m] * column_at(lq[m], (s0 - lt[m]) * lih[m], lfull[m], lsplit[m])
+    n0 = 0   # those entered before s0 (~10% at the dump), listed without a branch: minus their column up to s0
+    for m in range(nl):   # at every radius (all lie beyond their entry), evaluated together in the scratch of
+        inside[n0] = m    # the passes below (filled only after this)
+        n0 += lent[m] < s0
+    for i in range(n0):
+        m = inside[i]
+        sq[i] = lq[m]
+        bz[i] = (s0 - lt[m]) * lih[m]
+        shalf[i] = lhalf[m]
+        ssplit[i] = lsplit[m]
+    column_batch(sq, bz, shalf, ssplit, n0, g, work)
+    for i in range(n0):
+        diff[0] -= lA[inside[i]] * g[i]
     ni = 0   # those with radii inside, listed without a branch (at high orders most have none)
     maxn = 0
     for m in range(nl):
