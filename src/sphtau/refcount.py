@@ -2,10 +2,10 @@
 
 Every numba array holds a pointer to the memory manager of its buffer (its meminfo), and every slice, view or array
 passed on to a function increments that count on creation and decrements it on release: two atomic instructions
-(``lock inc`` / ``lock dec``), ~20-40 cycles each on one core and much more when two threads touch the same count
-(slices of one shared input). In loops that slice per node or per ray they added up to ~9% of a 10^6-particle
-``optical_depth`` call (docs/benchmarks.md, nineteenth session). An array whose meminfo is null costs none: numba's
-runtime skips the count (``NRT_incref`` tests for null), and so do all slices and views taken from it.
+(``lock inc`` / ``lock dec``), dearer still when two threads touch the same count (slices of one shared input). In
+loops that slice per node or per ray they are a visible share of a call (docs/benchmarks.md, nineteenth session).
+An array whose meminfo is null costs none: numba's runtime skips the count (``NRT_incref`` tests for null), and so
+does every slice and view taken from it.
 
 ``unmanaged(a)`` is that array: the same data, shape and strides, no meminfo. It is valid only while ``a`` itself
 is alive, so the rule is: take it of a function's argument (alive for the whole call), or of a local array that is
