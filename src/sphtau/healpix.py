@@ -12,7 +12,8 @@ Scalar kernels (``@njit``, callable from other numba code):
     ``neighbours_nest(nside, ipix, out)`` (``out``: int64[8], SW, W, NW, N, NE, E, SE, S; -1 = none),
     ``parent_nest(ipix, levels)``, ``first_child_nest(ipix, levels)``, ``ring_coords(nside, ipix)``.
     ``frame_pixel_block(nside, frame, rx, ry, rz, m, out, scratch, ok)``: ``frame_pixel`` of m directions at once,
-    bit for bit, vectorised (a polynomial atan; directions within rounding of a pixel edge go to ``vec2pix_nest``).
+    bit for bit, vectorised (a polynomial atan; directions within rounding of a pixel edge go to ``vec2pix_nest``);
+    ``frame_pixel_rows``: the same for rows of a points array seen from an origin.
 Python level (vectorised, validated): ``npix``, ``nside_of``, ``pix2vec``, ``vec2pix``, ``neighbours``,
 ``max_pixel_radius``, ``parent``, ``children``, ``ring_layout`` (the pixels by iso-latitude ring).
 
@@ -478,9 +479,21 @@ def frame_pixel_block(nside, frame, rx, ry, rz, m, out, scratch, ok):
     _vec2pix_exact_rest(nside, bx, by, bz, m, out, ok)
 
 
+@njit(cache=True)
+def frame_pixel_rows(nside, frame, points, ox, oy, oz, lo, m, out, rel, scratch, ok):
+    """``frame_pixel`` of the m points points[lo:lo + m] (rows, world frame) seen from (ox, oy, oz) into out[:m]
+    (``frame_pixel_block``), leaving their positions relative to that origin in rel[:, :m]. ``rel``, ``scratch``:
+    float64 (3, >= m); ``ok``: bool (>= m)."""
+    for k in range(m):
+        rel[0, k] = points[lo + k, 0] - ox
+        rel[1, k] = points[lo + k, 1] - oy
+        rel[2, k] = points[lo + k, 2] - oz
+    frame_pixel_block(nside, frame, rel[0], rel[1], rel[2], m, out, scratch, ok)
+
+
 @njit(parallel=True, cache=True)
 def _frame_vec2pix_kernel(nside, points, ox, oy, oz, frame, out):
-    """``frame_pixel`` of every point seen from (ox, oy, oz), by blocks of FAST_BLOCK (``frame_pixel_block``)."""
+    """``frame_pixel`` of every point seen from (ox, oy, oz), by blocks of FAST_BLOCK (``frame_pixel_rows``)."""
     n = points.shape[0]
     for b in prange((n + FAST_BLOCK - 1) // FAST_BLOCK):
         lo = b * FAST_BLOCK
@@ -488,11 +501,7 @@ def _frame_vec2pix_kernel(nside, points, ox, oy, oz, frame, out):
         rel = np.empty((3, FAST_BLOCK))
         scratch = np.empty((3, FAST_BLOCK))
         ok = np.empty(FAST_BLOCK, dtype=np.bool_)
-        for k in range(m):
-            rel[0, k] = points[lo + k, 0] - ox
-            rel[1, k] = points[lo + k, 1] - oy
-            rel[2, k] = points[lo + k, 2] - oz
-        frame_pixel_block(nside, frame, rel[0], rel[1], rel[2], m, out[lo:lo + m], scratch, ok)
+        frame_pixel_rows(nside, frame, points, ox, oy, oz, lo, m, out[lo:lo + m], rel, scratch, ok)
 
 
 @njit(parallel=True, cache=True)

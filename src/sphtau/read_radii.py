@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit, prange
 
 from .errors import InputError
-from .healpix import FAST_BLOCK, frame_pixel_block
+from .healpix import FAST_BLOCK, frame_pixel_rows
 from .interpolate import _point_state, _uniform_candidates, _weight, check_interpolation, point_chunks
 from .rays.base import RaySet
 
@@ -63,18 +63,14 @@ def _query_pairs(positions, sx, sy, sz, r_start, evaluate, frame, nside, lookup,
         slot = np.empty(18, dtype=np.int64)
         nb = np.empty(8, dtype=np.int64)
         rays = np.empty(9, dtype=np.int64)
-        rel = np.empty((3, FAST_BLOCK))   # a block of points: their pixels together (frame_pixel_block)
+        rel = np.empty((3, FAST_BLOCK))   # a block of points: their pixels together (frame_pixel_rows)
         scratch = np.empty((3, FAST_BLOCK))
         ok = np.empty(FAST_BLOCK, dtype=np.bool_)
         pix = np.empty(FAST_BLOCK, dtype=np.int64)
         i1 = (c + 1) * n // nchunk
         for lo in range(c * n // nchunk, i1, FAST_BLOCK):
             m = min(i1, lo + FAST_BLOCK) - lo
-            for k in range(m):
-                rel[0, k] = positions[lo + k, 0] - sx
-                rel[1, k] = positions[lo + k, 1] - sy
-                rel[2, k] = positions[lo + k, 2] - sz
-            frame_pixel_block(nside, frame, rel[0], rel[1], rel[2], m, pix, scratch, ok)
+            frame_pixel_rows(nside, frame, positions, sx, sy, sz, lo, m, pix, rel, scratch, ok)
             for k in range(m):
                 i = lo + k
                 for u in range(n_use):

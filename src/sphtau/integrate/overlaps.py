@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ..healpix import FAST_BLOCK, TWO_THIRDS, frame_pixel_block, vec2pix_nest
+from ..healpix import FAST_BLOCK, TWO_THIRDS, frame_pixel_rows, vec2pix_nest
 from ..kernel import RADKERN, RADKERN2
 from .columns import numba_threads
 from .pixel_tables import (ANGLE_MARGIN, DESCENT_MAX_ORDER, _gap_cosines, _near_tables, _pixel_tables, _ring_tables,
@@ -453,18 +453,14 @@ def _member_keys(cosc, rel, r2, frame, nside, pixels, shift, key):
     coarsened by ``shift`` bits) when given, else computed."""
     given = pixels.size == cosc.size
     n = cosc.size
-    for b in prange((n + FAST_BLOCK - 1) // FAST_BLOCK):   # blocks: their pixels together (frame_pixel_block)
+    for b in prange((n + FAST_BLOCK - 1) // FAST_BLOCK):   # blocks: their pixels together (frame_pixel_rows)
         lo = b * FAST_BLOCK
         m = min(n, lo + FAST_BLOCK) - lo
         if not given:
             v = np.empty((3, FAST_BLOCK))
             scratch = np.empty((3, FAST_BLOCK))
             ok = np.empty(FAST_BLOCK, dtype=np.bool_)
-            for k in range(m):
-                v[0, k] = rel[lo + k, 0]
-                v[1, k] = rel[lo + k, 1]
-                v[2, k] = rel[lo + k, 2]
-            frame_pixel_block(nside, frame, v[0], v[1], v[2], m, key[lo:lo + m], scratch, ok)
+            frame_pixel_rows(nside, frame, rel, 0.0, 0.0, 0.0, lo, m, key[lo:lo + m], v, scratch, ok)
         for k in range(m):
             j = lo + k
             if not cosc[j] <= 1.0:

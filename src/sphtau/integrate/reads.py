@@ -56,23 +56,13 @@ def _read_lut(s0, radii, lut):
 
 
 @njit(cache=True)
-def _first_read_beyond(x, s0, radii, lut, nb, scale):
-    """Index of the first of the increasing ``radii`` >= x, for x in (s0, radii[-1]] (``_read_lut``'s table)."""
+def _first_read_beyond(x, s0, radii, lut, nb, scale, after=False):
+    """Index of the first of the increasing ``radii`` >= x (``after``: > x), for x in (s0, radii[-1]] (``_read_lut``'s
+    table)."""
     nr = radii.size
     b = int((x - s0) * scale) - 1  # a lut edge below x
     k = lut[min(max(b, 0), nb)]
-    while k < nr and radii[k] < x:
-        k += 1
-    return k
-
-
-@njit(cache=True)
-def _first_read_after(x, s0, radii, lut, nb, scale):
-    """Index of the first of the increasing ``radii`` > x, for x in (s0, radii[-1]) (``_read_lut``'s table)."""
-    nr = radii.size
-    b = int((x - s0) * scale) - 1
-    k = lut[min(max(b, 0), nb)]
-    while k < nr and radii[k] <= x:
+    while k < nr and (radii[k] <= x if after else radii[k] < x):
         k += 1
     return k
 
@@ -175,7 +165,7 @@ def tau_at_reads(ux, uy, uz, s0, s1, nc, gx, gy, gz, gr2, gh, gih, gw, radii, ou
         for m in range(nl):
             ent = lent[m]
             ext = lext[m]
-            lka[m] = 0 if ent <= s0 else _first_read_after(ent, s0, radii, lut, nb, scale)
+            lka[m] = 0 if ent <= s0 else _first_read_beyond(ent, s0, radii, lut, nb, scale, True)
             lkb[m] = nr if ext > rmax else _first_read_beyond(ext, s0, radii, lut, nb, scale)
     pair_constants_batch(lq[:nl], lfull[:nl], lhalf[:nl], lsplit[:nl])
     for m in range(nl):
